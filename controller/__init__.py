@@ -1,0 +1,3 @@
+"""The ECU: fixed-rate loop, control laws, CAN I/O, safety fallbacks."""
+
+__version__ = "0.1.0"

@@ -1,0 +1,291 @@
+"""The bus contract in code: the DBC loaded once, codecs compiled per message, E2E checks.
+
+Both processes use this module and nothing else to talk on the bus. The packer owns the
+alive counter and writes the CRC last, so no caller can forget either; the parser checks
+length, CRC, counter and ranges into a scratch dict and hands values over only when all pass
+(no partial update). Nothing here reads a clock or knows any physics.
+
+E2E protection (AUTOSAR profile 1 style): CRC-8 SAE J1850 (poly 0x1D, init 0xFF, xor-out
+0xFF) over the message's DataId (low byte, high byte) and every payload byte except the CRC
+byte; a 4-bit alive counter incremented per frame.
+"""
+
+from __future__ import annotations
+
+import math
+from collections import Counter
+from dataclasses import dataclass
+from importlib import resources
+from pathlib import Path
+
+import cantools
+
+DEFAULT_DBC = resources.files("dbc") / "suspension.dbc"
+CRC_SIGNAL = "Crc"
+COUNTER_SIGNAL = "AliveCounter"
+CORNERS = ("FL", "FR", "RL", "RR")
+
+# What the two processes need from a contract file (a user's DBC may add more).
+REQUIRED_SIGNALS: dict[str, tuple[str, ...]] = {
+    **{f"DamperCmd_{c}": ("Voltage", "SensorCounterEcho", "FailSafe") for c in CORNERS},
+    **{f"BodySensor_{c}": ("BodyAccel", "BodyVelocity", "BodyDisplacement", "DeflectionRate") for c in CORNERS},
+    "PlantStatus": ("RunState", "Lockstep", "RoadId", "SimTime", "FailSafeMask"),
+    "ControllerStatus": ("Law", "FailSafeMask", "FaultStaleSensor", "FaultInvalidFrame", "FaultOverrun",
+                         "FaultInternal", "Overruns"),
+    "SuspensionDeflection": tuple(f"Deflection_{c}" for c in CORNERS),
+}
+REJECT_REASONS = ("unknown_id", "length", "crc", "counter", "range")
+
+
+class ContractError(ValueError):
+    """A DBC file that cannot serve as the bus contract (message names what is missing)."""
+
+
+class FrameRejected(ValueError):
+    """A received frame failed a check; `reason` is one of REJECT_REASONS."""
+
+    def __init__(self, reason: str, message: str):
+        super().__init__(message)
+        self.reason = reason
+
+
+def _crc_table() -> list[int]:
+    table = []
+    for byte in range(256):
+        crc = byte
+        for _ in range(8):
+            crc = ((crc << 1) ^ 0x1D) & 0xFF if crc & 0x80 else (crc << 1) & 0xFF
+        table.append(crc)
+    return table
+
+
+_CRC_TABLE = _crc_table()
+
+
+def crc8_sae_j1850(data: bytes | bytearray, crc: int = 0xFF) -> int:
+    """CRC-8 SAE J1850: poly 0x1D, init 0xFF, xor-out 0xFF (check value 0x4B for b'123456789')."""
+    for byte in data:
+        crc = _CRC_TABLE[crc ^ byte]
+    return crc ^ 0xFF
+
+
+@dataclass(frozen=True)
+class SignalCodec:
+    name: str
+    start: int
+    length: int
+    signed: bool
+    scale: float
+    offset: float
+    minimum: float | None
+    maximum: float | None
+    unit: str
+
+    @property
+    def mask(self) -> int:
+        return (1 << self.length) - 1
+
+
+class MessageCodec:
+    """One message's layout, compiled from cantools' description (Intel byte order)."""
+
+    def __init__(self, message: cantools.database.can.Message):
+        self.name = message.name
+        self.frame_id = message.frame_id
+        self.is_extended_id = message.is_extended_frame
+        self.length = message.length
+        self.senders = tuple(message.senders)
+        self.cycle_time_s = (message.cycle_time or 0) / 1000.0
+        attrs = message.dbc.attributes if message.dbc else {}
+        if "DataId" not in attrs:
+            raise ContractError(f"message {self.name}: no DataId attribute (needed for its CRC)")
+        self.data_id = int(attrs["DataId"].value)
+        signals = {}
+        for s in message.signals:
+            if s.byte_order != "little_endian":
+                raise ContractError(f"message {self.name} signal {s.name}: only Intel (little-endian) byte order is supported")
+            signals[s.name] = SignalCodec(s.name, s.start, s.length, s.is_signed, float(s.scale), float(s.offset),
+                                          None if s.minimum is None else float(s.minimum),
+                                          None if s.maximum is None else float(s.maximum), s.unit or "")
+        for required in (CRC_SIGNAL, COUNTER_SIGNAL):
+            if required not in signals:
+                raise ContractError(f"message {self.name}: missing signal {required}")
+        crc = signals[CRC_SIGNAL]
+        if crc.length != 8 or crc.start % 8:
+            raise ContractError(f"message {self.name}: {CRC_SIGNAL} must be one whole byte")
+        self.crc_byte = crc.start // 8
+        self.counter = signals[COUNTER_SIGNAL]
+        self.counter_modulo = 1 << self.counter.length
+        self.signals = signals
+        self.data_signals = tuple(s for n, s in signals.items() if n not in (CRC_SIGNAL, COUNTER_SIGNAL))
+        self._id_bytes = bytes([self.data_id & 0xFF, (self.data_id >> 8) & 0xFF])
+
+    def crc(self, payload: bytes | bytearray) -> int:
+        body = payload[: self.crc_byte] + payload[self.crc_byte + 1 :]
+        return crc8_sae_j1850(self._id_bytes + bytes(body))
+
+    def encode(self, values: dict, counter: int) -> bytes:
+        """Physical values -> payload with counter and CRC. Out-of-range values saturate."""
+        word = (counter % self.counter_modulo) << self.counter.start
+        for s in self.data_signals:
+            try:
+                value = values[s.name]
+            except KeyError:
+                raise KeyError(f"{self.name}: no value given for signal {s.name}") from None
+            if not math.isfinite(value):
+                raise ValueError(f"{self.name}.{s.name}: refusing to send {value!r}")
+            if s.minimum is not None and value < s.minimum:
+                value = s.minimum
+            if s.maximum is not None and value > s.maximum:
+                value = s.maximum
+            raw = int(round((value - s.offset) / s.scale))
+            lo, hi = (-(1 << (s.length - 1)), (1 << (s.length - 1)) - 1) if s.signed else (0, s.mask)
+            raw = min(max(raw, lo), hi)  # rounding at the range edge
+            word |= (raw & s.mask) << s.start
+        payload = bytearray(word.to_bytes(8, "little")[: self.length])
+        payload[self.crc_byte] = self.crc(payload)
+        return bytes(payload)
+
+    def decode_unchecked(self, data: bytes | bytearray) -> dict:
+        """Payload -> physical values of every signal, no checks (for tools and tests)."""
+        word = int.from_bytes(data, "little")
+        out = {}
+        for name, s in self.signals.items():
+            raw = (word >> s.start) & s.mask
+            if s.signed and raw >> (s.length - 1):
+                raw -= 1 << s.length
+            out[name] = raw * s.scale + s.offset
+        return out
+
+
+class Contract:
+    """The DBC as the bus contract: messages, bitrate, compiled codecs."""
+
+    def __init__(self, path: str | Path | None = None):
+        source = DEFAULT_DBC if path is None else Path(path)
+        self.path = str(source)
+        try:
+            self.db = cantools.database.load_file(str(source), strict=True)
+        except FileNotFoundError:
+            raise ContractError(f"{source}: no such DBC file") from None
+        except Exception as exc:  # cantools raises several parse error types
+            raise ContractError(f"{source}: not a valid DBC file: {exc}") from None
+        missing = []
+        for msg_name, sig_names in REQUIRED_SIGNALS.items():
+            try:
+                msg = self.db.get_message_by_name(msg_name)
+            except KeyError:
+                missing.append(f"message {msg_name}")
+                continue
+            have = {s.name for s in msg.signals}
+            missing += [f"signal {msg_name}.{s}" for s in sig_names + (CRC_SIGNAL, COUNTER_SIGNAL) if s not in have]
+        if missing:
+            raise ContractError(f"{source}: missing {', '.join(missing)}")
+        try:
+            self.codecs = {m.name: MessageCodec(m) for m in self.db.messages}
+        except ContractError as exc:
+            raise ContractError(f"{source}: {exc}") from None
+        self.by_id = {c.frame_id: c for c in self.codecs.values()}
+        attrs = self.db.dbc.attributes if self.db.dbc else {}
+        if "Baudrate" not in attrs:
+            raise ContractError(f"{source}: no Baudrate attribute (the bus bitrate)")
+        self.bitrate = int(attrs["Baudrate"].value)
+        for c in self.codecs.values():
+            if c.cycle_time_s <= 0:
+                raise ContractError(f"{source}: message {c.name} has no GenMsgCycleTime")
+
+    def __getitem__(self, name: str) -> MessageCodec:
+        return self.codecs[name]
+
+    def choices(self, message: str, signal: str) -> dict[int, str]:
+        sig = self.db.get_message_by_name(message).get_signal_by_name(signal)
+        return {int(k): str(v) for k, v in (sig.choices or {}).items()}
+
+    def choice_value(self, message: str, signal: str, label: str) -> int:
+        for value, name in self.choices(message, signal).items():
+            if name == label:
+                return value
+        raise ContractError(f"{self.path}: {message}.{signal} has no value named {label!r}")
+
+
+class Packer:
+    """Encodes frames for one sender: owns each message's alive counter and its CRC."""
+
+    def __init__(self, contract: Contract):
+        self.contract = contract
+        self._counters: dict[str, int] = {}
+        self.sent: Counter = Counter()
+
+    def next_counter(self, name: str) -> int:
+        return self._counters.get(name, -1) + 1 & (self.contract[name].counter_modulo - 1)
+
+    def pack(self, name: str, values: dict) -> tuple[int, bytes]:
+        """(frame id, payload) of the next frame of `name`; the counter advances."""
+        codec = self.contract[name]
+        counter = self.next_counter(name)
+        data = codec.encode(values, counter)
+        self._counters[name] = counter
+        self.sent[name] += 1
+        return codec.frame_id, data
+
+
+class Parser:
+    """Checks and decodes received frames for one receiver, counting every rejection.
+
+    Counter rule per message: the same counter as the last accepted frame is a repeat
+    (rejected: a frozen sender); any other step is accepted and step - 1 frames are counted
+    as lost. The first frame of a message, or the first after reset(), syncs the counter.
+    """
+
+    def __init__(self, contract: Contract, accept: tuple[str, ...] | None = None):
+        self.contract = contract
+        names = accept if accept is not None else tuple(contract.codecs)
+        self._by_id = {contract[n].frame_id: contract[n] for n in names}
+        self._last_counter: dict[str, int] = {}
+        self.accepted: Counter = Counter()
+        self.rejected: Counter = Counter()  # by reason
+        self.lost: Counter = Counter()  # by message, from counter gaps
+
+    def reset(self, name: str | None = None) -> None:
+        if name is None:
+            self._last_counter.clear()
+        else:
+            self._last_counter.pop(name, None)
+
+    def check(self, frame_id: int, data: bytes | bytearray) -> tuple[str, dict]:
+        """(message name, physical values) or FrameRejected; updates the counters."""
+        codec = self._by_id.get(frame_id)
+        if codec is None:
+            raise FrameRejected("unknown_id", f"frame id 0x{frame_id:X} is not in the contract")
+        if len(data) != codec.length:
+            raise FrameRejected("length", f"{codec.name}: {len(data)} bytes, expected {codec.length}")
+        if data[codec.crc_byte] != codec.crc(data):
+            raise FrameRejected("crc", f"{codec.name}: CRC mismatch")
+        values = codec.decode_unchecked(data)
+        for s in codec.data_signals:
+            v = values[s.name]
+            if (s.minimum is not None and v < s.minimum - 1e-9 * abs(s.scale)) or (
+                s.maximum is not None and v > s.maximum + 1e-9 * abs(s.scale)
+            ):
+                raise FrameRejected("range", f"{codec.name}.{s.name} = {v:g} outside [{s.minimum}, {s.maximum}]")
+        counter = int(values.pop(COUNTER_SIGNAL))
+        values.pop(CRC_SIGNAL)
+        last = self._last_counter.get(codec.name)
+        if last is not None:
+            step = (counter - last) % codec.counter_modulo
+            if step == 0:
+                raise FrameRejected("counter", f"{codec.name}: alive counter {counter} repeated")
+            self.lost[codec.name] += step - 1
+        self._last_counter[codec.name] = counter
+        values[COUNTER_SIGNAL] = counter
+        return codec.name, values
+
+    def parse(self, frame_id: int, data: bytes | bytearray) -> tuple[str, dict] | None:
+        """Like check(), but a rejected frame is counted by reason and returns None."""
+        try:
+            result = self.check(frame_id, data)
+        except FrameRejected as exc:
+            self.rejected[exc.reason] += 1
+            return None
+        self.accepted[result[0]] += 1
+        return result

@@ -1,0 +1,169 @@
+"""`plant-emulator`: the full-car plant from the command line.
+
+Offline (no bus): run a road with passive dampers or MR dampers at a constant voltage and
+write DIR/timeseries.csv and DIR/summary.json.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+import time
+from pathlib import Path
+
+from . import __version__
+from .params import DEFAULT_PARAMETERS, ParameterError, load_parameters
+from .roads import BUILTIN_ROADS, RoadError, make_road
+from .simulate import DEFAULT_DT_S, RunResult, simulate
+
+EPILOG = f"""\
+roads: {", ".join(BUILTIN_ROADS)}, or a CSV file with header distance_m,left_m,right_m.
+  bump1  0.10 m 1-cos bump, 1 m long, both tracks, 1 m ahead of the front wheels at t = 0
+  bump2  the same bump on the left track only (excites roll)
+  step   0.10 m step at 1 m, smoothed over 0.05 m
+  sine   --sine-amplitude M at --sine-frequency HZ on both tracks
+  iso8608-A..H  ISO 8608 random road of that class (--seed makes it repeatable)
+
+outputs: DIR/timeseries.csv (t_s, states x1..x7 [m, rad], rates xd1..7, accelerations
+xdd1..7, road zr1..4 [m], applied voltages v1..4 [V], damper forces f1..4 [N], body point
+heights zb/zbd/zbdd1..4, deflections s1..4 [m] and rates sd1..4 [m/s], dynamic tyre loads
+tyre_dyn1..4 [N], LuGre states z1..4) and DIR/summary.json (settings and metrics).
+Corners are 1 FL, 2 FR, 3 RL, 4 RR.
+
+examples:
+  plant-emulator --road bump1
+  plant-emulator --road bump2 --damper mr --voltage 0.76 --out results/bump2-mr
+  plant-emulator --road iso8608-C --seed 7 --speed 50 --duration 20
+"""
+
+
+def positive_float(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a number") from None
+    if not (math.isfinite(value) and value > 0):
+        raise argparse.ArgumentTypeError(f"{text!r} must be a positive finite number")
+    return value
+
+
+def nonnegative_float(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a number") from None
+    if not (math.isfinite(value) and value >= 0):
+        raise argparse.ArgumentTypeError(f"{text!r} must be a finite number >= 0")
+    return value
+
+
+def build_parser() -> argparse.ArgumentParser:
+    ap = argparse.ArgumentParser(
+        prog="plant-emulator",
+        description="7-DOF full-car plant with passive or MR (LuGre) dampers.",
+        epilog=EPILOG,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    ap.add_argument("--version", action="version", version=f"%(prog)s {__version__}")
+    ap.add_argument("--road", required=True, metavar="NAME", help="road name or CSV file (see below)")
+    ap.add_argument("--damper", choices=("passive", "mr"), default="passive", help="damper type (default passive)")
+    ap.add_argument("--voltage", type=nonnegative_float, metavar="V", default=None,
+                    help="constant MR damper voltage (default: the passive-equal voltage, about 0.76 V)")
+    ap.add_argument("--speed", type=positive_float, metavar="KMH", default=None,
+                    help="vehicle speed in km/h (default from the parameter file: 10)")
+    ap.add_argument("--duration", type=positive_float, metavar="S", default=None,
+                    help="simulated time in s (default: 5 for bumps and step, 10 otherwise)")
+    ap.add_argument("--dt", type=positive_float, metavar="S", default=DEFAULT_DT_S,
+                    help=f"integration step in s (default {DEFAULT_DT_S:g})")
+    ap.add_argument("--seed", type=int, default=None, help="random seed for ISO 8608 roads")
+    ap.add_argument("--sine-amplitude", type=positive_float, metavar="M", default=0.01,
+                    help="sine road amplitude in m (default 0.01)")
+    ap.add_argument("--sine-frequency", type=positive_float, metavar="HZ", default=1.0,
+                    help="sine road frequency in Hz (default 1)")
+    ap.add_argument("--params", metavar="FILE", default=None,
+                    help=f"parameter file (TOML; default: the shipped Table 1 file, {DEFAULT_PARAMETERS.name})")
+    ap.add_argument("--out", metavar="DIR", default=None, help="output folder (default results/ROAD-DAMPER)")
+    ap.add_argument("--quiet", action="store_true", help="print nothing but errors")
+    return ap
+
+
+def summary_dict(run: RunResult, args, extra: dict | None = None) -> dict:
+    road = run.roads[0]
+    out = {
+        "tool": "plant-emulator",
+        "version": __version__,
+        "mode": "offline",
+        "road": {"name": road.name, "description": road.description, "seed": args.seed},
+        "damper": run.damper,
+        "speed_kmh": run.speed_kmh,
+        "duration_s": float(run.t[-1]),
+        "dt_s": run.dt_s,
+        "integrator": {"method": "rk3 (Kutta), fixed step", "steps": len(run.t) - 1, "substeps": run.substeps},
+        "parameters": run.params.source,
+        "interrupted": run.interrupted,
+        "metrics": run.metrics(),
+    }
+    out.update(extra or {})
+    return out
+
+
+def write_outputs(run: RunResult, out_dir: Path, summary: dict) -> None:
+    out_dir.mkdir(parents=True, exist_ok=True)
+    run.write_timeseries_csv(out_dir / "timeseries.csv")
+    (out_dir / "summary.json").write_text(json.dumps(summary, indent=2) + "\n", encoding="utf-8")
+
+
+def print_summary(summary: dict, out_dir: Path) -> None:
+    m = summary["metrics"]
+    what = summary["damper"] + (f" at {summary['voltage_v']:.2f} V" if "voltage_v" in summary else "")
+    if "law" in summary:
+        what = summary["law"]["name"]
+    print(f"{summary['road']['name']}, {what}, {summary['speed_kmh']:g} km/h, {summary['duration_s']:g} s"
+          + (" (interrupted)" if summary["interrupted"] else ""))
+    settle = m["settling_time_s"]
+    print(f"  peak heave {m['peak_heave_m'] * 1000:.2f} mm, pitch {math.degrees(m['peak_pitch_rad']):.3f} deg, "
+          f"roll {math.degrees(m['peak_roll_rad']):.3f} deg")
+    print(f"  RMS heave accel {m['rms_heave_accel_m_s2']:.3f} m/s2, Wk RMS {m['wk_rms_heave_accel_m_s2']:.3f} m/s2, "
+          f"VDV {m['wk_vdv_heave_m_s1_75']:.3f} m/s1.75, settling "
+          + (f"{settle:.2f} s" if settle is not None else "n/a"))
+    print(f"  wrote {out_dir / 'timeseries.csv'} and {out_dir / 'summary.json'}")
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = build_parser()
+    args = ap.parse_args(argv)
+    try:
+        params = load_parameters(args.params)
+        if args.speed is not None:
+            params = params.replace(speed_kmh=args.speed)
+        road = make_road(
+            args.road, speed_kmh=params.speed_kmh, duration_s=args.duration, seed=args.seed,
+            sine_amplitude_m=args.sine_amplitude, sine_frequency_hz=args.sine_frequency,
+            wheelbase_m=params.wheelbase_m,
+        )
+    except (ParameterError, RoadError) as exc:
+        ap.error(str(exc))
+    if args.voltage is not None and args.damper != "mr":
+        ap.error("--voltage applies to --damper mr only")
+    voltage = params.passive_equal_voltage_v() if args.voltage is None else args.voltage
+    if args.damper == "mr" and voltage > params.lugre.voltage_max_v:
+        ap.error(f"--voltage {voltage:g} exceeds the damper's V_max {params.lugre.voltage_max_v:g} V")
+    out_dir = Path(args.out or f"results/{road.name}-{args.damper}")
+
+    started = time.perf_counter()
+    run = simulate(params, road, damper=args.damper, voltage_v=voltage if args.damper == "mr" else 0.0,
+                   duration_s=args.duration, dt_s=args.dt)
+    wall = time.perf_counter() - started
+    extra = {"voltage_v": voltage} if args.damper == "mr" else {}
+    extra["wall_time_s"] = wall
+    summary = summary_dict(run, args, extra)
+    write_outputs(run, out_dir, summary)
+    if not args.quiet:
+        print_summary(summary, out_dir)
+    return 0  # Ctrl-C is a clean stop: what was computed is written (SPEC 9)
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())

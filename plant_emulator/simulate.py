@@ -1,0 +1,165 @@
+"""Offline runs: the plant over a road, batched over scenarios, as fast as the CPU allows.
+
+The loop is the only place that knows time: it hands the integrator the road heights for
+each step and, when a control law is attached, samples the sensors every `control_every`
+steps and holds the law's voltages until the next update (zero-order hold).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from typing import Callable
+
+import numpy as np
+
+from .integrator import CarIntegrator
+from .metrics import compute_metrics
+from .model import N_CORNERS, N_DOF, FullCarModel
+from .params import CarParameters
+from .roads import Road
+
+DEFAULT_DT_S = 1e-3
+
+# A control law as the offline loop sees it: (t_s, sensors) -> voltages of shape (B, 4).
+VoltageLaw = Callable[[float, dict], np.ndarray]
+
+
+def sensor_values(integ: CarIntegrator, zr, voltage_v) -> dict:
+    """What the plant's sensors measure now, per corner (SPEC 4), each of shape (B, 4)."""
+    model = integ.model
+    _, qdd, _, force = integ.derivatives(integ.q, integ.qd, integ.z, zr, voltage_v)
+    bm = model.body_map.T
+    return {
+        "body_disp_m": integ.q @ bm,
+        "body_vel_m_s": integ.qd @ bm,
+        "body_accel_m_s2": qdd @ bm,
+        "deflection_m": integ.q @ model.T.T,
+        "deflection_rate_m_s": integ.qd @ model.T.T,
+        "damper_force_n": force,
+    }
+
+
+@dataclass
+class RunResult:
+    """States and derived signals of a batch of runs, time on axis 0, scenario on axis 1."""
+
+    params: CarParameters
+    roads: list[Road]
+    damper: str
+    speed_kmh: float
+    dt_s: float
+    t: np.ndarray
+    q: np.ndarray
+    qd: np.ndarray
+    z: np.ndarray
+    zr: np.ndarray
+    voltage_v: np.ndarray
+    interrupted: bool = False
+    substeps: int = 0
+    derived: dict = field(default_factory=dict)
+
+    def __post_init__(self):
+        integ = CarIntegrator(FullCarModel.from_params(self.params), self.damper, batch=1)
+        n, b = self.q.shape[:2]
+        flat = lambda a: a.reshape(n * b, a.shape[-1])  # noqa: E731
+        _, qdd, _, force = integ.derivatives(flat(self.q), flat(self.qd), flat(self.z), flat(self.zr), flat(self.voltage_v))
+        model = integ.model
+        shape = (n, b, N_CORNERS)
+        self.qdd = qdd.reshape(n, b, N_DOF)
+        self.derived = {
+            "f": force.reshape(shape),
+            "zb": self.q @ model.body_map.T,
+            "zbd": self.qd @ model.body_map.T,
+            "zbdd": self.qdd @ model.body_map.T,
+            "s": self.q @ model.T.T,
+            "sd": self.qd @ model.T.T,
+            "tyre_dyn": self.params.tyre_stiffness_n_per_m * (self.zr - self.q[..., :N_CORNERS]),
+        }
+
+    @property
+    def batch(self) -> int:
+        return self.q.shape[1]
+
+    def metrics(self, b: int = 0) -> dict:
+        d = self.derived
+        settle = self.roads[b].rear_exit_time_s(self.speed_kmh / 3.6, self.params.wheelbase_m)
+        return compute_metrics(
+            self.t, self.q[:, b], self.qdd[:, b], d["s"][:, b], self.voltage_v[:, b],
+            d["tyre_dyn"][:, b], self.params.static_tyre_load_n(), settle_ref_s=settle,
+        )
+
+    def columns(self, b: int = 0) -> dict[str, np.ndarray]:
+        """The timeseries.csv columns of scenario b, in order."""
+        cols = {"t_s": self.t}
+        groups = [("x", self.q), ("xd", self.qd), ("xdd", self.qdd), ("zr", self.zr), ("v", self.voltage_v)]
+        groups += [(k, self.derived[k]) for k in ("f", "zb", "zbd", "zbdd", "s", "sd", "tyre_dyn")]
+        groups.append(("z", self.z))
+        for prefix, arr in groups:
+            for i in range(arr.shape[-1]):
+                cols[f"{prefix}{i + 1}"] = arr[:, b, i]
+        return cols
+
+    def write_timeseries_csv(self, path, b: int = 0) -> None:
+        cols = self.columns(b)
+        data = np.column_stack(list(cols.values()))
+        np.savetxt(path, data, delimiter=",", header=",".join(cols), comments="", fmt="%.9g")
+
+
+def simulate(
+    params: CarParameters,
+    roads: Road | list[Road],
+    *,
+    damper: str = "passive",
+    voltage_v=0.0,
+    duration_s: float | None = None,
+    dt_s: float = DEFAULT_DT_S,
+    speed_kmh: float | None = None,
+    law: VoltageLaw | None = None,
+    control_every: int = 1,
+    progress: Callable[[float], None] | None = None,
+) -> RunResult:
+    """Run the plant over one road or a batch of roads (one scenario each).
+
+    Without a law the dampers hold `voltage_v` (scalar, (4,) or (B, 4)); with one, the law
+    is called every `control_every` steps with the sensors and its voltages are held.
+    Ctrl-C stops the loop early and returns what was computed (marked interrupted).
+    """
+    roads = [roads] if isinstance(roads, Road) else list(roads)
+    speed_kmh = params.speed_kmh if speed_kmh is None else speed_kmh
+    duration_s = duration_s if duration_s is not None else max(r.default_duration_s for r in roads)
+    for label, value in (("duration", duration_s), ("time step", dt_s), ("speed", speed_kmh)):
+        if not (math.isfinite(value) and value > 0):
+            raise ValueError(f"{label} must be a positive finite number, got {value!r}")
+    n_steps = int(round(duration_s / dt_s))
+    b = len(roads)
+    speed = speed_kmh / 3.6
+    integ = CarIntegrator(FullCarModel.from_params(params), damper, batch=b)
+
+    # Road heights on the half-step grid: index 2k is t_k, 2k+1 is t_k + dt/2.
+    t_half = np.arange(2 * n_steps + 1) * (0.5 * dt_s)
+    zr_half = np.stack([r.corner_heights(t_half, speed, params.wheelbase_m) for r in roads], axis=1)
+
+    states = np.zeros((n_steps + 1, b, integ.y.shape[1]))
+    volts = np.zeros((n_steps + 1, b, N_CORNERS))
+    integ.set_voltage(voltage_v)
+    done = n_steps
+    try:
+        for k in range(n_steps):
+            zr0 = zr_half[2 * k]
+            if law is not None and k % control_every == 0:
+                integ.set_voltage(law(k * dt_s, sensor_values(integ, zr0, integ.voltage_v)))
+            volts[k] = integ.voltage_v
+            integ.step(dt_s, zr0, zr_half[2 * k + 1], zr_half[2 * k + 2])
+            states[k + 1] = integ.y
+            if progress is not None and k % 500 == 0:
+                progress(k / n_steps)
+        volts[n_steps] = integ.voltage_v
+    except KeyboardInterrupt:
+        done = k
+    states = states[: done + 1]
+    return RunResult(
+        params, roads, damper, speed_kmh, dt_s, t_half[: 2 * done + 1 : 2],
+        states[..., :N_DOF], states[..., N_DOF : 2 * N_DOF], states[..., 2 * N_DOF :],
+        zr_half[: 2 * done + 1 : 2], volts[: done + 1], interrupted=done < n_steps, substeps=integ.substeps_taken,
+    )
