@@ -1,0 +1,147 @@
+"""The bus contract: strict DBC, E2E counter and CRC, whole-frame rejection, bus load."""
+
+import math
+
+import cantools
+import numpy as np
+import pytest
+
+from dbc import Contract, ContractError, FrameRejected, Packer, Parser, crc8_sae_j1850
+from dbc.busload import BUS_LOAD_LIMIT, bus_load, check_bus_load, frame_bits_worst_case
+from dbc.codec import DEFAULT_DBC, REQUIRED_SIGNALS
+
+
+@pytest.fixture(scope="module")
+def contract():
+    return Contract()
+
+
+def random_values(codec, rng):
+    values = {}
+    for s in codec.data_signals:
+        lo, hi = s.minimum, s.maximum
+        values[s.name] = round(rng.uniform(lo, hi) / s.scale) * s.scale
+    return values
+
+
+def test_loads_strict_with_every_required_message(contract):
+    db = cantools.database.load_file(str(DEFAULT_DBC), strict=True)
+    names = {m.name for m in db.messages}
+    assert set(REQUIRED_SIGNALS) <= names
+    assert contract.bitrate == 1_000_000
+    assert all(m.length <= 8 for m in db.messages)  # classic CAN
+    assert len([n for n in names if n.startswith("DamperCmd_")]) == 4
+    for codec in contract.codecs.values():
+        assert codec.cycle_time_s > 0 and codec.data_id > 0
+    assert len({c.data_id for c in contract.codecs.values()}) == len(contract.codecs)
+
+
+def test_crc8_sae_j1850_check_value():
+    assert crc8_sae_j1850(b"123456789") == 0x4B  # the catalogued check value of CRC-8/SAE-J1850
+
+
+def test_round_trip_every_message(contract):
+    rng = np.random.default_rng(0)
+    packer, parser = Packer(contract), Parser(contract)
+    for codec in contract.codecs.values():
+        for _ in range(40):
+            values = random_values(codec, rng)
+            frame_id, data = packer.pack(codec.name, values)
+            name, decoded = parser.check(frame_id, data)
+            assert name == codec.name
+            for key, value in values.items():
+                assert decoded[key] == pytest.approx(value, abs=codec.signals[key].scale / 2 + 1e-12)
+
+
+def test_compiled_codec_agrees_with_cantools(contract):
+    rng = np.random.default_rng(1)
+    for codec in contract.codecs.values():
+        message = contract.db.get_message_by_name(codec.name)
+        for _ in range(50):
+            data = codec.encode(random_values(codec, rng), int(rng.integers(16)))
+            ours = codec.decode_unchecked(data)
+            theirs = message.decode(data, decode_choices=False)
+            for key in ours:
+                assert ours[key] == pytest.approx(theirs[key], abs=1e-9), (codec.name, key)
+
+
+def test_counter_owned_by_packer_and_wraps(contract):
+    packer, parser = Packer(contract), Parser(contract)
+    counters = []
+    for _ in range(20):
+        _, values = parser.check(*packer.pack("DamperCmd_FL", {"Voltage": 1.0, "SensorCounterEcho": 0, "FailSafe": 0}))
+        counters.append(values["AliveCounter"])
+    assert counters == [i % 16 for i in range(20)]
+
+
+def test_repeated_counter_is_rejected_and_gaps_are_counted(contract):
+    packer, parser = Packer(contract), Parser(contract)
+    cmd = {"Voltage": 1.0, "SensorCounterEcho": 0, "FailSafe": 0}
+    first = packer.pack("DamperCmd_FL", cmd)
+    assert parser.parse(*first) is not None
+    assert parser.parse(*first) is None  # the same frame again: frozen counter
+    assert parser.rejected["counter"] == 1
+    packer.pack("DamperCmd_FL", cmd)
+    packer.pack("DamperCmd_FL", cmd)  # two frames lost on the way
+    assert parser.parse(*packer.pack("DamperCmd_FL", cmd)) is not None
+    assert parser.lost["DamperCmd_FL"] == 2
+
+
+def test_any_single_bit_flip_is_rejected_whole(contract):
+    rng = np.random.default_rng(2)
+    for codec in contract.codecs.values():
+        packer = Packer(contract)
+        frame_id, data = packer.pack(codec.name, random_values(codec, rng))
+        for bit in range(8 * len(data)):
+            bad = bytearray(data)
+            bad[bit // 8] ^= 1 << (bit % 8)
+            parser = Parser(contract)
+            with pytest.raises(FrameRejected) as err:
+                parser.check(frame_id, bytes(bad))
+            assert err.value.reason == "crc"
+
+
+def test_length_unknown_id_and_range_are_rejected(contract):
+    packer, parser = Packer(contract), Parser(contract)
+    frame_id, data = packer.pack("DamperCmd_FL", {"Voltage": 1.0, "SensorCounterEcho": 0, "FailSafe": 0})
+    assert parser.parse(frame_id, data + b"\x00") is None
+    assert parser.parse(0x7FF, data) is None
+    # A raw voltage of 4095 (40.95 V) is a valid CRC but outside the DBC range [0, 10].
+    codec = contract["DamperCmd_FL"]
+    word = int.from_bytes(data, "little") | (0xFFF << 12)
+    bad = bytearray(word.to_bytes(4, "little"))
+    bad[0] = codec.crc(bad)
+    assert parser.parse(frame_id, bytes(bad)) is None
+    assert dict(parser.rejected) == {"length": 1, "unknown_id": 1, "range": 1}
+
+
+def test_sender_saturates_out_of_range_and_refuses_nan(contract):
+    packer, parser = Packer(contract), Parser(contract)
+    values = {"BodyAccel": 99.0, "BodyVelocity": -9.0, "BodyDisplacement": 0.01, "DeflectionRate": 0.0}
+    _, decoded = parser.check(*packer.pack("BodySensor_FL", values))
+    assert decoded["BodyAccel"] == pytest.approx(40.95) and decoded["BodyVelocity"] == pytest.approx(-2.048)
+    with pytest.raises(ValueError, match="refusing to send nan"):
+        packer.pack("BodySensor_FL", {**values, "BodyAccel": math.nan})
+
+
+def test_contract_names_missing_messages_and_signals(tmp_path):
+    text = DEFAULT_DBC.read_text()
+    broken = text.replace("BO_ 288 PlantStatus", "BO_ 288 PlantState").replace(" SG_ Voltage :", " SG_ Volts :")
+    path = tmp_path / "broken.dbc"
+    path.write_text(broken)
+    with pytest.raises(ContractError) as err:
+        Contract(path)
+    assert "message PlantStatus" in str(err.value) and "signal DamperCmd_FL.Voltage" in str(err.value)
+    with pytest.raises(ContractError, match="no such DBC file"):
+        Contract(tmp_path / "none.dbc")
+
+
+def test_bus_load_at_default_rates(contract, capsys):
+    assert frame_bits_worst_case(8) == 135 and frame_bits_worst_case(4) == 95 and frame_bits_worst_case(0) == 55
+    load = bus_load(contract)
+    print(load.table())
+    assert load.fraction < BUS_LOAD_LIMIT
+    check_bus_load(load)
+    too_fast = bus_load(contract, controller_rate_hz=1000)
+    with pytest.raises(ContractError, match=r"bus load 67\.\d % of 1000 kbit/s exceeds the 50 % limit"):
+        check_bus_load(too_fast)
