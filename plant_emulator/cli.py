@@ -1,6 +1,7 @@
 """`plant-emulator`: the full-car plant from the command line.
 
-Offline (no bus): run a road with passive dampers or MR dampers at a constant voltage and
+Offline (no bus): run a road with passive dampers, MR dampers at a constant voltage, or MR
+dampers under a control law in the same process (`--law`, at `--rate`, zero-order hold), and
 write DIR/timeseries.csv and DIR/summary.json.
 """
 
@@ -36,6 +37,16 @@ examples:
   plant-emulator --road bump1
   plant-emulator --road bump2 --damper mr --voltage 0.76 --out results/bump2-mr
   plant-emulator --road iso8608-C --seed 7 --speed 50 --duration 20
+  plant-emulator --road bump1 --law fuzzy --rate 500
+
+laws (MR dampers, gains from the ECU calibration file, see --calibration):
+  passive-mr     constant voltage (passive-equal 0.76 V)
+  pid            P e + I int(e) + D de/dt on the corner's body displacement (paper: P 75, D 2)
+  fuzzy          the paper's PID-type Mamdani controller (Ke 5, Kde 14, Kf 20)
+  skyhook        continuous skyhook through the inverse LuGre map (c_sky 3000 N s/m)
+  skyhook-onoff  Karnopp on-off skyhook
+  groundhook     groundhook through the inverse LuGre map (c_ground 2000 N s/m)
+  sh-add         Savaresi & Spelta mixed skyhook / acceleration-driven damper
 """
 
 
@@ -68,7 +79,14 @@ def build_parser() -> argparse.ArgumentParser:
     )
     ap.add_argument("--version", action="version", version=f"%(prog)s {__version__}")
     ap.add_argument("--road", required=True, metavar="NAME", help="road name or CSV file (see below)")
-    ap.add_argument("--damper", choices=("passive", "mr"), default="passive", help="damper type (default passive)")
+    ap.add_argument("--damper", choices=("passive", "mr"), default=None,
+                    help="damper type (default passive; mr with --law)")
+    ap.add_argument("--law", metavar="LAW", default=None,
+                    help="run MR dampers under this control law in the same process (see below)")
+    ap.add_argument("--rate", type=positive_float, metavar="HZ", default=500.0,
+                    help="controller rate for --law in Hz; must divide the plant rate (default 500)")
+    ap.add_argument("--calibration", metavar="FILE", default=None,
+                    help="ECU calibration file for --law (TOML; default: the shipped controller.toml)")
     ap.add_argument("--voltage", type=nonnegative_float, metavar="V", default=None,
                     help="constant MR damper voltage (default: the passive-equal voltage, about 0.76 V)")
     ap.add_argument("--speed", type=positive_float, metavar="KMH", default=None,
@@ -145,24 +163,58 @@ def main(argv: list[str] | None = None) -> int:
         )
     except (ParameterError, RoadError) as exc:
         ap.error(str(exc))
-    if args.voltage is not None and args.damper != "mr":
+    if args.law is not None:
+        return run_law_offline(ap, args, params, road)
+    damper = args.damper or "passive"
+    if args.voltage is not None and damper != "mr":
         ap.error("--voltage applies to --damper mr only")
     voltage = params.passive_equal_voltage_v() if args.voltage is None else args.voltage
-    if args.damper == "mr" and voltage > params.lugre.voltage_max_v:
+    if damper == "mr" and voltage > params.lugre.voltage_max_v:
         ap.error(f"--voltage {voltage:g} exceeds the damper's V_max {params.lugre.voltage_max_v:g} V")
-    out_dir = Path(args.out or f"results/{road.name}-{args.damper}")
+    out_dir = Path(args.out or f"results/{road.name}-{damper}")
 
     started = time.perf_counter()
-    run = simulate(params, road, damper=args.damper, voltage_v=voltage if args.damper == "mr" else 0.0,
+    run = simulate(params, road, damper=damper, voltage_v=voltage if damper == "mr" else 0.0,
                    duration_s=args.duration, dt_s=args.dt)
     wall = time.perf_counter() - started
-    extra = {"voltage_v": voltage} if args.damper == "mr" else {}
+    extra = {"voltage_v": voltage} if damper == "mr" else {}
     extra["wall_time_s"] = wall
     summary = summary_dict(run, args, extra)
     write_outputs(run, out_dir, summary)
     if not args.quiet:
         print_summary(summary, out_dir)
     return 0  # Ctrl-C is a clean stop: what was computed is written (SPEC 9)
+
+
+def run_law_offline(ap, args, params, road) -> int:
+    """The closed loop in one process: plant and law, the law at --rate with ZOH."""
+    from analysis.closed_loop import run_law
+    from controller.config import CalibrationError, load_calibration
+    from controller.laws import LAWS
+
+    if args.damper == "passive":
+        ap.error("--law drives MR dampers; drop --damper passive")
+    if args.voltage is not None:
+        ap.error("--voltage and --law exclude each other (the law sets the voltage)")
+    if args.law not in LAWS:
+        ap.error(f"unknown law {args.law!r}; allowed: {', '.join(LAWS)}")
+    try:
+        cal = load_calibration(args.calibration)
+    except CalibrationError as exc:
+        ap.error(str(exc))
+    out_dir = Path(args.out or f"results/{road.name}-{args.law}")
+    started = time.perf_counter()
+    try:
+        run, law = run_law(params, road, args.law, cal, rate_hz=args.rate, duration_s=args.duration, dt_s=args.dt)
+    except ValueError as exc:  # a rate that does not divide the plant rate
+        ap.error(str(exc))
+    extra = {"law": {**law.describe(), "rate_hz": args.rate, "calibration": cal.source},
+             "wall_time_s": time.perf_counter() - started}
+    summary = summary_dict(run, args, extra)
+    write_outputs(run, out_dir, summary)
+    if not args.quiet:
+        print_summary(summary, out_dir)
+    return 0
 
 
 if __name__ == "__main__":  # pragma: no cover

@@ -7,9 +7,10 @@ so it stays stable at any stroke speed, while a 1 ms step needs no split on the 
 Time is an input: the caller passes the road heights at the start, middle and end of a step.
 
 The stepping uses a fast but equivalent form of the equations: the right-hand side is linear
-in Y except for the LuGre product w = |sdot|·z, so a stage is  Y·L(v) + zr·Bz + w·Nw,  where
-L(v) holds the voltage-dependent damper terms and is rebuilt only when the voltage changes.
-derivatives() is the readable form; a test checks that both agree.
+in Y except for the LuGre products |sdot|·z and v·(sigma_0 z + sigma_b sdot), so a stage is
+one product Y·L, the road term, and those two products mapped by constant matrices: a few
+numpy calls whatever the batch size. derivatives() is the readable form; a test checks that
+both agree.
 """
 
 from __future__ import annotations
@@ -90,41 +91,45 @@ class CarIntegrator:
         self._L0_T = np.ascontiguousarray(np.hstack([lin.T, sd_cols]))
         self._road_T = np.zeros((N_CORNERS, N_STATES))
         self._road_T[:, v_] = self._qdd_from_road.T
-        self._L_T = self._L0_T
+        self._force_T = np.zeros((N_CORNERS, N_STATES))  # damper force -> dY
+        self._force_T[:, v_] = self._qdd_from_force.T
 
     def set_voltage(self, voltage_v) -> None:
         """Hold a damper voltage (scalar, (4,) or (B, 4)) until the next call: zero-order hold.
 
-        The damper driver clamps it to [0, V_max]. L(v) is rebuilt only when it changes,
-        as one matrix for the batch when all scenarios share the voltage.
+        The damper driver clamps it to [0, V_max].
         """
         v = np.broadcast_to(np.asarray(voltage_v, dtype=float), (self.batch, N_CORNERS))
         v = clamp_voltage(v, self._lugre) if self.damper == "mr" else v.copy()
-        if self.voltage_v is not None and np.array_equal(v, self.voltage_v):
-            return
         self.voltage_v = v
-        if self.damper == "passive":
-            return
-        lg = self._lugre
-        per = v[:1] if np.all(v == v[0]) else v
-        v_ = slice(N_DOF, 2 * N_DOF)
-        # The voltage terms sigma_0·v·z + sigma_b·v·sd, per scenario.
-        from_z = self._qdd_from_force[None] * (lg.sigma_0 * per[:, None, :])  # (B, 7, 4)
-        from_qd = np.einsum("ji,bi,ik->bjk", self._qdd_from_force, lg.sigma_b * per, self.model.T)
-        L = np.repeat(self._L0_T[None], per.shape[0], axis=0)
-        L[:, 2 * N_DOF : N_STATES, v_] += from_z.transpose(0, 2, 1)
-        L[:, v_, v_] += from_qd.transpose(0, 2, 1)
-        self._L_T = L[0] if per.shape[0] == 1 else L
+        if self.damper == "mr":
+            self._s0v = self._lugre.sigma_0 * v
+            self._sbv = self._lugre.sigma_b * v
 
     def _rate(self, y, zr):
         """dY/dt and |sd| for states Y of shape (B, 18)."""
-        L = self._L_T
-        out = y @ L if L.ndim == 2 else np.matmul(y[:, None, :], L)[:, 0]
+        out = y @ self._L0_T
         dy = out[:, :N_STATES] + zr @ self._road_T
-        abs_sd = np.abs(out[:, N_STATES:])
+        sd = out[:, N_STATES:]
+        abs_sd = np.abs(sd)
         if self.damper == "mr":
-            dy += (abs_sd * y[:, 2 * N_DOF :]) @ self._Nw_T
+            z = y[:, 2 * N_DOF :]
+            # LuGre terms that are not linear in Y: -sigma_1 a0 |sd| z (and -a0 |sd| z in zdot)
+            # and the voltage terms (sigma_0 z + sigma_b sd) v.
+            dy += (abs_sd * z) @ self._Nw_T + (self._s0v * z + self._sbv * sd) @ self._force_T
         return dy, abs_sd
+
+    def sensors(self, zr) -> dict:
+        """What the plant's sensors measure now (SPEC 4), per corner, each of shape (B, 4)."""
+        dy, _ = self._rate(self.y, zr)
+        bm = self.model.body_map.T
+        return {
+            "body_disp_m": self.q @ bm,
+            "body_vel_m_s": self.qd @ bm,
+            "body_accel_m_s2": dy[:, N_DOF : 2 * N_DOF] @ bm,
+            "deflection_m": self.q @ self.model.T.T,
+            "deflection_rate_m_s": self.qd @ self.model.T.T,
+        }
 
     # -- stepping ---------------------------------------------------------------------------
     def step(self, dt_s: float, zr0, zr_half, zr1) -> None:

@@ -8,7 +8,8 @@ steps and holds the law's voltages until the next update (zero-order hold).
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass
+from functools import cached_property
 from typing import Callable
 
 import numpy as np
@@ -23,21 +24,6 @@ DEFAULT_DT_S = 1e-3
 
 # A control law as the offline loop sees it: (t_s, sensors) -> voltages of shape (B, 4).
 VoltageLaw = Callable[[float, dict], np.ndarray]
-
-
-def sensor_values(integ: CarIntegrator, zr, voltage_v) -> dict:
-    """What the plant's sensors measure now, per corner (SPEC 4), each of shape (B, 4)."""
-    model = integ.model
-    _, qdd, _, force = integ.derivatives(integ.q, integ.qd, integ.z, zr, voltage_v)
-    bm = model.body_map.T
-    return {
-        "body_disp_m": integ.q @ bm,
-        "body_vel_m_s": integ.qd @ bm,
-        "body_accel_m_s2": qdd @ bm,
-        "deflection_m": integ.q @ model.T.T,
-        "deflection_rate_m_s": integ.qd @ model.T.T,
-        "damper_force_n": force,
-    }
 
 
 @dataclass
@@ -57,18 +43,25 @@ class RunResult:
     voltage_v: np.ndarray
     interrupted: bool = False
     substeps: int = 0
-    derived: dict = field(default_factory=dict)
 
-    def __post_init__(self):
+    @cached_property
+    def _accel_and_force(self):
         integ = CarIntegrator(FullCarModel.from_params(self.params), self.damper, batch=1)
         n, b = self.q.shape[:2]
         flat = lambda a: a.reshape(n * b, a.shape[-1])  # noqa: E731
         _, qdd, _, force = integ.derivatives(flat(self.q), flat(self.qd), flat(self.z), flat(self.zr), flat(self.voltage_v))
-        model = integ.model
-        shape = (n, b, N_CORNERS)
-        self.qdd = qdd.reshape(n, b, N_DOF)
-        self.derived = {
-            "f": force.reshape(shape),
+        return qdd.reshape(n, b, N_DOF), force.reshape(n, b, N_CORNERS)
+
+    @property
+    def qdd(self) -> np.ndarray:
+        return self._accel_and_force[0]
+
+    @cached_property
+    def derived(self) -> dict:
+        """Damper forces, body-point signals, deflections and tyre loads, (time, scenario, corner)."""
+        model = FullCarModel.from_params(self.params)
+        return {
+            "f": self._accel_and_force[1],
             "zb": self.q @ model.body_map.T,
             "zbd": self.qd @ model.body_map.T,
             "zbdd": self.qdd @ model.body_map.T,
@@ -148,7 +141,7 @@ def simulate(
         for k in range(n_steps):
             zr0 = zr_half[2 * k]
             if law is not None and k % control_every == 0:
-                integ.set_voltage(law(k * dt_s, sensor_values(integ, zr0, integ.voltage_v)))
+                integ.set_voltage(law(k * dt_s, integ.sensors(zr0)))
             volts[k] = integ.voltage_v
             integ.step(dt_s, zr0, zr_half[2 * k + 1], zr_half[2 * k + 2])
             states[k + 1] = integ.y

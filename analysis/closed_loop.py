@@ -1,0 +1,67 @@
+"""The closed loop offline: plant and law in one process, the law at its own rate (ZOH)."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from controller.config import Calibration
+from controller.laws import Law, make_law
+from plant_emulator.params import CarParameters
+from plant_emulator.roads import Road
+from plant_emulator.simulate import DEFAULT_DT_S, RunResult, simulate
+
+DEFAULT_RATE_HZ = 500.0
+
+
+def control_every(rate_hz: float, dt_s: float = DEFAULT_DT_S) -> int:
+    """Plant steps per controller period; the rate must divide the plant rate."""
+    if not (math.isfinite(rate_hz) and rate_hz > 0):
+        raise ValueError(f"controller rate must be a positive number of Hz, got {rate_hz!r}")
+    ratio = 1.0 / (rate_hz * dt_s)
+    n = int(round(ratio))
+    if n < 1 or abs(ratio - n) > 1e-9:
+        plant_hz = 1.0 / dt_s
+        allowed = ", ".join(f"{plant_hz / k:g}" for k in (1, 2, 4, 5, 10, 20))
+        raise ValueError(f"controller rate {rate_hz:g} Hz must divide the plant rate {plant_hz:g} Hz (e.g. {allowed})")
+    return n
+
+
+def run_law(
+    params: CarParameters,
+    roads: Road | list[Road],
+    law: str | Law,
+    cal: Calibration,
+    *,
+    rate_hz: float = DEFAULT_RATE_HZ,
+    duration_s: float | None = None,
+    dt_s: float = DEFAULT_DT_S,
+    speed_kmh: float | None = None,
+    sensor_transform=None,
+    progress=None,
+) -> tuple[RunResult, Law]:
+    """Run MR dampers under a law over one road or a batch (one scenario per road).
+
+    sensor_transform, if given, maps the sensor dict before the law sees it (e.g. the DBC
+    quantization, so an offline run equals a lockstep run over the bus).
+    """
+    roads = [roads] if isinstance(roads, Road) else list(roads)
+    every = control_every(rate_hz, dt_s)
+    if isinstance(law, str):
+        law = make_law(law, cal, batch=len(roads))
+    law.reset()
+    period = every * dt_s
+
+    def step(t_s, sensors):
+        if sensor_transform is not None:
+            sensors = sensor_transform(sensors)
+        return law.update(period, sensors)
+
+    run = simulate(params, roads, damper="mr", voltage_v=cal.failsafe_voltage_v, duration_s=duration_s,
+                   dt_s=dt_s, speed_kmh=speed_kmh, law=step, control_every=every, progress=progress)
+    return run, law
+
+
+def peak_heave(run: RunResult) -> np.ndarray:
+    return np.max(np.abs(run.q[:, :, 4]), axis=0)
