@@ -48,7 +48,8 @@ class Law:
             finite = np.isfinite(x)
             ok &= finite
             clean[key] = np.where(finite, x, 0.0)
-        v = self._voltage(dt_s, clean, ok)
+        with np.errstate(all="ignore"):  # absurd magnitudes overflow to inf -> fail-safe below
+            v = self._voltage(dt_s, clean, ok)
         v = np.clip(v, 0.0, self.cal.voltage_max_v)
         return np.where(ok & np.isfinite(v), v, self.cal.failsafe_voltage_v)
 
@@ -90,13 +91,12 @@ class PID(Law):
         c = self.cal
         e, de = -m["body_disp_m"], -m["body_vel_m_s"]
         u_pd = c.pid_p * e + c.pid_d * de
-        if c.pid_i:
-            candidate = self.integral + e * dt_s
-            u = u_pd + c.pid_i * candidate
-            # Integrate only while the damper is not saturated (or the error drives out of it).
-            v = self._map(u, c.pid_voltage_map)
-            free = (v < c.voltage_max_v) | (np.sign(e) != np.sign(u))
-            self.integral = np.where(ok & free, candidate, self.integral)
+        if np.any(c.pid_i):
+            # Conditional integration (anti-windup): integrate only while the output is not
+            # saturated, or when the error would drive it back out of saturation.
+            u_now = u_pd + c.pid_i * self.integral
+            free = (self._map(u_now, c.pid_voltage_map) < c.voltage_max_v) | (np.sign(e) != np.sign(u_now))
+            self.integral = np.where(ok & free, self.integral + e * dt_s, self.integral)
         return self._map(u_pd + c.pid_i * self.integral, c.pid_voltage_map)
 
 

@@ -44,6 +44,7 @@ class Road:
     default_duration_s: float
     feature_end_m: float | None = None  # where the last bump/step ends (for settling time)
     description: str = ""
+    in_phase: bool = False  # all four wheels see the same input at once (sine-dwell tests)
 
     def tracks(self, distance_m):
         """(left, right) heights at the given distances; flat before the start, held after."""
@@ -54,7 +55,7 @@ class Road:
         """Road height under each corner (FL, FR, RL, RR) at times t_s: shape (..., 4)."""
         front = speed_mps * np.asarray(t_s, dtype=float)
         lf, rf = self.tracks(front)
-        lr, rr = self.tracks(front - wheelbase_m)
+        lr, rr = (lf, rf) if self.in_phase else self.tracks(front - wheelbase_m)
         return np.stack([lf, rf, lr, rr], axis=-1)
 
     def rear_exit_time_s(self, speed_mps: float, wheelbase_m: float) -> float | None:
