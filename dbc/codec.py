@@ -161,6 +161,25 @@ class MessageCodec:
 class Contract:
     """The DBC as the bus contract: messages, bitrate, compiled codecs."""
 
+    def receives(self, node: str) -> tuple[str, ...]:
+        """Messages that list `node` among the receivers of any of their signals."""
+        return tuple(m.name for m in self.db.messages if any(node in s.receivers for s in m.signals))
+
+    def sends(self, node: str) -> tuple[str, ...]:
+        return tuple(m.name for m in self.db.messages if node in m.senders)
+
+    def quantize(self, message: str, signal: str, values):
+        """What a value becomes after encode and decode (vectorized; same arithmetic as the codec)."""
+        import numpy as np
+
+        s = self[message].signals[signal]
+        v = np.asarray(values, dtype=float)
+        if s.minimum is not None or s.maximum is not None:
+            v = np.clip(v, s.minimum, s.maximum)
+        lo, hi = (-(1 << (s.length - 1)), (1 << (s.length - 1)) - 1) if s.signed else (0, s.mask)
+        raw = np.clip(np.round((v - s.offset) / s.scale), lo, hi)
+        return raw * s.scale + s.offset
+
     def __init__(self, path: str | Path | None = None):
         source = DEFAULT_DBC if path is None else Path(path)
         self.path = str(source)
@@ -217,7 +236,10 @@ class Packer:
         self.sent: Counter = Counter()
 
     def next_counter(self, name: str) -> int:
-        return self._counters.get(name, -1) + 1 & (self.contract[name].counter_modulo - 1)
+        return (self._counters.get(name, -1) + 1) & (self.contract[name].counter_modulo - 1)
+
+    def last_counter(self, name: str) -> int | None:
+        return self._counters.get(name)
 
     def pack(self, name: str, values: dict) -> tuple[int, bytes]:
         """(frame id, payload) of the next frame of `name`; the counter advances."""
@@ -241,10 +263,16 @@ class Parser:
         self.contract = contract
         names = accept if accept is not None else tuple(contract.codecs)
         self._by_id = {contract[n].frame_id: contract[n] for n in names}
+        # Contract frames meant for other nodes (and our own, echoed by a multicast bus).
+        self._others = {c.frame_id for c in contract.codecs.values()} - set(self._by_id)
         self._last_counter: dict[str, int] = {}
         self.accepted: Counter = Counter()
         self.rejected: Counter = Counter()  # by reason
         self.lost: Counter = Counter()  # by message, from counter gaps
+        self.ignored = 0  # contract frames not addressed to this receiver
+
+    def is_for_others(self, frame_id: int) -> bool:
+        return frame_id in self._others
 
     def reset(self, name: str | None = None) -> None:
         if name is None:
@@ -281,7 +309,13 @@ class Parser:
         return codec.name, values
 
     def parse(self, frame_id: int, data: bytes | bytearray) -> tuple[str, dict] | None:
-        """Like check(), but a rejected frame is counted by reason and returns None."""
+        """Like check(), but a rejected frame is counted by reason and returns None.
+
+        Frames of the contract that this receiver does not take are ignored, not rejected.
+        """
+        if frame_id in self._others:
+            self.ignored += 1
+            return None
         try:
             result = self.check(frame_id, data)
         except FrameRejected as exc:

@@ -99,6 +99,54 @@ class RunResult:
         np.savetxt(path, data, delimiter=",", header=",".join(cols), comments="", fmt="%.9g")
 
 
+class Stepper:
+    """One batch of cars over their roads on the fixed step grid, recording as it goes.
+
+    The offline loop, the lockstep plant and the real-time plant all step through this, so
+    they integrate the same numbers in the same order.
+    """
+
+    def __init__(self, params: CarParameters, roads: list[Road], *, damper: str, duration_s: float,
+                 dt_s: float, speed_kmh: float):
+        for label, value in (("duration", duration_s), ("time step", dt_s), ("speed", speed_kmh)):
+            if not (math.isfinite(value) and value > 0):
+                raise ValueError(f"{label} must be a positive finite number, got {value!r}")
+        self.params, self.roads, self.damper = params, roads, damper
+        self.dt_s, self.speed_kmh = dt_s, speed_kmh
+        self.n_steps = int(round(duration_s / dt_s))
+        b = len(roads)
+        self.integ = CarIntegrator(FullCarModel.from_params(params), damper, batch=b)
+        # Road heights on the half-step grid: index 2k is t_k, 2k+1 is t_k + dt/2.
+        self.t_half = np.arange(2 * self.n_steps + 1) * (0.5 * dt_s)
+        self.zr_half = np.stack([r.corner_heights(self.t_half, speed_kmh / 3.6, params.wheelbase_m) for r in roads], axis=1)
+        self.states = np.zeros((self.n_steps + 1, b, self.integ.y.shape[1]))
+        self.volts = np.zeros((self.n_steps + 1, b, N_CORNERS))
+
+    def time(self, k: int) -> float:
+        return float(self.t_half[2 * k])
+
+    def sensors(self, k: int) -> dict:
+        """Sensor values at t_k (state after k steps)."""
+        return self.integ.sensors(self.zr_half[2 * k])
+
+    def step(self, k: int) -> None:
+        """Integrate from t_k to t_k+1 with the voltage currently held."""
+        z = self.zr_half
+        self.volts[k] = self.integ.voltage_v
+        self.integ.step(self.dt_s, z[2 * k], z[2 * k + 1], z[2 * k + 2])
+        self.states[k + 1] = self.integ.y
+
+    def result(self, done: int) -> RunResult:
+        """The run up to t_done (done == n_steps for a complete run)."""
+        self.volts[done] = self.integ.voltage_v
+        st = self.states[: done + 1]
+        return RunResult(
+            self.params, self.roads, self.damper, self.speed_kmh, self.dt_s, self.t_half[: 2 * done + 1 : 2],
+            st[..., :N_DOF], st[..., N_DOF : 2 * N_DOF], st[..., 2 * N_DOF :], self.zr_half[: 2 * done + 1 : 2],
+            self.volts[: done + 1].copy(), interrupted=done < self.n_steps, substeps=self.integ.substeps_taken,
+        )
+
+
 def simulate(
     params: CarParameters,
     roads: Road | list[Road],
@@ -121,38 +169,17 @@ def simulate(
     roads = [roads] if isinstance(roads, Road) else list(roads)
     speed_kmh = params.speed_kmh if speed_kmh is None else speed_kmh
     duration_s = duration_s if duration_s is not None else max(r.default_duration_s for r in roads)
-    for label, value in (("duration", duration_s), ("time step", dt_s), ("speed", speed_kmh)):
-        if not (math.isfinite(value) and value > 0):
-            raise ValueError(f"{label} must be a positive finite number, got {value!r}")
-    n_steps = int(round(duration_s / dt_s))
-    b = len(roads)
-    speed = speed_kmh / 3.6
-    integ = CarIntegrator(FullCarModel.from_params(params), damper, batch=b)
-
-    # Road heights on the half-step grid: index 2k is t_k, 2k+1 is t_k + dt/2.
-    t_half = np.arange(2 * n_steps + 1) * (0.5 * dt_s)
-    zr_half = np.stack([r.corner_heights(t_half, speed, params.wheelbase_m) for r in roads], axis=1)
-
-    states = np.zeros((n_steps + 1, b, integ.y.shape[1]))
-    volts = np.zeros((n_steps + 1, b, N_CORNERS))
-    integ.set_voltage(voltage_v)
-    done = n_steps
+    run = Stepper(params, roads, damper=damper, duration_s=duration_s, dt_s=dt_s, speed_kmh=speed_kmh)
+    run.integ.set_voltage(voltage_v)
+    done = run.n_steps
+    k = 0
     try:
-        for k in range(n_steps):
-            zr0 = zr_half[2 * k]
+        for k in range(run.n_steps):
             if law is not None and k % control_every == 0:
-                integ.set_voltage(law(k * dt_s, integ.sensors(zr0)))
-            volts[k] = integ.voltage_v
-            integ.step(dt_s, zr0, zr_half[2 * k + 1], zr_half[2 * k + 2])
-            states[k + 1] = integ.y
+                run.integ.set_voltage(law(run.time(k), run.sensors(k)))
+            run.step(k)
             if progress is not None and k % 500 == 0:
-                progress(k / n_steps)
-        volts[n_steps] = integ.voltage_v
+                progress(k / run.n_steps)
     except KeyboardInterrupt:
         done = k
-    states = states[: done + 1]
-    return RunResult(
-        params, roads, damper, speed_kmh, dt_s, t_half[: 2 * done + 1 : 2],
-        states[..., :N_DOF], states[..., N_DOF : 2 * N_DOF], states[..., 2 * N_DOF :],
-        zr_half[: 2 * done + 1 : 2], volts[: done + 1], interrupted=done < n_steps, substeps=integ.substeps_taken,
-    )
+    return run.result(done)
