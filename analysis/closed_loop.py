@@ -38,13 +38,13 @@ def run_law(
     duration_s: float | None = None,
     dt_s: float = DEFAULT_DT_S,
     speed_kmh: float | None = None,
-    sensor_transform=None,
+    contract=None,
     progress=None,
 ) -> tuple[RunResult, Law]:
     """Run MR dampers under a law over one road or a batch (one scenario per road).
 
-    sensor_transform, if given, maps the sensor dict before the law sees it (e.g. the DBC
-    quantization, so an offline run equals a lockstep run over the bus).
+    With a contract (dbc.Contract), sensors and commands go through the DBC quantization
+    (encode, decode) as they would on the bus, so the run equals a lockstep run over CAN.
     """
     roads = [roads] if isinstance(roads, Road) else list(roads)
     every = control_every(rate_hz, dt_s)
@@ -54,13 +54,33 @@ def run_law(
     period = every * dt_s
 
     def step(t_s, sensors):
-        if sensor_transform is not None:
-            sensors = sensor_transform(sensors)
-        return law.update(period, sensors)
+        if contract is None:
+            return law.update(period, sensors)
+        return quantize_commands(contract, law.update(period, quantize_sensors(contract, sensors)))
 
     run = simulate(params, roads, damper="mr", voltage_v=cal.failsafe_voltage_v, duration_s=duration_s,
                    dt_s=dt_s, speed_kmh=speed_kmh, law=step, control_every=every, progress=progress)
     return run, law
+
+
+SENSOR_SIGNALS = {"body_disp_m": "BodyDisplacement", "body_vel_m_s": "BodyVelocity",
+                  "body_accel_m_s2": "BodyAccel", "deflection_rate_m_s": "DeflectionRate"}
+CORNERS = ("FL", "FR", "RL", "RR")
+
+
+def quantize_sensors(contract, sensors: dict) -> dict:
+    """The law's inputs as the ECU decodes them from the BodySensor frames."""
+    out = {}
+    for key, signal in SENSOR_SIGNALS.items():
+        x = sensors[key]
+        out[key] = np.stack([contract.quantize(f"BodySensor_{c}", signal, x[:, i]) for i, c in enumerate(CORNERS)], axis=1)
+    return out
+
+
+def quantize_commands(contract, voltages) -> np.ndarray:
+    """Voltages as the plant decodes them from the DamperCmd frames."""
+    v = np.asarray(voltages, dtype=float)
+    return np.stack([contract.quantize(f"DamperCmd_{c}", "Voltage", v[:, i]) for i, c in enumerate(CORNERS)], axis=1)
 
 
 def peak_heave(run: RunResult) -> np.ndarray:

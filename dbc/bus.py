@@ -3,8 +3,9 @@
 `--bus virtual` is the host-local cross-process bus: python-can's `udp_multicast` interface
 on an IPv4 multicast group with hop limit (TTL) 0, so no frame ever leaves this machine.
 `--bus INTERFACE --channel CH` is any python-can interface (socketcan, pcan, vector, ...).
-With no `--bus`, python-can's own configuration is used when it names an interface
-(~/.canrc, CAN_INTERFACE / CAN_CHANNEL, ...), otherwise `virtual`.
+`--bus config` (and, for the controller, no `--bus` at all) uses python-can's own
+configuration (~/.canrc, CAN_INTERFACE / CAN_CHANNEL, ...); the controller falls back to
+`virtual` when that names no interface.
 """
 
 from __future__ import annotations
@@ -15,6 +16,7 @@ import ipaddress
 import can
 
 VIRTUAL = "virtual"
+CONFIG = "config"
 VIRTUAL_GROUP = "239.74.163.2"  # python-can's own default IPv4 group
 VIRTUAL_PORT = 43113
 RECEIVE_BUFFER_BYTES = 4 * 1024 * 1024  # ride out bursts (about 256 frames fit by default)
@@ -27,9 +29,9 @@ class BusError(ValueError):
 def add_bus_arguments(ap: argparse.ArgumentParser) -> None:
     g = ap.add_argument_group("CAN bus")
     g.add_argument("--bus", metavar="INTERFACE", default=None,
-                   help="'virtual' (host-local, between processes, no setup) or any python-can interface "
-                        "(socketcan, pcan, vector, ...); default: python-can's configuration if it names an "
-                        "interface, else virtual")
+                   help="'virtual' (host-local, between processes, no setup), 'config' (python-can's "
+                        "configuration: ~/.canrc, CAN_INTERFACE), or any python-can interface (socketcan, pcan, "
+                        "vector, ...)")
     g.add_argument("--channel", metavar="CH", default=None,
                    help=f"interface channel; for virtual, the IPv4 multicast group (default {VIRTUAL_GROUP})")
     g.add_argument("--port", type=int, metavar="N", default=VIRTUAL_PORT,
@@ -37,6 +39,9 @@ def add_bus_arguments(ap: argparse.ArgumentParser) -> None:
 
 
 def describe(ns: argparse.Namespace) -> str:
+    if ns.bus in (None, CONFIG) and can.util.load_config().get("interface"):
+        cfg = can.util.load_config()
+        return f"{cfg['interface']} {cfg.get('channel') or ''} (python-can configuration)".strip()
     if ns.bus in (None, VIRTUAL):
         return f"virtual bus (udp_multicast {ns.channel or VIRTUAL_GROUP}:{ns.port}, hop limit 0)"
     return f"{ns.bus} {ns.channel or ''}".strip()
@@ -67,11 +72,16 @@ def _virtual(group: str, port: int) -> can.BusABC:
 def open_bus(ns: argparse.Namespace, bitrate: int | None = None) -> can.BusABC:
     """Open the bus named by add_bus_arguments' options."""
     interface = ns.bus
-    if interface is None:
-        config = can.util.load_config()
-        interface = config.get("interface") or VIRTUAL
-        if interface != VIRTUAL:
-            return can.Bus()  # python-can's configuration, whole
+    if interface in (None, CONFIG):
+        configured = can.util.load_config().get("interface")
+        if configured:
+            try:
+                return can.Bus()  # python-can's configuration, whole
+            except (can.CanError, OSError, ValueError) as exc:
+                raise BusError(f"cannot open the bus of python-can's configuration ({configured}): {exc}") from None
+        if interface == CONFIG:
+            raise BusError("--bus config: python-can's configuration names no interface (~/.canrc, CAN_INTERFACE)")
+        interface = VIRTUAL
     if interface == VIRTUAL:
         return _virtual(ns.channel or VIRTUAL_GROUP, ns.port)
     if interface not in can.VALID_INTERFACES:

@@ -1,8 +1,10 @@
 """`plant-emulator`: the full-car plant from the command line.
 
 Offline (no bus): run a road with passive dampers, MR dampers at a constant voltage, or MR
-dampers under a control law in the same process (`--law`, at `--rate`, zero-order hold), and
-write DIR/timeseries.csv and DIR/summary.json.
+dampers under a control law in the same process (`--law`, at `--rate`, zero-order hold).
+On a bus (`--bus`, `--lockstep`): the HIL plant, MR dampers commanded by the `controller`
+process over CAN, in real time or in lockstep. Every mode writes DIR/timeseries.csv and
+DIR/summary.json.
 """
 
 from __future__ import annotations
@@ -13,6 +15,8 @@ import math
 import sys
 import time
 from pathlib import Path
+
+from dbc.bus import add_bus_arguments
 
 from . import __version__
 from .params import DEFAULT_PARAMETERS, ParameterError, load_parameters
@@ -38,6 +42,14 @@ examples:
   plant-emulator --road bump2 --damper mr --voltage 0.76 --out results/bump2-mr
   plant-emulator --road iso8608-C --seed 7 --speed 50 --duration 20
   plant-emulator --road bump1 --law fuzzy --rate 500
+
+on the bus (start the controller in another terminal, in either order):
+  plant-emulator --road bump1 --bus virtual                 real time, 1 kHz physics
+  plant-emulator --road bump1 --bus virtual --lockstep      deterministic, bit for bit
+  plant-emulator --road bump1 --bus socketcan --channel vcan0 --can-log bus.blf
+The plant waits (RunState init, car at rest) until all four dampers are commanded, runs the
+road, announces the end (RunState finished) and exits 0. A damper whose command is older than
+3 command periods gets --failsafe-voltage. Ctrl-C or SIGTERM writes what was run and exits 0.
 
 laws (MR dampers, gains from the ECU calibration file, see --calibration):
   passive-mr     constant voltage (passive-equal 0.76 V)
@@ -104,6 +116,19 @@ def build_parser() -> argparse.ArgumentParser:
                     help=f"parameter file (TOML; default: the shipped Table 1 file, {DEFAULT_PARAMETERS.name})")
     ap.add_argument("--out", metavar="DIR", default=None, help="output folder (default results/ROAD-DAMPER)")
     ap.add_argument("--quiet", action="store_true", help="print nothing but errors")
+    hil = ap.add_argument_group("HIL on a bus")
+    hil.add_argument("--lockstep", action="store_true",
+                     help="wait for the four commands of each tick before advancing (tick = 1/--rate)")
+    hil.add_argument("--dbc", metavar="FILE", default=None, help="bus contract (default: the shipped DBC)")
+    hil.add_argument("--failsafe-voltage", type=nonnegative_float, metavar="V", default=None,
+                     help="voltage for a damper with a stale or missing command (default: passive-equal)")
+    hil.add_argument("--wait", type=positive_float, metavar="S", default=60.0,
+                     help="how long to wait for the controller before giving up (default 60)")
+    hil.add_argument("--can-log", metavar="FILE", default=None,
+                     help="log all frames with python-can (.blf, .asc, .log, ...; by extension)")
+    hil.add_argument("--bus-load-limit", type=positive_float, metavar="PCT", default=50.0,
+                     help="refuse to start above this bus load, worst-case stuffing (default 50)")
+    add_bus_arguments(ap)
     return ap
 
 
@@ -121,6 +146,7 @@ def summary_dict(run: RunResult, args, extra: dict | None = None) -> dict:
         "integrator": {"method": "rk3 (Kutta), fixed step", "steps": len(run.t) - 1, "substeps": run.substeps},
         "parameters": run.params.source,
         "interrupted": run.interrupted,
+        "states_sha256": run.fingerprint(),
         "metrics": run.metrics(),
     }
     out.update(extra or {})
@@ -163,6 +189,12 @@ def main(argv: list[str] | None = None) -> int:
         )
     except (ParameterError, RoadError) as exc:
         ap.error(str(exc))
+    if args.bus is not None or args.lockstep:
+        if args.law is not None:
+            ap.error("--law runs the law in this process; on a bus the controller process runs it")
+        from .hil import run_on_bus
+
+        return run_on_bus(ap, args, params, road)
     if args.law is not None:
         return run_law_offline(ap, args, params, road)
     damper = args.damper or "passive"

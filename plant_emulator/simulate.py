@@ -93,6 +93,15 @@ class RunResult:
                 cols[f"{prefix}{i + 1}"] = arr[:, b, i]
         return cols
 
+    def fingerprint(self, b: int = 0) -> str:
+        """SHA-256 of scenario b's states and voltages at full precision (bit-for-bit checks)."""
+        import hashlib
+
+        h = hashlib.sha256()
+        for arr in (self.t, self.q[:, b], self.qd[:, b], self.z[:, b], self.voltage_v[:, b]):
+            h.update(np.ascontiguousarray(arr, dtype=np.float64).tobytes())
+        return h.hexdigest()
+
     def write_timeseries_csv(self, path, b: int = 0) -> None:
         cols = self.columns(b)
         data = np.column_stack(list(cols.values()))
@@ -121,6 +130,7 @@ class Stepper:
         self.zr_half = np.stack([r.corner_heights(self.t_half, speed_kmh / 3.6, params.wheelbase_m) for r in roads], axis=1)
         self.states = np.zeros((self.n_steps + 1, b, self.integ.y.shape[1]))
         self.volts = np.zeros((self.n_steps + 1, b, N_CORNERS))
+        self.completed = 0  # steps integrated so far
 
     def time(self, k: int) -> float:
         return float(self.t_half[2 * k])
@@ -135,6 +145,7 @@ class Stepper:
         self.volts[k] = self.integ.voltage_v
         self.integ.step(self.dt_s, z[2 * k], z[2 * k + 1], z[2 * k + 2])
         self.states[k + 1] = self.integ.y
+        self.completed = k + 1
 
     def result(self, done: int) -> RunResult:
         """The run up to t_done (done == n_steps for a complete run)."""

@@ -1,0 +1,258 @@
+"""The plant on the bus: real time (physics on the wall clock) or lockstep (deterministic).
+
+`PlantBus` is the plant's CAN side: it packs sensor and status frames, checks received
+commands, and holds the latest valid command per damper (zero-order hold), applying the
+fail-safe voltage to a damper whose command is stale (older than `stale_cycles` command
+periods) or has never come. It never reads a clock: callers pass `now`.
+
+Real time: the 1 kHz physics steps on absolute wall-clock deadlines; sensor frames go out at
+their DBC cycle times; a step that starts late is counted.
+Lockstep: the plant sends the sensors of tick k, then a PlantStatus frame with Lockstep = 1
+as the tick marker, and waits for the four commands that echo the counters of those sensor
+frames before it integrates to tick k + 1. Both ends compute on the same numbers, so a run is
+repeatable bit for bit and equals the offline run with the DBC quantization applied.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+
+import numpy as np
+
+from dbc import CORNERS, Contract, Packer, Parser
+
+from .simulate import Stepper
+
+BODY = tuple(f"BodySensor_{c}" for c in CORNERS)
+COMMANDS = tuple(f"DamperCmd_{c}" for c in CORNERS)
+SENSOR_SIGNALS = (("BodyAccel", "body_accel_m_s2"), ("BodyVelocity", "body_vel_m_s"),
+                  ("BodyDisplacement", "body_disp_m"), ("DeflectionRate", "deflection_rate_m_s"))
+RUN_STATE = {"init": 0, "running": 1, "finished": 2, "fault": 3}
+LOCKSTEP_FIRST_WAIT_S = 2.0  # waiting for a tick's commands before the controller counts as lost
+LOCKSTEP_LOST_WAIT_S = 0.02  # per tick once it is lost (keeps polling so it can come back)
+
+
+class ControllerAbsent(RuntimeError):
+    """No controller answered within the wait time."""
+
+
+class PlantBus:
+    def __init__(self, contract: Contract, bus, *, failsafe_voltage_v: float, road_id: int, lockstep: bool,
+                 stale_cycles: int = 3, can_log=None):
+        import can
+
+        self._Message = can.Message
+        self.contract, self.bus, self.can_log = contract, bus, can_log
+        self.packer = Packer(contract)
+        self.parser = Parser(contract, accept=contract.receives("PLANT"))
+        self.own_ids = {contract[n].frame_id for n in contract.sends("PLANT")}
+        self.failsafe_voltage_v = failsafe_voltage_v
+        self.road_id, self.lockstep = road_id, lockstep
+        self.stale_after = stale_cycles * contract[COMMANDS[0]].cycle_time_s
+        self.cmd_voltage = np.full(4, failsafe_voltage_v)
+        self.cmd_time = np.full(4, -math.inf)
+        self.cmd_echo = np.full(4, -1)
+        self.cmd_seq = np.zeros(4, dtype=int)
+        self.controller_status: dict = {}
+        self.failsafe = np.ones(4, dtype=bool)
+        self.events: list[tuple[float, str]] = []
+
+    # -- out ------------------------------------------------------------------------------------
+    def _send(self, frame_id: int, data: bytes) -> None:
+        msg = self._Message(arbitration_id=frame_id, data=data, is_extended_id=False)
+        self.bus.send(msg)
+        if self.can_log is not None:
+            msg.timestamp = time.time()
+            self.can_log(msg)
+
+    def send_sensors(self, sensors: dict) -> None:
+        """The four BodySensor frames from a sensor dict of (1, 4) arrays."""
+        for i, name in enumerate(BODY):
+            self._send(*self.packer.pack(name, {sig: float(sensors[key][0, i]) for sig, key in SENSOR_SIGNALS}))
+
+    def send_deflection(self, sensors: dict) -> None:
+        d = sensors["deflection_m"][0]
+        self._send(*self.packer.pack("SuspensionDeflection", {f"Deflection_{c}": float(d[i]) for i, c in enumerate(CORNERS)}))
+
+    def send_status(self, run_state: str, sim_time_s: float) -> None:
+        mask = sum(1 << i for i in range(4) if self.failsafe[i])
+        self._send(*self.packer.pack("PlantStatus", {
+            "RunState": RUN_STATE[run_state], "Lockstep": int(self.lockstep), "RoadId": self.road_id,
+            "SimTime": sim_time_s, "FailSafeMask": mask}))
+
+    def sensor_counters(self) -> np.ndarray:
+        return np.array([self.packer.last_counter(n) for n in BODY])
+
+    # -- in -------------------------------------------------------------------------------------
+    def drain(self, now: float, timeout: float = 0.0) -> int:
+        """Read every pending frame (waiting up to `timeout` for the first); commands are held."""
+        n = 0
+        msg = self.bus.recv(timeout=timeout)
+        while msg is not None:
+            if msg.arbitration_id not in self.own_ids:
+                n += 1
+                if self.can_log is not None:
+                    self.can_log(msg)
+                parsed = self.parser.parse(msg.arbitration_id, bytes(msg.data))
+                if parsed is not None:
+                    name, values = parsed
+                    if name in COMMANDS:
+                        i = COMMANDS.index(name)
+                        self.cmd_voltage[i] = values["Voltage"]
+                        self.cmd_time[i] = now
+                        self.cmd_echo[i] = values["SensorCounterEcho"]
+                        self.cmd_seq[i] += 1
+                    elif name == "ControllerStatus":
+                        self.controller_status = values
+            msg = self.bus.recv(timeout=0)
+        return n
+
+    def applied_voltage(self, now: float) -> np.ndarray:
+        """Latest valid command per damper, fail-safe where it is stale or missing."""
+        fresh = (now - self.cmd_time) <= self.stale_after
+        changed = fresh != ~self.failsafe
+        for i in np.nonzero(changed)[0]:
+            self.events.append((now, f"damper {CORNERS[i]} {'commanded' if fresh[i] else 'stale command: fail-safe'}"))
+        self.failsafe = ~fresh
+        return np.where(fresh, self.cmd_voltage, self.failsafe_voltage_v)
+
+    def statistics(self) -> dict:
+        p = self.parser
+        return {"frames_sent": dict(self.packer.sent), "frames_received": dict(p.accepted),
+                "frames_rejected": dict(p.rejected), "frames_lost": dict(p.lost), "frames_ignored": p.ignored,
+                "events": [{"t_s": round(t, 6), "event": e} for t, e in self.events]}
+
+
+def wait_for_controller(pb: PlantBus, stepper: Stepper, *, timeout_s: float, clock=time.perf_counter,
+                        sleep=time.sleep) -> float:
+    """Announce the car at rest (RunState init) until all four dampers are commanded."""
+    period = pb.contract[BODY[0]].cycle_time_s
+    started = clock()
+    status_every = max(1, int(round(pb.contract["PlantStatus"].cycle_time_s / period)))
+    n = 0
+    while True:
+        now = clock()
+        pb.drain(now)
+        if np.all(now - pb.cmd_time <= pb.stale_after):
+            return now - started
+        if now - started > timeout_s:
+            raise ControllerAbsent(f"no controller answered within {timeout_s:g} s")
+        pb.send_sensors(stepper.sensors(0))
+        if n % status_every == 0 or pb.lockstep:
+            pb.send_status("init", 0.0)
+        n += 1
+        sleep(period)
+
+
+def run_lockstep(pb: PlantBus, stepper: Stepper, control_every: int, clock=time.perf_counter) -> dict:
+    """Tick by tick: sensors + marker out, four matching commands in, integrate. Returns stats."""
+    deflection_every = max(1, int(round(pb.contract["SuspensionDeflection"].cycle_time_s
+                                        / (control_every * stepper.dt_s))))
+    wait = LOCKSTEP_FIRST_WAIT_S
+    lost_ticks = np.zeros(4, dtype=int)
+    waits = []
+    tick = 0
+    k = 0
+    interrupted = False
+    try:
+        while k < stepper.n_steps:
+            k, tick, wait = _lockstep_tick(pb, stepper, control_every, deflection_every, k, tick, wait, lost_ticks,
+                                           waits, clock)
+    except KeyboardInterrupt:
+        interrupted = True
+    w = np.array(waits or [0.0]) * 1e3
+    return {"mode": "lockstep", "ticks": tick, "interrupted": interrupted, "control_every_steps": control_every,
+            "unanswered_ticks": dict(zip(CORNERS, map(int, lost_ticks))),
+            "tick_wait_ms": {"p50": float(np.percentile(w, 50)), "p99": float(np.percentile(w, 99)), "max": float(w.max())}}
+
+
+def _lockstep_tick(pb, stepper, control_every, deflection_every, k, tick, wait, lost_ticks, waits, clock):
+    sensors = stepper.sensors(k)
+    pb.send_sensors(sensors)
+    if tick % deflection_every == 0:
+        pb.send_deflection(sensors)
+    expected = pb.sensor_counters()
+    seq0 = pb.cmd_seq.copy()
+    pb.send_status("running", stepper.time(k))
+    t0 = clock()
+    while True:
+        pb.drain(clock(), timeout=0.001)
+        answered = (pb.cmd_seq > seq0) & (pb.cmd_echo == expected)
+        if answered.all() or clock() - t0 > wait:
+            break
+    waits.append(clock() - t0)
+    if answered.all():
+        if wait != LOCKSTEP_FIRST_WAIT_S:
+            pb.events.append((stepper.time(k), "controller answering again"))
+        wait = LOCKSTEP_FIRST_WAIT_S
+    elif wait == LOCKSTEP_FIRST_WAIT_S:
+        pb.events.append((stepper.time(k), "controller not answering: fail-safe"))
+        wait = LOCKSTEP_LOST_WAIT_S
+    lost_ticks += ~answered
+    pb.failsafe = ~answered
+    stepper.integ.set_voltage(np.where(answered, pb.cmd_voltage, pb.failsafe_voltage_v))
+    for _ in range(control_every):
+        if k >= stepper.n_steps:
+            break
+        stepper.step(k)
+        k += 1
+    return k, tick + 1, wait
+
+
+def run_realtime(pb: PlantBus, stepper: Stepper, clock=time.perf_counter, sleep=time.sleep) -> dict:
+    """Physics on the wall clock at 1/dt, frames at their DBC cycle times. Returns stats."""
+    dt = stepper.dt_s
+    every = {name: max(1, int(round(pb.contract[name].cycle_time_s / dt)))
+             for name in (BODY[0], "PlantStatus", "SuspensionDeflection")}
+    n = stepper.n_steps
+    age = np.zeros((n, 4))
+    failsafe_steps = np.zeros(4, dtype=int)
+    lateness = np.zeros(n)
+    start = clock()
+    interrupted = False
+    try:
+        _realtime_steps(pb, stepper, every, start, age, lateness, failsafe_steps, clock, sleep)
+    except KeyboardInterrupt:
+        interrupted = True
+    k = stepper.completed
+    late_steps = int(np.sum(lateness[:k] > dt))
+    finite = np.isfinite(age[:k])
+    ages = age[:k][finite] * 1e3 if finite.any() else np.zeros(1)
+    late = lateness[:k] * 1e6 if k else np.zeros(1)
+    return {"mode": "realtime", "steps": int(k), "interrupted": interrupted, "late_steps": late_steps,
+            "step_lateness_us": {"p50": float(np.percentile(late, 50)), "p99": float(np.percentile(late, 99)),
+                                 "max": float(late.max())},
+            "command_age_ms": {"p50": float(np.percentile(ages, 50)), "p99": float(np.percentile(ages, 99)),
+                               "max": float(ages.max())},
+            "failsafe_s": dict(zip(CORNERS, (failsafe_steps * dt).round(6).tolist()))}
+
+
+def _realtime_steps(pb, stepper, every, start, age, lateness, failsafe_steps, clock, sleep) -> None:
+    dt = stepper.dt_s
+    for k in range(stepper.n_steps):
+        target = start + k * dt
+        remaining = target - clock()
+        if remaining > 0:
+            sleep(remaining)
+        now = clock()
+        lateness[k] = now - target
+        pb.drain(now)
+        v = pb.applied_voltage(now)
+        age[k] = now - pb.cmd_time
+        failsafe_steps += pb.failsafe
+        stepper.integ.set_voltage(v[None, :])
+        if k % every[BODY[0]] == 0:
+            sensors = stepper.sensors(k)
+            pb.send_sensors(sensors)
+            if k % every["SuspensionDeflection"] == 0:
+                pb.send_deflection(sensors)
+        if k % every["PlantStatus"] == 0:
+            pb.send_status("running", stepper.time(k))
+        stepper.step(k)
+
+
+def announce_end(pb: PlantBus, state: str, sim_time_s: float, repeats: int = 3, sleep=time.sleep) -> None:
+    for _ in range(repeats):
+        pb.send_status(state, sim_time_s)
+        sleep(pb.contract["PlantStatus"].cycle_time_s)
