@@ -15,8 +15,12 @@ $(STAMP): pyproject.toml
 	$(BIN)/python -m pip install --quiet -e '.[test,report]'
 	@touch $(STAMP)
 
+# The main job: controller and plant as two processes on the host-local virtual bus.
+DEMO_OUT ?= results/demo
 demo: $(STAMP)
-	$(BIN)/plant-emulator --road bump1 --damper mr --out results/demo
+	@mkdir -p $(DEMO_OUT)
+	@$(BIN)/controller --bus virtual --law fuzzy --once --out $(DEMO_OUT) --can-log $(DEMO_OUT)/bus.blf & \
+	$(BIN)/plant-emulator --road bump1 --bus virtual --out $(DEMO_OUT); status=$$?; wait; exit $$status
 
 test: $(STAMP)
 	$(BIN)/python -m pytest

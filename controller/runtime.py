@@ -215,7 +215,8 @@ class ECU:
         self.invalid_since_status = self.overrun_since_status = False
         return frame
 
-    def statistics(self) -> dict:
+    def statistics(self, origin: float = 0.0) -> dict:
+        """Counters and events (event times in s since `origin`, on the caller's clock)."""
         p = self.parser
         return {
             "ticks": self.ticks,
@@ -225,7 +226,7 @@ class ECU:
             "frames_lost": dict(p.lost),
             "frames_ignored": p.ignored,
             "failsafe_ticks": dict(zip(CORNERS, map(int, self.failsafe_ticks))),
-            "events": [{"t_s": round(t, 6), "event": e} for t, e in self.events],
+            "events": [{"t_s": round(t - origin, 6), "event": e} for t, e in self.events],
         }
 
 
@@ -336,7 +337,7 @@ def run_ecu(ecu: ECU, bus, *, rate_hz: float, once: bool = False, can_log=None, 
             send([ecu.status_frame()])
         except Exception:  # the bus may be gone already
             pass
-    stats = ecu.statistics()
+    stats = ecu.statistics(origin=started)
     stats.update({
         "stopped_by": stop_reason,
         "wall_time_s": clock() - started,

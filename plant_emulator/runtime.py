@@ -15,6 +15,7 @@ repeatable bit for bit and equals the offline run with the DBC quantization appl
 
 from __future__ import annotations
 
+import gc
 import math
 import time
 
@@ -108,16 +109,18 @@ class PlantBus:
             msg = self.bus.recv(timeout=0)
         return n
 
-    def applied_voltage(self, now: float) -> np.ndarray:
+    def applied_voltage(self, now: float, sim_time_s: float) -> np.ndarray:
         """Latest valid command per damper, fail-safe where it is stale or missing."""
         fresh = (now - self.cmd_time) <= self.stale_after
         changed = fresh != ~self.failsafe
         for i in np.nonzero(changed)[0]:
-            self.events.append((now, f"damper {CORNERS[i]} {'commanded' if fresh[i] else 'stale command: fail-safe'}"))
+            what = "commanded again" if fresh[i] else "stale command: fail-safe"
+            self.events.append((sim_time_s, f"damper {CORNERS[i]} {what}"))
         self.failsafe = ~fresh
         return np.where(fresh, self.cmd_voltage, self.failsafe_voltage_v)
 
     def statistics(self) -> dict:
+        """Counters and events (event times in simulated seconds)."""
         p = self.parser
         return {"frames_sent": dict(self.packer.sent), "frames_received": dict(p.accepted),
                 "frames_rejected": dict(p.rejected), "frames_lost": dict(p.lost), "frames_ignored": p.ignored,
@@ -127,6 +130,8 @@ class PlantBus:
 def wait_for_controller(pb: PlantBus, stepper: Stepper, *, timeout_s: float, clock=time.perf_counter,
                         sleep=time.sleep) -> float:
     """Announce the car at rest (RunState init) until all four dampers are commanded."""
+    gc.collect()
+    gc.freeze()  # start-up objects stay out of collections, so the run starts without a pause
     period = pb.contract[BODY[0]].cycle_time_s
     started = clock()
     status_every = max(1, int(round(pb.contract["PlantStatus"].cycle_time_s / period)))
@@ -151,6 +156,8 @@ def run_lockstep(pb: PlantBus, stepper: Stepper, control_every: int, clock=time.
                                         / (control_every * stepper.dt_s))))
     wait = LOCKSTEP_FIRST_WAIT_S
     lost_ticks = np.zeros(4, dtype=int)
+    stepper.failsafe = np.zeros((stepper.n_steps + 1, 4), dtype=bool)
+    pb.failsafe = np.zeros(4, dtype=bool)
     waits = []
     tick = 0
     k = 0
@@ -161,6 +168,9 @@ def run_lockstep(pb: PlantBus, stepper: Stepper, control_every: int, clock=time.
                                            waits, clock)
     except KeyboardInterrupt:
         interrupted = True
+    k = stepper.completed
+    stepper.failsafe[k] = stepper.failsafe[k - 1] if k else True
+    stepper.extra_columns = {f"failsafe{i + 1}": stepper.failsafe[: k + 1, i].astype(float) for i in range(4)}
     w = np.array(waits or [0.0]) * 1e3
     return {"mode": "lockstep", "ticks": tick, "interrupted": interrupted, "control_every_steps": control_every,
             "unanswered_ticks": dict(zip(CORNERS, map(int, lost_ticks))),
@@ -190,11 +200,15 @@ def _lockstep_tick(pb, stepper, control_every, deflection_every, k, tick, wait, 
         pb.events.append((stepper.time(k), "controller not answering: fail-safe"))
         wait = LOCKSTEP_LOST_WAIT_S
     lost_ticks += ~answered
+    if not np.array_equal(pb.failsafe, ~answered):
+        for i in np.nonzero(pb.failsafe != ~answered)[0]:
+            pb.events.append((stepper.time(k), f"damper {CORNERS[i]} {'fail-safe' if not answered[i] else 'commanded again'}"))
     pb.failsafe = ~answered
     stepper.integ.set_voltage(np.where(answered, pb.cmd_voltage, pb.failsafe_voltage_v))
     for _ in range(control_every):
         if k >= stepper.n_steps:
             break
+        stepper.failsafe[k] = pb.failsafe
         stepper.step(k)
         k += 1
     return k, tick + 1, wait
@@ -206,16 +220,21 @@ def run_realtime(pb: PlantBus, stepper: Stepper, clock=time.perf_counter, sleep=
     every = {name: max(1, int(round(pb.contract[name].cycle_time_s / dt)))
              for name in (BODY[0], "PlantStatus", "SuspensionDeflection")}
     n = stepper.n_steps
-    age = np.zeros((n, 4))
-    failsafe_steps = np.zeros(4, dtype=int)
+    age = np.full((n, 4), np.inf)
+    failsafe = np.ones((n, 4), dtype=bool)
     lateness = np.zeros(n)
+    pb.failsafe = np.zeros(4, dtype=bool)  # the controller was found: all dampers commanded
     start = clock()
     interrupted = False
     try:
-        _realtime_steps(pb, stepper, every, start, age, lateness, failsafe_steps, clock, sleep)
+        _realtime_steps(pb, stepper, every, start, age, lateness, failsafe, clock, sleep)
     except KeyboardInterrupt:
         interrupted = True
     k = stepper.completed
+    stepper.extra_columns = {f"cmd_age_ms{i + 1}": np.append(age[:k, i], age[k - 1, i] if k else np.inf) * 1e3
+                             for i in range(4)}
+    stepper.extra_columns.update({f"failsafe{i + 1}": np.append(failsafe[:k, i], failsafe[k - 1, i] if k else True)
+                                  .astype(float) for i in range(4)})
     late_steps = int(np.sum(lateness[:k] > dt))
     finite = np.isfinite(age[:k])
     ages = age[:k][finite] * 1e3 if finite.any() else np.zeros(1)
@@ -225,10 +244,10 @@ def run_realtime(pb: PlantBus, stepper: Stepper, clock=time.perf_counter, sleep=
                                  "max": float(late.max())},
             "command_age_ms": {"p50": float(np.percentile(ages, 50)), "p99": float(np.percentile(ages, 99)),
                                "max": float(ages.max())},
-            "failsafe_s": dict(zip(CORNERS, (failsafe_steps * dt).round(6).tolist()))}
+            "failsafe_s": dict(zip(CORNERS, (failsafe[:k].sum(axis=0) * dt).round(6).tolist()))}
 
 
-def _realtime_steps(pb, stepper, every, start, age, lateness, failsafe_steps, clock, sleep) -> None:
+def _realtime_steps(pb, stepper, every, start, age, lateness, failsafe, clock, sleep) -> None:
     dt = stepper.dt_s
     for k in range(stepper.n_steps):
         target = start + k * dt
@@ -238,9 +257,9 @@ def _realtime_steps(pb, stepper, every, start, age, lateness, failsafe_steps, cl
         now = clock()
         lateness[k] = now - target
         pb.drain(now)
-        v = pb.applied_voltage(now)
+        v = pb.applied_voltage(now, stepper.time(k))
         age[k] = now - pb.cmd_time
-        failsafe_steps += pb.failsafe
+        failsafe[k] = pb.failsafe
         stepper.integ.set_voltage(v[None, :])
         if k % every[BODY[0]] == 0:
             sensors = stepper.sensors(k)

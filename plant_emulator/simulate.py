@@ -43,6 +43,7 @@ class RunResult:
     voltage_v: np.ndarray
     interrupted: bool = False
     substeps: int = 0
+    extra_columns: dict | None = None  # scenario 0 only: per-step columns of a HIL run
 
     @cached_property
     def _accel_and_force(self):
@@ -91,6 +92,8 @@ class RunResult:
         for prefix, arr in groups:
             for i in range(arr.shape[-1]):
                 cols[f"{prefix}{i + 1}"] = arr[:, b, i]
+        if b == 0 and self.extra_columns:
+            cols.update(self.extra_columns)
         return cols
 
     def fingerprint(self, b: int = 0) -> str:
@@ -131,6 +134,7 @@ class Stepper:
         self.states = np.zeros((self.n_steps + 1, b, self.integ.y.shape[1]))
         self.volts = np.zeros((self.n_steps + 1, b, N_CORNERS))
         self.completed = 0  # steps integrated so far
+        self.extra_columns: dict[str, np.ndarray] = {}  # per-step columns a runtime adds (HIL)
 
     def time(self, k: int) -> float:
         return float(self.t_half[2 * k])
@@ -155,6 +159,7 @@ class Stepper:
             self.params, self.roads, self.damper, self.speed_kmh, self.dt_s, self.t_half[: 2 * done + 1 : 2],
             st[..., :N_DOF], st[..., N_DOF : 2 * N_DOF], st[..., 2 * N_DOF :], self.zr_half[: 2 * done + 1 : 2],
             self.volts[: done + 1].copy(), interrupted=done < self.n_steps, substeps=self.integ.substeps_taken,
+            extra_columns={k: v[: done + 1] for k, v in self.extra_columns.items()},
         )
 
 
