@@ -19,8 +19,12 @@ $(STAMP): pyproject.toml
 DEMO_OUT ?= results/demo
 demo: $(STAMP)
 	@mkdir -p $(DEMO_OUT)
-	@$(BIN)/controller --bus virtual --law fuzzy --once --out $(DEMO_OUT) --can-log $(DEMO_OUT)/bus.blf & \
-	$(BIN)/plant-emulator --road bump1 --bus virtual --out $(DEMO_OUT); status=$$?; wait; exit $$status
+	@$(BIN)/controller --bus virtual --law fuzzy --once --out $(DEMO_OUT) --can-log $(DEMO_OUT)/bus.blf \
+	    --save $(DEMO_OUT)/controller.rrd & \
+	$(BIN)/plant-emulator --road bump1 --bus virtual --out $(DEMO_OUT) --save $(DEMO_OUT)/plant.rrd; \
+	status=$$?; wait || status=1; test $$status = 0 || exit $$status; \
+	$(BIN)/rerun rrd merge $(DEMO_OUT)/plant.rrd $(DEMO_OUT)/controller.rrd -o $(DEMO_OUT)/demo.rrd 2>/dev/null && \
+	echo "recording: $(DEMO_OUT)/demo.rrd (open it with: $(BIN)/rerun $(DEMO_OUT)/demo.rrd)"
 
 test: $(STAMP)
 	$(BIN)/python -m pytest

@@ -7,6 +7,7 @@ import argparse
 import json
 import signal
 import sys
+import time
 from pathlib import Path
 
 from dbc import Contract, ContractError
@@ -14,6 +15,8 @@ from dbc.bus import BusError, add_bus_arguments, describe, open_bus
 from dbc.busload import BUS_LOAD_LIMIT, bus_load, check_bus_load
 
 from . import __version__
+from recording import rerun_log
+
 from .config import CalibrationError, load_calibration
 from .laws import LAWS, make_law
 from .runtime import ECU, apply_realtime_tuning, run_ecu
@@ -67,6 +70,7 @@ def build_parser() -> argparse.ArgumentParser:
                     help="SCHED_FIFO priority where the OS allows (skipped quietly where not)")
     ap.add_argument("--cpu", type=int, metavar="N", default=None, help="pin to this CPU where the OS allows")
     ap.add_argument("--quiet", action="store_true", help="print only errors")
+    rerun_log.add_rerun_arguments(ap)
     return ap
 
 
@@ -108,11 +112,13 @@ def main(argv: list[str] | None = None) -> int:
     say(f"controller: {args.law} at {args.rate:g} Hz on the {describe(args)}; bus load {100 * load.fraction:.1f} % "
         f"of {contract.bitrate / 1e3:g} kbit/s; waiting for the plant (Ctrl-C to stop)")
     printed = [0]
+    stream = ControllerStream(args, describe(args))
 
     def report_events(e: ECU) -> None:
         while printed[0] < len(e.events):
             say(f"  {e.events[printed[0]][1]}")
             printed[0] += 1
+        stream.on_tick(e, time.time())
 
     try:
         stats = run_ecu(ecu, bus, rate_hz=args.rate, once=args.once, can_log=can_log, on_tick=report_events)
@@ -120,10 +126,12 @@ def main(argv: list[str] | None = None) -> int:
         if can_log is not None:
             can_log.stop()
         bus.shutdown()
+        stream.close()
     report_events(ecu)
     stats.update({"tool": "controller", "version": __version__, "law": law.describe(), "bus": describe(args),
                   "dbc": contract.path, "calibration": cal.source, "realtime": rt,
-                  "bus_load_pct": 100 * load.fraction, "can_log": args.can_log})
+                  "bus_load_pct": 100 * load.fraction, "can_log": args.can_log,
+                  "rerun_recording_ids": stream.recording_ids})
     path = out / "controller_stats.json"
     path.write_text(json.dumps(stats, indent=2) + "\n", encoding="utf-8")
     t = stats["timing"]
@@ -132,6 +140,38 @@ def main(argv: list[str] | None = None) -> int:
             f"{t['lateness']['p99_us']:.0f} us, compute p99 {t['compute']['p99_us']:.0f} us, "
             f"{stats['overruns']} overruns; stopped ({stats['stopped_by']}); wrote {path}")
     return 0
+
+
+class ControllerStream:
+    """rerun for the ECU: one recording per plant run (id from the plant's RunInfo), when enabled."""
+
+    def __init__(self, args, bench: str):
+        self.args, self.bench = args, bench
+        self.enabled = rerun_log.enabled(args)
+        self.run_id = self.rec = self.log = None
+        self.recording_ids: list[str] = []
+
+    def on_tick(self, ecu: ECU, wall_time_s: float) -> None:
+        if not self.enabled or ecu.run_id is None:
+            return
+        if ecu.run_id != self.run_id:
+            self.close()
+            self.run_id = ecu.run_id
+            rec_id = self.args.recording_id or rerun_log.recording_id(self.bench, ecu.run_id)
+            suffix = f"-run{len(self.recording_ids) + 1}" if self.recording_ids else ""
+            self.rec = rerun_log.start(self.args, rec_id, save_suffix=suffix)
+            self.log = rerun_log.ControllerLog(self.rec)
+            self.recording_ids.append(rec_id)
+        if ecu.run_state == "running" and ecu.ticks:
+            period, lateness, _, _, _, compute = ecu.last_timing[:6]
+            v = ecu.last_voltages
+            self.log.add(ecu.sim_time(ecu.last_update_at), wall_time_s, v, ecu.failsafe_mask, period, lateness, compute)
+
+    def close(self) -> None:
+        if self.log is not None:
+            self.log.close()
+            rerun_log.stop(self.args, self.rec)
+            self.log = self.rec = None
 
 
 if __name__ == "__main__":  # pragma: no cover

@@ -111,6 +111,9 @@ class ECU:
         self.stale_after = stale_cycles * contract[BODY[0]].cycle_time_s
         self.corners = [CornerState() for _ in CORNERS]
         self.plant: dict = {}
+        self.plant_rx = -math.inf  # when the last PlantStatus arrived (caller's clock)
+        self.run_id: int | None = None
+        self.last_timing = (0.0,) * 6  # period, lateness, read, update, write, compute of the last tick
         self.lockstep = False
         self.run_state = "init"
         self.ticks = 0
@@ -138,9 +141,12 @@ class ECU:
             c.values, c.received_at, c.counter, c.fresh = values, now, values["AliveCounter"], True
             c.good_in_row += 1
             return None
+        if name == "RunInfo":
+            self.run_id = int(values["RunId"])
+            return None
         if name == "PlantStatus":
             previous = self.run_state
-            self.plant = values
+            self.plant, self.plant_rx = values, now
             self.run_state = RUN_STATES[int(values["RunState"])]
             self.lockstep = bool(values["Lockstep"])
             if previous != "running" and self.run_state == "running":
@@ -150,6 +156,11 @@ class ECU:
                 self.events.append((now, f"plant {self.run_state}"))
             return "tick" if self.lockstep else None
         return None
+
+    def sim_time(self, now: float) -> float:
+        """The plant's simulated time now: exact in lockstep, extrapolated in real time."""
+        t = float(self.plant.get("SimTime", 0.0))
+        return t if self.lockstep else t + max(0.0, now - self.plant_rx)
 
     # -- update -------------------------------------------------------------------------------
     def _usable(self, c: CornerState, now: float) -> bool:
@@ -185,6 +196,7 @@ class ECU:
             self.internal_fault = True
         self.failsafe_mask = ~usable
         self.failsafe_ticks += self.failsafe_mask
+        self.last_voltages, self.last_update_at = v, now
         for c in self.corners:
             c.fresh = False
         self.ticks += 1
@@ -256,7 +268,7 @@ def run_ecu(ecu: ECU, bus, *, rate_hz: float, once: bool = False, can_log=None, 
     import can
 
     keeper = Ratekeeper(rate_hz, clock=clock)
-    timing = RingStats(("period", "lateness", "read", "update", "write", "compute"))
+    timing = RingStats(("period", "lateness", "read", "update", "write", "compute", "log"))
     status_every = max(1, int(round(ecu.contract["ControllerStatus"].cycle_time_s * rate_hz)))
     own = set(ecu.contract.sends("ECU"))
     own_ids = {ecu.contract[n].frame_id for n in own}
@@ -296,10 +308,10 @@ def run_ecu(ecu: ECU, bus, *, rate_hz: float, once: bool = False, can_log=None, 
         if ecu.ticks % status_every == 0:
             send([ecu.status_frame()])
         t3 = clock()
-        timing_row[2:] = (t1 - t_read_start, t2 - t1, t3 - t2, t3 - t_read_start)
+        timing_row[2:6] = (t1 - t_read_start, t2 - t1, t3 - t2, t3 - t_read_start)
         return t3
 
-    timing_row = [0.0] * 6
+    timing_row = [0.0] * 7
     try:
         while max_ticks is None or ecu.ticks < max_ticks:
             if ecu.lockstep and clock() - last_lockstep_tick < LOCKSTEP_IDLE_S:
@@ -322,9 +334,12 @@ def run_ecu(ecu: ECU, bus, *, rate_hz: float, once: bool = False, can_log=None, 
                 elif t3 - t0 > keeper.period:
                     ecu.overruns += 1
                     ecu.overrun_since_status = True
-            timing.add(*timing_row)
+            ecu.last_timing = timing_row
             if on_tick is not None:
+                t_log = clock()
                 on_tick(ecu)
+                timing_row[6] = clock() - t_log
+            timing.add(*timing_row)
             if once and ecu.run_state in ("finished", "fault"):
                 stop_reason = f"plant {ecu.run_state}"
                 break

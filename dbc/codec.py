@@ -30,6 +30,7 @@ REQUIRED_SIGNALS: dict[str, tuple[str, ...]] = {
     **{f"DamperCmd_{c}": ("Voltage", "SensorCounterEcho", "FailSafe") for c in CORNERS},
     **{f"BodySensor_{c}": ("BodyAccel", "BodyVelocity", "BodyDisplacement", "DeflectionRate") for c in CORNERS},
     "PlantStatus": ("RunState", "Lockstep", "RoadId", "SimTime", "FailSafeMask"),
+    "RunInfo": ("RunId", "Duration"),
     "ControllerStatus": ("Law", "FailSafeMask", "FaultStaleSensor", "FaultInvalidFrame", "FaultOverrun",
                          "FaultInternal", "Overruns"),
     "SuspensionDeflection": tuple(f"Deflection_{c}" for c in CORNERS),

@@ -17,6 +17,7 @@ import time
 from pathlib import Path
 
 from dbc.bus import add_bus_arguments
+from recording.rerun_log import add_rerun_arguments
 
 from . import __version__
 from .params import DEFAULT_PARAMETERS, ParameterError, load_parameters
@@ -129,6 +130,7 @@ def build_parser() -> argparse.ArgumentParser:
     hil.add_argument("--bus-load-limit", type=positive_float, metavar="PCT", default=50.0,
                      help="refuse to start above this bus load, worst-case stuffing (default 50)")
     add_bus_arguments(ap)
+    add_rerun_arguments(ap)
     return ap
 
 
@@ -153,10 +155,29 @@ def summary_dict(run: RunResult, args, extra: dict | None = None) -> dict:
     return out
 
 
-def write_outputs(run: RunResult, out_dir: Path, summary: dict) -> None:
+def write_outputs(run: RunResult, out_dir: Path, summary: dict, args=None) -> None:
     out_dir.mkdir(parents=True, exist_ok=True)
+    if args is not None and summary.get("mode") == "offline":
+        record_offline(run, args, summary)
     run.write_timeseries_csv(out_dir / "timeseries.csv")
     (out_dir / "summary.json").write_text(json.dumps(summary, indent=2) + "\n", encoding="utf-8")
+
+
+def record_offline(run: RunResult, args, summary: dict) -> None:
+    """An offline run into rerun (when a rerun flag is given), whole, in columns."""
+    import secrets
+
+    from recording import rerun_log
+
+    if not rerun_log.enabled(args):
+        return
+    rec_id = args.recording_id or rerun_log.recording_id("offline", secrets.randbits(32))
+    rec = rerun_log.start(args, rec_id)
+    log = rerun_log.PlantLog(rec, run.params, run.roads[0], run.speed_kmh / 3.6)
+    log.add(run.t, run.signals())
+    log.close()
+    rerun_log.stop(args, rec)
+    summary["rerun_recording_id"] = rec_id
 
 
 def print_summary(summary: dict, out_dir: Path) -> None:
@@ -212,7 +233,7 @@ def main(argv: list[str] | None = None) -> int:
     extra = {"voltage_v": voltage} if damper == "mr" else {}
     extra["wall_time_s"] = wall
     summary = summary_dict(run, args, extra)
-    write_outputs(run, out_dir, summary)
+    write_outputs(run, out_dir, summary, args)
     if not args.quiet:
         print_summary(summary, out_dir)
     return 0  # Ctrl-C is a clean stop: what was computed is written (SPEC 9)
@@ -243,7 +264,7 @@ def run_law_offline(ap, args, params, road) -> int:
     extra = {"law": {**law.describe(), "rate_hz": args.rate, "calibration": cal.source},
              "wall_time_s": time.perf_counter() - started}
     summary = summary_dict(run, args, extra)
-    write_outputs(run, out_dir, summary)
+    write_outputs(run, out_dir, summary, args)
     if not args.quiet:
         print_summary(summary, out_dir)
     return 0

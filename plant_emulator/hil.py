@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import secrets
 import signal
 import time
 from pathlib import Path
@@ -39,6 +40,8 @@ def run_on_bus(ap, args, params, road) -> int:
     road_id = next((v for v, name in roads.items() if name == road.name), 0)
     duration = args.duration if args.duration is not None else road.default_duration_s
     stepper = Stepper(params, [road], damper="mr", duration_s=duration, dt_s=args.dt, speed_kmh=params.speed_kmh)
+    run_id = secrets.randbits(32)
+    streamer = RerunStream(args, describe(args), run_id, params, road, stepper)
     try:
         bus = open_bus(args, contract.bitrate)
     except BusError as exc:
@@ -49,7 +52,8 @@ def run_on_bus(ap, args, params, road) -> int:
 
         Path(args.can_log).parent.mkdir(parents=True, exist_ok=True)
         can_log = can.Logger(args.can_log)
-    pb = PlantBus(contract, bus, failsafe_voltage_v=failsafe, road_id=road_id, lockstep=args.lockstep, can_log=can_log)
+    pb = PlantBus(contract, bus, failsafe_voltage_v=failsafe, road_id=road_id, lockstep=args.lockstep, can_log=can_log,
+                  run_id=run_id, duration_s=duration)
     stepper.integ.set_voltage(failsafe)
     out_dir = Path(args.out or f"results/{road.name}-hil")
     say = (lambda *a: None) if args.quiet else (lambda *a: print(*a, flush=True))
@@ -68,7 +72,9 @@ def run_on_bus(ap, args, params, road) -> int:
     try:
         waited = wait_for_controller(pb, stepper, timeout_s=args.wait)
         say(f"  controller found after {waited:.2f} s; running")
-        loop = run_lockstep(pb, stepper, every) if args.lockstep else run_realtime(pb, stepper)
+        on_step = streamer.on_step if streamer.log else None
+        loop = run_lockstep(pb, stepper, every, on_step=on_step) if args.lockstep else \
+            run_realtime(pb, stepper, on_step=on_step)
         announce_end(pb, "finished", stepper.time(stepper.completed))
     except ControllerAbsent as exc:
         print(f"plant-emulator: {exc} on the {describe(args)}; is `controller --bus ...` running on the same bus?")
@@ -82,9 +88,10 @@ def run_on_bus(ap, args, params, road) -> int:
         if can_log is not None:
             can_log.stop()
         bus.shutdown()
+    run = stepper.result(stepper.completed)
+    streamer.close(run)
     if code:
         return code
-    run = stepper.result(stepper.completed)
     extra = {
         "mode": loop["mode"],
         "bus": describe(args),
@@ -96,9 +103,56 @@ def run_on_bus(ap, args, params, road) -> int:
         "loop": loop,
         "bus_statistics": pb.statistics(),
         "can_log": args.can_log,
+        "run_id": run_id,
+        "rerun_recording_id": streamer.recording_id,
     }
     summary = summary_dict(run, args, extra)
     write_outputs(run, out_dir, summary)
     if not args.quiet:
         print_summary(summary, out_dir)
     return 0
+
+
+class RerunStream:
+    """Streams the running plant into rerun in windows of STREAM_STEPS (when rerun is on)."""
+
+    STREAM_STEPS = 100
+
+    def __init__(self, args, bench: str, run_id: int, params, road, stepper):
+        from recording import rerun_log
+
+        self.args, self.stepper, self.sent = args, stepper, 0
+        self.log = self.rec = self.recording_id = None
+        if rerun_log.enabled(args):
+            self.recording_id = args.recording_id or rerun_log.recording_id(bench, run_id)
+            self.rec = rerun_log.start(args, self.recording_id)
+            self.log = rerun_log.PlantLog(self.rec, params, road, params.speed_kmh / 3.6)
+
+    def on_step(self, completed: int) -> None:
+        if completed - self.sent >= self.STREAM_STEPS:
+            self._send(completed)
+
+    def _send(self, stop: int, run=None) -> None:
+        st = self.stepper
+        window = run if run is not None else st.window(self.sent, stop)
+        failsafe = getattr(st, "failsafe", None)
+        fs = failsafe[self.sent : self.sent + len(window.t)].astype(float) if failsafe is not None else None
+        self.log.add(window.t, window.signals(failsafe=fs))
+        self.sent += len(window.t)
+
+    def close(self, run) -> None:
+        if self.log is None:
+            return
+        from recording import rerun_log
+
+        if len(run.t) > self.sent:  # the rest of the run, final sample included
+            self._send(len(run.t), run=_slice(run, self.sent))
+        self.log.close()
+        rerun_log.stop(self.args, self.rec)
+
+
+def _slice(run, start: int):
+    from .simulate import RunResult
+
+    return RunResult(run.params, run.roads, run.damper, run.speed_kmh, run.dt_s, run.t[start:], run.q[start:],
+                     run.qd[start:], run.z[start:], run.zr[start:], run.voltage_v[start:])

@@ -40,7 +40,7 @@ class ControllerAbsent(RuntimeError):
 
 class PlantBus:
     def __init__(self, contract: Contract, bus, *, failsafe_voltage_v: float, road_id: int, lockstep: bool,
-                 stale_cycles: int = 3, can_log=None):
+                 stale_cycles: int = 3, can_log=None, run_id: int = 0, duration_s: float = 0.0):
         import can
 
         self._Message = can.Message
@@ -50,6 +50,7 @@ class PlantBus:
         self.own_ids = {contract[n].frame_id for n in contract.sends("PLANT")}
         self.failsafe_voltage_v = failsafe_voltage_v
         self.road_id, self.lockstep = road_id, lockstep
+        self.run_id, self.duration_s = run_id, duration_s
         self.stale_after = stale_cycles * contract[COMMANDS[0]].cycle_time_s
         self.cmd_voltage = np.full(4, failsafe_voltage_v)
         self.cmd_time = np.full(4, -math.inf)
@@ -81,6 +82,9 @@ class PlantBus:
         self._send(*self.packer.pack("PlantStatus", {
             "RunState": RUN_STATE[run_state], "Lockstep": int(self.lockstep), "RoadId": self.road_id,
             "SimTime": sim_time_s, "FailSafeMask": mask}))
+
+    def send_run_info(self, run_id: int, duration_s: float) -> None:
+        self._send(*self.packer.pack("RunInfo", {"RunId": run_id, "Duration": duration_s}))
 
     def sensor_counters(self) -> np.ndarray:
         return np.array([self.packer.last_counter(n) for n in BODY])
@@ -146,11 +150,12 @@ def wait_for_controller(pb: PlantBus, stepper: Stepper, *, timeout_s: float, clo
         pb.send_sensors(stepper.sensors(0))
         if n % status_every == 0 or pb.lockstep:
             pb.send_status("init", 0.0)
+            pb.send_run_info(pb.run_id, pb.duration_s)
         n += 1
         sleep(period)
 
 
-def run_lockstep(pb: PlantBus, stepper: Stepper, control_every: int, clock=time.perf_counter) -> dict:
+def run_lockstep(pb: PlantBus, stepper: Stepper, control_every: int, clock=time.perf_counter, on_step=None) -> dict:
     """Tick by tick: sensors + marker out, four matching commands in, integrate. Returns stats."""
     deflection_every = max(1, int(round(pb.contract["SuspensionDeflection"].cycle_time_s
                                         / (control_every * stepper.dt_s))))
@@ -158,6 +163,7 @@ def run_lockstep(pb: PlantBus, stepper: Stepper, control_every: int, clock=time.
     lost_ticks = np.zeros(4, dtype=int)
     stepper.failsafe = np.zeros((stepper.n_steps + 1, 4), dtype=bool)
     pb.failsafe = np.zeros(4, dtype=bool)
+    run_info_every = max(1, int(round(pb.contract["RunInfo"].cycle_time_s / (control_every * stepper.dt_s))))
     waits = []
     tick = 0
     k = 0
@@ -166,6 +172,10 @@ def run_lockstep(pb: PlantBus, stepper: Stepper, control_every: int, clock=time.
         while k < stepper.n_steps:
             k, tick, wait = _lockstep_tick(pb, stepper, control_every, deflection_every, k, tick, wait, lost_ticks,
                                            waits, clock)
+            if tick % run_info_every == 0:
+                pb.send_run_info(pb.run_id, pb.duration_s)
+            if on_step is not None:
+                on_step(k)
     except KeyboardInterrupt:
         interrupted = True
     k = stepper.completed
@@ -214,27 +224,27 @@ def _lockstep_tick(pb, stepper, control_every, deflection_every, k, tick, wait, 
     return k, tick + 1, wait
 
 
-def run_realtime(pb: PlantBus, stepper: Stepper, clock=time.perf_counter, sleep=time.sleep) -> dict:
+def run_realtime(pb: PlantBus, stepper: Stepper, clock=time.perf_counter, sleep=time.sleep, on_step=None) -> dict:
     """Physics on the wall clock at 1/dt, frames at their DBC cycle times. Returns stats."""
     dt = stepper.dt_s
     every = {name: max(1, int(round(pb.contract[name].cycle_time_s / dt)))
-             for name in (BODY[0], "PlantStatus", "SuspensionDeflection")}
+             for name in (BODY[0], "PlantStatus", "SuspensionDeflection", "RunInfo")}
     n = stepper.n_steps
     age = np.full((n, 4), np.inf)
-    failsafe = np.ones((n, 4), dtype=bool)
+    stepper.failsafe = failsafe = np.ones((n + 1, 4), dtype=bool)
     lateness = np.zeros(n)
     pb.failsafe = np.zeros(4, dtype=bool)  # the controller was found: all dampers commanded
     start = clock()
     interrupted = False
     try:
-        _realtime_steps(pb, stepper, every, start, age, lateness, failsafe, clock, sleep)
+        _realtime_steps(pb, stepper, every, start, age, lateness, failsafe, clock, sleep, on_step)
     except KeyboardInterrupt:
         interrupted = True
     k = stepper.completed
     stepper.extra_columns = {f"cmd_age_ms{i + 1}": np.append(age[:k, i], age[k - 1, i] if k else np.inf) * 1e3
                              for i in range(4)}
-    stepper.extra_columns.update({f"failsafe{i + 1}": np.append(failsafe[:k, i], failsafe[k - 1, i] if k else True)
-                                  .astype(float) for i in range(4)})
+    failsafe[k] = failsafe[k - 1] if k else True
+    stepper.extra_columns.update({f"failsafe{i + 1}": failsafe[: k + 1, i].astype(float) for i in range(4)})
     late_steps = int(np.sum(lateness[:k] > dt))
     finite = np.isfinite(age[:k])
     ages = age[:k][finite] * 1e3 if finite.any() else np.zeros(1)
@@ -247,7 +257,7 @@ def run_realtime(pb: PlantBus, stepper: Stepper, clock=time.perf_counter, sleep=
             "failsafe_s": dict(zip(CORNERS, (failsafe[:k].sum(axis=0) * dt).round(6).tolist()))}
 
 
-def _realtime_steps(pb, stepper, every, start, age, lateness, failsafe, clock, sleep) -> None:
+def _realtime_steps(pb, stepper, every, start, age, lateness, failsafe, clock, sleep, on_step) -> None:
     dt = stepper.dt_s
     for k in range(stepper.n_steps):
         target = start + k * dt
@@ -268,7 +278,11 @@ def _realtime_steps(pb, stepper, every, start, age, lateness, failsafe, clock, s
                 pb.send_deflection(sensors)
         if k % every["PlantStatus"] == 0:
             pb.send_status("running", stepper.time(k))
+        if k % every["RunInfo"] == 0:
+            pb.send_run_info(pb.run_id, pb.duration_s)
         stepper.step(k)
+        if on_step is not None:
+            on_step(k + 1)
 
 
 def announce_end(pb: PlantBus, state: str, sim_time_s: float, repeats: int = 3, sleep=time.sleep) -> None:

@@ -96,6 +96,19 @@ class RunResult:
             cols.update(self.extra_columns)
         return cols
 
+    def signals(self, b: int = 0, failsafe=None) -> dict:
+        """Scenario b's signals by rerun entity path (recording.rerun_log.PLANT_LAYOUT)."""
+        d = self.derived
+        out = {"/body/heave": self.q[:, b, 4], "/body/pitch": self.q[:, b, 5], "/body/roll": self.q[:, b, 6],
+               "/road": self.zr[:, b], "/corners/body_displacement": d["zb"][:, b],
+               "/corners/body_velocity": d["zbd"][:, b], "/corners/body_acceleration": d["zbdd"][:, b],
+               "/corners/deflection": d["s"][:, b], "/corners/deflection_rate": d["sd"][:, b],
+               "/corners/damper_force": d["f"][:, b], "/_wheels": self.q[:, b, :4],
+               "/failsafe/plant": np.zeros((len(self.t), 4)) if failsafe is None else failsafe}
+        for i, c in enumerate(("FL", "FR", "RL", "RR")):
+            out[f"/corners/{c}/voltage/applied"] = self.voltage_v[:, b, i]
+        return out
+
     def fingerprint(self, b: int = 0) -> str:
         """SHA-256 of scenario b's states and voltages at full precision (bit-for-bit checks)."""
         import hashlib
@@ -150,6 +163,13 @@ class Stepper:
         self.integ.step(self.dt_s, z[2 * k], z[2 * k + 1], z[2 * k + 2])
         self.states[k + 1] = self.integ.y
         self.completed = k + 1
+
+    def window(self, start: int, stop: int) -> RunResult:
+        """Samples start..stop-1 as a RunResult (for streaming a running HIL plant)."""
+        st = self.states[start:stop]
+        return RunResult(self.params, self.roads, self.damper, self.speed_kmh, self.dt_s, self.t_half[2 * start : 2 * stop : 2],
+                         st[..., :N_DOF], st[..., N_DOF : 2 * N_DOF], st[..., 2 * N_DOF :],
+                         self.zr_half[2 * start : 2 * stop : 2], self.volts[start:stop])
 
     def result(self, done: int) -> RunResult:
         """The run up to t_done (done == n_steps for a complete run)."""

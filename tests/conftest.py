@@ -2,8 +2,7 @@ import os
 
 import pytest
 
-os.environ.setdefault("RERUN", "off")  # no viewer, no analytics from tests
-os.environ.setdefault("CI", "true")
+os.environ["CI"] = "true"  # rerun (SDK and CLI) honours CI: no analytics from tests
 
 
 @pytest.fixture(scope="session")

@@ -1,0 +1,1 @@
+"""rerun recording shared by both processes: ids, flags, styling, blueprint, columnar loggers."""
