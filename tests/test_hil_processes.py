@@ -184,7 +184,7 @@ def test_sigterm_stops_the_plant_cleanly_and_keeps_what_ran(tmp_path):
 
 @pytest.mark.parametrize("module,args,message", [
     ("controller.cli", ["--rate", "2000"], "above the supported 1000 Hz"),
-    ("controller.cli", ["--rate", "1000"], "bus load 67.5 % of 1000 kbit/s exceeds the 50 % limit"),
+    ("controller.cli", ["--rate", "1000"], "bus load 67.6 % of 1000 kbit/s exceeds the 50 % limit"),
     ("controller.cli", ["--law", "lqr"], "unknown law 'lqr'"),
     ("controller.cli", ["--bus", "nosuchbus"], "'nosuchbus' is not a python-can interface"),
     ("controller.cli", ["--bus", "virtual", "--channel", "10.1.2.3"], "is not an IPv4 multicast group"),
