@@ -275,6 +275,7 @@ def run_ecu(ecu: ECU, bus, *, rate_hz: float, once: bool = False, can_log=None, 
     last_start = None
     last_lockstep_tick = -math.inf
     started = clock()
+    cpu_started = time.process_time()
     stop_reason = "interrupted"
 
     def send(frames):
@@ -359,6 +360,7 @@ def run_ecu(ecu: ECU, bus, *, rate_hz: float, once: bool = False, can_log=None, 
         "rate_hz": rate_hz,
         "overruns": ecu.overruns,
         "skipped_ticks": keeper.skipped,
+        "cpu_us_per_tick": 1e6 * (time.process_time() - cpu_started) / max(ecu.ticks, 1),
         "timing": timing.summary(),
     })
     return stats

@@ -168,6 +168,7 @@ def run_lockstep(pb: PlantBus, stepper: Stepper, control_every: int, clock=time.
     tick = 0
     k = 0
     interrupted = False
+    started = clock()
     try:
         while k < stepper.n_steps:
             k, tick, wait = _lockstep_tick(pb, stepper, control_every, deflection_every, k, tick, wait, lost_ticks,
@@ -183,6 +184,7 @@ def run_lockstep(pb: PlantBus, stepper: Stepper, control_every: int, clock=time.
     stepper.extra_columns = {f"failsafe{i + 1}": stepper.failsafe[: k + 1, i].astype(float) for i in range(4)}
     w = np.array(waits or [0.0]) * 1e3
     return {"mode": "lockstep", "ticks": tick, "interrupted": interrupted, "control_every_steps": control_every,
+            "wall_s": clock() - started, "realtime_factor": stepper.time(k) / max(clock() - started, 1e-9),
             "unanswered_ticks": dict(zip(CORNERS, map(int, lost_ticks))),
             "tick_wait_ms": {"p50": float(np.percentile(w, 50)), "p99": float(np.percentile(w, 99)), "max": float(w.max())}}
 
@@ -250,6 +252,7 @@ def run_realtime(pb: PlantBus, stepper: Stepper, clock=time.perf_counter, sleep=
     ages = age[:k][finite] * 1e3 if finite.any() else np.zeros(1)
     late = lateness[:k] * 1e6 if k else np.zeros(1)
     return {"mode": "realtime", "steps": int(k), "interrupted": interrupted, "late_steps": late_steps,
+            "wall_s": clock() - start,
             "step_lateness_us": {"p50": float(np.percentile(late, 50)), "p99": float(np.percentile(late, 99)),
                                  "max": float(late.max())},
             "command_age_ms": {"p50": float(np.percentile(ages, 50)), "p99": float(np.percentile(ages, 99)),

@@ -1,0 +1,316 @@
+"""`make bench` (python -m bench): the real-time budget and every hot path, as ratios.
+
+Every figure is set against a baseline measured in the same run, because the machines here
+are shared and noisy; absolute times drift, ratios much less. Prints a table and writes
+bench-results.json at the repository root. `--quick` is a smoke test of seconds (CI runs it).
+"""
+
+from __future__ import annotations
+
+import argparse
+import itertools
+import json
+import os
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parent.parent
+PORTS = itertools.count(46000 + (os.getpid() % 1000) * 10)
+ENV = dict(os.environ, CI="true", PYTHONUNBUFFERED="1")
+
+
+def best_of(fn, repeat: int) -> float:
+    """Fastest of `repeat` timings of fn() in s (the least disturbed by other load)."""
+    times = []
+    for _ in range(repeat):
+        t0 = time.perf_counter()
+        fn()
+        times.append(time.perf_counter() - t0)
+    return min(times)
+
+
+def row(name, value, unit, baseline, baseline_unit, ratio, target, ok, note=""):
+    return {"name": name, "value": value, "unit": unit, "baseline": baseline, "baseline_unit": baseline_unit,
+            "ratio": ratio, "target": target, "met": bool(ok), "note": note}
+
+
+# 1 -----------------------------------------------------------------------------------------
+def fuzzy(quick: bool):
+    from skfuzzy import control as ctrl
+
+    from controller.fuzzy import CompiledFuzzy, build_skfuzzy_system
+
+    system, *_ = build_skfuzzy_system()
+    sim = ctrl.ControlSystemSimulation(system)
+    rng = np.random.default_rng(0)
+    e, de = rng.uniform(-1, 1, 4), rng.uniform(-1, 1, 4)
+
+    def skfuzzy_once():
+        sim.input["e"], sim.input["de"] = e, de
+        sim.compute()
+
+    comp = CompiledFuzzy()
+    n_sk, n_c = (5, 2000) if quick else (30, 20000)
+    t_sk = best_of(lambda: [skfuzzy_once() for _ in range(n_sk)], 3) / n_sk
+    t_c = best_of(lambda: [comp(e, de) for _ in range(n_c)], 3) / n_c
+    grid = np.linspace(-1, 1, 21 if quick else 61) * 0.997
+    ee, dd = np.meshgrid(grid, grid)
+    sim.input["e"], sim.input["de"] = ee.ravel(), dd.ravel()
+    sim.compute()
+    dev = np.max(np.abs(comp(ee.ravel(), dd.ravel()) - np.asarray(sim.output["u"]))) / 2.0
+    ratio = t_sk / t_c
+    return [row("fuzzy: compiled vs scikit-fuzzy, 4 corners", t_c * 1e6, "us", t_sk * 1e3, "ms", ratio, ">= 1000x",
+                ratio >= 1000, f"max deviation {100 * dev:.3f} % of the output span (target <= 0.5 %)"),
+            row("fuzzy: max deviation from scikit-fuzzy", 100 * dev, "% of span", None, "", None, "<= 0.5 %",
+                dev <= 0.005, f"{ee.size} grid points")]
+
+
+# 2 -----------------------------------------------------------------------------------------
+def integrator(quick: bool):
+    from plant_emulator.params import load_parameters
+    from plant_emulator.reference import reference_run
+    from plant_emulator.roads import make_road
+    from plant_emulator.simulate import simulate
+
+    p, road = load_parameters(), make_road("bump1")
+    ours = {}
+    t_ours = best_of(lambda: ours.setdefault("r", simulate(p, road, damper="mr", voltage_v=0.76)), 3)
+    run = ours["r"]
+    t0 = time.perf_counter()
+    ref = reference_run(p, road, damper="mr", voltage_v=0.76, t_eval=run.t, method="Radau", rtol=1e-9)
+    t_ref = time.perf_counter() - t0
+    peak, peak_ref = np.max(np.abs(run.q[:, 0, 4])), np.max(np.abs(ref.y[4]))
+    err = abs(peak - peak_ref) / peak_ref
+    ratio = t_ref / t_ours
+    return [row("plant: RK3 1 ms vs solve_ivp Radau rtol 1e-9 (MR, bump1, 5 s)", t_ours, "s", t_ref, "s", ratio,
+                ">= 50x, peak-heave error <= 0.1 %", ratio >= 50 and err <= 1e-3,
+                f"peak-heave error {100 * err:.2e} %")]
+
+
+# 3 -----------------------------------------------------------------------------------------
+def offline_loop(quick: bool):
+    from analysis.closed_loop import run_law
+    from controller.config import load_calibration
+    from plant_emulator.params import load_parameters
+    from plant_emulator.roads import make_road
+
+    p, cal = load_parameters(), load_calibration()
+    t1 = best_of(lambda: run_law(p, make_road("bump1"), "fuzzy", cal), 2 if quick else 3)
+    n = 32 if quick else 256
+    roads = [make_road("bump1")] * n
+    tb = best_of(lambda: run_law(p, roads, "fuzzy", cal), 1)
+    rtf1, rtfb = 5.0 / t1, n * 5.0 / tb
+    return [row("offline closed loop, fuzzy, bump1 5 s, 500 Hz: one scenario", rtf1, "x real time", 1.0,
+                "real time", rtf1, ">= 200x", rtf1 >= 200, f"{t1:.3f} s wall"),
+            row(f"offline closed loop: batch of {n} scenarios (aggregate)", rtfb, "x real time", 1.0, "real time",
+                rtfb, ">= 10000x (256)", rtfb >= 10000 and n == 256, f"{tb:.2f} s wall, {1e3 * tb / n:.2f} ms per scenario")]
+
+
+# 4, 5, 6: processes on the virtual bus -------------------------------------------------------
+def start(*args):
+    return subprocess.Popen([sys.executable, "-m", *map(str, args)], stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
+                            text=True, env=ENV, cwd=ROOT)
+
+
+def pair(out: Path, rate: float, plant_args, controller_args=()):
+    port = next(PORTS)
+    ctrl = start("controller.cli", "--bus", "virtual", "--port", port, "--rate", rate, "--once", "--out", out,
+                 "--bus-load-limit", 75, "--quiet", *controller_args)
+    plant = start("plant_emulator.cli", "--bus", "virtual", "--port", port, "--out", out, "--quiet",
+                  "--bus-load-limit", 75, *plant_args)
+    p_out, _ = plant.communicate(timeout=600)
+    c_out, _ = ctrl.communicate(timeout=120)
+    if plant.returncode or ctrl.returncode:
+        raise RuntimeError(p_out + c_out)
+    return json.loads((out / "summary.json").read_text()), json.loads((out / "controller_stats.json").read_text())
+
+
+def empty_loop(rate: float, seconds: float) -> dict:
+    """The baseline: the same fixed-rate loop with no work, in a process of its own."""
+    code = ("import json,sys;from controller.runtime import Ratekeeper;import numpy as np\n"
+            f"k=Ratekeeper({rate});n=int({seconds}*{rate});late=np.array([k.wait() for _ in range(n)])*1e6\n"
+            "print(json.dumps({'p50':float(np.percentile(late,50)),'p99':float(np.percentile(late,99)),"
+            "'skipped':k.skipped,'ticks':n}))")
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=ENV, cwd=ROOT, timeout=600)
+    return json.loads(done.stdout)
+
+
+def controller_1khz(quick: bool, tmp: Path):
+    seconds = 5 if quick else 60
+    base = empty_loop(1000, seconds)
+    summary, ctrl = pair(tmp / "c1k", 1000, ["--road", "iso8608-C", "--duration", seconds, "--seed", 1],
+                         ["--law", "fuzzy"])
+    t = ctrl["timing"]
+    p99, p99_base = t["lateness"]["p99_us"], base["p99"]
+    over = ctrl["overruns"] / max(ctrl["ticks"], 1)
+    parts = ", ".join(f"{k} {t[k]['mean_us']:.0f}" for k in ("read", "update", "write", "log"))
+    return [row(f"controller 1 kHz, {seconds} s vs a running plant: p99 wake-up lateness", p99, "us", p99_base, "us",
+                p99 / p99_base, "<= 1.5x the empty loop", p99 <= 1.5 * p99_base,
+                f"mean us per tick: {parts}; CPU {ctrl['cpu_us_per_tick']:.0f} us/tick"),
+            row("controller 1 kHz: overruns", 100 * over, "% of ticks", None, "", None, "<= 0.1 %", over <= 1e-3,
+                f"{ctrl['overruns']} of {ctrl['ticks']} ticks, {ctrl['skipped_ticks']} skipped")]
+
+
+def echo_round_trip(n: int) -> np.ndarray:
+    """The baseline: a bare python-can echo (one frame out, one back) on the same virtual bus."""
+    import can
+
+    port = next(PORTS)
+    code = ("import can\nb=can.Bus(interface='udp_multicast',channel='239.74.163.2',port=%d,hop_limit=0,fd=False)\n"
+            "while True:\n m=b.recv()\n if m.arbitration_id==0x7F0: b.send(can.Message(arbitration_id=0x7F1,data=m.data,"
+            "is_extended_id=False))\n elif m.arbitration_id==0x7FF: break\n" % port)
+    echo = subprocess.Popen([sys.executable, "-c", code], env=ENV)
+    bus = can.Bus(interface="udp_multicast", channel="239.74.163.2", port=port, hop_limit=0, fd=False)
+    time.sleep(1.0)
+    rtt = []
+    try:
+        for _ in range(n):
+            t0 = time.perf_counter()
+            bus.send(can.Message(arbitration_id=0x7F0, data=bytes(8), is_extended_id=False))
+            while True:
+                m = bus.recv(timeout=1.0)
+                if m is None or m.arbitration_id == 0x7F1:
+                    break
+            rtt.append(time.perf_counter() - t0)
+    finally:
+        bus.send(can.Message(arbitration_id=0x7FF, data=bytes(8), is_extended_id=False))
+        echo.wait(10)
+        bus.shutdown()
+    return np.array(rtt) * 1e3
+
+
+def lockstep(quick: bool, tmp: Path):
+    duration = 2 if quick else 5
+    echo = echo_round_trip(300 if quick else 3000)
+    summary, ctrl = pair(tmp / "ls", 500, ["--road", "bump1", "--lockstep", "--duration", duration], ["--law", "fuzzy"])
+    loop = summary["loop"]
+    lat = loop["tick_wait_ms"]
+    e50, e99 = float(np.percentile(echo, 50)), float(np.percentile(echo, 99))
+    rtf = loop["realtime_factor"]
+    return [row("sensor-to-command latency p50 (lockstep tick: 5 frames out, 4 commands back)", lat["p50"], "ms", e50,
+                "ms (echo p50)", lat["p50"] / e50, "", True),
+            row("sensor-to-command latency p99", lat["p99"], "ms", e99, "ms (echo p99)", lat["p99"] / e99,
+                "<= 2x the echo", lat["p99"] <= 2 * e99),
+            row(f"lockstep over the bus, bump1 {duration} s", rtf, "x real time", 1.0, "real time", rtf, ">= 5x", rtf >= 5,
+                f"{loop['ticks']} ticks in {loop['wall_s']:.2f} s")]
+
+
+# 7 -----------------------------------------------------------------------------------------
+def codec(quick: bool):
+    from dbc import Contract, Packer, Parser
+
+    contract = Contract()
+    db = contract.db
+    per_tick = [f"BodySensor_{c}" for c in ("FL", "FR", "RL", "RR")] + [f"DamperCmd_{c}" for c in ("FL", "FR", "RL", "RR")]
+    per_tick += ["PlantStatus", "ControllerStatus", "SuspensionDeflection", "RunInfo"]
+    values = {}
+    for name in per_tick:
+        codec_ = contract[name]
+        values[name] = {s.name: (s.minimum + s.maximum) / 3 if s.minimum is not None else 0.0
+                        for s in codec_.data_signals}
+        values[name].update({k: round(v) for k, v in values[name].items()
+                             if codec_.signals[k].scale == 1})
+    packer, parser = Packer(contract), Parser(contract)
+
+    def ours():
+        for name in per_tick:
+            parser.check(*packer.pack(name, values[name]))
+
+    full = {name: {**values[name], "Crc": 0, "AliveCounter": 0} for name in per_tick}
+    messages = {name: db.get_message_by_name(name) for name in per_tick}
+
+    def cantools_default():
+        for name in per_tick:
+            data = db.encode_message(name, full[name])  # strict=True, scaling, choices: the default path
+            db.decode_message(messages[name].frame_id, data)
+
+    n = 200 if quick else 2000
+    t_ours = best_of(lambda: [ours() for _ in range(n)], 3) / n
+    t_ct = best_of(lambda: [cantools_default() for _ in range(n)], 3) / n
+    return [row(f"DBC codec: encode + check + decode of {len(per_tick)} frames (one tick)", t_ours * 1e6, "us",
+                t_ct * 1e6, "us (cantools default, no E2E)", t_ct / t_ours, "faster than cantools", t_ours < t_ct,
+                "ours includes the CRC-8 and counter work cantools does not do")]
+
+
+def rerun_cost(quick: bool):
+    """Per-tick cost of the controller's rerun logging, with and without (in process)."""
+    import rerun as rr
+
+    from controller.config import load_calibration
+    from controller.laws import make_law
+    from controller.runtime import ECU
+    from dbc import Contract, Packer
+    from recording.rerun_log import ControllerLog
+
+    contract, cal = Contract(), load_calibration()
+    ecu = ECU(contract, make_law("fuzzy", cal), cal, 500.0)
+    packer = Packer(contract)
+    body = {"BodyAccel": 0.5, "BodyVelocity": 0.1, "BodyDisplacement": 0.01, "DeflectionRate": 0.05}
+    rr.init("bench", spawn=False)
+    rr.memory_recording()
+    log = ControllerLog(rr.get_global_data_recording())
+    n = 2000 if quick else 20000
+    t = [0.0]
+
+    def tick(with_log: bool):
+        for c in ("FL", "FR", "RL", "RR"):
+            ecu.on_frame(*packer.pack(f"BodySensor_{c}", body), t[0])
+        v = ecu.update(t[0])
+        ecu.command_frames(v)
+        if with_log:
+            log.add(t[0], t[0], v, ecu.failsafe_mask, 0.002, 1e-5, 2e-4)
+        t[0] += 0.002
+
+    t_without = best_of(lambda: [tick(False) for _ in range(n)], 3) / n
+    t_with = best_of(lambda: [tick(True) for _ in range(n)], 3) / n
+    log.close()
+    return [row("controller tick (read, update, write) with rerun logging", t_with * 1e6, "us", t_without * 1e6,
+                "us without", t_with / t_without, "small against the 2 ms period", (t_with - t_without) < 200e-6,
+                f"logging adds {1e6 * (t_with - t_without):.1f} us per tick")]
+
+
+CASES = [("fuzzy", fuzzy), ("integrator", integrator), ("offline", offline_loop), ("codec", codec),
+         ("rerun", rerun_cost), ("controller-1khz", controller_1khz), ("lockstep", lockstep)]
+
+
+def fmt(v):
+    if v is None:
+        return "-"
+    return f"{v:.3g}" if abs(v) < 1000 else f"{v:,.0f}"
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(prog="python -m bench", description=__doc__.split("\n\n")[0])
+    ap.add_argument("--quick", action="store_true", help="seconds, not minutes: a smoke test")
+    ap.add_argument("--only", nargs="*", choices=[n for n, _ in CASES], help="run only these cases")
+    ap.add_argument("--out", default=str(ROOT / "bench-results.json"), help="JSON output (default: repo root)")
+    args = ap.parse_args(argv)
+    rows, started = [], time.perf_counter()
+    with tempfile.TemporaryDirectory() as tmp:
+        for name, fn in CASES:
+            if args.only and name not in args.only:
+                continue
+            print(f"[{time.perf_counter() - started:6.1f} s] {name} ...", file=sys.stderr, flush=True)
+            params = (args.quick, Path(tmp)) if fn in (controller_1khz, lockstep) else (args.quick,)
+            rows += fn(*params)
+    width = max(len(r["name"]) for r in rows)
+    print(f"{'benchmark':<{width}}  {'value':>10} {'unit':<12} {'baseline':>10} {'unit':<22} {'ratio':>8}  target / met")
+    for r in rows:
+        print(f"{r['name']:<{width}}  {fmt(r['value']):>10} {r['unit']:<12} {fmt(r['baseline']):>10} "
+              f"{r['baseline_unit']:<22} {fmt(r['ratio']):>8}  {r['target']} {'yes' if r['met'] else 'NO'}"
+              + (f"  ({r['note']})" if r["note"] else ""))
+    result = {"quick": args.quick, "python": sys.version.split()[0], "cpus": os.cpu_count(),
+              "seconds": time.perf_counter() - started, "date": time.strftime("%Y-%m-%d %H:%M:%S"), "rows": rows}
+    Path(args.out).write_text(json.dumps(result, indent=2) + "\n", encoding="utf-8")
+    print(f"wrote {args.out} in {result['seconds']:.0f} s; {sum(not r['met'] for r in rows)} target(s) not met")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
