@@ -13,6 +13,7 @@ A test compares it with scikit-fuzzy on a dense grid.
 from __future__ import annotations
 
 import math
+import os
 from functools import lru_cache
 
 import numpy as np
@@ -27,9 +28,9 @@ RULES = {
     "P": {"NB": "NS", "NS": "Z", "Z": "PS", "PS": "PB", "PB": "PB"},
 }
 UNIVERSE_POINTS = 401  # scikit-fuzzy universes (breakpoints at multiples of 0.5 are on it)
-TABLE_STEP_E = 0.025  # compiled grid; 0.5 and 1.0 breakpoints fall on grid lines
-TABLE_STEP_DE = 0.025
-TABLE_UNIVERSE_POINTS = 1001  # centroid within 2e-6 of a 4001-point universe
+TABLE_STEP_E = 0.0125  # compiled grid; 0.5 and 1.0 breakpoints fall on grid lines
+TABLE_STEP_DE = 0.0125
+TABLE_UNIVERSE_POINTS = 801  # centroid within 3e-6 of a 4001-point universe
 
 
 def _triangles(peaks: dict[str, float]) -> dict[str, tuple[float, float, float]]:
@@ -84,13 +85,40 @@ def mamdani(e_in, de_in, universe_points: int = 4001) -> np.ndarray:
     return (moment.sum(axis=1) / np.maximum(total, 1e-300)).reshape(shape)
 
 
+def _table_cache_path():
+    """Where the built table is kept between processes (it takes a few seconds to build)."""
+    import hashlib
+    import os
+    from pathlib import Path
+
+    key = hashlib.sha256(repr((E_SETS, DE_SETS, U_SETS, RULES, TABLE_STEP_E, TABLE_STEP_DE,
+                               TABLE_UNIVERSE_POINTS)).encode()).hexdigest()[:16]
+    root = Path(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache") / "mr-suspension-hil"
+    return root / f"fuzzy-surface-{key}.npy"
+
+
 @lru_cache(maxsize=None)
 def surface_table() -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """(e grid, de grid, output table) of the compiled controller, built once per process."""
+    """(e grid, de grid, output table) of the compiled controller, built once and cached on disk."""
     e = np.linspace(-1.0, 1.0, int(round(2 / TABLE_STEP_E)) + 1)
     de = np.linspace(-1.0, 1.0, int(round(2 / TABLE_STEP_DE)) + 1)
+    path = _table_cache_path()
+    try:
+        table = np.load(path)
+        if table.shape == (e.size, de.size) and np.all(np.isfinite(table)):
+            return e, de, table
+    except (OSError, ValueError):
+        pass
     ee, dd = np.meshgrid(e, de, indexing="ij")
-    return e, de, mamdani(ee, dd, TABLE_UNIVERSE_POINTS)
+    table = np.vstack([mamdani(ee[i : i + 16], dd[i : i + 16], TABLE_UNIVERSE_POINTS) for i in range(0, e.size, 16)])
+    try:  # best effort: a read-only home just means building it again next time
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = path.with_suffix(f".{os.getpid()}.tmp.npy")
+        np.save(tmp, table)
+        os.replace(tmp, path)
+    except OSError:
+        pass
+    return e, de, table
 
 
 class CompiledFuzzy:

@@ -2,8 +2,9 @@
 
 Two parts, kept apart so each is testable without the other:
 - `ECU` turns received frames and a time into command frames. It owns the sensor freshness
-  per corner (stale after `stale_cycles` sensor periods without a valid frame, or a frame
-  missing in a lockstep tick), the fail-safe voltage with recovery hysteresis, the law and
+  per corner (stale after `stale_cycles` sensor periods, counted in ticks, without a valid
+  frame, or a frame missing in a lockstep tick), the fail-safe voltage with recovery
+  hysteresis, the law and
   the status frame. It never reads a clock: callers pass `now`.
 - `run_ecu` is the loop: absolute deadlines on a monotonic clock (next = next + period, so
   errors never accumulate), missed ticks skipped and counted (never replayed in a burst),
@@ -97,7 +98,8 @@ class CornerState:
     counter: int = 0
     faulted: bool = False  # lost its data once; needs RECOVER_AFTER_FRAMES to come back
     good_in_row: int = 0
-    fresh: bool = False  # a frame arrived since the last lockstep tick
+    fresh: bool = False  # a frame arrived since the last tick
+    missed: int = 0  # ticks in a row without a new frame
 
 
 class ECU:
@@ -108,7 +110,9 @@ class ECU:
         self.period = 1.0 / rate_hz
         self.packer = Packer(contract)
         self.parser = Parser(contract, accept=contract.receives("ECU"))
-        self.stale_after = stale_cycles * contract[BODY[0]].cycle_time_s
+        # Stale after `stale_cycles` sensor periods without a new frame, counted in controller
+        # ticks (a busy machine that skips ticks cannot stretch the detection).
+        self.stale_ticks = max(1, math.ceil(stale_cycles * contract[BODY[0]].cycle_time_s * rate_hz - 1e-9))
         self.corners = [CornerState() for _ in CORNERS]
         self.plant: dict = {}
         self.plant_rx = -math.inf  # when the last PlantStatus arrived (caller's clock)
@@ -118,11 +122,14 @@ class ECU:
         self.run_state = "init"
         self.ticks = 0
         self.failsafe_ticks = np.zeros(4, dtype=int)
+        self.stale_episodes = np.zeros(4, dtype=int)
         self.failsafe_mask = np.ones(4, dtype=bool)
         self.events: list[tuple[float, str]] = []
         self.law_id = contract.choice_value("ControllerStatus", "Law", law.name) if law.name in \
             contract.choices("ControllerStatus", "Law").values() else 15
         self.invalid_since_status = False
+        self.known_ids = set(contract.by_id)
+        self.foreign_frames = 0  # ids outside the contract: other nodes' traffic (or a flood)
         self.internal_fault = False
         self.overruns = 0
         self.overrun_since_status = False
@@ -130,6 +137,9 @@ class ECU:
     # -- read --------------------------------------------------------------------------------
     def on_frame(self, frame_id: int, data: bytes, now: float) -> str | None:
         """Take one received frame. Returns 'tick' when a lockstep tick marker arrived."""
+        if frame_id not in self.known_ids:
+            self.foreign_frames += 1
+            return None
         parsed = self.parser.parse(frame_id, data)
         if parsed is None:
             if not self.parser.is_for_others(frame_id):
@@ -164,10 +174,13 @@ class ECU:
 
     # -- update -------------------------------------------------------------------------------
     def _usable(self, c: CornerState, now: float) -> bool:
-        ok = c.fresh if self.lockstep else (now - c.received_at) <= self.stale_after
+        c.missed = 0 if c.fresh else c.missed + 1
+        ok = c.fresh if self.lockstep else (c.received_at > -math.inf and c.missed < self.stale_ticks)
         if not ok:
             if not c.faulted and c.received_at > -math.inf:
-                self.events.append((now, f"corner {CORNERS[self.corners.index(c)]} stale: fail-safe"))
+                i = self.corners.index(c)
+                self.stale_episodes[i] += 1
+                self.events.append((now, f"corner {CORNERS[i]} {'missing this tick' if self.lockstep else 'stale'}: fail-safe"))
             c.faulted = c.faulted or c.received_at > -math.inf
             c.good_in_row = 0
             return False
@@ -237,7 +250,9 @@ class ECU:
             "frames_rejected": dict(p.rejected),
             "frames_lost": dict(p.lost),
             "frames_ignored": p.ignored,
+            "frames_foreign": self.foreign_frames,
             "failsafe_ticks": dict(zip(CORNERS, map(int, self.failsafe_ticks))),
+            "stale_episodes": dict(zip(CORNERS, map(int, self.stale_episodes))),
             "events": [{"t_s": round(t - origin, 6), "event": e} for t, e in self.events],
         }
 

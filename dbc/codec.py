@@ -256,8 +256,10 @@ class Parser:
     """Checks and decodes received frames for one receiver, counting every rejection.
 
     Counter rule per message: the same counter as the last accepted frame is a repeat
-    (rejected: a frozen sender); any other step is accepted and step - 1 frames are counted
-    as lost. The first frame of a message, or the first after reset(), syncs the counter.
+    (rejected: a frozen sender); any other step is accepted, and the counter values skipped,
+    less the frames of that message rejected meanwhile for length, CRC or range (they used
+    a counter value), are counted as lost: no fresh frame came for them. The
+    first frame of a message, or the first after reset(), syncs the counter.
     """
 
     def __init__(self, contract: Contract, accept: tuple[str, ...] | None = None):
@@ -269,7 +271,8 @@ class Parser:
         self._last_counter: dict[str, int] = {}
         self.accepted: Counter = Counter()
         self.rejected: Counter = Counter()  # by reason
-        self.lost: Counter = Counter()  # by message, from counter gaps
+        self.lost: Counter = Counter()  # by message: counter gaps not explained by rejected frames
+        self._rejected_since: Counter = Counter()  # rejected frames of a message since its last good one
         self.ignored = 0  # contract frames not addressed to this receiver
 
     def is_for_others(self, frame_id: int) -> bool:
@@ -304,7 +307,9 @@ class Parser:
             step = (counter - last) % codec.counter_modulo
             if step == 0:
                 raise FrameRejected("counter", f"{codec.name}: alive counter {counter} repeated")
-            self.lost[codec.name] += step - 1
+            # frames rejected in between used counter values too: they were received, not lost
+            self.lost[codec.name] += max(0, step - 1 - self._rejected_since[codec.name])
+        self._rejected_since[codec.name] = 0
         self._last_counter[codec.name] = counter
         values[COUNTER_SIGNAL] = counter
         return codec.name, values
@@ -321,6 +326,9 @@ class Parser:
             result = self.check(frame_id, data)
         except FrameRejected as exc:
             self.rejected[exc.reason] += 1
+            codec = self._by_id.get(frame_id)
+            if codec is not None and exc.reason != "counter":  # a repeat reuses a slot already seen
+                self._rejected_since[codec.name] += 1
             return None
         self.accepted[result[0]] += 1
         return result

@@ -52,6 +52,7 @@ The plant waits (RunState init, car at rest) until all four dampers are commande
 road, announces the end (RunState finished) and exits 0. A damper whose command is older than
 3 command periods gets --failsafe-voltage. Ctrl-C or SIGTERM writes what was run and exits 0.
 
+FAULTS_HELP
 laws (MR dampers, gains from the ECU calibration file, see --calibration):
   passive-mr     constant voltage (passive-equal 0.76 V)
   pid            P e + I int(e) + D de/dt on the corner's body displacement (paper: P 75, D 2)
@@ -61,6 +62,11 @@ laws (MR dampers, gains from the ECU calibration file, see --calibration):
   groundhook     groundhook through the inverse LuGre map (c_ground 2000 N s/m)
   sh-add         Savaresi & Spelta mixed skyhook / acceleration-driven damper
 """
+
+
+from .faults import HELP as FAULTS_HELP  # noqa: E402
+
+EPILOG = EPILOG.replace("FAULTS_HELP", FAULTS_HELP + "\n")
 
 
 def positive_float(text: str) -> float:
@@ -108,7 +114,7 @@ def build_parser() -> argparse.ArgumentParser:
                     help="simulated time in s (default: 5 for bumps and step, 10 otherwise)")
     ap.add_argument("--dt", type=positive_float, metavar="S", default=DEFAULT_DT_S,
                     help=f"integration step in s (default {DEFAULT_DT_S:g})")
-    ap.add_argument("--seed", type=int, default=None, help="random seed for ISO 8608 roads")
+    ap.add_argument("--seed", type=int, default=None, help="random seed for ISO 8608 roads and --fault")
     ap.add_argument("--sine-amplitude", type=positive_float, metavar="M", default=0.01,
                     help="sine road amplitude in m (default 0.01)")
     ap.add_argument("--sine-frequency", type=positive_float, metavar="HZ", default=1.0,
@@ -127,6 +133,9 @@ def build_parser() -> argparse.ArgumentParser:
                      help="how long to wait for the controller before giving up (default 60)")
     hil.add_argument("--can-log", metavar="FILE", default=None,
                      help="log all frames with python-can (.blf, .asc, .log, ...; by extension)")
+    hil.add_argument("--fault", metavar="SPEC", default=None,
+                     help="inject faults into the sensor stream, e.g. loss=0.05,corrupt=0.01 (kinds below; "
+                          "--seed makes it repeatable)")
     hil.add_argument("--bus-load-limit", type=positive_float, metavar="PCT", default=50.0,
                      help="refuse to start above this bus load, worst-case stuffing (default 50)")
     add_bus_arguments(ap)

@@ -11,6 +11,7 @@ from dbc import Contract, ContractError
 from dbc.bus import BusError, describe, open_bus
 from dbc.busload import bus_load, check_bus_load
 
+from .faults import FaultInjector, FaultSpecError, parse_faults
 from .runtime import ControllerAbsent, PlantBus, announce_end, run_lockstep, run_realtime, wait_for_controller
 from .simulate import Stepper
 
@@ -31,8 +32,12 @@ def run_on_bus(ap, args, params, road) -> int:
         load = bus_load(contract)
         check_bus_load(load, args.bus_load_limit / 100)
         every = control_every(args.rate, args.dt) if args.lockstep else 1
+        faults = parse_faults(args.fault)
     except (ContractError, ValueError) as exc:
         ap.error(str(exc))
+    if args.lockstep and ({"delay", "jitter"} & set(faults)):
+        ap.error("--fault delay/jitter apply in real time; in --lockstep the plant waits for every tick anyway")
+    injector = FaultInjector(faults, seed=args.seed) if faults else None
     failsafe = params.passive_equal_voltage_v() if args.failsafe_voltage is None else args.failsafe_voltage
     if failsafe > params.lugre.voltage_max_v:
         ap.error(f"--failsafe-voltage {failsafe:g} exceeds the damper's V_max {params.lugre.voltage_max_v:g} V")
@@ -53,7 +58,7 @@ def run_on_bus(ap, args, params, road) -> int:
         Path(args.can_log).parent.mkdir(parents=True, exist_ok=True)
         can_log = can.Logger(args.can_log)
     pb = PlantBus(contract, bus, failsafe_voltage_v=failsafe, road_id=road_id, lockstep=args.lockstep, can_log=can_log,
-                  run_id=run_id, duration_s=duration)
+                  run_id=run_id, duration_s=duration, faults=injector)
     stepper.integ.set_voltage(failsafe)
     out_dir = Path(args.out or f"results/{road.name}-hil")
     say = (lambda *a: None) if args.quiet else (lambda *a: print(*a, flush=True))
@@ -75,7 +80,7 @@ def run_on_bus(ap, args, params, road) -> int:
         on_step = streamer.on_step if streamer.log else None
         loop = run_lockstep(pb, stepper, every, on_step=on_step) if args.lockstep else \
             run_realtime(pb, stepper, on_step=on_step)
-        announce_end(pb, "finished", stepper.time(stepper.completed))
+        announce_end(pb, "finished", stepper.time(stepper.completed), final_sensors=stepper.sensors(stepper.completed))
     except ControllerAbsent as exc:
         print(f"plant-emulator: {exc} on the {describe(args)}; is `controller --bus ...` running on the same bus?")
         code = 1
@@ -104,6 +109,7 @@ def run_on_bus(ap, args, params, road) -> int:
         "bus_statistics": pb.statistics(),
         "can_log": args.can_log,
         "run_id": run_id,
+        "faults": {**injector.summary(), "controller_status_at_end": pb.controller_status} if injector else None,
         "rerun_recording_id": streamer.recording_id,
     }
     summary = summary_dict(run, args, extra)

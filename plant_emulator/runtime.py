@@ -31,7 +31,8 @@ SENSOR_SIGNALS = (("BodyAccel", "body_accel_m_s2"), ("BodyVelocity", "body_vel_m
                   ("BodyDisplacement", "body_disp_m"), ("DeflectionRate", "deflection_rate_m_s"))
 RUN_STATE = {"init": 0, "running": 1, "finished": 2, "fault": 3}
 LOCKSTEP_FIRST_WAIT_S = 2.0  # waiting for a tick's commands before the controller counts as lost
-LOCKSTEP_LOST_WAIT_S = 0.02  # per tick once it is lost (keeps polling so it can come back)
+LOCKSTEP_LOST_WAIT_S = 0.02
+ANNOUNCE_ROUNDS = 10  # sensor rounds at rest (and RunInfo) before a run may start  # per tick once it is lost (keeps polling so it can come back)
 
 
 class ControllerAbsent(RuntimeError):
@@ -40,7 +41,7 @@ class ControllerAbsent(RuntimeError):
 
 class PlantBus:
     def __init__(self, contract: Contract, bus, *, failsafe_voltage_v: float, road_id: int, lockstep: bool,
-                 stale_cycles: int = 3, can_log=None, run_id: int = 0, duration_s: float = 0.0):
+                 stale_cycles: int = 3, can_log=None, run_id: int = 0, duration_s: float = 0.0, faults=None):
         import can
 
         self._Message = can.Message
@@ -48,9 +49,12 @@ class PlantBus:
         self.packer = Packer(contract)
         self.parser = Parser(contract, accept=contract.receives("PLANT"))
         self.own_ids = {contract[n].frame_id for n in contract.sends("PLANT")}
+        self.for_us = {contract[n].frame_id for n in contract.receives("PLANT")}  # skip own echo and floods
         self.failsafe_voltage_v = failsafe_voltage_v
         self.road_id, self.lockstep = road_id, lockstep
         self.run_id, self.duration_s = run_id, duration_s
+        self.faults = faults  # a FaultInjector, or None
+        self._delayed: list[tuple[float, int, bytes]] = []  # (release time, id, payload)
         self.stale_after = stale_cycles * contract[COMMANDS[0]].cycle_time_s
         self.cmd_voltage = np.full(4, failsafe_voltage_v)
         self.cmd_time = np.full(4, -math.inf)
@@ -68,10 +72,32 @@ class PlantBus:
             msg.timestamp = time.time()
             self.can_log(msg)
 
-    def send_sensors(self, sensors: dict) -> None:
-        """The four BodySensor frames from a sensor dict of (1, 4) arrays."""
+    def send_sensors(self, sensors: dict, sim_time_s: float = 0.0, now: float = 0.0) -> None:
+        """The four BodySensor frames from a sensor dict of (1, 4) arrays (faults applied here)."""
         for i, name in enumerate(BODY):
-            self._send(*self.packer.pack(name, {sig: float(sensors[key][0, i]) for sig, key in SENSOR_SIGNALS}))
+            frame_id, data = self.packer.pack(name, {sig: float(sensors[key][0, i]) for sig, key in SENSOR_SIGNALS})
+            if self.faults is not None:
+                data, delay = self.faults.sensor_frame(self.contract[name], data, sim_time_s)
+                if data is None:
+                    continue
+                if delay > 0:
+                    self._delayed.append((now + delay, frame_id, data))
+                    continue
+            self._send(frame_id, data)
+
+    def release_delayed(self, now: float) -> None:
+        """Send the delayed frames that are due (real time)."""
+        if self._delayed:
+            due = [d for d in self._delayed if d[0] <= now]
+            if due:
+                self._delayed = [d for d in self._delayed if d[0] > now]
+                for _, frame_id, data in sorted(due):
+                    self._send(frame_id, data)
+
+    def flood(self, dt_s: float) -> None:
+        if self.faults is not None:
+            for frame_id, data in self.faults.flood_frames(dt_s):
+                self._send(frame_id, data)
 
     def send_deflection(self, sensors: dict) -> None:
         d = sensors["deflection_m"][0]
@@ -95,7 +121,7 @@ class PlantBus:
         n = 0
         msg = self.bus.recv(timeout=timeout)
         while msg is not None:
-            if msg.arbitration_id not in self.own_ids:
+            if msg.arbitration_id in self.for_us:
                 n += 1
                 if self.can_log is not None:
                     self.can_log(msg)
@@ -140,14 +166,19 @@ def wait_for_controller(pb: PlantBus, stepper: Stepper, *, timeout_s: float, clo
     started = clock()
     status_every = max(1, int(round(pb.contract["PlantStatus"].cycle_time_s / period)))
     n = 0
+    at_rest = stepper.sensors(0)
+    frames = [pb.contract[name] for name in BODY]
     while True:
         now = clock()
         pb.drain(now)
-        if np.all(now - pb.cmd_time <= pb.stale_after):
+        # Found: all four dampers commanded, after the ECU has had a few announcement rounds
+        # (so it has synced the alive counters and seen RunInfo before the first run frame).
+        if n >= ANNOUNCE_ROUNDS and np.all(now - pb.cmd_time <= pb.stale_after):
             return now - started
         if now - started > timeout_s:
             raise ControllerAbsent(f"no controller answered within {timeout_s:g} s")
-        pb.send_sensors(stepper.sensors(0))
+        for i, codec in enumerate(frames):  # the car at rest; faults start with the run
+            pb._send(*pb.packer.pack(codec.name, {sig: float(at_rest[key][0, i]) for sig, key in SENSOR_SIGNALS}))
         if n % status_every == 0 or pb.lockstep:
             pb.send_status("init", 0.0)
             pb.send_run_info(pb.run_id, pb.duration_s)
@@ -191,16 +222,18 @@ def run_lockstep(pb: PlantBus, stepper: Stepper, control_every: int, clock=time.
 
 def _lockstep_tick(pb, stepper, control_every, deflection_every, k, tick, wait, lost_ticks, waits, clock):
     sensors = stepper.sensors(k)
-    pb.send_sensors(sensors)
+    pb.send_sensors(sensors, stepper.time(k))
+    pb.flood(control_every * stepper.dt_s)
     if tick % deflection_every == 0:
         pb.send_deflection(sensors)
-    expected = pb.sensor_counters()
     seq0 = pb.cmd_seq.copy()
     pb.send_status("running", stepper.time(k))
     t0 = clock()
     while True:
         pb.drain(clock(), timeout=0.001)
-        answered = (pb.cmd_seq > seq0) & (pb.cmd_echo == expected)
+        # The ECU answers only tick markers, so any command after this marker answers tick k
+        # (its echo may be older when a sensor frame of this tick was lost or rejected).
+        answered = pb.cmd_seq > seq0
         if answered.all() or clock() - t0 > wait:
             break
     waits.append(clock() - t0)
@@ -274,9 +307,11 @@ def _realtime_steps(pb, stepper, every, start, age, lateness, failsafe, clock, s
         age[k] = now - pb.cmd_time
         failsafe[k] = pb.failsafe
         stepper.integ.set_voltage(v[None, :])
+        pb.release_delayed(now)
+        pb.flood(dt)
         if k % every[BODY[0]] == 0:
             sensors = stepper.sensors(k)
-            pb.send_sensors(sensors)
+            pb.send_sensors(sensors, stepper.time(k), now)
             if k % every["SuspensionDeflection"] == 0:
                 pb.send_deflection(sensors)
         if k % every["PlantStatus"] == 0:
@@ -288,7 +323,13 @@ def _realtime_steps(pb, stepper, every, start, age, lateness, failsafe, clock, s
             on_step(k + 1)
 
 
-def announce_end(pb: PlantBus, state: str, sim_time_s: float, repeats: int = 3, sleep=time.sleep) -> None:
+def announce_end(pb: PlantBus, state: str, sim_time_s: float, repeats: int = 3, sleep=time.sleep,
+                 final_sensors: dict | None = None) -> None:
+    """RunState finished/fault, a few times; first the final sensors, fault-free (so a frame
+    lost at the very end still shows as a counter gap at the receiver)."""
+    if final_sensors is not None:
+        for i, name in enumerate(BODY):
+            pb._send(*pb.packer.pack(name, {sig: float(final_sensors[key][0, i]) for sig, key in SENSOR_SIGNALS}))
     for _ in range(repeats):
         pb.send_status(state, sim_time_s)
         sleep(pb.contract["PlantStatus"].cycle_time_s)

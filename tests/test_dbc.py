@@ -119,7 +119,7 @@ def test_sender_saturates_out_of_range_and_refuses_nan(contract):
     packer, parser = Packer(contract), Parser(contract)
     values = {"BodyAccel": 99.0, "BodyVelocity": -9.0, "BodyDisplacement": 0.01, "DeflectionRate": 0.0}
     _, decoded = parser.check(*packer.pack("BodySensor_FL", values))
-    assert decoded["BodyAccel"] == pytest.approx(40.95) and decoded["BodyVelocity"] == pytest.approx(-2.048)
+    assert decoded["BodyAccel"] == pytest.approx(40.0) and decoded["BodyVelocity"] == pytest.approx(-2.0)
     with pytest.raises(ValueError, match="refusing to send nan"):
         packer.pack("BodySensor_FL", {**values, "BodyAccel": math.nan})
 

@@ -78,13 +78,12 @@ def test_ecu_goes_failsafe_when_sensors_stop_and_recovers(contract):
             ecu.on_frame(*packer.pack(f"BodySensor_{c}", body), t)
         assert not ecu.update(t + 0.0001).tolist() == [CAL.failsafe_voltage_v] * 4
         t += 0.002
-    last = t - 0.002
     cycles = 0
     while not ecu.failsafe_mask.all():  # the plant stopped: ticks continue every 2 ms
         t += 0.002
         cycles += 1
         v = ecu.update(t)
-    assert (t - last) <= 4 * 0.002 + 1e-9 and cycles <= 3  # 3 missed sensor cycles
+    assert cycles == 3  # the 3rd tick without a new frame commands fail-safe
     np.testing.assert_array_equal(v, CAL.failsafe_voltage_v)
     frames = ecu.command_frames(v)
     assert all(contract.by_id[i].decode_unchecked(d)["FailSafe"] == 1 for i, d in frames)

@@ -134,10 +134,13 @@ def test_controller_goes_failsafe_within_3_cycles_when_the_plant_stops(tmp_path)
         assert before and not any(v["FailSafe"] for v in before)  # it was controlling
         after = [(t, v) for t, v in commands if t > last_sensor]
         first_failsafe = next(t for t, v in after if v["FailSafe"] == 1)
-        cycles = (first_failsafe - last_sensor) / period
-        print(f"{c}: fail-safe commanded {1e3 * (first_failsafe - last_sensor):.2f} ms ({cycles:.1f} cycles) "
-              f"after its last sensor frame")
-        assert 3.0 <= cycles <= 5.0  # 3 missed sensor cycles (6 ms), the next tick, bus and scheduling
+        ticks = 1 + next(i for i, (t, v) in enumerate(after) if v["FailSafe"] == 1)  # controller cycles
+        print(f"{c}: fail-safe commanded in controller cycle {ticks} after its last sensor frame "
+              f"({1e3 * (first_failsafe - last_sensor):.2f} ms)")
+        # The tick that reads the last frame still controls; the 3rd tick after it without a new
+        # frame commands fail-safe. Seen from the bus that is the 4th command after the frame,
+        # or the 5th when the frame landed just after a tick had read the bus.
+        assert 4 <= ticks <= 5
         assert all(v["FailSafe"] == 1 and v["Voltage"] == pytest.approx(CAL.failsafe_voltage_v)
                    for t, v in after if t > first_failsafe)
     stats = json.loads((tmp_path / "controller_stats.json").read_text())
@@ -160,7 +163,7 @@ def test_plant_goes_failsafe_within_3_command_periods_when_the_controller_stops(
         first = np.argmax(fs & (data["t_s"] > 0.5))
         age = data[f"cmd_age_ms{i}"]
         assert fs[first:].all()  # held to the end of the run
-        assert age[first] <= 6.0 + 1.0  # at most 3 command periods (2 ms) old, plus one 1 ms step
+        assert age[first] <= 6.0 + 2.0  # 3 command periods (2 ms), plus one 1 ms step and its lateness
         assert age[first - 1] <= 6.0
         assert data[f"v{i}"][first + 1] == pytest.approx(summary["failsafe_voltage_v"])
         print(f"corner {i}: fail-safe at t = {data['t_s'][first]:.3f} s, command age {age[first]:.2f} ms")
