@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import math
 
 import numpy as np
 
@@ -10,22 +9,9 @@ from controller.config import Calibration
 from controller.laws import Law, make_law
 from plant_emulator.params import CarParameters
 from plant_emulator.roads import Road
-from plant_emulator.simulate import DEFAULT_DT_S, RunResult, simulate
+from plant_emulator.simulate import DEFAULT_DT_S, RunResult, control_every, simulate
 
 DEFAULT_RATE_HZ = 500.0
-
-
-def control_every(rate_hz: float, dt_s: float = DEFAULT_DT_S) -> int:
-    """Plant steps per controller period; the rate must divide the plant rate."""
-    if not (math.isfinite(rate_hz) and rate_hz > 0):
-        raise ValueError(f"controller rate must be a positive number of Hz, got {rate_hz!r}")
-    ratio = 1.0 / (rate_hz * dt_s)
-    n = int(round(ratio))
-    if n < 1 or abs(ratio - n) > 1e-9:
-        plant_hz = 1.0 / dt_s
-        allowed = ", ".join(f"{plant_hz / k:g}" for k in (1, 2, 4, 5, 10, 20))
-        raise ValueError(f"controller rate {rate_hz:g} Hz must divide the plant rate {plant_hz:g} Hz (e.g. {allowed})")
-    return n
 
 
 def run_law(

@@ -11,7 +11,6 @@ import argparse
 import itertools
 import json
 import os
-import statistics
 import subprocess
 import sys
 import tempfile
@@ -164,7 +163,7 @@ def echo_round_trip(n: int) -> np.ndarray:
     port = next(PORTS)
     code = ("import can\nb=can.Bus(interface='udp_multicast',channel='239.74.163.2',port=%d,hop_limit=0,fd=False)\n"
             "while True:\n m=b.recv()\n if m.arbitration_id==0x7F0: b.send(can.Message(arbitration_id=0x7F1,data=m.data,"
-            "is_extended_id=False))\n elif m.arbitration_id==0x7FF: break\n" % port)
+            "is_extended_id=False))\n elif m.arbitration_id==0x7FF: break\nb.shutdown()\n" % port)
     echo = subprocess.Popen([sys.executable, "-c", code], env=ENV)
     bus = can.Bus(interface="udp_multicast", channel="239.74.163.2", port=port, hop_limit=0, fd=False)
     time.sleep(1.0)

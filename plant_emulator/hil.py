@@ -11,17 +11,9 @@ from dbc import Contract, ContractError
 from dbc.bus import BusError, describe, open_bus
 from dbc.busload import bus_load, check_bus_load
 
-from .faults import FaultInjector, FaultSpecError, parse_faults
+from .faults import FaultInjector, parse_faults
 from .runtime import ControllerAbsent, PlantBus, announce_end, run_lockstep, run_realtime, wait_for_controller
-from .simulate import Stepper
-
-
-def control_every(rate_hz: float, dt_s: float) -> int:
-    ratio = 1.0 / (rate_hz * dt_s)
-    n = int(round(ratio))
-    if n < 1 or abs(ratio - n) > 1e-9:
-        raise ValueError(f"--rate {rate_hz:g} Hz must divide the plant rate {1 / dt_s:g} Hz")
-    return n
+from .simulate import Stepper, control_every
 
 
 def run_on_bus(ap, args, params, road) -> int:

@@ -22,6 +22,19 @@ from .roads import Road
 
 DEFAULT_DT_S = 1e-3
 
+def control_every(rate_hz: float, dt_s: float = DEFAULT_DT_S) -> int:
+    """Plant steps per controller period; the rate must divide the plant rate."""
+    if not (math.isfinite(rate_hz) and rate_hz > 0):
+        raise ValueError(f"controller rate must be a positive number of Hz, got {rate_hz!r}")
+    ratio = 1.0 / (rate_hz * dt_s)
+    n = int(round(ratio))
+    if n < 1 or abs(ratio - n) > 1e-9:
+        plant_hz = 1.0 / dt_s
+        allowed = ", ".join(f"{plant_hz / k:g}" for k in (1, 2, 4, 5, 10, 20))
+        raise ValueError(f"controller rate {rate_hz:g} Hz must divide the plant rate {plant_hz:g} Hz (e.g. {allowed})")
+    return n
+
+
 # A control law as the offline loop sees it: (t_s, sensors) -> voltages of shape (B, 4).
 VoltageLaw = Callable[[float, dict], np.ndarray]
 

@@ -6,7 +6,8 @@ import numpy as np
 import pytest
 
 from analysis import tuning
-from analysis.closed_loop import control_every, run_law
+from analysis.closed_loop import run_law
+from plant_emulator.simulate import control_every
 from analysis.frequency import sine_dwell
 from controller.config import load_calibration
 from plant_emulator.cli import main

@@ -15,7 +15,7 @@ from controller.config import load_calibration
 from controller.laws import make_law
 from controller.runtime import ECU
 from dbc import Contract, FrameRejected, Packer, Parser
-from plant_emulator.faults import FaultInjector, FaultSpecError, parse_faults
+from plant_emulator.faults import FaultSpecError, parse_faults
 from plant_emulator.roads import RoadError, load_road_csv
 
 PORT = iter(range(43000 + (os.getpid() % 1500) * 10, 10**6))
@@ -133,7 +133,7 @@ def test_fault_spec_errors(spec, message):
 
 def test_bad_input_exits_2_with_a_message(tmp_path):
     dbc = tmp_path / "bad.dbc"
-    dbc.write_text(CONTRACT.path and open(CONTRACT.path).read().replace("BO_ 289 RunInfo", "BO_ 289 RunData"))
+    dbc.write_text(open(CONTRACT.path).read().replace("BO_ 289 RunInfo", "BO_ 289 RunData"))
     cases = [
         (["plant_emulator.cli", "--road", "bump1", "--bus", "virtual", "--dbc", dbc], "missing message RunInfo"),
         (["plant_emulator.cli", "--road", "bump1", "--bus", "virtual", "--fault", "loss=5"], "a probability"),

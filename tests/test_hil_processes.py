@@ -125,7 +125,6 @@ def test_controller_goes_failsafe_within_3_cycles_when_the_plant_stops(tmp_path)
         code, out = finish(ctrl)
         listener.close()
     assert code == 0, out  # SIGTERM is a clean stop
-    period = 0.002
     for c in ("FL", "FR", "RL", "RR"):
         body, cmd = contract[f"BodySensor_{c}"], contract[f"DamperCmd_{c}"]
         last_sensor = max(t for t, i, _ in listener.frames if i == body.frame_id)

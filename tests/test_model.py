@@ -6,7 +6,7 @@ from scipy.integrate import solve_ivp
 
 from plant_emulator.damper import lugre_force, lugre_steady_force, lugre_zdot
 from plant_emulator.integrator import CarIntegrator
-from plant_emulator.model import HEAVE, N_CORNERS, N_DOF, PITCH, ROLL, FullCarModel
+from plant_emulator.model import HEAVE, N_CORNERS, N_DOF, PITCH, ROLL
 from plant_emulator.roads import make_road
 from plant_emulator.simulate import simulate
 

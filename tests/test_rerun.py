@@ -7,7 +7,6 @@ import sys
 from collections import Counter
 
 import numpy as np
-import pytest
 from rerun.chunk import RrdReader
 
 from recording.rerun_log import CONTROLLER_LAYOUT, PLANT_LAYOUT, RIDE_HEIGHT_M, WHEEL_RADIUS_M, body_quaternion
