@@ -67,7 +67,3 @@ def quantize_commands(contract, voltages) -> np.ndarray:
     """Voltages as the plant decodes them from the DamperCmd frames."""
     v = np.asarray(voltages, dtype=float)
     return np.stack([contract.quantize(f"DamperCmd_{c}", "Voltage", v[:, i]) for i, c in enumerate(CORNERS)], axis=1)
-
-
-def peak_heave(run: RunResult) -> np.ndarray:
-    return np.max(np.abs(run.q[:, :, 4]), axis=0)

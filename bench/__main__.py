@@ -306,6 +306,7 @@ def main(argv=None) -> int:
               + (f"  ({r['note']})" if r["note"] else ""))
     result = {"quick": args.quick, "python": sys.version.split()[0], "cpus": os.cpu_count(),
               "seconds": time.perf_counter() - started, "date": time.strftime("%Y-%m-%d %H:%M:%S"), "rows": rows}
+    Path(args.out).parent.mkdir(parents=True, exist_ok=True)
     Path(args.out).write_text(json.dumps(result, indent=2) + "\n", encoding="utf-8")
     print(f"wrote {args.out} in {result['seconds']:.0f} s; {sum(not r['met'] for r in rows)} target(s) not met")
     return 0

@@ -58,7 +58,6 @@ class PlantBus:
         self.stale_after = stale_cycles * contract[COMMANDS[0]].cycle_time_s
         self.cmd_voltage = np.full(4, failsafe_voltage_v)
         self.cmd_time = np.full(4, -math.inf)
-        self.cmd_echo = np.full(4, -1)
         self.cmd_seq = np.zeros(4, dtype=int)
         self.controller_status: dict = {}
         self.failsafe = np.ones(4, dtype=bool)
@@ -112,9 +111,6 @@ class PlantBus:
     def send_run_info(self, run_id: int, duration_s: float) -> None:
         self._send(*self.packer.pack("RunInfo", {"RunId": run_id, "Duration": duration_s}))
 
-    def sensor_counters(self) -> np.ndarray:
-        return np.array([self.packer.last_counter(n) for n in BODY])
-
     # -- in -------------------------------------------------------------------------------------
     def drain(self, now: float, timeout: float = 0.0) -> int:
         """Read every pending frame (waiting up to `timeout` for the first); commands are held."""
@@ -132,7 +128,6 @@ class PlantBus:
                         i = COMMANDS.index(name)
                         self.cmd_voltage[i] = values["Voltage"]
                         self.cmd_time[i] = now
-                        self.cmd_echo[i] = values["SensorCounterEcho"]
                         self.cmd_seq[i] += 1
                     elif name == "ControllerStatus":
                         self.controller_status = values

@@ -87,7 +87,8 @@ def test_realtime_bump1_fuzzy_matches_offline(tmp_path, params):
     assert abs(ours - ref) / ref < 0.02
     assert summary["mode"] == "realtime" and summary["loop"]["steps"] == 5000
     assert ctrl["frames_rejected"] == {} and summary["bus_statistics"]["frames_rejected"] == {}
-    assert t["period"]["mean_us"] == pytest.approx(2000, rel=0.01)
+    # absolute deadlines: every period of the run is a tick done or a tick skipped, no drift
+    assert (ctrl["ticks"] + ctrl["skipped_ticks"]) / 500.0 == pytest.approx(ctrl["wall_time_s"], abs=0.05)
 
 
 class Listener:
@@ -162,8 +163,7 @@ def test_plant_goes_failsafe_within_3_command_periods_when_the_controller_stops(
         first = np.argmax(fs & (data["t_s"] > 0.5))
         age = data[f"cmd_age_ms{i}"]
         assert fs[first:].all()  # held to the end of the run
-        assert age[first] <= 6.0 + 2.0  # 3 command periods (2 ms), plus one 1 ms step and its lateness
-        assert age[first - 1] <= 6.0
+        assert age[first - 1] <= 6.0 < age[first]  # exactly when the command got older than 3 periods
         assert data[f"v{i}"][first + 1] == pytest.approx(summary["failsafe_voltage_v"])
         print(f"corner {i}: fail-safe at t = {data['t_s'][first]:.3f} s, command age {age[first]:.2f} ms")
     assert any("stale command" in e["event"] for e in summary["bus_statistics"]["events"])
