@@ -61,7 +61,7 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--dbc", metavar="FILE", default=None, help="bus contract (default: the shipped DBC)")
     ap.add_argument("--bus-load-limit", type=positive, default=100 * BUS_LOAD_LIMIT, metavar="PCT",
                     help=f"refuse to start above this bus load, worst-case stuffing (default {100 * BUS_LOAD_LIMIT:g})")
-    add_bus_arguments(ap)
+    add_bus_arguments(ap, "; default: python-can's configuration if it names an interface, else virtual")
     ap.add_argument("--once", action="store_true", help="exit after the plant announces the end of its run")
     ap.add_argument("--out", metavar="DIR", default="results/controller", help="where controller_stats.json goes")
     ap.add_argument("--can-log", metavar="FILE", default=None,

@@ -26,12 +26,12 @@ class BusError(ValueError):
     """A bus that cannot be opened as asked (message names the argument and what is allowed)."""
 
 
-def add_bus_arguments(ap: argparse.ArgumentParser) -> None:
+def add_bus_arguments(ap: argparse.ArgumentParser, default_note: str = "") -> None:
     g = ap.add_argument_group("CAN bus")
     g.add_argument("--bus", metavar="INTERFACE", default=None,
                    help="'virtual' (host-local, between processes, no setup), 'config' (python-can's "
                         "configuration: ~/.canrc, CAN_INTERFACE), or any python-can interface (socketcan, pcan, "
-                        "vector, ...)")
+                        "vector, ...)" + default_note)
     g.add_argument("--channel", metavar="CH", default=None,
                    help=f"interface channel; for virtual, the IPv4 multicast group (default {VIRTUAL_GROUP})")
     g.add_argument("--port", type=int, metavar="N", default=VIRTUAL_PORT,

@@ -138,7 +138,7 @@ def build_parser() -> argparse.ArgumentParser:
                           "--seed makes it repeatable)")
     hil.add_argument("--bus-load-limit", type=positive_float, metavar="PCT", default=50.0,
                      help="refuse to start above this bus load, worst-case stuffing (default 50)")
-    add_bus_arguments(ap)
+    add_bus_arguments(ap, "; without --bus (and --lockstep) the plant runs offline")
     add_rerun_arguments(ap)
     return ap
 
