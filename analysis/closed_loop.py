@@ -7,6 +7,8 @@ import numpy as np
 
 from controller.config import Calibration
 from controller.laws import Law, make_law
+from controller.runtime import SIGNAL_OF_INPUT
+from dbc import CORNERS
 from plant_emulator.params import CarParameters
 from plant_emulator.roads import Road
 from plant_emulator.simulate import DEFAULT_DT_S, RunResult, control_every, simulate
@@ -49,15 +51,10 @@ def run_law(
     return run, law
 
 
-SENSOR_SIGNALS = {"body_disp_m": "BodyDisplacement", "body_vel_m_s": "BodyVelocity",
-                  "body_accel_m_s2": "BodyAccel", "deflection_rate_m_s": "DeflectionRate"}
-CORNERS = ("FL", "FR", "RL", "RR")
-
-
 def quantize_sensors(contract, sensors: dict) -> dict:
     """The law's inputs as the ECU decodes them from the BodySensor frames."""
     out = {}
-    for key, signal in SENSOR_SIGNALS.items():
+    for key, signal in SIGNAL_OF_INPUT.items():
         x = sensors[key]
         out[key] = np.stack([contract.quantize(f"BodySensor_{c}", signal, x[:, i]) for i, c in enumerate(CORNERS)], axis=1)
     return out

@@ -173,12 +173,12 @@ class ECU:
         return t if self.lockstep else t + max(0.0, now - self.plant_rx)
 
     # -- update -------------------------------------------------------------------------------
-    def _usable(self, c: CornerState, now: float) -> bool:
+    def _usable(self, i: int, now: float) -> bool:
+        c = self.corners[i]
         c.missed = 0 if c.fresh else c.missed + 1
         ok = c.fresh if self.lockstep else (c.received_at > -math.inf and c.missed < self.stale_ticks)
         if not ok:
             if not c.faulted and c.received_at > -math.inf:
-                i = self.corners.index(c)
                 self.stale_episodes[i] += 1
                 self.events.append((now, f"corner {CORNERS[i]} {'missing this tick' if self.lockstep else 'stale'}: fail-safe"))
             c.faulted = c.faulted or c.received_at > -math.inf
@@ -188,12 +188,12 @@ class ECU:
             return False
         if c.faulted:
             c.faulted = False
-            self.events.append((now, f"corner {CORNERS[self.corners.index(c)]} recovered"))
+            self.events.append((now, f"corner {CORNERS[i]} recovered"))
         return True
 
     def update(self, now: float) -> np.ndarray:
         """Voltages for this tick (fail-safe per corner where the inputs are not usable)."""
-        usable = np.array([self._usable(c, now) for c in self.corners])
+        usable = np.array([self._usable(i, now) for i in range(len(self.corners))])
         m = {}
         for key, signal in SIGNAL_OF_INPUT.items():
             row = [c.values.get(signal, math.nan) if u else math.nan for c, u in zip(self.corners, usable)]

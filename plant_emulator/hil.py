@@ -130,9 +130,9 @@ class RerunStream:
         if completed - self.sent >= self.STREAM_STEPS:
             self._send(completed)
 
-    def _send(self, stop: int, run=None) -> None:
+    def _send(self, stop: int) -> None:
         st = self.stepper
-        window = run if run is not None else st.window(self.sent, stop)
+        window = st.window(self.sent, stop)
         failsafe = getattr(st, "failsafe", None)
         fs = failsafe[self.sent : self.sent + len(window.t)].astype(float) if failsafe is not None else None
         self.log.add(window.t, window.signals(failsafe=fs))
@@ -143,14 +143,8 @@ class RerunStream:
             return
         from recording import rerun_log
 
-        if len(run.t) > self.sent:  # the rest of the run, final sample included
-            self._send(len(run.t), run=_slice(run, self.sent))
+        if len(run.t) > self.sent:  # the rest of the run, final sample included (result() set it)
+            self._send(len(run.t))
         self.log.close()
         rerun_log.stop(self.args, self.rec)
 
-
-def _slice(run, start: int):
-    from .simulate import RunResult
-
-    return RunResult(run.params, run.roads, run.damper, run.speed_kmh, run.dt_s, run.t[start:], run.q[start:],
-                     run.qd[start:], run.z[start:], run.zr[start:], run.voltage_v[start:])

@@ -8,8 +8,8 @@ periods) or has never come. It never reads a clock: callers pass `now`.
 Real time: the 1 kHz physics steps on absolute wall-clock deadlines; sensor frames go out at
 their DBC cycle times; a step that starts late is counted.
 Lockstep: the plant sends the sensors of tick k, then a PlantStatus frame with Lockstep = 1
-as the tick marker, and waits for the four commands that echo the counters of those sensor
-frames before it integrates to tick k + 1. Both ends compute on the same numbers, so a run is
+as the tick marker, and waits for the four commands that answer it before it integrates to
+tick k + 1. Both ends compute on the same numbers, so a run is
 repeatable bit for bit and equals the offline run with the DBC quantization applied.
 """
 
@@ -31,8 +31,8 @@ SENSOR_SIGNALS = (("BodyAccel", "body_accel_m_s2"), ("BodyVelocity", "body_vel_m
                   ("BodyDisplacement", "body_disp_m"), ("DeflectionRate", "deflection_rate_m_s"))
 RUN_STATE = {"init": 0, "running": 1, "finished": 2, "fault": 3}
 LOCKSTEP_FIRST_WAIT_S = 2.0  # waiting for a tick's commands before the controller counts as lost
-LOCKSTEP_LOST_WAIT_S = 0.02
-ANNOUNCE_ROUNDS = 10  # sensor rounds at rest (and RunInfo) before a run may start  # per tick once it is lost (keeps polling so it can come back)
+LOCKSTEP_LOST_WAIT_S = 0.02  # per tick once it is lost (keeps polling so it can come back)
+ANNOUNCE_ROUNDS = 10  # sensor rounds at rest (and RunInfo) before a run may start
 
 
 class ControllerAbsent(RuntimeError):
@@ -48,7 +48,6 @@ class PlantBus:
         self.contract, self.bus, self.can_log = contract, bus, can_log
         self.packer = Packer(contract)
         self.parser = Parser(contract, accept=contract.receives("PLANT"))
-        self.own_ids = {contract[n].frame_id for n in contract.sends("PLANT")}
         self.for_us = {contract[n].frame_id for n in contract.receives("PLANT")}  # skip own echo and floods
         self.failsafe_voltage_v = failsafe_voltage_v
         self.road_id, self.lockstep = road_id, lockstep
@@ -71,11 +70,12 @@ class PlantBus:
             msg.timestamp = time.time()
             self.can_log(msg)
 
-    def send_sensors(self, sensors: dict, sim_time_s: float = 0.0, now: float = 0.0) -> None:
-        """The four BodySensor frames from a sensor dict of (1, 4) arrays (faults applied here)."""
+    def send_sensors(self, sensors: dict, sim_time_s: float = 0.0, now: float = 0.0, *, faults: bool = True) -> None:
+        """The four BodySensor frames from a sensor dict of (1, 4) arrays (faults applied here,
+        unless faults=False: the announcements before and after a run stay clean)."""
         for i, name in enumerate(BODY):
             frame_id, data = self.packer.pack(name, {sig: float(sensors[key][0, i]) for sig, key in SENSOR_SIGNALS})
-            if self.faults is not None:
+            if faults and self.faults is not None:
                 data, delay = self.faults.sensor_frame(self.contract[name], data, sim_time_s)
                 if data is None:
                     continue
@@ -134,14 +134,17 @@ class PlantBus:
             msg = self.bus.recv(timeout=0)
         return n
 
+    def set_failsafe(self, failsafe, sim_time_s: float, why: str) -> None:
+        """Take the new per-damper fail-safe mask, recording every change as an event."""
+        for i in np.nonzero(failsafe != self.failsafe)[0]:
+            what = f"{why}: fail-safe" if failsafe[i] else "commanded again"
+            self.events.append((sim_time_s, f"damper {CORNERS[i]} {what}"))
+        self.failsafe = np.asarray(failsafe, dtype=bool)
+
     def applied_voltage(self, now: float, sim_time_s: float) -> np.ndarray:
         """Latest valid command per damper, fail-safe where it is stale or missing."""
         fresh = (now - self.cmd_time) <= self.stale_after
-        changed = fresh != ~self.failsafe
-        for i in np.nonzero(changed)[0]:
-            what = "commanded again" if fresh[i] else "stale command: fail-safe"
-            self.events.append((sim_time_s, f"damper {CORNERS[i]} {what}"))
-        self.failsafe = ~fresh
+        self.set_failsafe(~fresh, sim_time_s, "stale command")
         return np.where(fresh, self.cmd_voltage, self.failsafe_voltage_v)
 
     def statistics(self) -> dict:
@@ -162,7 +165,6 @@ def wait_for_controller(pb: PlantBus, stepper: Stepper, *, timeout_s: float, clo
     status_every = max(1, int(round(pb.contract["PlantStatus"].cycle_time_s / period)))
     n = 0
     at_rest = stepper.sensors(0)
-    frames = [pb.contract[name] for name in BODY]
     while True:
         now = clock()
         pb.drain(now)
@@ -172,8 +174,7 @@ def wait_for_controller(pb: PlantBus, stepper: Stepper, *, timeout_s: float, clo
             return now - started
         if now - started > timeout_s:
             raise ControllerAbsent(f"no controller answered within {timeout_s:g} s")
-        for i, codec in enumerate(frames):  # the car at rest; faults start with the run
-            pb._send(*pb.packer.pack(codec.name, {sig: float(at_rest[key][0, i]) for sig, key in SENSOR_SIGNALS}))
+        pb.send_sensors(at_rest, faults=False)  # the car at rest; faults start with the run
         if n % status_every == 0 or pb.lockstep:
             pb.send_status("init", 0.0)
             pb.send_run_info(pb.run_id, pb.duration_s)
@@ -240,10 +241,7 @@ def _lockstep_tick(pb, stepper, control_every, deflection_every, k, tick, wait, 
         pb.events.append((stepper.time(k), "controller not answering: fail-safe"))
         wait = LOCKSTEP_LOST_WAIT_S
     lost_ticks += ~answered
-    if not np.array_equal(pb.failsafe, ~answered):
-        for i in np.nonzero(pb.failsafe != ~answered)[0]:
-            pb.events.append((stepper.time(k), f"damper {CORNERS[i]} {'fail-safe' if not answered[i] else 'commanded again'}"))
-    pb.failsafe = ~answered
+    pb.set_failsafe(~answered, stepper.time(k), "no command this tick")
     stepper.integ.set_voltage(np.where(answered, pb.cmd_voltage, pb.failsafe_voltage_v))
     for _ in range(control_every):
         if k >= stepper.n_steps:
@@ -323,8 +321,7 @@ def announce_end(pb: PlantBus, state: str, sim_time_s: float, repeats: int = 3, 
     """RunState finished/fault, a few times; first the final sensors, fault-free (so a frame
     lost at the very end still shows as a counter gap at the receiver)."""
     if final_sensors is not None:
-        for i, name in enumerate(BODY):
-            pb._send(*pb.packer.pack(name, {sig: float(final_sensors[key][0, i]) for sig, key in SENSOR_SIGNALS}))
+        pb.send_sensors(final_sensors, faults=False)
     for _ in range(repeats):
         pb.send_status(state, sim_time_s)
         sleep(pb.contract["PlantStatus"].cycle_time_s)

@@ -84,10 +84,6 @@ class RunResult:
             "tyre_dyn": self.params.tyre_stiffness_n_per_m * (self.zr - self.q[..., :N_CORNERS]),
         }
 
-    @property
-    def batch(self) -> int:
-        return self.q.shape[1]
-
     def metrics(self, b: int = 0) -> dict:
         d = self.derived
         settle = self.roads[b].rear_exit_time_s(self.speed_kmh / 3.6, self.params.wheelbase_m)
@@ -177,23 +173,18 @@ class Stepper:
         self.states[k + 1] = self.integ.y
         self.completed = k + 1
 
-    def window(self, start: int, stop: int) -> RunResult:
-        """Samples start..stop-1 as a RunResult (for streaming a running HIL plant)."""
+    def window(self, start: int, stop: int, **run_fields) -> RunResult:
+        """Samples start..stop-1 as a RunResult (also used to stream a running HIL plant)."""
         st = self.states[start:stop]
         return RunResult(self.params, self.roads, self.damper, self.speed_kmh, self.dt_s, self.t_half[2 * start : 2 * stop : 2],
                          st[..., :N_DOF], st[..., N_DOF : 2 * N_DOF], st[..., 2 * N_DOF :],
-                         self.zr_half[2 * start : 2 * stop : 2], self.volts[start:stop])
+                         self.zr_half[2 * start : 2 * stop : 2], self.volts[start:stop].copy(), **run_fields)
 
     def result(self, done: int) -> RunResult:
         """The run up to t_done (done == n_steps for a complete run)."""
         self.volts[done] = self.integ.voltage_v
-        st = self.states[: done + 1]
-        return RunResult(
-            self.params, self.roads, self.damper, self.speed_kmh, self.dt_s, self.t_half[: 2 * done + 1 : 2],
-            st[..., :N_DOF], st[..., N_DOF : 2 * N_DOF], st[..., 2 * N_DOF :], self.zr_half[: 2 * done + 1 : 2],
-            self.volts[: done + 1].copy(), interrupted=done < self.n_steps, substeps=self.integ.substeps_taken,
-            extra_columns={k: v[: done + 1] for k, v in self.extra_columns.items()},
-        )
+        return self.window(0, done + 1, interrupted=done < self.n_steps, substeps=self.integ.substeps_taken,
+                           extra_columns={k: v[: done + 1] for k, v in self.extra_columns.items()})
 
 
 def simulate(
