@@ -59,6 +59,23 @@ def positive(text: str) -> float:
     return v
 
 
+def override(text: str) -> tuple[str, object]:
+    """--set SECTION.KEY=VALUE -> ("section.key", value); VALUE is read as TOML (50, "one-sided"), else
+    taken as text; the key and the value are checked where the calibration is loaded."""
+    if sys.version_info >= (3, 11):
+        import tomllib
+    else:  # pragma: no cover - Python 3.10
+        import tomli as tomllib
+    key, sep, value = text.partition("=")
+    key = key.strip()
+    if not sep or "." not in key:
+        raise argparse.ArgumentTypeError(f"{text!r}: expected SECTION.KEY=VALUE, e.g. pid.p_v_per_m=50")
+    try:
+        return key, tomllib.loads(f"v = {value}")["v"]
+    except tomllib.TOMLDecodeError:
+        return key, value.strip()
+
+
 def build_parser() -> argparse.ArgumentParser:
     from dbc.bus import add_bus_arguments
     from recording.flags import add_rerun_arguments
@@ -75,6 +92,9 @@ def build_parser() -> argparse.ArgumentParser:
                          "250 Hz with --key); above it the contract needs --bus-load-limit raised (1000 Hz needs "
                          "67.6 %%; a virtual bus has no wire)")
     ap.add_argument("--calibration", metavar="FILE", default=None, help="ECU calibration (TOML; default: shipped)")
+    ap.add_argument("--set", dest="overrides", type=override, action="append", metavar="SECTION.KEY=VALUE",
+                    default=None, help="override one key of the calibration, checked like the file (repeatable), "
+                                       "e.g. --set pid.p_v_per_m=50 --set pid.voltage_map=one-sided")
     ap.add_argument("--dbc", metavar="FILE", default=None,
                     help="bus contract (default: the shipped DBC; with --key, its authenticated variant)")
     ap.add_argument("--key", metavar="FILE", default=None,
@@ -126,7 +146,8 @@ def main(argv: list[str] | None = None) -> int:
         rate = args.rate or 1.0 / contract["DamperCmd_FL"].cycle_time_s
         load = bus_load(contract, controller_rate_hz=rate)
         check_bus_load(load, args.bus_load_limit / 100)
-        cal = load_calibration(args.calibration, extra=calibration_sections(args.law))
+        cal = load_calibration(args.calibration, overrides=dict(args.overrides or ()),
+                               extra=calibration_sections(args.law))
         packer = Packer(contract, authenticator=auth)
         parser = Parser(contract, accept=contract.receives("ECU"), authenticator=auth)
     except (ContractError, CalibrationError, LawError, ValueError) as exc:

@@ -102,6 +102,23 @@ def nonnegative_float(text: str) -> float:
     return value
 
 
+def override(text: str) -> tuple[str, object]:
+    """--set SECTION.KEY=VALUE -> ("section.key", value); VALUE is read as TOML (1300, [30, 30, 30, 30],
+    "abs"), else taken as text; the key and the value are checked where the file is loaded."""
+    if sys.version_info >= (3, 11):
+        import tomllib
+    else:  # pragma: no cover - Python 3.10
+        import tomli as tomllib
+    key, sep, value = text.partition("=")
+    key = key.strip()
+    if not sep or "." not in key:
+        raise argparse.ArgumentTypeError(f"{text!r}: expected SECTION.KEY=VALUE, e.g. body.mass_kg=1300")
+    try:
+        return key, tomllib.loads(f"v = {value}")["v"]
+    except tomllib.TOMLDecodeError:
+        return key, value.strip()
+
+
 def build_parser() -> argparse.ArgumentParser:
     from dbc.bus import add_bus_arguments
     from recording.flags import add_rerun_arguments
@@ -143,6 +160,12 @@ def build_parser() -> argparse.ArgumentParser:
                     help="sine road frequency in Hz (default 1)")
     ap.add_argument("--params", metavar="FILE", default=None,
                     help="parameter file (TOML; default: the shipped Table 1 file, parameters.toml)")
+    ap.add_argument("--set", dest="overrides", type=override, action="append", metavar="SECTION.KEY=VALUE",
+                    default=None, help="override one key of the parameter file, checked like the file (repeatable), "
+                                       "e.g. --set body.mass_kg=1300 --set corners.wheel_mass_kg=[30,30,30,30]")
+    ap.add_argument("--set-calibration", dest="calibration_overrides", type=override, action="append",
+                    metavar="SECTION.KEY=VALUE", default=None,
+                    help="with --law: override one key of the calibration file (repeatable), e.g. pid.p_v_per_m=50")
     ap.add_argument("--out", metavar="DIR", default=None, help="output folder (default results/ROAD-WHAT)")
     ap.add_argument("--timeseries", choices=TIMESERIES, default="csv",
                     help="time-series output: csv (default), parquet (same columns, much faster for long runs), "
@@ -182,6 +205,7 @@ MODE_OPTIONS = (
     ("damper", "--damper", {"offline", "law"}),
     ("voltage", "--voltage", {"offline"}),
     ("calibration", "--calibration", {"law"}),
+    ("calibration_overrides", "--set-calibration", {"law"}),
     ("quantize", "--quantize", {"law"}),
     ("rate", "--rate", {"law", "lockstep"}),
     ("failsafe_voltage", "--failsafe-voltage", {"realtime", "lockstep"}),
@@ -302,7 +326,7 @@ def main(argv: list[str] | None = None) -> int:
     from .roads import RoadError, make_road
 
     try:
-        params = load_parameters(args.params)
+        params = load_parameters(args.params, overrides=dict(args.overrides or ()))
         if args.speed is not None:
             params = params.replace(speed_kmh=args.speed)
         road = make_road(
@@ -368,7 +392,8 @@ def run_law_offline(ap, args, params, road) -> int:
 
     rate = args.rate or DEFAULT_RATE_HZ
     try:
-        cal = load_calibration(args.calibration, extra=calibration_sections(args.law))
+        cal = load_calibration(args.calibration, overrides=dict(args.calibration_overrides or ()),
+                               extra=calibration_sections(args.law))
         contract = None
         if args.quantize:
             from dbc import Contract
