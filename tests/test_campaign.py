@@ -1,0 +1,424 @@
+"""hil-test: campaigns run on the bench and judged; junit.xml and report.md; bad files refused by key."""
+
+import json
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import textwrap
+import time
+import xml.etree.ElementTree as ET
+from pathlib import Path
+
+import pytest
+
+from analysis.campaign import main, toml_value
+from analysis.closed_loop import run_law
+from controller.config import load_calibration
+from controller.laws import calibration_sections
+from dbc import Contract
+from dbc.bus import free_port
+from plant_emulator.params import load_parameters
+from plant_emulator.roads import make_road
+from plant_emulator.simulate import simulate
+
+ROOT = Path(__file__).resolve().parents[1]
+ENV = dict(os.environ, CI="true", PYTHONUNBUFFERED="1")
+
+
+def campaign(tmp_path, text: str, name: str = "campaign.toml") -> Path:
+    path = tmp_path / name
+    path.write_text(textwrap.dedent(text))
+    return path
+
+
+def junit_cases(out: Path) -> list:
+    root = ET.parse(out / "junit.xml").getroot()
+    assert root.tag == "testsuites" and len(root.findall("testsuite")) == 1
+    return root.findall("testsuite/testcase")
+
+
+def summary(folder: Path) -> dict:
+    return json.loads((folder / "summary.json").read_text())
+
+
+def test_passing_lockstep_campaign_runs_controller_and_plant_with_the_cases_settings(tmp_path, capsys):
+    path = campaign(tmp_path, """
+        [campaign]
+        name = "passing"
+        law = "pid"
+
+        [[case]]
+        name = "pid, heavier car, softer gain"
+        road = "bump1"
+        duration_s = 1.5
+        params = { "body.mass_kg" = 1300.0 }
+        calibration = { pid = { p_v_per_m = 50.0 } }   # a nested table is the same dotted key
+
+        [[case.expect]]
+        metric = "peak_heave_m"
+        max = 1.0
+        relative_to = "passive"
+
+        [[case]]
+        name = "skyhook on-off on bump2"
+        road = "bump2"
+        duration_s = 1.0
+        law = "skyhook-onoff"
+
+        [[case.expect]]
+        metric = "corners.FL.peak_deflection_m"
+        min = 0.001
+        max = 0.2
+        """)
+    out = tmp_path / "out"
+    assert main([str(path), "--out", str(out)]) == 0
+    printed = capsys.readouterr().out
+    assert "PASS  pid, heavier car, softer gain" in printed and "2 passed, 0 failed" in printed
+
+    cases = junit_cases(out)
+    assert [c.get("name") for c in cases] == ["pid, heavier car, softer gain", "skyhook on-off on bump2"]
+    assert not any(c.find(kind) is not None for c in cases for kind in ("failure", "error", "skipped"))
+
+    folder = out / "pid-heavier-car-softer-gain"
+    run, stats = summary(folder), json.loads((folder / "controller_stats.json").read_text())
+    assert run["mode"] == "lockstep" and run["verdict"]["clean"] and stats["verdict"]["clean"]
+    assert stats["law"]["gains"]["p_v_per_m"] == 50.0  # the calibration reached the ECU process
+    # The lockstep run is the offline run of the same car and gains with the DBC quantization, bit for bit:
+    # the parameters reached the plant process too.
+    car = load_parameters(overrides={"body.mass_kg": 1300.0})
+    road = make_road("bump1", duration_s=1.5, wheelbase_m=car.wheelbase_m)
+    offline, _ = run_law(car, road, "pid", load_calibration(overrides={"pid.p_v_per_m": 50.0}), duration_s=1.5,
+                         contract=Contract())
+    assert run["states_sha256"] == offline.fingerprint()
+    # The reference is the passive car with the same parameters, and the check is the ratio of the two.
+    passive = simulate(car, road, damper="passive", duration_s=1.5).metrics()["peak_heave_m"]
+    reference = summary(folder / "reference-passive")
+    assert reference["metrics"]["peak_heave_m"] == passive
+    check = json.loads((folder / "case.json").read_text())["checks"][0]
+    assert check["measured"] == run["metrics"]["peak_heave_m"] / passive and check["passed"]
+
+    report = (out / "report.md").read_text()
+    assert "**2 of 2 cases passed**" in report and "| pid, heavier car, softer gain | `pid` | bump1 | **PASS** |" in report
+    assert "![pid, heavier car, softer gain](pid-heavier-car-softer-gain/figure.png)" in report
+    assert (folder / "figure.png").stat().st_size > 10_000
+    assert {"timeseries.csv", "plant.log", "controller.log", "case.json"} <= {p.name for p in folder.iterdir()}
+
+
+def test_failing_campaign_exits_1_and_junit_names_metric_limit_and_measured_value(tmp_path, capsys):
+    path = campaign(tmp_path, """
+        [campaign]
+        name = "failing"
+        mode = "offline"
+        law = "fuzzy"
+
+        [[case]]
+        name = "fuzzy, paper gains, bump1"
+        road = "bump1"
+
+        [[case.expect]]
+        metric = "peak_heave_m"
+        max = 1.0
+        relative_to = "passive"
+
+        [[case.expect]]
+        metric = "peak_heave_m"
+        min = 0.1
+
+        [[case]]
+        name = "pid passes"
+        road = "bump1"
+        law = "pid"
+        duration_s = 2
+
+        [[case.expect]]
+        metric = "peak_heave_m"
+        max = 0.04
+        """)
+    out = tmp_path / "out"
+    assert main([str(path), "--out", str(out)]) == 1
+    assert "1 passed, 1 failed" in capsys.readouterr().out
+    cases = junit_cases(out)
+    assert len(cases) == 2 and cases[1].find("failure") is None
+    failure = cases[0].find("failure")
+    case, passive = summary(out / "fuzzy-paper-gains-bump1"), summary(out / "fuzzy-paper-gains-bump1/reference-passive")
+    value, ref = case["metrics"]["peak_heave_m"], passive["metrics"]["peak_heave_m"]
+    assert value / ref > 1.0  # the paper's fuzzy gains are worse than passive on bump1 (README)
+    message = failure.get("message")
+    assert f"peak_heave_m / passive = {value / ref:.4g}" in message and "above max 1" in message
+    assert f"peak_heave_m = {value:.4g}, below min 0.1" in message
+    root = ET.parse(out / "junit.xml").getroot()
+    assert root.get("tests") == "2" and root.get("failures") == "1" and root.get("errors") == "0"
+    assert "**FAIL**" in (out / "report.md").read_text()
+
+
+BASE = """
+    [campaign]
+    name = "base"
+    mode = "offline"
+    law = "pid"
+
+    [[case]]
+    name = "one"
+    road = "bump1"
+    duration_s = 1
+
+    [[case.expect]]
+    metric = "peak_heave_m"
+    max = 1.0
+    relative_to = "passive"
+    """
+
+
+@pytest.mark.parametrize("old,new,message", [
+    ('[campaign]', '[campaigns]', "unknown top-level key 'campaigns'; did you mean 'campaign'?"),
+    ('law = "pid"\n', 'law = "pid"\nrate = 500\n', "[campaign]: unknown key 'rate'; did you mean 'rate_hz'?"),
+    ('duration_s = 1', 'duraton_s = 1', "[[case]] 1 'one': unknown key 'duraton_s'; did you mean 'duration_s'?"),
+    ('max = 1.0', 'maximum = 1.0', "expect 1: unknown key 'maximum'; did you mean 'max'?"),
+    ('"peak_heave_m"', '"corners.FL.peak_deflection"',
+     "metric = 'corners.FL.peak_deflection': unknown metric; did you mean 'corners.FL.peak_deflection_m'?"),
+    ('"peak_heave_m"', '"corners.XX.peak_deflection_m"', "metric = 'corners.XX.peak_deflection_m': unknown metric"),
+    ('duration_s = 1', 'duration_s = "long"', "duration_s = 'long': must be a finite number"),
+    ('duration_s = 1', 'duration_s = -1', "duration_s = -1: must be a positive number"),
+    ('duration_s = 1', 'seed = 1.5', "seed = 1.5: must be a whole number >= 0"),
+    ('max = 1.0', 'max = "low"', "max = 'low': must be a finite number"),
+    ('max = 1.0', 'min = 2.0\nmax = 1.0', "min = 2 is above max = 1"),
+    ('max = 1.0\n', '', "metric 'peak_heave_m' needs min or max (or both)"),
+    ('relative_to = "passive"', 'relative_to = "external"', "relative_to = 'external'"),
+    ('mode = "offline"', 'mode = "fast"', "mode = 'fast'; allowed: lockstep, realtime, offline"),
+    ('law = "pid"', 'law = "fuzy"', "[campaign]: law: unknown law 'fuzy'"),
+    ('law = "pid"', 'law = "no_such_file.py:Law"', "no_such_file.py"),
+    ('duration_s = 1', 'duration_s = 1\nparams = { "body.mas_kg" = 1300.0 }',
+     "params: parameter override 'body.mas_kg': unknown key; did you mean 'body.mass_kg'?"),
+    ('duration_s = 1', 'duration_s = 1\ncalibration = { "pid.p_v_per_m" = -5.0 }',
+     "calibration: calibration override 'pid.p_v_per_m' = -5.0 must be >= 0"),
+    ('duration_s = 1', 'duration_s = 1\nparams = 1300', "params = 1300: must be a table of dotted keys"),
+    ('duration_s = 1', 'duration_s = 1\nfault = "loss=0.05"', "fault: faults are injected on the bus"),
+    ('road = "bump1"', 'road = "bump9"', "road: unknown road 'bump9'"),
+    ('road = "bump1"', 'road = "missing.csv"', "missing.csv: no such road file"),
+    ('road = "bump1"\n', '', "missing key 'road' (required)"),
+    ('name = "one"', 'name = ""', "name = '': must be a non-empty string"),
+    ('[[case]]', '[case]', "write [[case]], not [case]"),
+    ('max = 1.0', 'max = 1.0 = 2', "not valid TOML"),
+])
+def test_invalid_campaign_exits_2_with_one_line_naming_the_key(tmp_path, capsys, old, new, message):
+    assert old in BASE
+    path = campaign(tmp_path, BASE.replace(old, new, 1))
+    assert main([str(path), "--out", str(tmp_path / "out")]) == 2
+    err = capsys.readouterr().err.strip()
+    assert message in err and err.count("\n") == 0, err
+    assert err.startswith(f"hil-test: {path}")
+    assert not (tmp_path / "out").exists()  # nothing ran
+
+
+def test_duplicate_case_names_and_folders_are_refused(tmp_path, capsys):
+    case = BASE[BASE.index("[[case]]"):]
+    path = campaign(tmp_path, BASE + case)
+    assert main([str(path)]) == 2
+    assert "[[case]] 2 'one': name: already used by [[case]] 1" in capsys.readouterr().err
+    path = campaign(tmp_path, BASE + case.replace('"one"', '"One!"'))
+    assert main([str(path)]) == 2
+    assert "its folder 'one' is that of [[case]] 1 'one'" in capsys.readouterr().err
+
+
+def test_options_that_do_not_fit_are_refused(tmp_path, capsys):
+    path = campaign(tmp_path, BASE)
+    assert main([str(path), "--case", "onee"]) == 2
+    assert "--case 'onee': no such case" in capsys.readouterr().err and True
+    assert main([str(path), "--port", "47001"]) == 2
+    assert "bus options and --wait do not apply to mode 'offline'" in capsys.readouterr().err
+    assert main([str(path), "--mode", "lockstep", "--bus", "nosuchbus"]) == 2
+    assert "--bus 'nosuchbus' is not a python-can interface" in capsys.readouterr().err
+    foreign = tmp_path / "out" / "one"
+    foreign.mkdir(parents=True)
+    (foreign / "notes.txt").write_text("mine")
+    assert main([str(path), "--out", str(tmp_path / "out")]) == 2
+    assert "was not written by hil-test" in capsys.readouterr().err and (foreign / "notes.txt").exists()
+
+
+def test_plugin_law_from_a_file_relative_to_the_campaign_with_its_own_calibration(tmp_path):
+    (tmp_path / "laws").mkdir()
+    shutil.copy(ROOT / "examples" / "plugin_law.py", tmp_path / "laws" / "hybrid.py")
+    path = campaign(tmp_path, """
+        [campaign]
+        name = "plug-in"
+        law = "laws/hybrid.py:HybridOnOff"
+
+        [[case]]
+        name = "hybrid as pure skyhook"
+        road = "bump1"
+        duration_s = 1.0
+        calibration = { "hybrid.alpha" = 1.0 }
+
+        [[case.expect]]   # alpha = 1 is on-off skyhook: the same car as the built-in law
+        metric = "peak_heave_m"
+        min = 1.0
+        max = 1.0
+        relative_to = "skyhook-onoff"
+        """)
+    out = tmp_path / "out"
+    assert main([str(path), "--out", str(out)]) == 0
+    folder = out / "hybrid-as-pure-skyhook"
+    stats = json.loads((folder / "controller_stats.json").read_text())
+    assert stats["law"]["name"] == "hybrid-onoff" and stats["law"]["settings"] == {"hybrid": {"alpha": 1.0,
+                                                                                              "low_voltage_v": 0.0}}
+    law = f"{tmp_path / 'laws' / 'hybrid.py'}:HybridOnOff"
+    cal = load_calibration(overrides={"hybrid.alpha": 1.0}, extra=calibration_sections(law))
+    offline, _ = run_law(load_parameters(), make_road("bump1", duration_s=1.0), law, cal, duration_s=1.0,
+                         contract=Contract())
+    assert summary(folder)["states_sha256"] == offline.fingerprint()
+    assert summary(folder / "reference-skyhook-onoff")["law"]["name"] == "skyhook-onoff"
+
+
+def test_external_ecu_on_the_campaigns_port(tmp_path):
+    port = str(free_port())
+    ecu = subprocess.Popen([sys.executable, str(ROOT / "examples" / "external_ecu.py"), "--port", port, "--wait", "120"],
+                           stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=ENV, start_new_session=True)
+    try:
+        path = campaign(tmp_path, """
+            [campaign]
+            name = "my ECU"
+            law = "external"
+
+            [[case]]
+            name = "my skyhook ECU on bump1"
+            road = "bump1"
+            duration_s = 1.0
+
+            [[case.expect]]   # the example ECU is on-off skyhook: exactly the built-in law's car
+            metric = "peak_heave_m"
+            min = 1.0
+            max = 1.0
+            relative_to = "skyhook-onoff"
+            """)
+        out = tmp_path / "out"
+        assert main([str(path), "--out", str(out), "--port", port]) == 0
+        ecu_out, _ = ecu.communicate(timeout=60)
+        assert ecu.returncode == 0 and "plant finished" in ecu_out
+    finally:
+        os.killpg(ecu.pid, signal.SIGKILL) if ecu.poll() is None else None
+        ecu.wait()
+    folder = out / "my-skyhook-ecu-on-bump1"
+    run = summary(folder)
+    assert run["mode"] == "lockstep" and f":{port}," in run["bus"] and run["verdict"]["clean"]
+    assert not (folder / "controller_stats.json").exists()  # hil-test started no ECU of its own
+    assert "controller" not in json.loads((folder / "case.json").read_text())["commands"]
+
+
+def test_the_papers_claims_and_the_verdicts_this_bench_measures(tmp_path, capsys):
+    out = tmp_path / "paper"
+    assert main([str(ROOT / "campaigns" / "paper.toml"), "--mode", "offline", "--out", str(out), "--quiet"]) == 1
+    verdicts = {c.get("name"): c.find("failure") is None for c in junit_cases(out)}
+    assert verdicts == {
+        "PID better than passive on bump1": True, "PID better than passive on bump2": True,
+        "fuzzy better than passive on bump1": False,  # +2.2 %: the paper's gains saturate the FLC
+        "fuzzy better than passive on bump2": True,
+        "fuzzy better than PID on bump1": False, "fuzzy better than PID on bump2": False,
+    }
+    assert "campaigns/paper.toml" in (ROOT / "README.md").read_text()
+
+
+def test_values_reach_the_command_line_exactly():
+    from plant_emulator.cli import override
+
+    for value in (1300.0, 1e-05, 2.5e6, 0.1 + 0.2, 7, [25.0, 25.0, 30.5, 25.0], "one-sided", 'a "quoted" one'):
+        assert override(f"a.b={toml_value(value)}") == ("a.b", value)
+
+
+def test_set_options_override_single_keys_on_both_commands(tmp_path, capsys):
+    from controller.cli import main as controller_main
+    from plant_emulator.cli import main as plant_main
+
+    assert plant_main(["--road", "bump1", "--duration", "0.2", "--set", "body.mass_kg=1300", "--law", "pid",
+                       "--set-calibration", "pid.voltage_map=one-sided", "--out", str(tmp_path), "--quiet"]) == 0
+    run = summary(tmp_path)
+    assert "'body.mass_kg': 1300" in run["parameters"] and "'pid.voltage_map': 'one-sided'" in run["law"]["calibration"]
+    assert run["law"]["gains"]["voltage_map"] == "one-sided"
+    for command, argv, message in (
+            (plant_main, ["--road", "bump1", "--set", "body.mas_kg=1"], "did you mean 'body.mass_kg'?"),
+            (plant_main, ["--road", "bump1", "--set", "mass"], "expected SECTION.KEY=VALUE"),
+            (plant_main, ["--road", "bump1", "--set-calibration", "pid.p_v_per_m=1"], "--set-calibration does not apply"),
+            (controller_main, ["--set", "pid.p_v_per_m=-1"], "calibration override 'pid.p_v_per_m' = -1 must be >= 0")):
+        with pytest.raises(SystemExit) as exc:
+            command(argv)
+        assert exc.value.code == 2 and message in capsys.readouterr().err
+
+
+def _processes_with(text: str) -> list[int]:
+    """Pids whose command line contains `text`."""
+    found = []
+    for entry in Path("/proc").iterdir():
+        if entry.name.isdigit():
+            try:
+                if text in (entry / "cmdline").read_bytes().replace(b"\0", b" ").decode(errors="replace"):
+                    found.append(int(entry.name))
+            except OSError:
+                pass
+    return found
+
+
+def test_ctrl_c_stops_the_processes_and_writes_what_was_run(tmp_path):
+    port = str(free_port())
+    path = campaign(tmp_path, """
+        [campaign]
+        name = "long"
+        law = "pid"
+
+        [[case]]
+        name = "long run"
+        road = "iso8608-C"
+        duration_s = 120
+
+        [[case]]
+        name = "never reached"
+        road = "bump1"
+        """)
+    out = tmp_path / "out"
+    proc = subprocess.Popen([sys.executable, "-m", "analysis.campaign", str(path), "--out", str(out), "--port", port],
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=ENV,
+                            start_new_session=True)
+    try:
+        log = out / "long-run" / "plant.log"
+        deadline = time.monotonic() + 180
+        while not (log.exists() and "controller found" in log.read_text()):  # the run is under way
+            assert proc.poll() is None and time.monotonic() < deadline, proc.stdout.read() if proc.poll() else "slow"
+            time.sleep(0.05)
+        proc.send_signal(signal.SIGINT)
+        printed, _ = proc.communicate(timeout=60)
+    finally:
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGKILL)
+            proc.wait()
+    assert proc.returncode == 130, printed
+    assert "INTERRUPTED" in printed
+    assert _processes_with(f"--port {port}") == []  # the controller and the plant are gone
+    run = summary(out / "long-run")  # the plant wrote what it had run
+    assert run["interrupted"] and run["duration_s"] < 120
+    cases = junit_cases(out)
+    assert [c.find("skipped") is not None for c in cases] == [True, True]
+    assert "interrupted" in cases[0].find("skipped").get("message")
+
+
+@pytest.mark.realtime
+def test_realtime_campaign(tmp_path):
+    path = campaign(tmp_path, """
+        [campaign]
+        name = "real time"
+        mode = "realtime"
+        law = "pid"
+
+        [[case]]
+        name = "pid on bump1 in real time"
+        road = "bump1"
+        duration_s = 2
+
+        [[case.expect]]
+        metric = "peak_heave_m"
+        max = 0.9
+        relative_to = "passive"
+        """)
+    out = tmp_path / "out"
+    assert main([str(path), "--out", str(out)]) == 0
+    run = summary(out / "pid-on-bump1-in-real-time")
+    assert run["mode"] == "realtime" and run["loop"]["steps"] == 2000
