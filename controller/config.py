@@ -1,7 +1,13 @@
-"""The ECU's calibration file (gains, limits, damper model), validated on load."""
+"""The ECU's calibration file (gains, limits, damper model), validated on load.
+
+Every value is checked (present, a finite number, in range) and reported by its key; an unknown
+section or key is refused with the closest valid one. Dotted overrides ("pid.p_v_per_m") for
+campaigns and sweeps go through the same checks.
+"""
 
 from __future__ import annotations
 
+import difflib
 import math
 import sys
 from dataclasses import dataclass, replace
@@ -54,7 +60,103 @@ class Calibration:
         return replace(self, **changes)
 
 
-def load_calibration(path: str | Path | None = None) -> Calibration:
+NONNEGATIVE, POSITIVE, VOLTAGE_MAP = ">= 0", "> 0", "voltage map"
+
+# Every key a calibration file may hold: section -> key -> what it must be. Anything else is an
+# error naming the closest valid key (a typo must never calibrate a different ECU silently).
+SCHEMA: dict[str, dict[str, str]] = {
+    "limits": {"voltage_max_v": POSITIVE, "failsafe_voltage_v": NONNEGATIVE},
+    "damper_model": {"sigma_a_n_per_m": NONNEGATIVE, "sigma_0_n_per_m_v": NONNEGATIVE,
+                     "sigma_1_n_s_per_m": NONNEGATIVE, "sigma_2_n_s_per_m": NONNEGATIVE,
+                     "sigma_b_n_s_per_m_v": POSITIVE, "a0_per_m": POSITIVE},
+    "passive_mr": {"voltage_v": NONNEGATIVE},
+    "pid": {"p_v_per_m": NONNEGATIVE, "i_v_per_m_s": NONNEGATIVE, "d_v_s_per_m": NONNEGATIVE,
+            "voltage_map": VOLTAGE_MAP},
+    "fuzzy": {"ke_per_m": POSITIVE, "kde_s_per_m": POSITIVE, "kf_v": POSITIVE, "voltage_map": VOLTAGE_MAP},
+    "skyhook": {"c_sky_n_s_per_m": NONNEGATIVE},
+    "groundhook": {"c_ground_n_s_per_m": NONNEGATIVE},
+    "sh_add": {"alpha_rad_s": POSITIVE},
+}
+DEFAULT_VOLTAGE_MAP = "abs"  # voltage_map keys are optional
+DOTTED = tuple(f"{s}.{k}" for s, keys in SCHEMA.items() for k in keys)
+
+
+def _closest(name: str, candidates) -> str | None:
+    match = difflib.get_close_matches(name, list(candidates), n=1, cutoff=0.6)
+    return match[0] if match else None
+
+
+def _near_dotted(name: str) -> str | None:
+    """The valid "section.key" closest to `name`; for a known key in the wrong section, that key."""
+    key = name.rpartition(".")[2]
+    same_key = [d for d in DOTTED if d.endswith("." + key)]
+    return same_key[0] if len(same_key) == 1 else _closest(name, DOTTED)
+
+
+def _check_file_keys(data: dict, where: str) -> None:
+    for section, table in data.items():
+        if not isinstance(table, dict):
+            near = _near_dotted(section)
+            hint = "; did you mean [{}] {}?".format(*near.split(".")) if near else ""
+            raise CalibrationError(f"{where}: {section}: unknown key outside any section{hint}")
+        if section not in SCHEMA:
+            near = _closest(section, SCHEMA)
+            hint = f"did you mean [{near}]?" if near else "allowed: " + ", ".join(f"[{s}]" for s in SCHEMA)
+            raise CalibrationError(f"{where}: [{section}]: unknown section; {hint}")
+        for key in table:
+            if key not in SCHEMA[section]:
+                near = _near_dotted(f"{section}.{key}")
+                hint = "did you mean [{}] {}?".format(*near.split(".")) if near else \
+                    "allowed: " + ", ".join(SCHEMA[section])
+                raise CalibrationError(f"{where}: [{section}] {key}: unknown key; {hint}")
+
+
+def _override_tables(overrides) -> dict:
+    tables: dict = {}
+    for name, value in dict(overrides or {}).items():
+        section, _, key = str(name).partition(".")
+        if section not in SCHEMA or key not in SCHEMA[section]:
+            near = _near_dotted(str(name))
+            hint = f"did you mean '{near}'?" if near else "allowed: " + ", ".join(DOTTED)
+            raise CalibrationError(f"calibration override '{name}': unknown key; {hint}")
+        tables.setdefault(section, {})[key] = value
+    return tables
+
+
+def _values(data: dict, where: str, overrides) -> dict:
+    """(section, key) -> validated value, from the file with the overrides applied."""
+    _check_file_keys(data, where)
+    over = _override_tables(overrides)
+    out = {}
+    for section, keys in SCHEMA.items():
+        for key, kind in keys.items():
+            if key in over.get(section, {}):
+                value, label = over[section][key], f"calibration override '{section}.{key}'"
+            elif key in data.get(section, {}):
+                value, label = data[section][key], f"{where}: [{section}] {key}"
+            elif kind == VOLTAGE_MAP:
+                value, label = DEFAULT_VOLTAGE_MAP, ""
+            else:
+                raise CalibrationError(f"{where}: missing [{section}] {key}")
+            if kind == VOLTAGE_MAP:
+                if value not in VOLTAGE_MAPS:
+                    raise CalibrationError(f"{label} = {value!r}; allowed: {', '.join(VOLTAGE_MAPS)}")
+                out[section, key] = value
+                continue
+            if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
+                raise CalibrationError(f"{label} = {value!r} is not a finite number")
+            if value < 0 or (value == 0 and kind == POSITIVE):
+                raise CalibrationError(f"{label} = {value!r} must be {kind}")
+            out[section, key] = float(value)
+    return out
+
+
+def load_calibration(path: str | Path | None = None, overrides: dict | None = None) -> Calibration:
+    """Load and validate a calibration file (default: the shipped one).
+
+    `overrides` maps dotted "section.key" names of the file to values, e.g. {"pid.p_v_per_m": 50.0};
+    they are checked like the file's own values (unknown names are refused with the closest).
+    """
     source = DEFAULT_CALIBRATION if path is None else Path(path)
     where = "controller.toml (shipped)" if path is None else str(path)
     try:
@@ -63,51 +165,34 @@ def load_calibration(path: str | Path | None = None) -> Calibration:
         raise CalibrationError(f"{where}: no such calibration file") from None
     except tomllib.TOMLDecodeError as exc:
         raise CalibrationError(f"{where}: not valid TOML: {exc}") from None
-
-    def num(section: str, key: str, *, allow_zero: bool = True) -> float:
-        table = data.get(section)
-        if not isinstance(table, dict) or key not in table:
-            raise CalibrationError(f"{where}: missing [{section}] {key}")
-        value = table[key]
-        if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
-            raise CalibrationError(f"{where}: [{section}] {key} = {value!r} is not a finite number")
-        if value < 0 or (value == 0 and not allow_zero):
-            raise CalibrationError(f"{where}: [{section}] {key} = {value!r} must be {'>= 0' if allow_zero else '> 0'}")
-        return float(value)
-
-    def vmap(section: str) -> str:
-        value = data.get(section, {}).get("voltage_map", "abs")
-        if value not in VOLTAGE_MAPS:
-            raise CalibrationError(f"{where}: [{section}] voltage_map = {value!r}; allowed: {', '.join(VOLTAGE_MAPS)}")
-        return value
-
+    v = _values(data, where, overrides)
     cal = Calibration(
-        voltage_max_v=num("limits", "voltage_max_v", allow_zero=False),
-        failsafe_voltage_v=num("limits", "failsafe_voltage_v"),
+        voltage_max_v=v["limits", "voltage_max_v"],
+        failsafe_voltage_v=v["limits", "failsafe_voltage_v"],
         damper=DamperModel(
-            sigma_a=num("damper_model", "sigma_a_n_per_m"),
-            sigma_0=num("damper_model", "sigma_0_n_per_m_v"),
-            sigma_1=num("damper_model", "sigma_1_n_s_per_m"),
-            sigma_2=num("damper_model", "sigma_2_n_s_per_m"),
-            sigma_b=num("damper_model", "sigma_b_n_s_per_m_v", allow_zero=False),
-            a0=num("damper_model", "a0_per_m", allow_zero=False),
+            sigma_a=v["damper_model", "sigma_a_n_per_m"],
+            sigma_0=v["damper_model", "sigma_0_n_per_m_v"],
+            sigma_1=v["damper_model", "sigma_1_n_s_per_m"],
+            sigma_2=v["damper_model", "sigma_2_n_s_per_m"],
+            sigma_b=v["damper_model", "sigma_b_n_s_per_m_v"],
+            a0=v["damper_model", "a0_per_m"],
         ),
-        passive_mr_voltage_v=num("passive_mr", "voltage_v"),
-        pid_p=num("pid", "p_v_per_m"),
-        pid_i=num("pid", "i_v_per_m_s"),
-        pid_d=num("pid", "d_v_s_per_m"),
-        pid_voltage_map=vmap("pid"),
-        fuzzy_ke=num("fuzzy", "ke_per_m", allow_zero=False),
-        fuzzy_kde=num("fuzzy", "kde_s_per_m", allow_zero=False),
-        fuzzy_kf=num("fuzzy", "kf_v", allow_zero=False),
-        fuzzy_voltage_map=vmap("fuzzy"),
-        c_sky=num("skyhook", "c_sky_n_s_per_m"),
-        c_ground=num("groundhook", "c_ground_n_s_per_m"),
-        sh_add_alpha_rad_s=num("sh_add", "alpha_rad_s", allow_zero=False),
-        source=where,
+        passive_mr_voltage_v=v["passive_mr", "voltage_v"],
+        pid_p=v["pid", "p_v_per_m"],
+        pid_i=v["pid", "i_v_per_m_s"],
+        pid_d=v["pid", "d_v_s_per_m"],
+        pid_voltage_map=v["pid", "voltage_map"],
+        fuzzy_ke=v["fuzzy", "ke_per_m"],
+        fuzzy_kde=v["fuzzy", "kde_s_per_m"],
+        fuzzy_kf=v["fuzzy", "kf_v"],
+        fuzzy_voltage_map=v["fuzzy", "voltage_map"],
+        c_sky=v["skyhook", "c_sky_n_s_per_m"],
+        c_ground=v["groundhook", "c_ground_n_s_per_m"],
+        sh_add_alpha_rad_s=v["sh_add", "alpha_rad_s"],
+        source=where + (f" with overrides {dict(overrides)}" if overrides else ""),
     )
     for label, value in (("[limits] failsafe_voltage_v", cal.failsafe_voltage_v),
                          ("[passive_mr] voltage_v", cal.passive_mr_voltage_v)):
         if value > cal.voltage_max_v:
-            raise CalibrationError(f"{where}: {label} = {value} exceeds voltage_max_v = {cal.voltage_max_v}")
+            raise CalibrationError(f"{cal.source}: {label} = {value} exceeds voltage_max_v = {cal.voltage_max_v}")
     return cal
