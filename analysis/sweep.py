@@ -1,0 +1,345 @@
+"""`hil-sweep SWEEP.toml --out DIR`: a grid of scenarios through the compiled batch kernels, on Dask.
+
+By default a local Dask cluster on this machine (one single-threaded worker process per core,
+everything bound to 127.0.0.1); `--scheduler ADDRESS` sends the same work to an existing Dask
+cluster. Work goes out in chunks of scenarios (one batch each); each finished chunk is written
+at once as a Parquet part, so an interrupted sweep keeps what finished and `--resume` runs only
+what is missing. At the end: DIR/results.parquet (one row per scenario: inputs and every metric
+of plant-emulator's summary.json), DIR/summary.md, DIR/figures/*.png, DIR/sweep.json (how it ran).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import shutil
+import signal
+import sys
+import time
+from pathlib import Path
+
+from .sweep_file import PASSIVE, SweepError, load_sweep
+
+EXIT_INTERRUPTED = {signal.SIGINT: 130, signal.SIGTERM: 143}
+
+EPILOG = """\
+the sweep file (TOML; every list is one axis of the grid):
+  [sweep]
+  name = "robustness"                        # required
+  laws = ["passive-mr", "pid", "fuzzy"]      # required: built-in laws, "passive" or module:Class
+  roads = ["bump1", "iso8608-C"]             # required: any --road value; CSV paths relative to the file
+  seeds = [1, 2, 3]                          # optional, default [0]; only ISO 8608 roads use them
+  speeds_kmh = [10, 30]                      # optional, default the parameter file's
+  duration_s = 5                             # optional, default each road's
+  rate_hz = 500                              # optional, controller rate
+  params_file = "car.toml"                   # optional base files, as --params and --calibration
+  calibration_file = "ecu.toml"
+  [sweep.params]                             # optional: parameters.toml keys, each a list
+  "body.mass_kg" = [1000.0, 1100.0, 1300.0]
+  [sweep.calibration]                        # optional: controller.toml keys, each a list
+  "pid.p_v_per_m" = [50.0, 75.0, 100.0]
+  "damper_model.sigma_b_n_s_per_m_v" = [1000.0, 1250.0, 1500.0]   # the ECU's damper model off by 20 %
+
+The passive car (law "passive") is always run once per road, seed, speed and car: summary.md
+and the figures compare every law with it. A road that is not random runs once, whatever the
+seeds. Each row equals the single run `plant-emulator --road R --law L --seed S --speed V
+--duration D --rate H` with the row's parameters and calibration, to the last bit.
+
+results.parquet columns: scenario_id, plant_id (shared with the row's passive reference), law,
+road, seed, speed_kmh, duration_s, rate_hz, params.KEY and calibration.KEY for every swept key,
+then the metrics: peak_heave_m, ..., corners.FL.peak_deflection_m, ... (as in summary.json).
+
+exit status: 0 done; 2 a bad sweep file or option (the message names the key); 1 a run failed;
+130 (Ctrl-C) or 143 (SIGTERM): stopped, the finished rows are kept, --resume finishes the sweep.
+
+examples:
+  hil-sweep sweeps/robustness.toml --out results/robustness
+  hil-sweep sweeps/robustness.toml --out results/robustness --resume     after Ctrl-C
+  hil-sweep sweeps/robustness.toml --out results/r --scheduler tcp://127.0.0.1:8786
+"""
+
+
+class Stopped(Exception):
+    """Ctrl-C or SIGTERM: stop cleanly, keep what finished."""
+
+    def __init__(self, signum: int):
+        super().__init__(signal.Signals(signum).name)
+        self.code = EXIT_INTERRUPTED.get(signum, 130)
+
+
+def positive_int(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a whole number") from None
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"{text!r} must be at least 1")
+    return value
+
+
+def default_workers() -> int:
+    try:
+        return len(os.sched_getaffinity(0))
+    except AttributeError:  # pragma: no cover - not Linux
+        return os.cpu_count() or 1
+
+
+def build_parser() -> argparse.ArgumentParser:
+    ap = argparse.ArgumentParser(prog="hil-sweep", description="Run a grid of scenarios (laws x roads x seeds x speeds x parameters x "
+                                             "calibrations) through the compiled batch kernels, on Dask.",
+                                 epilog=EPILOG, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("sweep", metavar="SWEEP.toml", help="the sweep file (format below)")
+    ap.add_argument("--out", metavar="DIR", required=True, help="results folder (created)")
+    ap.add_argument("--resume", action="store_true",
+                    help="finish the sweep already in DIR: run only the scenarios whose rows are missing")
+    engine = ap.add_mutually_exclusive_group()
+    engine.add_argument("--workers", type=positive_int, metavar="N", default=None,
+                        help=f"worker processes of the local Dask cluster (default: the CPU count, {default_workers()})")
+    engine.add_argument("--scheduler", metavar="ADDRESS", default=None,
+                        help="use an existing Dask cluster (e.g. tcp://127.0.0.1:8786) instead of a local one; its "
+                             "workers need this package installed")
+    ap.add_argument("--chunk", type=positive_int, metavar="N", default=None,
+                    help="scenarios per task, one batch each (default 32, fewer for long runs to bound memory)")
+    ap.add_argument("--dashboard", type=positive_int, metavar="PORT", default=None,
+                    help="serve the local cluster's Dask dashboard on 127.0.0.1:PORT (needs bokeh); default: none")
+    ap.add_argument("--no-figures", action="store_true", help="skip the box plots (no matplotlib needed)")
+    ap.add_argument("--quiet", action="store_true", help="no progress, only the final lines and errors")
+    return ap
+
+
+class Progress:
+    """Scenarios done, rate and time left on stderr: one redrawn bar on a terminal, else a plain
+    line every 5 % (and at least every 10 s)."""
+
+    def __init__(self, total: int, stream=sys.stderr, enabled: bool = True):
+        self.total, self.stream, self.enabled = total, stream, enabled
+        self.tty = enabled and stream.isatty()
+        self.started = time.perf_counter()
+        self.done, self.simulated_s = 0, 0.0
+        self._last_step, self._last_time = -1, self.started
+
+    def line(self) -> str:
+        elapsed = time.perf_counter() - self.started
+        rate = self.done / elapsed if elapsed > 0 else 0.0
+        left = (self.total - self.done) / rate if rate > 0 else math.inf
+        eta = "--:--" if not math.isfinite(left) else f"{int(left // 60):d}:{int(left % 60):02d}"
+        pct = 100.0 * self.done / self.total if self.total else 100.0
+        return (f"{self.done}/{self.total} scenarios ({pct:.0f} %), {rate:.1f}/s, "
+                f"{self.simulated_s / elapsed if elapsed > 0 else 0:,.0f}x real time, {eta} left")
+
+    def update(self, scenarios: int, simulated_s: float) -> None:
+        self.done += scenarios
+        self.simulated_s += simulated_s
+        if not self.enabled:
+            return
+        if self.tty:
+            width = 30
+            filled = int(width * self.done / max(1, self.total))
+            self.stream.write(f"\r[{'#' * filled}{'.' * (width - filled)}] {self.line()}\033[K")
+            if self.done >= self.total:
+                self.stream.write("\n")
+            self.stream.flush()
+            return
+        step = int(20 * self.done / max(1, self.total))
+        now = time.perf_counter()
+        if step > self._last_step or now - self._last_time > 10 or self.done >= self.total:
+            self._last_step, self._last_time = step, now
+            print(f"hil-sweep: {self.line()}", file=self.stream, flush=True)
+
+    def close(self) -> None:
+        if self.tty and self.done < self.total:
+            self.stream.write("\n")
+            self.stream.flush()
+
+
+class Engine:
+    """A Dask client: on a local cluster of single-threaded worker processes bound to 127.0.0.1,
+    or on an existing scheduler."""
+
+    def __init__(self, workers: int | None, scheduler: str | None, dashboard_port: int | None = None):
+        self.workers, self.scheduler, self.dashboard_port = workers or default_workers(), scheduler, dashboard_port
+        self.cluster = self.client = None
+
+    def __enter__(self) -> "Engine":
+        import logging
+
+        from distributed import Client, LocalCluster
+
+        if self.scheduler:
+            self.client = Client(self.scheduler, timeout="20s")
+        else:
+            dashboard = None if self.dashboard_port is None else f"127.0.0.1:{self.dashboard_port}"
+            self.cluster = LocalCluster(n_workers=self.workers, processes=True, threads_per_worker=1,
+                                        host="127.0.0.1", dashboard_address=dashboard,
+                                        silence_logs=logging.ERROR, env={"MR_HIL_THREADS": "1"})
+            self.client = Client(self.cluster)
+        return self
+
+    def __exit__(self, *exc) -> None:
+        for closing in (self.client, self.cluster):
+            if closing is not None:
+                try:
+                    closing.close()
+                except Exception:  # noqa: BLE001 - a worker already gone (Ctrl-C reached it too) is no error here
+                    pass
+
+    def worker_addresses(self) -> list[str]:
+        return sorted(self.client.scheduler_info(n_workers=-1)["workers"])
+
+    def warm(self) -> list[dict]:
+        """Every worker compiles or loads the kernels before any timed work; the first one alone, so
+        that on a machine without a cache the kernels are compiled once, not once per worker."""
+        from .sweep_run import warm_kernels
+
+        addresses = self.worker_addresses()
+        if not addresses:
+            raise RuntimeError("the Dask cluster has no workers")
+        submit = lambda a: self.client.submit(warm_kernels, workers=[a], allow_other_workers=False,  # noqa: E731
+                                              pure=False, key=f"hil-sweep-warm-{a}")
+        first = submit(addresses[0]).result()
+        return [first] + self.client.gather([submit(a) for a in addresses[1:]])
+
+
+def run_sweep(args, sweep, store, todo, progress: Progress) -> dict:
+    """Run the missing scenarios on Dask, writing each finished chunk; facts of the run."""
+    from distributed import as_completed
+
+    from .sweep_run import chunk_size, plan_chunks, run_chunk
+
+    size = chunk_size(sweep, args.chunk)
+    chunks = plan_chunks(sweep, todo, size)
+    facts = {"chunks": len(chunks), "chunk_size": size}
+    t0 = time.perf_counter()
+    with Engine(args.workers, args.scheduler, args.dashboard) as engine:
+        facts["engine_start_s"] = time.perf_counter() - t0
+        facts["workers"] = len(engine.worker_addresses())
+        facts["scheduler"] = args.scheduler or "local cluster (127.0.0.1)"
+        t1 = time.perf_counter()
+        facts["warm"] = engine.warm()
+        facts["warm_s"] = time.perf_counter() - t1
+        progress.started = time.perf_counter()
+        t2 = time.perf_counter()
+        futures = [engine.client.submit(run_chunk, c, pure=False) for c in chunks]
+        busy = {"roads_s": 0.0, "kernel_s": 0.0, "metrics_s": 0.0}
+        store_s = 0.0
+        try:
+            for future, result in as_completed(futures, with_results=True):
+                t = time.perf_counter()
+                store.write_part(result.ids, result.rows)
+                store_s += time.perf_counter() - t
+                for k in busy:
+                    busy[k] += result.seconds[k]
+                progress.update(len(result.ids), sum(r["duration_s"] for r in result.rows))
+        finally:
+            facts["compute_s"] = time.perf_counter() - t2
+            facts["computed_now"] = progress.done
+            facts["simulated_s"] = progress.simulated_s
+            facts["profile"] = {**busy, "store_s": store_s}
+            pending = [f for f in futures if not f.done()]
+            if pending:
+                engine.client.cancel(pending)
+    return facts
+
+
+def _stop_on_sigterm() -> None:
+    def handler(signum, frame):
+        raise Stopped(signum)
+
+    signal.signal(signal.SIGTERM, handler)
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = build_parser()
+    args = ap.parse_args(argv)
+    started = time.perf_counter()
+    try:
+        sweep = load_sweep(args.sweep)
+    except SweepError as exc:
+        ap.error(str(exc))
+    from .sweep_store import Store
+
+    out = Path(args.out)
+    store = Store(sweep, out)
+    if store.has_results() and not args.resume:
+        ap.error(f"{out} already holds sweep results: --resume finishes that sweep, or choose another --out")
+    done = store.done_ids() if args.resume else set()
+    todo = [s for s in sweep.scenarios if s.id not in done]
+    kept = len(sweep.scenarios) - len(todo)
+    say = (lambda m: None) if args.quiet else (lambda m: print(f"hil-sweep: {m}", file=sys.stderr, flush=True))
+    say(f"{sweep.name}: {len(sweep.scenarios)} scenarios ({', '.join(f'{n} {law}' for law, n in sweep.counts().items())})"
+        + (f"; {kept} already in {out}" if args.resume else ""))
+    out.mkdir(parents=True, exist_ok=True)
+    if not args.resume or not (out / "sweep.toml").exists():
+        shutil.copyfile(sweep.path, out / "sweep.toml")  # what produced these results
+    progress = Progress(len(todo), enabled=not args.quiet)
+    facts: dict = {"computed_now": 0}
+    code, error = 0, None
+    _stop_on_sigterm()
+    try:
+        if todo:
+            facts = run_sweep(args, sweep, store, todo, progress)
+    except (KeyboardInterrupt, Stopped) as exc:
+        code = exc.code if isinstance(exc, Stopped) else 130
+        facts = {**facts, "computed_now": progress.done}
+    except OSError as exc:  # the scheduler cannot be reached
+        code, error = 2, f"cannot use the Dask cluster: {exc}"
+    except Exception as exc:  # noqa: BLE001 - a failed chunk: keep what finished, say what failed
+        code, error = 1, f"a chunk failed: {type(exc).__name__}: {exc}"
+    finally:
+        progress.close()
+        signal.signal(signal.SIGTERM, signal.SIG_DFL)
+    return finish(sweep, store, args, facts, kept, started, code, error, say)
+
+
+def finish(sweep, store, args, facts: dict, kept: int, started: float, code: int, error, say) -> int:
+    """Merge what is on disk into results.parquet, write summary.md, figures and sweep.json."""
+    from .sweep_report import box_plots, summary_markdown
+
+    table, dropped = store.merge()
+    rows = 0 if table is None else table.num_rows
+    complete = rows == len(sweep.scenarios)
+    if dropped:
+        say(f"{dropped} rows in {store.dir} were computed for other inputs or by other code: left out")
+    figures = []
+    if table is not None:
+        grid = [f"{len(sweep.scenarios)} scenarios: laws {', '.join([PASSIVE] + [x for x in sweep.laws if x != PASSIVE])}; "
+                f"roads {', '.join(sweep.roads)}; seeds {sweep.seeds} (random roads); speeds "
+                f"{sweep.speeds_kmh or 'of the parameter file'} km/h; duration "
+                f"{f'{sweep.duration_s:g} s' if sweep.duration_s else 'the default of each road'}; "
+                f"controller at {sweep.rate_hz:g} Hz."]
+        grid += [f"Swept parameters: {', '.join(f'`{k}` {v}' for k, v in sweep.params.items())}."] if sweep.params else []
+        grid += [f"Swept calibration: {', '.join(f'`{k}` {v}' for k, v in sweep.calibration.items())}."] \
+            if sweep.calibration else []
+        (store.dir / "summary.md").write_text(summary_markdown(sweep, table, complete, grid), encoding="utf-8")
+        if not args.no_figures:
+            try:
+                figures = box_plots(sweep, table, store.dir / "figures")
+            except ImportError:
+                say("figures skipped: matplotlib is not installed (pip install 'mr-suspension-hil[report]')")
+    wall = time.perf_counter() - started
+    simulated = facts.get("simulated_s", 0.0)
+    record = {"name": sweep.name, "sweep_file": str(sweep.path), "scenarios": len(sweep.scenarios), "rows": rows,
+              "complete": complete, "from_earlier_runs": kept, "dropped_rows": dropped, **facts,
+              "wall_s": wall, "real_time_factor_compute": simulated / facts["compute_s"] if facts.get("compute_s") else None,
+              "real_time_factor_whole": simulated / wall if simulated else None, "error": error}
+    (store.dir / "sweep.json").write_text(json.dumps(record, indent=2, default=str) + "\n", encoding="utf-8")
+    if error:
+        print(f"hil-sweep: error: {error}", file=sys.stderr)
+    if code in (130, 143):
+        say(f"stopped: {rows} of {len(sweep.scenarios)} scenarios kept in {store.results}; "
+            f"run again with --resume to finish")
+    if not args.quiet or code == 0:
+        ran = facts.get("computed_now", 0)
+        speed = (f"; {simulated:,.0f} s simulated in {wall:.1f} s, {simulated / wall:,.0f}x real time "
+                 f"({facts.get('workers', 0)} workers)") if ran else ""
+        print(f"{sweep.name}: {rows}/{len(sweep.scenarios)} scenarios ({ran} run now){speed}")
+        written = ([store.results.name, "summary.md"] if table is not None else []) + \
+            [f"figures/{p.name}" for p in figures] + ["sweep.json"]
+        print(f"  wrote {store.dir}/: {', '.join(written)}")
+    return code
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())
