@@ -167,8 +167,8 @@ class Engine:
 
         from distributed import Client, LocalCluster
 
-        if self.scheduler:
-            self.client = Client(self.scheduler, timeout="20s")
+        if self.scheduler:  # the connect timeout is dask's (distributed.comm.timeouts.connect)
+            self.client = Client(self.scheduler)
         else:
             dashboard = None if self.dashboard_port is None else f"127.0.0.1:{self.dashboard_port}"
             self.cluster = LocalCluster(n_workers=self.workers, processes=True, threads_per_worker=1,
@@ -189,8 +189,11 @@ class Engine:
         return sorted(self.client.scheduler_info(n_workers=-1)["workers"])
 
     def warm(self) -> list[dict]:
-        """Every worker compiles or loads the kernels before any timed work; the first one alone, so
-        that on a machine without a cache the kernels are compiled once, not once per worker."""
+        """Every worker compiles or loads the kernels before any timed work. Where the kernels may not
+        be cached yet (a remote cluster, or no cache here), the first worker warms alone, so that they
+        are compiled once and the others load them (on one machine, or a shared home)."""
+        import jit
+
         from .sweep_run import warm_kernels
 
         addresses = self.worker_addresses()
@@ -198,19 +201,21 @@ class Engine:
             raise RuntimeError("the Dask cluster has no workers")
         submit = lambda a: self.client.submit(warm_kernels, workers=[a], allow_other_workers=False,  # noqa: E731
                                               pure=False, key=f"hil-sweep-warm-{a}")
-        first = submit(addresses[0]).result()
-        return [first] + self.client.gather([submit(a) for a in addresses[1:]])
+        cached = self.cluster is not None and any(jit.CACHE_DIR.glob("*.nbi"))
+        first = [] if cached else [submit(addresses[0]).result()]
+        return first + self.client.gather([submit(a) for a in addresses[len(first):]])
 
 
-def run_sweep(args, sweep, store, todo, progress: Progress) -> dict:
-    """Run the missing scenarios on Dask, writing each finished chunk; facts of the run."""
+def run_sweep(args, sweep, store, todo, progress: Progress, facts: dict) -> dict:
+    """Run the missing scenarios on Dask, writing each finished chunk; `facts` gets how it went
+    (also when stopped half-way)."""
     from distributed import as_completed
 
     from .sweep_run import chunk_size, plan_chunks, run_chunk
 
     size = chunk_size(sweep, args.chunk)
     chunks = plan_chunks(sweep, todo, size)
-    facts = {"chunks": len(chunks), "chunk_size": size}
+    facts.update(chunks=len(chunks), chunk_size=size)
     t0 = time.perf_counter()
     with Engine(args.workers, args.scheduler, args.dashboard) as engine:
         facts["engine_start_s"] = time.perf_counter() - t0
@@ -258,6 +263,7 @@ def main(argv: list[str] | None = None) -> int:
         sweep = load_sweep(args.sweep)
     except SweepError as exc:
         ap.error(str(exc))
+    load_s = time.perf_counter() - started
     from .sweep_store import Store
 
     out = Path(args.out)
@@ -274,15 +280,14 @@ def main(argv: list[str] | None = None) -> int:
     if not args.resume or not (out / "sweep.toml").exists():
         shutil.copyfile(sweep.path, out / "sweep.toml")  # what produced these results
     progress = Progress(len(todo), enabled=not args.quiet)
-    facts: dict = {"computed_now": 0}
+    facts: dict = {"load_s": load_s, "computed_now": 0}
     code, error = 0, None
     _stop_on_sigterm()
     try:
         if todo:
-            facts = run_sweep(args, sweep, store, todo, progress)
+            facts.update(run_sweep(args, sweep, store, todo, progress, facts))
     except (KeyboardInterrupt, Stopped) as exc:
         code = exc.code if isinstance(exc, Stopped) else 130
-        facts = {**facts, "computed_now": progress.done}
     except OSError as exc:  # the scheduler cannot be reached
         code, error = 2, f"cannot use the Dask cluster: {exc}"
     except Exception as exc:  # noqa: BLE001 - a failed chunk: keep what finished, say what failed
@@ -297,6 +302,7 @@ def finish(sweep, store, args, facts: dict, kept: int, started: float, code: int
     """Merge what is on disk into results.parquet, write summary.md, figures and sweep.json."""
     from .sweep_report import box_plots, summary_markdown
 
+    t_finish = time.perf_counter()
     table, dropped = store.merge()
     rows = 0 if table is None else table.num_rows
     complete = rows == len(sweep.scenarios)
@@ -319,6 +325,7 @@ def finish(sweep, store, args, facts: dict, kept: int, started: float, code: int
             except ImportError:
                 say("figures skipped: matplotlib is not installed (pip install 'mr-suspension-hil[report]')")
     wall = time.perf_counter() - started
+    facts["finish_s"] = time.perf_counter() - t_finish  # merge, summary, figures
     simulated = facts.get("simulated_s", 0.0)
     record = {"name": sweep.name, "sweep_file": str(sweep.path), "scenarios": len(sweep.scenarios), "rows": rows,
               "complete": complete, "from_earlier_runs": kept, "dropped_rows": dropped, **facts,

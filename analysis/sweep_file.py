@@ -353,6 +353,8 @@ def _road_file(sweep: Sweep, name) -> Path | None:
         hint = f"did you mean {near!r}? " if near else ""
         raise SweepError(f"{where}: unknown road {name!r}; {hint}allowed: {', '.join(BUILTIN_ROADS)}, "
                          f"or a CSV file (relative to the sweep file)")
+    if not csv_path.is_file():
+        raise SweepError(f"{where}: {csv_path}: no such road file")
     return csv_path
 
 

@@ -1,0 +1,310 @@
+"""hil-sweep on a real Dask cluster (distributed.LocalCluster, two worker processes on 127.0.0.1):
+every row equals its single run, chunks and workers change nothing, resume runs only what is
+missing, Ctrl-C and SIGTERM keep the finished rows, and a bad sweep file exits 2 naming the key."""
+
+import json
+import math
+import os
+import signal
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pyarrow.parquet as pq
+import pytest
+
+from analysis import sweep as hil_sweep
+from analysis.sweep_file import PASSIVE, load_sweep
+from analysis.sweep_run import flat_metrics
+from controller.config import DEFAULT_CALIBRATION, load_calibration
+from plant_emulator.params import DEFAULT_PARAMETERS, load_parameters
+
+HERE = Path(__file__).resolve().parent
+ROOT = HERE.parent
+
+SWEEP = """\
+[sweep]
+name = "test"
+laws = ["pid", "skyhook", "sweep_plugin_law:StrokeDamping"]
+roads = ["bump2", "iso8608-B"]
+seeds = {seeds}
+speeds_kmh = [20]
+duration_s = 1.0
+rate_hz = 250
+
+[sweep.params]
+"body.mass_kg" = [1000.0, 1300.0]
+
+[sweep.calibration]
+"pid.p_v_per_m" = [50.0, 100.0]
+"""
+
+
+@pytest.fixture(scope="module")
+def cluster():
+    """Two single-threaded worker processes on loopback, shared by the tests of this module."""
+    from distributed import LocalCluster
+
+    sys.path.insert(0, str(HERE))  # the plug-in law's module, for this process and the workers it spawns
+    with LocalCluster(n_workers=2, processes=True, threads_per_worker=1, host="127.0.0.1", dashboard_address=None,
+                      env={"MR_HIL_THREADS": "1"}) as c:
+        yield c.scheduler_address
+    sys.path.remove(str(HERE))
+
+
+def write_sweep(tmp_path, seeds="[1, 2]", name="sweep.toml", text=SWEEP):
+    path = tmp_path / name
+    path.write_text(text.format(seeds=seeds))
+    return path
+
+
+def run(argv, cluster=None):
+    extra = ["--scheduler", cluster] if cluster else []
+    return hil_sweep.main([*argv, *extra, "--quiet"])
+
+
+def rows(out):
+    return pq.read_table(out / "results.parquet").to_pylist()
+
+
+def single_run(s, sweep):
+    """The scenario alone, as plant-emulator runs it (same road construction, same calls)."""
+    from analysis.closed_loop import run_law
+    from analysis.sweep_file import make_law
+    from plant_emulator.roads import make_road
+    from plant_emulator.simulate import simulate
+
+    params = load_parameters(overrides=dict(s.params_values)).replace(speed_kmh=s.speed_kmh)
+    road = make_road(s.road, speed_kmh=params.speed_kmh, duration_s=sweep.duration_s, seed=s.seed,
+                     wheelbase_m=params.wheelbase_m)
+    if s.law == PASSIVE:
+        return simulate(params, road, damper="passive", duration_s=sweep.duration_s)
+    cal = load_calibration(overrides=dict(s.calibration_values))
+    law = make_law(s.law, cal, 1)
+    return run_law(params, road, law, cal, rate_hz=sweep.rate_hz, duration_s=sweep.duration_s)[0]
+
+
+def assert_same_metrics(row, metrics):
+    for key, value in flat_metrics(metrics).items():
+        if value is None:
+            assert row[key] is None, key
+        else:
+            assert row[key] == pytest.approx(value, rel=1e-12, abs=0.0), key
+
+
+@pytest.fixture(scope="module")
+def full_run(cluster, tmp_path_factory):
+    """The test sweep, run once: its folder and the loaded sweep."""
+    tmp = tmp_path_factory.mktemp("sweep")
+    path = write_sweep(tmp)
+    assert run([str(path), "--out", str(tmp / "out"), "--chunk", "7"], cluster) == 0
+    return tmp / "out", load_sweep(path)
+
+
+def test_every_row_equals_its_single_run(full_run):
+    out, sweep = full_run
+    table = rows(out)
+    # bump2 once (not random), iso8608-B for 2 seeds; x 2 cars; passive + 3 laws x 2 calibrations
+    assert len(table) == len(sweep.scenarios) == 3 * 2 * (1 + 3 * 2)
+    assert [r["scenario_id"] for r in table] == [s.id for s in sweep.scenarios]
+    for row, s in zip(table, sweep.scenarios):
+        assert (row["law"], row["road"], row["seed"], row["speed_kmh"]) == (s.law, s.road, s.seed, 20.0)
+        assert row["params.body.mass_kg"] == dict(s.params_values)["body.mass_kg"]
+        assert row["calibration.pid.p_v_per_m"] == dict(s.calibration_values).get("pid.p_v_per_m")
+        assert_same_metrics(row, single_run(s, sweep).metrics())
+    assert {r["seed"] for r in table if r["road"] == "bump2"} == {None}
+    assert {r["rate_hz"] for r in table if r["law"] == PASSIVE} == {None}
+    record = json.loads((out / "sweep.json").read_text())
+    assert record["complete"] and record["computed_now"] == len(table) and record["workers"] == 2
+
+
+def test_rows_equal_plant_emulator_summaries(full_run, tmp_path):
+    """The command line's own numbers: plant-emulator with a parameter and calibration file."""
+    from plant_emulator.cli import main as plant_main
+
+    out, sweep = full_run
+    by_id = {r["scenario_id"]: r for r in rows(out)}
+    params_file = tmp_path / "car.toml"
+    params_file.write_text(DEFAULT_PARAMETERS.read_text().replace("mass_kg = 1100.0", "mass_kg = 1300.0"))
+    cal_file = tmp_path / "ecu.toml"
+    cal_file.write_text(DEFAULT_CALIBRATION.read_text().replace("p_v_per_m = 75.0", "p_v_per_m = 50.0"))
+    picks = [s for s in sweep.scenarios if dict(s.params_values)["body.mass_kg"] == 1300.0 and s.road == "iso8608-B"
+             and s.seed == 2 and (s.law == PASSIVE or (s.law == "pid" and dict(s.calibration_values)
+                                                       ["pid.p_v_per_m"] == 50.0))]
+    assert [s.law for s in picks] == [PASSIVE, "pid"]
+    for s in picks:
+        run_dir = tmp_path / s.law
+        argv = ["--road", "iso8608-B", "--seed", "2", "--speed", "20", "--duration", "1", "--params", str(params_file),
+                "--timeseries", "none", "--quiet", "--out", str(run_dir)]
+        if s.law != PASSIVE:
+            argv += ["--law", "pid", "--rate", "250", "--calibration", str(cal_file)]
+        assert plant_main(argv) == 0
+        assert_same_metrics(by_id[s.id], json.loads((run_dir / "summary.json").read_text())["metrics"])
+
+
+def test_chunks_and_workers_change_nothing(full_run, cluster, tmp_path):
+    out, sweep = full_run
+    assert run([str(sweep.path), "--out", str(tmp_path / "one"), "--chunk", "1", "--no-figures"], cluster) == 0
+    assert rows(tmp_path / "one") == rows(out)
+
+
+def test_summary_and_figures_compare_with_the_passive_car(full_run):
+    out, sweep = full_run
+    text = (out / "summary.md").read_text()
+    assert "## bump2" in text and "## iso8608-B" in text
+    table = rows(out)
+    passive = {r["plant_id"]: r["peak_heave_m"] for r in table if r["law"] == PASSIVE}
+    pid = [r["peak_heave_m"] / passive[r["plant_id"]] for r in table if r["law"] == "pid" and r["road"] == "bump2"]
+    lo, hi = np.percentile(pid, (10, 90))
+    section = text.split("## bump2")[1].split("## iso8608-B")[0]
+    line = next(x for x in section.splitlines() if x.startswith("| pid |"))
+    assert f"{np.median(pid):.3f} [{lo:.3f}, {hi:.3f}]" in line
+    for name in ("peak_heave", "wk_rms_accel", "tyre_load", "deflection"):
+        assert (out / "figures" / f"{name}.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_resume_runs_only_the_missing_scenarios(full_run, cluster, tmp_path):
+    out, sweep = full_run
+    folder = tmp_path / "grow"
+    first = write_sweep(tmp_path, seeds="[1]", name="first.toml")
+    assert run([str(first), "--out", str(folder), "--no-figures"], cluster) == 0
+    done_first = len(rows(folder))
+    with pytest.raises(SystemExit) as exc:  # a folder with results is never overwritten by accident
+        run([str(sweep.path), "--out", str(folder)], cluster)
+    assert exc.value.code == 2
+    assert run([str(sweep.path), "--out", str(folder), "--resume", "--no-figures"], cluster) == 0
+    record = json.loads((folder / "sweep.json").read_text())
+    assert record["from_earlier_runs"] == done_first and record["computed_now"] == len(sweep.scenarios) - done_first
+    assert rows(folder) == rows(out)
+    assert not (folder / "parts").exists()
+    assert run([str(sweep.path), "--out", str(folder), "--resume"], cluster) == 0  # nothing left: no work
+    assert json.loads((folder / "sweep.json").read_text())["computed_now"] == 0
+
+
+def test_rows_of_other_code_are_not_taken(full_run, cluster, tmp_path, monkeypatch):
+    """A scenario id includes the version of the code: after an edit of the plant, resume recomputes."""
+    import analysis.sweep_file as sf
+
+    out, sweep = full_run
+    folder = tmp_path / "edited"
+    assert run([str(sweep.path), "--out", str(folder), "--no-figures"], cluster) == 0
+    monkeypatch.setattr(sf, "code_version", lambda: "another-version")
+    assert run([str(sweep.path), "--out", str(folder), "--resume", "--no-figures"], cluster) == 0
+    record = json.loads((folder / "sweep.json").read_text())
+    assert record["from_earlier_runs"] == 0 and record["dropped_rows"] == len(sweep.scenarios)
+    assert record["computed_now"] == len(sweep.scenarios)
+
+
+def test_a_failing_chunk_exits_1_and_says_why(cluster, tmp_path, capsys):
+    path = write_sweep(tmp_path, text=SWEEP.replace('"sweep_plugin_law:StrokeDamping"', '"sweep_plugin_law:Broken"'))
+    assert run([str(path), "--out", str(tmp_path / "out"), "--no-figures"], cluster) == 1
+    assert "a chunk failed: RuntimeError: this law always fails" in capsys.readouterr().err
+    assert json.loads((tmp_path / "out" / "sweep.json").read_text())["error"]
+
+
+@pytest.mark.parametrize("signum, code", [(signal.SIGINT, 130), (signal.SIGTERM, 143)])
+def test_a_stopped_sweep_keeps_its_rows_and_resumes(cluster, tmp_path, signum, code):
+    """The whole command with its own local cluster (--workers 2): stopped after the first progress
+    line, it exits with 128 + the signal and keeps every finished chunk; --resume completes it."""
+    text = SWEEP.replace("duration_s = 1.0", "duration_s = 2.0").replace(
+        '"body.mass_kg" = [1000.0, 1300.0]', '"body.mass_kg" = [1000.0, 1050.0, 1100.0, 1150.0, 1200.0, 1300.0]')
+    path = write_sweep(tmp_path, seeds="[1, 2, 3, 4, 5]", text=text)
+    sweep = load_sweep(path)
+    out = tmp_path / "out"
+    env = dict(os.environ, CI="true", PYTHONPATH=os.pathsep.join([str(HERE), os.environ.get("PYTHONPATH", "")]))
+    proc = subprocess.Popen([sys.executable, "-m", "analysis.sweep", str(path), "--out", str(out), "--workers", "2",
+                             "--chunk", "2", "--no-figures"], cwd=ROOT, env=env, stderr=subprocess.PIPE, text=True)
+    try:
+        for line in proc.stderr:
+            if "scenarios (" in line and "%)" in line and not line.startswith(f"hil-sweep: {len(sweep.scenarios)}/"):
+                proc.send_signal(signum)
+                break
+        err = proc.stderr.read()
+        assert proc.wait(timeout=120) == code, err
+    finally:
+        proc.kill()
+        proc.wait()
+    kept = rows(out)
+    assert 0 < len(kept) < len(sweep.scenarios)
+    assert "run again with --resume" in err
+    assert run([str(path), "--out", str(out), "--resume", "--no-figures"], cluster) == 0
+    record = json.loads((out / "sweep.json").read_text())
+    assert record["from_earlier_runs"] == len(kept)
+    assert [r["scenario_id"] for r in rows(out)] == [s.id for s in sweep.scenarios]
+    again = rows(out)
+    by_id = {s.id: s for s in sweep.scenarios}
+    for row in again[:: max(1, len(again) // 6)]:
+        assert_same_metrics(row, single_run(by_id[row["scenario_id"]], sweep).metrics())
+
+
+BAD = [
+    ("", "no [sweep] table"),
+    ("[sweeps]\nname = 'x'\n", "[sweeps]: unknown table; a sweep file has one [sweep] table; did you mean [sweep]?"),
+    ("[sweep]\nlaws = ['pid']\nroads = ['bump1']\n", "[sweep] name is missing"),
+    ("[sweep]\nname = 'x'\nroads = ['bump1']\n", "[sweep] laws is missing"),
+    ("[sweep]\nname = 'x'\nlaws = []\nroads = ['bump1']\n", "[sweep] laws is empty"),
+    ("[sweep]\nname = 'x'\nlaws = 'pid'\nroads = ['bump1']\n", "[sweep] laws = 'pid': must be a non-empty list"),
+    ("[sweep]\nname = 'x'\nlaws = ['pdi']\nroads = ['bump1']\n", "[sweep] laws: unknown law 'pdi'; did you mean 'pid'?"),
+    ("[sweep]\nname = 'x'\nlaws = ['pid', 'pid']\nroads = ['bump1']\n", "[sweep] laws: 'pid' is listed twice"),
+    ("[sweep]\nname = 'x'\nlaws = ['nosuchmodule:Law']\nroads = ['bump1']\n", "cannot import plug-in law"),
+    ("[sweep]\nname = 'x'\nlaws = ['pid']\nroads = ['bump7']\n", "[sweep] roads: unknown road 'bump7'; did you mean"),
+    ("[sweep]\nname = 'x'\nlaws = ['pid']\nroads = ['missing.csv']\n", "missing.csv: no such road file"),
+    ("[sweep]\nname = 'x'\nlaw = ['pid']\nroads = ['bump1']\n", "[sweep] law: unknown key; did you mean laws?"),
+    ("[sweep]\nname = 'x'\nlaws = ['pid']\nroads = ['bump1']\nseeds = [1.5]\n", "[sweep] seeds: 1.5 is not an integer"),
+    ("[sweep]\nname = 'x'\nlaws = ['pid']\nroads = ['bump1']\nspeeds_kmh = [10, -5]\n",
+     "[sweep] speeds_kmh = -5: must be a positive number of km/h"),
+    ("[sweep]\nname = 'x'\nlaws = ['pid']\nroads = ['bump1']\nduration_s = 'long'\n",
+     "[sweep] duration_s = 'long': must be a positive number"),
+    ("[sweep]\nname = 'x'\nlaws = ['pid']\nroads = ['bump1']\nrate_hz = 300\n",
+     "[sweep] rate_hz: controller rate 300 Hz must divide the plant rate 1000 Hz"),
+    ("[sweep]\nname = 'x'\nlaws = ['pid']\nroads = ['bump1']\n[sweep.params]\n'body.mass' = [1000.0]\n",
+     "[sweep.params] parameter override 'body.mass': unknown key; did you mean 'body.mass_kg'?"),
+    ("[sweep]\nname = 'x'\nlaws = ['pid']\nroads = ['bump1']\n[sweep.params]\n'body.mass_kg' = [1000.0, -1.0]\n",
+     "[sweep.params] parameter override 'body.mass_kg' = -1.0 must be positive"),
+    ("[sweep]\nname = 'x'\nlaws = ['pid']\nroads = ['bump1']\n[sweep.params]\n'body.mass_kg' = []\n",
+     "[sweep.params] 'body.mass_kg' is empty"),
+    ("[sweep]\nname = 'x'\nlaws = ['pid']\nroads = ['bump1']\n[sweep.calibration]\n'pid.p_v_per_mm' = [1.0]\n",
+     "[sweep.calibration] calibration override 'pid.p_v_per_mm': unknown key; did you mean 'pid.p_v_per_m'?"),
+    ("[sweep]\nname = 'x'\nlaws = ['pid']\nroads = ['bump1']\n[sweep.calibration]\npid.voltage_map = ['abs', 'both']\n",
+     "calibration override 'pid.voltage_map' = 'both'; allowed: abs, one-sided"),
+    ("[sweep]\nname = 'x'\nlaws = ['pid']\nroads = ['bump1']\nspeeds_kmh = [10]\n[sweep.params]\n"
+     "'vehicle.speed_kmh' = [20.0]\n", "give the speed in speeds_kmh or in [sweep.params] 'vehicle.speed_kmh'"),
+    ("[sweep]\nname = 'x'\nlaws = ['pid']\nroads = ['bump1']\nparams_file = 'nope.toml'\n", "no such parameter file"),
+    ("[sweep\n", "not valid TOML"),
+]
+
+
+@pytest.mark.parametrize("text, message", BAD)
+def test_a_bad_sweep_file_exits_2_naming_the_key(tmp_path, capsys, text, message):
+    path = tmp_path / "bad.toml"
+    path.write_text(text)
+    with pytest.raises(SystemExit) as exc:
+        hil_sweep.main([str(path), "--out", str(tmp_path / "out")])
+    assert exc.value.code == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err[-1].startswith(f"hil-sweep: error: {path}: ") and message in err[-1], err[-1]
+    assert not (tmp_path / "out").exists()  # refused before anything is written
+
+
+def test_an_unreachable_scheduler_exits_2(tmp_path, capsys):
+    import socket
+
+    import dask
+
+    with socket.socket() as sock:  # a port nobody listens on
+        sock.bind(("127.0.0.1", 0))
+        port = sock.getsockname()[1]
+    path = write_sweep(tmp_path, text=SWEEP.replace('"sweep_plugin_law:StrokeDamping", ', ""))
+    with dask.config.set({"distributed.comm.timeouts.connect": "1s"}):
+        code = hil_sweep.main([str(path), "--out", str(tmp_path / "out"), "--quiet",
+                               "--scheduler", f"tcp://127.0.0.1:{port}"])
+    assert code == 2
+    assert "cannot use the Dask cluster" in capsys.readouterr().err
+
+
+def test_the_shipped_example_sweep_is_valid():
+    sweep = load_sweep(ROOT / "sweeps" / "robustness.toml")
+    assert sweep.counts()[PASSIVE] * 4 * 3 == sum(n for law, n in sweep.counts().items() if law != PASSIVE)
+    assert math.isclose(sum(1 for s in sweep.scenarios if s.road == "bump1") * 3,
+                        sum(1 for s in sweep.scenarios if s.road == "iso8608-C"))
