@@ -227,7 +227,7 @@ def run_sweep(args, sweep, store, todo, progress: Progress, facts: dict) -> dict
         progress.started = time.perf_counter()
         t2 = time.perf_counter()
         futures = [engine.client.submit(run_chunk, c, pure=False) for c in chunks]
-        busy = {"roads_s": 0.0, "kernel_s": 0.0, "metrics_s": 0.0}
+        busy = {"roads_s": 0.0, "kernel_s": 0.0, "metrics_s": 0.0, "cpu_s": 0.0}
         store_s = 0.0
         try:
             for future, result in as_completed(futures, with_results=True):

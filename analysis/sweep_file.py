@@ -109,6 +109,7 @@ class Sweep:
     params: dict[str, list]
     calibration: dict[str, list]
     scenarios: list[Scenario]
+    calibrations: list = field(default_factory=list)  # [(swept values, Calibration)] of the grid
 
     @property
     def road_settings(self) -> dict:
@@ -374,6 +375,7 @@ def _grid(sweep: Sweep) -> list[Scenario]:
     from dataclasses import replace
 
     cars, cals = _cars(sweep), _calibrations(sweep)
+    sweep.calibrations = cals
     version = code_version()
     shared = {"code": version, "dt_s": sweep.dt_s, "duration_s": sweep.duration_s,
               "params_file": _file_digest(sweep.params_file), "calibration_file": _file_digest(sweep.calibration_file)}

@@ -34,7 +34,7 @@ class Chunk:
 class ChunkResult:
     ids: list[str]
     rows: list[dict]  # per scenario: duration_s and the flattened metrics
-    seconds: dict  # roads_s, kernel_s, metrics_s: where the worker's time went
+    seconds: dict  # roads_s, kernel_s, metrics_s: where the worker's time went; cpu_s: its CPU time
     worker_pid: int
 
 
@@ -99,8 +99,8 @@ def stacked_calibration(cals: list):
         if f.name == "damper":
             changes["damper"] = replace(first.damper, **{g.name: np.array([getattr(d, g.name) for d in values])[:, None]
                                                         for g in fields(first.damper)})
-        elif isinstance(values[0], float):
-            changes[f.name] = np.array(values)[:, None]
+        elif all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in values):
+            changes[f.name] = np.array(values, dtype=float)[:, None]
         elif any(v != values[0] for v in values):
             raise ValueError(f"calibration {f.name} differs within one batch: {sorted(set(values))}")
     return first.replace(**changes)
@@ -138,7 +138,7 @@ def run_chunk(chunk: Chunk, threads: int = 1) -> ChunkResult:
     """Rows of a chunk. threads: how many threads the batch kernels may use here (1 on a Dask
     worker: the workers are the parallelism)."""
     os.environ["MR_HIL_THREADS"] = str(threads)  # read by plant_emulator.simulate.worker_threads at each run
-    t0 = time.perf_counter()
+    t0, cpu0 = time.perf_counter(), time.process_time()
     roads = [road_of(s, chunk.road_settings) for s in chunk.scenarios]
     t1 = time.perf_counter()
     run = run_batch(chunk, roads)
@@ -147,7 +147,8 @@ def run_chunk(chunk: Chunk, threads: int = 1) -> ChunkResult:
     rows = [{"duration_s": duration, **flat_metrics(run.metrics(b))} for b in range(len(roads))]
     t3 = time.perf_counter()
     return ChunkResult([s.id for s in chunk.scenarios], rows,
-                       {"roads_s": t1 - t0, "kernel_s": t2 - t1, "metrics_s": t3 - t2}, os.getpid())
+                       {"roads_s": t1 - t0, "kernel_s": t2 - t1, "metrics_s": t3 - t2,
+                        "cpu_s": time.process_time() - cpu0}, os.getpid())
 
 
 def warm_kernels() -> dict:

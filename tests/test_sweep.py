@@ -308,3 +308,75 @@ def test_the_shipped_example_sweep_is_valid():
     assert sweep.counts()[PASSIVE] * 4 * 3 == sum(n for law, n in sweep.counts().items() if law != PASSIVE)
     assert math.isclose(sum(1 for s in sweep.scenarios if s.road == "bump1") * 3,
                         sum(1 for s in sweep.scenarios if s.road == "iso8608-C"))
+
+
+# Robust tuning ------------------------------------------------------------------------------
+
+SMALL_PID = {"pid_p": [25, 75], "pid_i": [0, 30], "pid_d": [0.5, 2]}
+
+
+@pytest.fixture
+def small_search(monkeypatch):
+    from analysis import tuning
+
+    monkeypatch.setitem(tuning.SEARCH, "pid", dict(SMALL_PID))
+    monkeypatch.setattr(tuning, "REFINE_FACTORS", (0.8, 1.0))
+    return tuning
+
+
+def test_the_two_bumps_as_scenarios_give_the_two_bump_cost(small_search, params):
+    tuning = small_search
+    cal = load_calibration()
+    default = tuning.Tuner(params, cal)
+    explicit = tuning.Tuner(params, cal, scenarios=list(default.scenarios))
+    candidates = [{"pid_p": 75.0, "pid_i": 0.0, "pid_d": 2.0}, {"pid_p": 30.0, "pid_i": 10.0, "pid_d": 1.0}]
+    assert np.array_equal(default.costs("pid", candidates), explicit.costs("pid", candidates))
+
+
+@pytest.mark.parametrize("quantile", [None, 1.0])
+def test_robust_cost_is_the_criterion_over_single_runs(small_search, tmp_path, quantile):
+    """The batched search's J of the gains it chose equals J rebuilt from single runs, scenario by scenario."""
+    from analysis.closed_loop import run_law
+    from plant_emulator.simulate import simulate
+
+    tuning = small_search
+    text = SWEEP.replace('laws = ["pid", "skyhook", "sweep_plugin_law:StrokeDamping"]', 'laws = ["pid"]').replace(
+        '"pid.p_v_per_m" = [50.0, 100.0]', '"damper_model.sigma_b_n_s_per_m_v" = [1000.0, 1500.0]')
+    sweep = load_sweep(write_sweep(tmp_path, seeds="[3]", text=text))
+    scenarios = tuning.sweep_scenarios(sweep, "pid")
+    assert len(scenarios) == 2 * 2 * 2  # (bump2, iso8608-B seed 3) x 2 cars x 2 damper models
+    tuner = tuning.Tuner(load_parameters(), load_calibration(), sweep.rate_hz, scenarios=scenarios,
+                         quantile=quantile, dt_s=sweep.dt_s)
+    result = tuner.tune("pid")
+    gains = tuning.fields_of(result.gains)
+    J = []
+    for s in scenarios:
+        passive = simulate(s.params, s.road, damper="passive", duration_s=s.duration_s)
+        run = run_law(s.params, s.road, "pid", s.cal.replace(**gains), rate_hz=sweep.rate_hz,
+                      duration_s=s.duration_s)[0]
+        (p0,), (w0,) = tuning.comfort_terms(passive)
+        (p,), (w,) = tuning.comfort_terms(run)
+        J.append(0.5 * p / p0 + 0.5 * w / w0)
+    expected = np.mean(J) if quantile is None else np.max(J)
+    assert result.cost == pytest.approx(expected, rel=1e-12)
+
+
+def test_a_sweep_that_sweeps_a_tuned_gain_is_refused(small_search, tmp_path):
+    from analysis.sweep_file import SweepError
+
+    sweep = load_sweep(write_sweep(tmp_path))
+    with pytest.raises(SweepError, match=r"\[sweep.calibration\] pid.p_v_per_m: the tuner chooses these gains"):
+        small_search.sweep_scenarios(sweep, "pid")
+
+
+def test_robust_tuning_on_dask_compares_both_gain_sets(small_search, cluster, tmp_path, capsys):
+    text = SWEEP.replace('"pid.p_v_per_m" = [50.0, 100.0]', '"pid.d_v_s_per_m" = [2.0]').replace(
+        '"pid.d_v_s_per_m" = [2.0]', "").replace("[sweep.calibration]", "")
+    path = write_sweep(tmp_path, seeds="[1]", text=text)
+    assert small_search.main(["--law", "pid", "--sweep", str(path), "--quantile", "0.9", "--scheduler", cluster]) == 0
+    out = capsys.readouterr().out
+    assert "robust gains P" in out and "J (q0.9 over 4 scenarios)" in out
+    table = out.split("under both criteria")[1]
+    for label in ("paper gains", "tuned on the two bumps", "tuned on the sweep (q0.9)"):
+        assert label in table
+    assert "robust against two-bump gains: P" in out
