@@ -11,18 +11,25 @@ of plant-emulator's summary.json), DIR/summary.md, DIR/figures/*.png, DIR/sweep.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import math
 import os
 import shutil
 import signal
 import sys
+import threading
 import time
 from pathlib import Path
 
 from .sweep_file import PASSIVE, SweepError, load_sweep
 
 EXIT_INTERRUPTED = {signal.SIGINT: 130, signal.SIGTERM: 143}
+# A local cluster without a dashboard needs no statistical profile of its tasks and no fine-grained
+# system monitor: what they cost is CPU taken from the sweep (idle 2-worker cluster, measured:
+# 0.074 CPU-s per s with dask's defaults, 0.041 with these).
+QUIET_CLUSTER = {"distributed.worker.profile.enabled": False, "distributed.admin.system-monitor.interval": "5s",
+                 "distributed.worker.memory.monitor-interval": "1s"}
 
 EPILOG = """\
 the sweep file (TOML; every list is one axis of the grid):
@@ -154,6 +161,28 @@ class Progress:
             self.stream.flush()
 
 
+def _silence_distributed_logs() -> None:
+    import logging
+
+    logging.getLogger("distributed").setLevel(logging.CRITICAL)
+
+
+@contextlib.contextmanager
+def _workers_ignore_ctrl_c():
+    """Worker processes started in here ignore SIGINT (an ignored signal stays ignored across exec,
+    and asyncio then installs no handler of its own): Ctrl-C in a terminal reaches the whole
+    process group, and it is this process that stops the sweep and closes the cluster in order.
+    A Ctrl-C while the cluster starts (a second or two) is not seen."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    previous = signal.signal(signal.SIGINT, signal.SIG_IGN)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGINT, previous)
+
+
 class Engine:
     """A Dask client: on a local cluster of single-threaded worker processes bound to 127.0.0.1,
     or on an existing scheduler."""
@@ -170,14 +199,29 @@ class Engine:
         if self.scheduler:  # the connect timeout is dask's (distributed.comm.timeouts.connect)
             self.client = Client(self.scheduler)
         else:
+            import dask
+
             dashboard = None if self.dashboard_port is None else f"127.0.0.1:{self.dashboard_port}"
-            self.cluster = LocalCluster(n_workers=self.workers, processes=True, threads_per_worker=1,
-                                        host="127.0.0.1", dashboard_address=dashboard,
-                                        silence_logs=logging.ERROR, env={"MR_HIL_THREADS": "1"})
+            # Dask fixes glibc's trim threshold in its workers, which also stops glibc adapting its mmap
+            # threshold: every temporary array of the metrics is then mapped and faulted in afresh
+            # (measured: 17 % more CPU per scenario). Our workers hold no long-lived heap to trim.
+            environ = {k: v for k, v in dask.config.get("distributed.nanny.pre-spawn-environ").items()
+                       if k != "MALLOC_TRIM_THRESHOLD_"}
+            quiet = {} if dashboard else QUIET_CLUSTER
+            with dask.config.set({"distributed.nanny.pre-spawn-environ": environ, **quiet}), _workers_ignore_ctrl_c():
+                self.cluster = LocalCluster(n_workers=self.workers, processes=True, threads_per_worker=1,
+                                            host="127.0.0.1", dashboard_address=dashboard,
+                                            silence_logs=logging.ERROR, env={"MR_HIL_THREADS": "1"})
             self.client = Client(self.cluster)
         return self
 
-    def __exit__(self, *exc) -> None:
+    def __exit__(self, kind, value, traceback) -> None:
+        if kind is not None and self.cluster is not None and self.client is not None:
+            # stopping on purpose (Ctrl-C, a failed chunk): the local workers need not log that their
+            # scheduler went away mid-heartbeat
+            with contextlib.suppress(Exception):
+                self.client.run(_silence_distributed_logs)
+                self.client.run_on_scheduler(_silence_distributed_logs)
         for closing in (self.client, self.cluster):
             if closing is not None:
                 try:
@@ -227,25 +271,41 @@ def run_sweep(args, sweep, store, todo, progress: Progress, facts: dict) -> dict
         progress.started = time.perf_counter()
         t2 = time.perf_counter()
         futures = [engine.client.submit(run_chunk, c, pure=False) for c in chunks]
-        busy = {"roads_s": 0.0, "kernel_s": 0.0, "metrics_s": 0.0, "cpu_s": 0.0}
+        busy: dict[str, float] = {}
         store_s = 0.0
+        cpu0 = cpu_seconds()
         try:
             for future, result in as_completed(futures, with_results=True):
                 t = time.perf_counter()
                 store.write_part(result.ids, result.rows)
                 store_s += time.perf_counter() - t
-                for k in busy:
-                    busy[k] += result.seconds[k]
+                for k, v in result.seconds.items():
+                    busy[k] = busy.get(k, 0.0) + v
                 progress.update(len(result.ids), sum(r["duration_s"] for r in result.rows))
         finally:
             facts["compute_s"] = time.perf_counter() - t2
             facts["computed_now"] = progress.done
             facts["simulated_s"] = progress.simulated_s
             facts["profile"] = {**busy, "store_s": store_s}
+            facts["cpu_s"] = cpu_seconds() - cpu0  # this process and its children: the scheduler, nannies, workers
             pending = [f for f in futures if not f.done()]
             if pending:
                 engine.client.cancel(pending)
     return facts
+
+
+def cpu_seconds() -> float:
+    """CPU time of this process and of its live children (a local cluster's nannies and workers)."""
+    import psutil
+
+    me = psutil.Process()
+    total = sum(me.cpu_times()[:2])
+    for child in me.children(recursive=True):
+        try:
+            total += sum(child.cpu_times()[:2])
+        except psutil.Error:  # gone meanwhile
+            pass
+    return total
 
 
 def _stop_on_sigterm() -> None:

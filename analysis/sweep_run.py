@@ -34,7 +34,7 @@ class Chunk:
 class ChunkResult:
     ids: list[str]
     rows: list[dict]  # per scenario: duration_s and the flattened metrics
-    seconds: dict  # roads_s, kernel_s, metrics_s: where the worker's time went; cpu_s: its CPU time
+    seconds: dict  # {roads,kernel,metrics}_s and _cpu_s: where the worker's time went, wall and CPU
     worker_pid: int
 
 
@@ -138,17 +138,19 @@ def run_chunk(chunk: Chunk, threads: int = 1) -> ChunkResult:
     """Rows of a chunk. threads: how many threads the batch kernels may use here (1 on a Dask
     worker: the workers are the parallelism)."""
     os.environ["MR_HIL_THREADS"] = str(threads)  # read by plant_emulator.simulate.worker_threads at each run
-    t0, cpu0 = time.perf_counter(), time.process_time()
+    marks = [(time.perf_counter(), time.thread_time())]
     roads = [road_of(s, chunk.road_settings) for s in chunk.scenarios]
-    t1 = time.perf_counter()
+    marks.append((time.perf_counter(), time.thread_time()))
     run = run_batch(chunk, roads)
-    t2 = time.perf_counter()
+    marks.append((time.perf_counter(), time.thread_time()))
     duration = float(run.t[-1])
     rows = [{"duration_s": duration, **flat_metrics(run.metrics(b))} for b in range(len(roads))]
-    t3 = time.perf_counter()
-    return ChunkResult([s.id for s in chunk.scenarios], rows,
-                       {"roads_s": t1 - t0, "kernel_s": t2 - t1, "metrics_s": t3 - t2,
-                        "cpu_s": time.process_time() - cpu0}, os.getpid())
+    marks.append((time.perf_counter(), time.thread_time()))
+    seconds = {}
+    for phase, (start, end) in zip(("roads", "kernel", "metrics"), zip(marks, marks[1:])):
+        seconds[f"{phase}_s"] = end[0] - start[0]  # wall time
+        seconds[f"{phase}_cpu_s"] = end[1] - start[1]  # this thread's CPU time (what a busy machine leaves)
+    return ChunkResult([s.id for s in chunk.scenarios], rows, seconds, os.getpid())
 
 
 def warm_kernels() -> dict:
