@@ -68,8 +68,16 @@ examples:
 """
 
 
-class Stopped(Exception):
-    """Ctrl-C or SIGTERM: stop cleanly, keep what finished."""
+class ClusterUnavailable(RuntimeError):
+    """--scheduler names no reachable Dask scheduler."""
+
+
+class ChunkFailed(RuntimeError):
+    """A task raised: the sweep stops, what finished is kept."""
+
+
+class Stopped(BaseException):
+    """Ctrl-C or SIGTERM: stop cleanly, keep what finished (a BaseException, as KeyboardInterrupt)."""
 
     def __init__(self, signum: int):
         super().__init__(signal.Signals(signum).name)
@@ -162,9 +170,12 @@ class Progress:
 
 
 def _silence_distributed_logs() -> None:
+    """Stopping on purpose: the scheduler and workers need not report, at any level, the comms that
+    the stop closes under them."""
     import logging
 
-    logging.getLogger("distributed").setLevel(logging.CRITICAL)
+    for name in ["distributed", *(n for n in logging.root.manager.loggerDict if n.startswith("distributed."))]:
+        logging.getLogger(name).setLevel(logging.CRITICAL + 1)
 
 
 @contextlib.contextmanager
@@ -197,7 +208,10 @@ class Engine:
         from distributed import Client, LocalCluster
 
         if self.scheduler:  # the connect timeout is dask's (distributed.comm.timeouts.connect)
-            self.client = Client(self.scheduler)
+            try:
+                self.client = Client(self.scheduler)
+            except (OSError, ValueError) as exc:  # unreachable, or not an address
+                raise ClusterUnavailable(f"cannot reach the Dask scheduler at {self.scheduler}: {exc}") from None
         else:
             import dask
 
@@ -216,18 +230,22 @@ class Engine:
         return self
 
     def __exit__(self, kind, value, traceback) -> None:
-        if kind is not None and self.cluster is not None and self.client is not None:
-            # stopping on purpose (Ctrl-C, a failed chunk): the local workers need not log that their
-            # scheduler went away mid-heartbeat
-            with contextlib.suppress(Exception):
-                self.client.run(_silence_distributed_logs)
-                self.client.run_on_scheduler(_silence_distributed_logs)
+        if kind is not None:
+            self.quiet()
         for closing in (self.client, self.cluster):
             if closing is not None:
                 try:
                     closing.close()
                 except Exception:  # noqa: BLE001 - a worker already gone (Ctrl-C reached it too) is no error here
                     pass
+
+    def quiet(self) -> None:
+        """Before stopping a local cluster early (Ctrl-C, a failed chunk): no log of the shutdown."""
+        if self.cluster is None or self.client is None:
+            return
+        with contextlib.suppress(Exception):
+            self.client.run(_silence_distributed_logs)
+            self.client.run_on_scheduler(_silence_distributed_logs)
 
     def worker_addresses(self) -> list[str]:
         return sorted(self.client.scheduler_info(n_workers=-1)["workers"])
@@ -275,7 +293,14 @@ def run_sweep(args, sweep, store, todo, progress: Progress, facts: dict) -> dict
         store_s = 0.0
         cpu0 = cpu_seconds()
         try:
-            for future, result in as_completed(futures, with_results=True):
+            chunk_of = {f.key: c for f, c in zip(futures, chunks)}
+            for future in as_completed(futures):
+                try:
+                    result = future.result()
+                except Exception as exc:  # noqa: BLE001 - the task's own error, raised here
+                    c = chunk_of[future.key]
+                    raise ChunkFailed(f"a chunk failed (law {c.law}, {len(c.scenarios)} scenarios from "
+                                      f"{c.scenarios[0].road}): {type(exc).__name__}: {exc}") from exc
                 t = time.perf_counter()
                 store.write_part(result.ids, result.rows)
                 store_s += time.perf_counter() - t
@@ -290,6 +315,7 @@ def run_sweep(args, sweep, store, todo, progress: Progress, facts: dict) -> dict
             facts["cpu_s"] = cpu_seconds() - cpu0  # this process and its children: the scheduler, nannies, workers
             pending = [f for f in futures if not f.done()]
             if pending:
+                engine.quiet()
                 engine.client.cancel(pending)
     return facts
 
@@ -337,8 +363,7 @@ def main(argv: list[str] | None = None) -> int:
     say(f"{sweep.name}: {len(sweep.scenarios)} scenarios ({', '.join(f'{n} {law}' for law, n in sweep.counts().items())})"
         + (f"; {kept} already in {out}" if args.resume else ""))
     out.mkdir(parents=True, exist_ok=True)
-    if not args.resume or not (out / "sweep.toml").exists():
-        shutil.copyfile(sweep.path, out / "sweep.toml")  # what produced these results
+    shutil.copyfile(sweep.path, out / "sweep.toml")  # what produced these results
     progress = Progress(len(todo), enabled=not args.quiet)
     facts: dict = {"load_s": load_s, "computed_now": 0}
     code, error = 0, None
@@ -348,10 +373,10 @@ def main(argv: list[str] | None = None) -> int:
             facts.update(run_sweep(args, sweep, store, todo, progress, facts))
     except (KeyboardInterrupt, Stopped) as exc:
         code = exc.code if isinstance(exc, Stopped) else 130
-    except OSError as exc:  # the scheduler cannot be reached
-        code, error = 2, f"cannot use the Dask cluster: {exc}"
-    except Exception as exc:  # noqa: BLE001 - a failed chunk: keep what finished, say what failed
-        code, error = 1, f"a chunk failed: {type(exc).__name__}: {exc}"
+    except ClusterUnavailable as exc:
+        code, error = 2, str(exc)
+    except ChunkFailed as exc:
+        code, error = 1, str(exc)
     finally:
         progress.close()
         signal.signal(signal.SIGTERM, signal.SIG_DFL)

@@ -310,32 +310,23 @@ def _file_digest(p: Path | None) -> str | None:
     return None if p is None else hashlib.sha256(p.read_bytes()).hexdigest()
 
 
-def _cars(sweep: Sweep) -> list[tuple[tuple, object]]:
-    """Every combination of the swept parameters, loaded and checked: [(values, CarParameters)]."""
+def _combinations(sweep: Sweep, section: str) -> list[tuple[tuple, object]]:
+    """Every combination of the values swept in [sweep.params] or [sweep.calibration], loaded and
+    checked like a file's own values: [(((key, value), ...), CarParameters or Calibration)]."""
+    from controller.config import CalibrationError, load_calibration
     from plant_emulator.params import ParameterError, load_parameters
 
-    keys = list(sweep.params)
+    swept, load, base, error = {
+        "params": (sweep.params, load_parameters, sweep.params_file, ParameterError),
+        "calibration": (sweep.calibration, load_calibration, sweep.calibration_file, CalibrationError),
+    }[section]
     out = []
-    for combo in itertools.product(*sweep.params.values()):
-        values = tuple(zip(keys, combo))
+    for combo in itertools.product(*swept.values()):
+        values = tuple(zip(swept, combo))
         try:
-            out.append((values, load_parameters(sweep.params_file, overrides=dict(values))))
-        except ParameterError as exc:
-            raise SweepError(f"{sweep.path}: [sweep{'.params' if values else ''}] {exc}") from None
-    return out
-
-
-def _calibrations(sweep: Sweep) -> list[tuple[tuple, object]]:
-    from controller.config import CalibrationError, load_calibration
-
-    keys = list(sweep.calibration)
-    out = []
-    for combo in itertools.product(*sweep.calibration.values()):
-        values = tuple(zip(keys, combo))
-        try:
-            out.append((values, load_calibration(sweep.calibration_file, overrides=dict(values))))
-        except CalibrationError as exc:
-            raise SweepError(f"{sweep.path}: [sweep{'.calibration' if values else ''}] {exc}") from None
+            out.append((values, load(base, overrides=dict(values))))
+        except error as exc:
+            raise SweepError(f"{sweep.path}: [sweep{'.' + section if values else ''}] {exc}") from None
     return out
 
 
@@ -374,7 +365,7 @@ def _grid(sweep: Sweep) -> list[Scenario]:
     with each calibration."""
     from dataclasses import replace
 
-    cars, cals = _cars(sweep), _calibrations(sweep)
+    cars, cals = _combinations(sweep, "params"), _combinations(sweep, "calibration")
     sweep.calibrations = cals
     version = code_version()
     shared = {"code": version, "dt_s": sweep.dt_s, "duration_s": sweep.duration_s,

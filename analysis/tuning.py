@@ -338,7 +338,7 @@ def main(argv=None) -> int:
 
 def tune_on_sweep(ap, args, params, cal, say) -> TuneResult:
     """Robust tune over the sweep on Dask, the two-bump tune, and both under both criteria."""
-    from .sweep import Engine
+    from .sweep import ClusterUnavailable, Engine
     from .sweep_file import SweepError, load_sweep
 
     try:
@@ -347,7 +347,11 @@ def tune_on_sweep(ap, args, params, cal, say) -> TuneResult:
     except SweepError as exc:
         ap.error(str(exc))
     rate = args.rate or sweep.rate_hz
-    with Engine(args.workers, args.scheduler) as engine:
+    try:
+        engine = Engine(args.workers, args.scheduler).__enter__()
+    except ClusterUnavailable as exc:
+        ap.error(str(exc))
+    with engine:
         engine.warm()
         client = engine.client
         spread = lambda fn, batches: client.gather(client.map(fn, batches, pure=False))  # noqa: E731

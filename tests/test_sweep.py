@@ -199,7 +199,8 @@ def test_rows_of_other_code_are_not_taken(full_run, cluster, tmp_path, monkeypat
 def test_a_failing_chunk_exits_1_and_says_why(cluster, tmp_path, capsys):
     path = write_sweep(tmp_path, text=SWEEP.replace('"sweep_plugin_law:StrokeDamping"', '"sweep_plugin_law:Broken"'))
     assert run([str(path), "--out", str(tmp_path / "out"), "--no-figures"], cluster) == 1
-    assert "a chunk failed: RuntimeError: this law always fails" in capsys.readouterr().err
+    err = capsys.readouterr().err
+    assert "a chunk failed (law sweep_plugin_law:Broken, " in err and "RuntimeError: this law always fails" in err
     assert json.loads((tmp_path / "out" / "sweep.json").read_text())["error"]
 
 
@@ -291,6 +292,7 @@ def test_an_unreachable_scheduler_exits_2(tmp_path, capsys):
     import socket
 
     import dask
+    import distributed  # noqa: F401 - its config defaults loaded first, so leaving the override below keeps them
 
     with socket.socket() as sock:  # a port nobody listens on
         sock.bind(("127.0.0.1", 0))
@@ -300,7 +302,7 @@ def test_an_unreachable_scheduler_exits_2(tmp_path, capsys):
         code = hil_sweep.main([str(path), "--out", str(tmp_path / "out"), "--quiet",
                                "--scheduler", f"tcp://127.0.0.1:{port}"])
     assert code == 2
-    assert "cannot use the Dask cluster" in capsys.readouterr().err
+    assert f"cannot reach the Dask scheduler at tcp://127.0.0.1:{port}" in capsys.readouterr().err
 
 
 def test_the_shipped_example_sweep_is_valid():
