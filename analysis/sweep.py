@@ -236,7 +236,7 @@ class Engine:
             if closing is not None:
                 try:
                     closing.close()
-                except Exception:  # noqa: BLE001 - a worker already gone (Ctrl-C reached it too) is no error here
+                except Exception:  # noqa: BLE001 - closing what is already half gone (a stop) is no error here
                     pass
 
     def quiet(self) -> None:
@@ -317,6 +317,8 @@ def run_sweep(args, sweep, store, todo, progress: Progress, facts: dict) -> dict
             if pending:
                 engine.quiet()
                 engine.client.cancel(pending)
+            t3 = time.perf_counter()
+    facts["close_s"] = time.perf_counter() - t3
     return facts
 
 
