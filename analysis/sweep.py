@@ -405,7 +405,7 @@ def finish(sweep, store, args, facts: dict, kept: int, started: float, code: int
         grid += [f"Swept parameters: {', '.join(f'`{k}` {v}' for k, v in sweep.params.items())}."] if sweep.params else []
         grid += [f"Swept calibration: {', '.join(f'`{k}` {v}' for k, v in sweep.calibration.items())}."] \
             if sweep.calibration else []
-        (store.dir / "summary.md").write_text(summary_markdown(sweep, table, complete, grid), encoding="utf-8")
+        (store.dir / "summary.md").write_text(summary_markdown(sweep, table, complete, grid, store.dir), encoding="utf-8")
         if not args.no_figures:
             try:
                 figures = box_plots(sweep, table, store.dir / "figures")

@@ -67,11 +67,11 @@ def _spread(x: np.ndarray, fmt: str) -> str:
     return f"{med:{fmt}}" if x.size == 1 or lo == hi else f"{med:{fmt}} [{lo:{fmt}}, {hi:{fmt}}]"
 
 
-def summary_markdown(sweep: Sweep, table: pa.Table, complete: bool, facts: list[str]) -> str:
+def summary_markdown(sweep: Sweep, table: pa.Table, complete: bool, facts: list[str], out_dir: Path) -> str:
     lines = [f"# Sweep `{sweep.name}`", ""]
     if not complete:
         lines += [f"**Incomplete**: {table.num_rows} of {len(sweep.scenarios)} scenarios "
-                  f"(run `hil-sweep {sweep.path.name} --out DIR --resume` to finish).", ""]
+                  f"(`hil-sweep {sweep.path} --out {out_dir} --resume` finishes it).", ""]
     lines += facts + [""]
     lines += ["Each cell: median [p10, p90] over the road's seeds, speeds, cars and calibrations. "
               "\"vs passive\" is each scenario's value over the passive car's on the same road, seed, speed "

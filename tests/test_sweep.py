@@ -229,6 +229,7 @@ def test_a_stopped_sweep_keeps_its_rows_and_resumes(cluster, tmp_path, signum, c
     kept = rows(out)
     assert 0 < len(kept) < len(sweep.scenarios)
     assert "run again with --resume" in err
+    assert f"**Incomplete**: {len(kept)} of {len(sweep.scenarios)} scenarios" in (out / "summary.md").read_text()
     assert run([str(path), "--out", str(out), "--resume", "--no-figures"], cluster) == 0
     record = json.loads((out / "sweep.json").read_text())
     assert record["from_earlier_runs"] == len(kept)
