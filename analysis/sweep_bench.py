@@ -122,7 +122,7 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(prog="python -m analysis.sweep_bench", description=__doc__.split("\n\n")[0])
     ap.add_argument("--scenarios", type=int, default=1024, help="sweep size (a multiple of 64; default 1024)")
     ap.add_argument("--repeat", type=int, default=2, help="rounds of the alternating runs (default 2)")
-    ap.add_argument("--out", default="sweep-bench.json", help="JSON results (default sweep-bench.json)")
+    ap.add_argument("--out", default="results/sweep-bench.json", help="JSON results (default results/sweep-bench.json)")
     args = ap.parse_args(argv)
     os.environ["CI"] = "true"
     with tempfile.TemporaryDirectory(prefix="sweep-bench-") as tmp:
@@ -170,6 +170,7 @@ def main(argv=None) -> int:
            "overhead": figures["dask_overhead_1_worker"] <= TARGETS["overhead"],
            "rows": worst <= TARGETS["rows"]}
     figures["met"] = met
+    Path(args.out).parent.mkdir(parents=True, exist_ok=True)
     Path(args.out).write_text(json.dumps(figures, indent=2) + "\n", encoding="utf-8")
     verdict = lambda ok: "met" if ok else "missed"  # noqa: E731
     phases = ", ".join(f"{k.removesuffix('_s')} {v:.1f} s" for k, v in figures["whole_phases_s"].items() if v is not None)
