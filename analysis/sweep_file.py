@@ -150,6 +150,15 @@ def _list(where: str, value, what: str) -> list:
     return value
 
 
+def _as_float(value):
+    """Whole numbers as floats (1000 and 1000.0 are one car: one id, one column type)."""
+    if isinstance(value, int) and not isinstance(value, bool):
+        return float(value)
+    if isinstance(value, list):
+        return [_as_float(v) for v in value]
+    return value
+
+
 def _dotted(table: dict, prefix: str = "") -> dict:
     """{"body": {"mass_kg": [...]}} and {"body.mass_kg": [...]} alike -> {"body.mass_kg": [...]}."""
     out = {}
@@ -290,7 +299,7 @@ def load_sweep(path: str | Path) -> Sweep:
         sub = table.get(key, {})
         if not isinstance(sub, dict):
             raise SweepError(f"{where(key)} = {sub!r}: must be {SWEEP_KEYS[key][1]}")
-        swept[key] = {k: _list(f"{path}: [sweep.{key}] '{k}'", v, "a non-empty list of values")
+        swept[key] = {k: [_as_float(x) for x in _list(f"{path}: [sweep.{key}] '{k}'", v, "a non-empty list of values")]
                       for k, v in _dotted(sub).items()}
     if speeds is not None and "vehicle.speed_kmh" in swept["params"]:
         raise SweepError(f"{where('speeds_kmh')}: give the speed in speeds_kmh or in [sweep.params] "

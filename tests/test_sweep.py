@@ -383,3 +383,9 @@ def test_robust_tuning_on_dask_compares_both_gain_sets(small_search, cluster, tm
     for label in ("paper gains", "tuned on the two bumps", "tuned on the sweep (q0.9)"):
         assert label in table
     assert "robust against two-bump gains: P" in out
+
+
+def test_whole_numbers_and_floats_are_one_scenario(tmp_path):
+    a = load_sweep(write_sweep(tmp_path, name="a.toml"))
+    b = load_sweep(write_sweep(tmp_path, name="b.toml", text=SWEEP.replace("[1000.0, 1300.0]", "[1000, 1300]")))
+    assert [s.id for s in a.scenarios] == [s.id for s in b.scenarios]
