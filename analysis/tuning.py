@@ -212,7 +212,7 @@ class Tuner:
                 coarse = sorted(set(grid[f]))
                 if start == 0:  # refine a zero gain between 0 and the smallest nonzero grid value
                     nonzero = [v for v in coarse if v > 0]
-                    axes.append([0.0] + [nonzero[0] * k / 4 for k in (1, 2)])
+                    axes.append([0.0] + ([nonzero[0] * k / 4 for k in (1, 2)] if nonzero else []))
                 else:
                     axes.append([start * k ** (1 / round_no) for k in REFINE_FACTORS])
             candidates = [dict(zip(grid, values)) for values in itertools.product(*axes)]
