@@ -389,3 +389,9 @@ def test_whole_numbers_and_floats_are_one_scenario(tmp_path):
     a = load_sweep(write_sweep(tmp_path, name="a.toml"))
     b = load_sweep(write_sweep(tmp_path, name="b.toml", text=SWEEP.replace("[1000.0, 1300.0]", "[1000, 1300]")))
     assert [s.id for s in a.scenarios] == [s.id for s in b.scenarios]
+
+
+def test_a_gain_searched_only_at_zero_stays_zero(small_search, params, monkeypatch):
+    monkeypatch.setitem(small_search.SEARCH, "pid", {"pid_p": [25, 75], "pid_i": [0], "pid_d": [0.5, 2]})
+    result = small_search.Tuner(params, load_calibration()).tune("pid")
+    assert result.gains["I"] == 0.0 and result.cost <= result.paper_cost
