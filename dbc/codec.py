@@ -5,9 +5,12 @@ alive counter and writes the CRC last, so no caller can forget either; the parse
 length, CRC, counter and ranges into a scratch dict and hands values over only when all pass
 (no partial update). Nothing here reads a clock or knows any physics.
 
-E2E protection (AUTOSAR profile 1 style): CRC-8 SAE J1850 (poly 0x1D, init 0xFF, xor-out
-0xFF) over the message's DataId (low byte, high byte) and every payload byte except the CRC
-byte; a 4-bit alive counter incremented per frame.
+E2E protection is AUTOSAR E2E Profile 1, variant 1A (E2E_P01_DATAID_BOTH), bit for bit: the
+CRC byte at CRCOffset 0 is CRC-8 with the SAE J1850 polynomial 0x1D, register start 0x00 and no
+final XOR, over the DataId low byte, the DataId high byte and payload bytes 1..DLC-1 (what
+E2E_P01Protect computes through Crc_CalculateCRC8); the 4-bit counter (CounterOffset 8, the
+low nibble of byte 1) counts 0..14 and wraps to 0 (15 is never sent, and refused).
+docs/contract.md states every rule; tests/test_contract_doc.py checks its worked example.
 """
 
 from __future__ import annotations
@@ -21,8 +24,11 @@ from pathlib import Path
 import cantools
 
 DEFAULT_DBC = resources.files("dbc") / "suspension.dbc"
+SECURED_DBC = resources.files("dbc") / "suspension_secoc.dbc"  # the same, damper commands authenticated
 CRC_SIGNAL = "Crc"
 COUNTER_SIGNAL = "AliveCounter"
+FRESHNESS_SIGNAL, MAC_SIGNAL = "SecOcFreshness", "SecOcMac"  # see dbc/secoc.py
+SYNC_MESSAGE = "SecOcSync"
 CORNERS = ("FL", "FR", "RL", "RR")
 
 # What the two processes need from a contract file (a user's DBC may add more).
@@ -35,7 +41,8 @@ REQUIRED_SIGNALS: dict[str, tuple[str, ...]] = {
                          "FaultInternal", "Overruns"),
     "SuspensionDeflection": tuple(f"Deflection_{c}" for c in CORNERS),
 }
-REJECT_REASONS = ("unknown_id", "length", "crc", "counter", "range")
+REJECT_REASONS = ("unknown_id", "length", "crc", "mac", "replayed", "stale", "counter", "range")
+NOT_FROM_THE_SENDER = ("counter", "mac", "replayed", "stale")  # rejects that used no fresh counter value
 
 
 class ContractError(ValueError):
@@ -61,13 +68,24 @@ def _crc_table() -> list[int]:
 
 
 _CRC_TABLE = _crc_table()
+COUNTER_MODULO = 15  # E2E Profile 1: the alive counter runs 0..14
 
 
 def crc8_sae_j1850(data: bytes | bytearray, crc: int = 0xFF) -> int:
-    """CRC-8 SAE J1850: poly 0x1D, init 0xFF, xor-out 0xFF (check value 0x4B for b'123456789')."""
+    """CRC-8/SAE-J1850 as AUTOSAR's Crc_CalculateCRC8 (first call): poly 0x1D, init 0xFF, xor-out 0xFF
+    (check value 0x4B for b'123456789')."""
     for byte in data:
         crc = _CRC_TABLE[crc ^ byte]
     return crc ^ 0xFF
+
+
+def crc8_e2e_p01(data_id: int, data: bytes | bytearray) -> int:
+    """The E2E Profile 1 CRC (DATAID_BOTH) of a frame whose CRC byte has been removed from `data`:
+    CRC-8 poly 0x1D, register start 0x00, no final XOR, over DataId low, DataId high, data."""
+    crc = _CRC_TABLE[_CRC_TABLE[data_id & 0xFF] ^ ((data_id >> 8) & 0xFF)]
+    for byte in data:
+        crc = _CRC_TABLE[crc ^ byte]
+    return crc
 
 
 @dataclass(frozen=True)
@@ -113,20 +131,34 @@ class MessageCodec:
                 raise ContractError(f"message {self.name}: missing signal {required}")
         crc = signals[CRC_SIGNAL]
         if crc.length != 8 or crc.start % 8:
-            raise ContractError(f"message {self.name}: {CRC_SIGNAL} must be one whole byte")
+            raise ContractError(f"message {self.name}: {CRC_SIGNAL} must be one whole byte (E2E Profile 1)")
         self.crc_byte = crc.start // 8
         self.counter = signals[COUNTER_SIGNAL]
-        self.counter_modulo = 1 << self.counter.length
+        if self.counter.length != 4 or self.counter.start % 4:
+            raise ContractError(f"message {self.name}: {COUNTER_SIGNAL} must be a 4-bit nibble (E2E Profile 1)")
+        self.counter_modulo = COUNTER_MODULO
         self.signals = signals
-        self.data_signals = tuple(s for n, s in signals.items() if n not in (CRC_SIGNAL, COUNTER_SIGNAL))
-        self._id_bytes = bytes([self.data_id & 0xFF, (self.data_id >> 8) & 0xFF])
+        # Authenticated (SecOC) message: authentic PDU | 1 byte truncated freshness | 3 bytes MAC.
+        self.secured = FRESHNESS_SIGNAL in signals or MAC_SIGNAL in signals
+        self.authentic_length = self.length
+        if self.secured:
+            fv, mac = signals.get(FRESHNESS_SIGNAL), signals.get(MAC_SIGNAL)
+            if fv is None or mac is None or fv.length != 8 or fv.start % 8 or mac.length != 24 \
+                    or mac.start != fv.start + 8 or mac.start + 24 != 8 * self.length:
+                raise ContractError(f"message {self.name}: an authenticated message ends in {FRESHNESS_SIGNAL} "
+                                    f"(one byte) and {MAC_SIGNAL} (the last three bytes)")
+            self.authentic_length = fv.start // 8
+        overhead = (CRC_SIGNAL, COUNTER_SIGNAL, FRESHNESS_SIGNAL, MAC_SIGNAL)
+        self.data_signals = tuple(s for n, s in signals.items() if n not in overhead)
 
     def crc(self, payload: bytes | bytearray) -> int:
-        body = payload[: self.crc_byte] + payload[self.crc_byte + 1 :]
-        return crc8_sae_j1850(self._id_bytes + bytes(body))
+        """E2E Profile 1 CRC of a payload (its CRC byte skipped; of a secured frame, the authentic PDU)."""
+        end = self.authentic_length
+        return crc8_e2e_p01(self.data_id, bytes(payload[: self.crc_byte]) + bytes(payload[self.crc_byte + 1 : end]))
 
     def encode(self, values: dict, counter: int) -> bytes:
-        """Physical values -> payload with counter and CRC. Out-of-range values saturate."""
+        """Physical values -> payload with counter and CRC (of a secured message: the authentic
+        PDU, which the Authenticator completes). Out-of-range values saturate."""
         word = (counter % self.counter_modulo) << self.counter.start
         for s in self.data_signals:
             try:
@@ -143,7 +175,7 @@ class MessageCodec:
             lo, hi = (-(1 << (s.length - 1)), (1 << (s.length - 1)) - 1) if s.signed else (0, s.mask)
             raw = min(max(raw, lo), hi)  # rounding at the range edge
             word |= (raw & s.mask) << s.start
-        payload = bytearray(word.to_bytes(8, "little")[: self.length])
+        payload = bytearray(word.to_bytes(8, "little")[: self.authentic_length])
         payload[self.crc_byte] = self.crc(payload)
         return bytes(payload)
 
@@ -229,15 +261,17 @@ class Contract:
 
 
 class Packer:
-    """Encodes frames for one sender: owns each message's alive counter and its CRC."""
+    """Encodes frames for one sender: owns each message's alive counter and its CRC, and, for
+    the contract's authenticated messages, has `authenticator` (dbc.secoc) add freshness and MAC."""
 
-    def __init__(self, contract: Contract):
+    def __init__(self, contract: Contract, authenticator=None):
         self.contract = contract
+        self.authenticator = authenticator
         self._counters: dict[str, int] = {}
         self.sent: Counter = Counter()
 
     def next_counter(self, name: str) -> int:
-        return (self._counters.get(name, -1) + 1) & (self.contract[name].counter_modulo - 1)
+        return (self._counters.get(name, -1) + 1) % self.contract[name].counter_modulo
 
     def last_counter(self, name: str) -> int | None:
         return self._counters.get(name)
@@ -247,13 +281,19 @@ class Packer:
         codec = self.contract[name]
         counter = self.next_counter(name)
         data = codec.encode(values, counter)
+        if codec.secured:
+            if self.authenticator is None:
+                raise ContractError(f"{self.contract.path}: {name} is authenticated; this sender needs the key")
+            data = self.authenticator.secure(codec, data)  # FreshnessUnavailable before the first SecOcSync
         self._counters[name] = counter
         self.sent[name] += 1
         return codec.frame_id, data
 
 
 class Parser:
-    """Checks and decodes received frames for one receiver, counting every rejection.
+    """Checks and decodes received frames for one receiver, counting every rejection, and owns
+    their freshness (as opendbc's CANParser): per message, the latest accepted values, when they
+    came (the caller's clock, passed in) and how many have come.
 
     Counter rule per message: the same counter as the last accepted frame is a repeat
     (rejected: a frozen sender); any other step is accepted, and the counter values skipped,
@@ -262,9 +302,16 @@ class Parser:
     first frame of a message, or the first after reset(), syncs the counter.
     """
 
-    def __init__(self, contract: Contract, accept: tuple[str, ...] | None = None):
+    def __init__(self, contract: Contract, accept: tuple[str, ...] | None = None, authenticator=None):
         self.contract = contract
         names = accept if accept is not None else tuple(contract.codecs)
+        secured = [n for n in names if contract[n].secured]
+        if secured and authenticator is None:
+            raise ContractError(f"{contract.path}: {', '.join(secured)} are authenticated; this receiver needs the key")
+        if authenticator is not None and not secured and SYNC_MESSAGE not in names:
+            raise ContractError(f"a key was given, but {contract.path} authenticates nothing this receiver takes; "
+                                f"the authenticated contract is {SECURED_DBC.name}")
+        self.authenticator = authenticator  # verifies secured frames; takes SecOcSync (the sender's freshness)
         self._by_id = {contract[n].frame_id: contract[n] for n in names}
         # Contract frames meant for other nodes (and our own, echoed by a multicast bus).
         self._others = {c.frame_id for c in contract.codecs.values()} - set(self._by_id)
@@ -274,6 +321,17 @@ class Parser:
         self.lost: Counter = Counter()  # by message: counter gaps not explained by rejected frames
         self._rejected_since: Counter = Counter()  # rejected frames of a message since its last good one
         self.ignored = 0  # contract frames not addressed to this receiver
+        self.values: dict[str, dict] = {}  # latest accepted values per message
+        self.received_at: dict[str, float] = {}  # when the latest accepted frame came (caller's clock)
+        self.seq: Counter = Counter()  # accepted frames per message (a change means a fresh frame)
+
+    def age(self, name: str, now: float) -> float:
+        """Seconds since the latest accepted frame of `name` (infinite if none came)."""
+        return now - self.received_at.get(name, -math.inf)
+
+    def valid(self, name: str, now: float, cycles: float) -> bool:
+        """A frame of `name` came within `cycles` of its cycle times (the DBC's GenMsgCycleTime)."""
+        return self.age(name, now) <= cycles * self.contract[name].cycle_time_s + 1e-9
 
     def is_for_others(self, frame_id: int) -> bool:
         return frame_id in self._others
@@ -293,6 +351,7 @@ class Parser:
             raise FrameRejected("length", f"{codec.name}: {len(data)} bytes, expected {codec.length}")
         if data[codec.crc_byte] != codec.crc(data):
             raise FrameRejected("crc", f"{codec.name}: CRC mismatch")
+        freshness = self.authenticator.verify(codec, data) if codec.secured else None
         values = codec.decode_unchecked(data)
         for s in codec.data_signals:
             v = values[s.name]
@@ -302,6 +361,10 @@ class Parser:
                 raise FrameRejected("range", f"{codec.name}.{s.name} = {v:g} outside [{s.minimum}, {s.maximum}]")
         counter = int(values.pop(COUNTER_SIGNAL))
         values.pop(CRC_SIGNAL)
+        for name in (FRESHNESS_SIGNAL, MAC_SIGNAL):
+            values.pop(name, None)
+        if counter >= codec.counter_modulo:
+            raise FrameRejected("counter", f"{codec.name}: alive counter {counter} is outside 0..14 (E2E Profile 1)")
         last = self._last_counter.get(codec.name)
         if last is not None:
             step = (counter - last) % codec.counter_modulo
@@ -311,11 +374,16 @@ class Parser:
             self.lost[codec.name] += max(0, step - 1 - self._rejected_since[codec.name])
         self._rejected_since[codec.name] = 0
         self._last_counter[codec.name] = counter
+        if freshness is not None:
+            self.authenticator.accept(codec, data, freshness)
+        elif codec.name == SYNC_MESSAGE and self.authenticator is not None:
+            self.authenticator.on_sync(values)
         values[COUNTER_SIGNAL] = counter
         return codec.name, values
 
-    def parse(self, frame_id: int, data: bytes | bytearray) -> tuple[str, dict] | None:
-        """Like check(), but a rejected frame is counted by reason and returns None.
+    def parse(self, frame_id: int, data: bytes | bytearray, now: float = 0.0) -> tuple[str, dict] | None:
+        """Like check(), but a rejected frame is counted by reason and returns None; an accepted
+        one becomes the message's latest values, received at `now`.
 
         Frames of the contract that this receiver does not take are ignored, not rejected.
         """
@@ -327,8 +395,11 @@ class Parser:
         except FrameRejected as exc:
             self.rejected[exc.reason] += 1
             codec = self._by_id.get(frame_id)
-            if codec is not None and exc.reason != "counter":  # a repeat reuses a slot already seen
+            if codec is not None and exc.reason not in NOT_FROM_THE_SENDER:  # a repeat or a forgery used no slot
                 self._rejected_since[codec.name] += 1
             return None
-        self.accepted[result[0]] += 1
+        name = result[0]
+        self.accepted[name] += 1
+        self.values[name], self.received_at[name] = result[1], now
+        self.seq[name] += 1
         return result
