@@ -15,6 +15,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import signal
 import sys
 import time
 from pathlib import Path
@@ -61,8 +62,9 @@ Options that do not apply to the chosen mode are refused, not ignored.
 
 The last line says whether the run was clean. Exit status: 0 a clean run (or one stopped by
 Ctrl-C/SIGTERM), 3 a run that completed but was degraded (the plant late on more than 1 % of
-its steps, dampers in fail-safe, ticks without commands: the line and summary.json's "verdict"
-say which), 1 no controller answered, 2 a usage error.
+its steps, dampers in fail-safe, ticks without commands, commands that were not authentic: the
+line and summary.json's "verdict" say which), 4 a run stopped as invalid (a second plant or a
+second controller on the bench), 1 no controller answered, 2 a usage error.
 
 {FAULTS_HELP}
 
@@ -102,7 +104,7 @@ def nonnegative_float(text: str) -> float:
 
 def build_parser() -> argparse.ArgumentParser:
     from dbc.bus import add_bus_arguments
-    from recording.rerun_log import add_rerun_arguments
+    from recording.flags import add_rerun_arguments
 
     ap = argparse.ArgumentParser(
         prog="plant-emulator",
@@ -115,10 +117,11 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--damper", choices=("passive", "mr"), default=None,
                     help="offline: damper type (default passive; MR with --law and on a bus)")
     ap.add_argument("--law", metavar="LAW", default=None,
-                    help="offline: run MR dampers under this control law in the same process (see below)")
+                    help="offline: run MR dampers under this control law in the same process: a built-in name "
+                         "(below), MODULE:CLASS or path/to/file.py:CLASS (a plug-in law), or a registered name")
     ap.add_argument("--rate", type=positive_float, metavar="HZ", default=None,
-                    help=f"controller rate of --law, or the tick of --lockstep, in Hz; must divide the plant rate "
-                         f"(default {DEFAULT_RATE_HZ:g})")
+                    help=f"controller rate of --law (default {DEFAULT_RATE_HZ:g}), or the tick of --lockstep (default: the "
+                         "contract's command cycle, 500 Hz; 250 Hz with --key), in Hz; must divide the plant rate")
     ap.add_argument("--calibration", metavar="FILE", default=None,
                     help="ECU calibration file for --law (TOML; default: the shipped controller.toml)")
     ap.add_argument("--quantize", action="store_true",
@@ -161,11 +164,15 @@ def build_parser() -> argparse.ArgumentParser:
                           "--seed makes it repeatable)")
     hil.add_argument("--bus-load-limit", type=positive_float, metavar="PCT", default=None,
                      help="refuse to start above this bus load, worst-case stuffing (default 50)")
+    hil.add_argument("--key", metavar="FILE", default=None,
+                     help="accept only authenticated damper commands (AES-CMAC, SecOC; the same key file as the "
+                          "controller's; contract: suspension_secoc.dbc unless --dbc). Make one with: "
+                          "python -m dbc.secoc --new-key FILE")
     hil.add_argument("--rt-priority", type=int, metavar="N", default=None,
                      help="SCHED_FIFO priority for the physics loop where the OS allows (skipped quietly where not)")
     hil.add_argument("--cpu", type=int, metavar="N", default=None, help="pin to this CPU where the OS allows")
     add_bus_arguments(ap, "; without --bus (and --lockstep) the plant runs offline")
-    add_rerun_arguments(ap)
+    add_rerun_arguments(ap, scene=True)
     return ap
 
 
@@ -182,6 +189,7 @@ MODE_OPTIONS = (
     ("can_log", "--can-log", {"realtime", "lockstep"}),
     ("fault", "--fault", {"realtime", "lockstep"}),
     ("bus_load_limit", "--bus-load-limit", {"realtime", "lockstep"}),
+    ("key", "--key", {"realtime", "lockstep"}),
     ("rt_priority", "--rt-priority", {"realtime", "lockstep"}),
     ("cpu", "--cpu", {"realtime", "lockstep"}),
 )
@@ -237,29 +245,32 @@ def summary_dict(run, args, extra: dict | None = None) -> dict:
 
 def write_outputs(run, out_dir: Path, summary: dict, args=None) -> None:
     out_dir.mkdir(parents=True, exist_ok=True)
-    if args is not None and summary.get("mode") == "offline":
-        record_offline(run, args, summary)
+    recording = record_offline(run, args, summary) if args is not None and summary.get("mode") == "offline" else None
     kind = summary.get("timeseries", "csv")
     if kind != "none":
         run.write_timeseries(out_dir / f"timeseries.{kind}", kind)
     (out_dir / "summary.json").write_text(json.dumps(summary, indent=2) + "\n", encoding="utf-8")
+    if recording is not None:  # the outputs first: a viewer that does not answer cannot cost them
+        from recording import rerun_log
+
+        rerun_log.stop(args, recording, hurry=run.interrupted)
 
 
-def record_offline(run, args, summary: dict) -> None:
-    """An offline run into rerun (when a rerun flag is given), whole, in columns."""
+def record_offline(run, args, summary: dict):
+    """An offline run handed to rerun (when a rerun flag is given), whole; returns the recording."""
     import secrets
 
     from recording import rerun_log
 
     if not rerun_log.enabled(args):
-        return
+        return None
     rec_id = args.recording_id or rerun_log.recording_id("offline", secrets.randbits(32))
     rec = rerun_log.start(args, rec_id)
-    log = rerun_log.PlantLog(rec, run.params[0], run.roads[0], float(run.speed_kmh[0]) / 3.6)
+    log = rerun_log.PlantLog(rec, run.params[0], run.roads[0], float(run.speed_kmh[0]) / 3.6,
+                             wait_when_full=not run.interrupted)
     log.add(run.t, run.signals())
-    log.close()
-    rerun_log.stop(args, rec)
-    summary["rerun_recording_id"] = rec_id
+    summary["rerun_recording_id"] = rec.recording_id
+    return rec
 
 
 def print_summary(summary: dict, out_dir: Path) -> None:
@@ -280,8 +291,11 @@ def print_summary(summary: dict, out_dir: Path) -> None:
 
 
 def main(argv: list[str] | None = None) -> int:
+    from recording.flags import check_arguments as check_rerun_arguments
+
     ap = build_parser()
     args = ap.parse_args(argv)
+    check_rerun_arguments(ap, args)
     mode = run_mode(args)
     check_mode_options(ap, args, mode)
     from .params import ParameterError, load_parameters
@@ -329,6 +343,7 @@ def run_offline(ap, args, params, road) -> int:
     if damper == "mr" and voltage > params.lugre.voltage_max_v:
         ap.error(f"--voltage {voltage:g} exceeds the damper's V_max {params.lugre.voltage_max_v:g} V")
     out_dir = Path(args.out or f"results/{road.name}-{damper}")
+    signal.signal(signal.SIGTERM, _interrupt)  # SIGTERM as Ctrl-C: what was computed is written
     started = time.perf_counter()
     run = simulate(params, road, damper=damper, voltage_v=voltage if damper == "mr" else 0.0,
                    duration_s=args.duration, dt_s=args.dt)
@@ -341,32 +356,36 @@ def run_offline(ap, args, params, road) -> int:
     return 0  # Ctrl-C is a clean stop: what was computed is written
 
 
+def _interrupt(signum, frame):
+    raise KeyboardInterrupt
+
+
 def run_law_offline(ap, args, params, road) -> int:
     """The closed loop in one process: plant and law, the law at --rate with ZOH."""
     from analysis.closed_loop import run_law
     from controller.config import CalibrationError, load_calibration
-    from controller.laws import LAWS
+    from controller.laws import LawError, calibration_sections
 
-    if args.law not in LAWS:
-        ap.error(f"unknown law {args.law!r}; allowed: {', '.join(LAWS)}")
     rate = args.rate or DEFAULT_RATE_HZ
     try:
-        cal = load_calibration(args.calibration)
+        cal = load_calibration(args.calibration, extra=calibration_sections(args.law))
         contract = None
         if args.quantize:
             from dbc import Contract
 
             contract = Contract(args.dbc)
-    except (CalibrationError, ValueError) as exc:
+    except (CalibrationError, LawError, ValueError) as exc:
         ap.error(str(exc))
-    out_dir = Path(args.out or f"results/{road.name}-{args.law}")
+    out_dir = Path(args.out or f"results/{road.name}-{Path(args.law.rpartition(':')[2]).stem or 'law'}")
+    signal.signal(signal.SIGTERM, _interrupt)
     started = time.perf_counter()
     try:
         run, law = run_law(params, road, args.law, cal, rate_hz=rate, duration_s=args.duration, dt_s=args.dt,
                            contract=contract)
     except ValueError as exc:  # a rate that does not divide the plant rate
         ap.error(str(exc))
-    extra = {"law": {**law.describe(), "rate_hz": rate, "calibration": cal.source},
+    extra = {"law": {**law.describe(), "spec": args.law, "rate_hz": rate, "calibration": cal.source,
+                     "failed_ticks": getattr(law, "faults", 0) + law.nonfinite_ticks},
              "quantized": contract.path if contract is not None else None,
              "wall_time_s": time.perf_counter() - started}
     summary = summary_dict(run, args, extra)

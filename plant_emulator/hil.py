@@ -10,11 +10,11 @@ from pathlib import Path
 
 import numpy as np
 
-from dbc import CORNERS, Contract, ContractError
+from dbc import CORNERS, SECURED_DBC, Contract, ContractError, Parser
 from dbc.bus import BusError, describe, open_bus
 from dbc.busload import BUS_LOAD_LIMIT, bus_load, check_bus_load
-from dbc.port import BusPort
-from loop import CatchUp, Follow, Loop, SkipMissed, realtime_tuning
+from dbc.port import BenchInvalid, BusPort
+from loop import CatchUp, Follow, Loop, RingStats, SkipMissed, realtime_tuning
 
 from .faults import FaultInjector, parse_faults
 from .runtime import (BODY, ControllerAbsent, Announce, LockstepPlant, PlantFrames, RealTimePlant, announce_end,
@@ -23,17 +23,20 @@ from .simulate import Stepper, control_every
 
 # A real-time run is degraded when more than this share of its steps started a whole step late.
 LATE_SHARE_LIMIT = 0.01
-EXIT_DEGRADED = 3
+EXIT_DEGRADED, EXIT_INVALID = 3, 4
 
 
 def run_on_bus(ap, args, params, road) -> int:
-    from .cli import DEFAULT_RATE_HZ, print_summary, summary_dict, write_outputs
+    from .cli import print_summary, summary_dict, write_outputs
 
     try:
-        contract = Contract(args.dbc)
+        auth = authenticator(args.key)
+        contract = Contract(args.dbc if args.dbc or auth is None else SECURED_DBC)
         load = bus_load(contract)
         check_bus_load(load, (args.bus_load_limit or 100 * BUS_LOAD_LIMIT) / 100)
-        every = control_every(args.rate or DEFAULT_RATE_HZ, args.dt) if args.lockstep else 1
+        # the lockstep tick: --rate, else the command cycle of the contract (500 Hz; 250 Hz authenticated)
+        rate = args.rate or 1.0 / contract["DamperCmd_FL"].cycle_time_s
+        every = control_every(rate, args.dt) if args.lockstep else 1
         faults = parse_faults(args.fault)
     except (ContractError, ValueError) as exc:
         ap.error(str(exc))
@@ -59,8 +62,14 @@ def run_on_bus(ap, args, params, road) -> int:
 
         Path(args.can_log).parent.mkdir(parents=True, exist_ok=True)
         can_log = can.Logger(args.can_log)
-    frames = PlantFrames(BusPort(bus, contract, "PLANT", can_log=can_log), road_id=road_id, lockstep=args.lockstep,
-                         run_id=run_id, duration_s=duration, failsafe_voltage_v=failsafe, faults=injector)
+    try:
+        port = BusPort(bus, contract, "PLANT", parser=Parser(contract, accept=contract.receives("PLANT"),
+                                                             authenticator=auth), can_log=can_log)
+    except ContractError as exc:
+        bus.shutdown()
+        ap.error(str(exc))
+    frames = PlantFrames(port, road_id=road_id, lockstep=args.lockstep, run_id=run_id, duration_s=duration,
+                         failsafe_voltage_v=failsafe, faults=injector, authenticator=auth)
     stepper.set_voltage(failsafe)
     out_dir = Path(args.out or f"results/{road.name}-hil")
     say = (lambda *a: None) if args.quiet else (lambda *a: print(*a, flush=True))
@@ -77,7 +86,8 @@ def run_on_bus(ap, args, params, road) -> int:
     loop = {"mode": "lockstep" if args.lockstep else "realtime", "interrupted": True}
     waited = None
     code = 0
-    node = None
+    node = runner = None
+    invalid = None
     try:
         t0 = time.perf_counter()
         announce = Announce(frames, stepper, timeout_s=args.wait or 60.0)
@@ -95,37 +105,39 @@ def run_on_bus(ap, args, params, road) -> int:
         else:
             node = RealTimePlant(frames, stepper)
             policy = CatchUp(1.0 / args.dt)
-        runner = Loop(node, policy, after=after)
-        try:
-            runner.run()
-            loop = {"interrupted": False}
-        finally:
-            gc.enable()
-            loop = {**loop_statistics(node, runner, time.perf_counter() - started), **loop}
+        runner = Loop(node, policy, after=after, timing=RingStats(size=stepper.n_steps + 16))  # every step kept
+        if not args.lockstep:
+            streamer.timing = runner.timing
+        runner.run()
+        gc.enable()
+        loop = {"interrupted": False}
         announce_end(frames, "finished", stepper.time(stepper.completed),
                      final_rows=stepper.sensor_rows(stepper.completed))
     except ControllerAbsent as exc:
         print(f"plant-emulator: {exc} on the {describe(args)}; is `controller --bus ...` running on the same bus?")
         code = 1
-    except KeyboardInterrupt:
+    except (BenchInvalid, KeyboardInterrupt) as exc:  # the end first, so the ECU sees no stale sensors
         gc.enable()
-        if node is not None and loop.get("mode") is None:
-            loop = {**loop_statistics(node, runner, time.perf_counter() - started), "interrupted": True}
         try:
-            announce_end(frames, "finished", stepper.time(stepper.completed), repeats=1)
+            announce_end(frames, "fault" if isinstance(exc, BenchInvalid) else "finished",
+                         stepper.time(stepper.completed), repeats=1)
         except Exception:  # the bus may be gone
             pass
+        if isinstance(exc, BenchInvalid):
+            invalid = str(exc)
+            frames.events.append((stepper.time(stepper.completed), f"run invalid: {invalid}"))
     finally:
         if can_log is not None:
             can_log.stop()
         bus.shutdown()
     if node is not None:
+        loop = {**loop_statistics(node, runner, time.perf_counter() - started), **loop}
         node.finish()
     run = stepper.result(stepper.completed)
     if code:
         streamer.close(run)
         return code
-    verdict = judge(loop, frames)
+    verdict = judge(loop, frames, invalid)
     extra = {
         "mode": "lockstep" if args.lockstep else "realtime",
         "bus": describe(args),
@@ -149,7 +161,18 @@ def run_on_bus(ap, args, params, road) -> int:
     if not args.quiet:
         print_summary(summary, out_dir)
     print(f"plant-emulator: {verdict['line']}", flush=True)
+    if invalid is not None:
+        return EXIT_INVALID
     return 0 if verdict["clean"] or loop.get("interrupted") else EXIT_DEGRADED  # Ctrl-C is a clean stop
+
+
+def authenticator(key_file: str | None):
+    """The SecOC authenticator of --key FILE (None without a key); KeyFileError names the problem."""
+    if key_file is None:
+        return None
+    from dbc.secoc import Authenticator, load_key
+
+    return Authenticator(load_key(key_file))
 
 
 def loop_statistics(node, runner: Loop, wall_s: float) -> dict:
@@ -174,9 +197,16 @@ def loop_statistics(node, runner: Loop, wall_s: float) -> dict:
             "failsafe_s": dict(zip(CORNERS, (failsafe.sum(axis=0) * st.dt_s).round(6).tolist()))}
 
 
-def judge(loop: dict, frames: PlantFrames) -> dict:
-    """Clean or degraded, with the figures: what a user must see before trusting the numbers."""
+def judge(loop: dict, frames: PlantFrames, invalid: str | None = None) -> dict:
+    """Clean, degraded or invalid, with the figures: what a user must see before trusting the numbers."""
+    if invalid is not None:
+        return {"clean": False, "invalid": True, "reasons": [invalid],
+                "line": f"run INVALID, stopped: {invalid}; give each bench its own port "
+                        "(python -m dbc.bus --free-port)"}
     reasons = []
+    rejected = {k: v for k, v in frames.parser.rejected.items() if k in ("mac", "replayed", "stale")}
+    if rejected:
+        reasons.append("commands rejected as not authentic: " + ", ".join(f"{k} {v}" for k, v in rejected.items()))
     if loop.get("mode") == "realtime" and "steps" in loop:
         if loop["late_share"] > LATE_SHARE_LIMIT:
             reasons.append(f"{100 * loop['late_share']:.1f} % of the plant's steps started late (limit "
@@ -193,7 +223,7 @@ def judge(loop: dict, frames: PlantFrames) -> dict:
     line = "run clean" if not reasons else "run DEGRADED: " + "; ".join(reasons) + hint
     if loop.get("interrupted"):
         line = "run interrupted before the end of the road; " + line
-    return {"clean": not reasons, "reasons": reasons, "line": line}
+    return {"clean": not reasons, "invalid": False, "reasons": reasons, "line": line}
 
 
 class RerunStream:
@@ -206,6 +236,7 @@ class RerunStream:
 
         self.args, self.stepper, self.sent = args, stepper, 0
         self.log = self.rec = self.recording_id = None
+        self.timing = None  # real time: the loop's timing, for the per-step lateness
         if rerun_log.enabled(args):
             self.recording_id = args.recording_id or rerun_log.recording_id(bench, run_id)
             self.rec = rerun_log.start(args, self.recording_id)
@@ -218,10 +249,17 @@ class RerunStream:
     def _send(self, stop: int) -> None:
         st = self.stepper
         window = st.window(self.sent, stop)
+        n = len(window.t)
         failsafe = getattr(st, "failsafe", None)
-        fs = failsafe[self.sent : self.sent + len(window.t)].astype(float) if failsafe is not None else None
-        self.log.add(window.t, window.signals(failsafe=fs))
-        self.sent += len(window.t)
+        fs = failsafe[self.sent : self.sent + n].astype(float) if failsafe is not None else None
+        signals = window.signals(failsafe=fs)
+        if self.timing is not None:
+            late = np.full(n, np.nan)
+            known = self.timing.column("lateness")[self.sent : self.sent + n] * 1e6
+            late[: len(known)] = known
+            signals["/plant/loop"] = late
+        self.log.add(window.t, signals)
+        self.sent += n
 
     def close(self, run) -> None:
         if self.log is None:
@@ -230,6 +268,6 @@ class RerunStream:
 
         if len(run.t) > self.sent:  # the rest of the run, final sample included (result() set it)
             self._send(len(run.t))
-        self.log.close()
+        self.log.close(hurry=run.interrupted)
         rerun_log.stop(self.args, self.rec)
 
