@@ -22,6 +22,7 @@ import threading
 import time
 from pathlib import Path
 
+from .progress import Progress
 from .sweep_file import PASSIVE, SweepError, load_sweep
 
 EXIT_INTERRUPTED = {signal.SIGINT: 130, signal.SIGTERM: 143}
@@ -35,7 +36,7 @@ EPILOG = """\
 the sweep file (TOML; every list is one axis of the grid):
   [sweep]
   name = "robustness"                        # required
-  laws = ["passive-mr", "pid", "fuzzy"]      # required: built-in laws, "passive" or module:Class
+  laws = ["passive-mr", "pid", "fuzzy"]      # required: built-in laws, "passive", or plug-in laws
   roads = ["bump1", "iso8608-C"]             # required: any --road value; CSV paths relative to the file
   seeds = [1, 2, 3]                          # optional, default [0]; only ISO 8608 roads use them
   speeds_kmh = [10, 30]                      # optional, default the parameter file's
@@ -49,6 +50,8 @@ the sweep file (TOML; every list is one axis of the grid):
   "pid.p_v_per_m" = [50.0, 75.0, 100.0]
   "damper_model.sigma_b_n_s_per_m_v" = [1000.0, 1250.0, 1500.0]   # the ECU's damper model off by 20 %
 
+A plug-in law is named as on plant-emulator: MODULE:CLASS, path/to/file.py:CLASS (relative to the
+sweep file) or an entry-point name; its own calibration keys can be swept ("hybrid.alpha").
 The passive car (law "passive") is always run once per road, seed, speed and car: summary.md
 and the figures compare every law with it. A road that is not random runs once, whatever the
 seeds. Each row equals the single run `plant-emulator --road R --law L --seed S --speed V
@@ -122,51 +125,6 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--no-figures", action="store_true", help="skip the box plots (no matplotlib needed)")
     ap.add_argument("--quiet", action="store_true", help="no progress, only the final lines and errors")
     return ap
-
-
-class Progress:
-    """Scenarios done, rate and time left on stderr: one redrawn bar on a terminal, else a plain
-    line every 5 % (and at least every 10 s)."""
-
-    def __init__(self, total: int, stream=sys.stderr, enabled: bool = True):
-        self.total, self.stream, self.enabled = total, stream, enabled
-        self.tty = enabled and stream.isatty()
-        self.started = time.perf_counter()
-        self.done, self.simulated_s = 0, 0.0
-        self._last_step, self._last_time = -1, self.started
-
-    def line(self) -> str:
-        elapsed = time.perf_counter() - self.started
-        rate = self.done / elapsed if elapsed > 0 else 0.0
-        left = (self.total - self.done) / rate if rate > 0 else math.inf
-        eta = "--:--" if not math.isfinite(left) else f"{int(left // 60):d}:{int(left % 60):02d}"
-        pct = 100.0 * self.done / self.total if self.total else 100.0
-        return (f"{self.done}/{self.total} scenarios ({pct:.0f} %), {rate:.1f}/s, "
-                f"{self.simulated_s / elapsed if elapsed > 0 else 0:,.0f}x real time, {eta} left")
-
-    def update(self, scenarios: int, simulated_s: float) -> None:
-        self.done += scenarios
-        self.simulated_s += simulated_s
-        if not self.enabled:
-            return
-        if self.tty:
-            width = 30
-            filled = int(width * self.done / max(1, self.total))
-            self.stream.write(f"\r[{'#' * filled}{'.' * (width - filled)}] {self.line()}\033[K")
-            if self.done >= self.total:
-                self.stream.write("\n")
-            self.stream.flush()
-            return
-        step = int(20 * self.done / max(1, self.total))
-        now = time.perf_counter()
-        if step > self._last_step or now - self._last_time > 10 or self.done >= self.total:
-            self._last_step, self._last_time = step, now
-            print(f"hil-sweep: {self.line()}", file=self.stream, flush=True)
-
-    def close(self) -> None:
-        if self.tty and self.done < self.total:
-            self.stream.write("\n")
-            self.stream.flush()
 
 
 def _silence_distributed_logs() -> None:
@@ -286,10 +244,11 @@ def run_sweep(args, sweep, store, todo, progress: Progress, facts: dict) -> dict
         t1 = time.perf_counter()
         facts["warm"] = engine.warm()
         facts["warm_s"] = time.perf_counter() - t1
-        progress.started = time.perf_counter()
+        progress.started = progress.clock()  # the rate and time left of the work itself
         t2 = time.perf_counter()
         futures = [engine.client.submit(run_chunk, c, pure=False) for c in chunks]
         busy: dict[str, float] = {}
+        simulated = 0.0
         store_s = 0.0
         cpu0 = cpu_seconds()
         try:
@@ -306,11 +265,13 @@ def run_sweep(args, sweep, store, todo, progress: Progress, facts: dict) -> dict
                 store_s += time.perf_counter() - t
                 for k, v in result.seconds.items():
                     busy[k] = busy.get(k, 0.0) + v
-                progress.update(len(result.ids), sum(r["duration_s"] for r in result.rows))
+                simulated += sum(r["duration_s"] for r in result.rows)
+                elapsed = max(1e-9, progress.clock() - progress.started)
+                progress.advance(len(result.ids), f"{simulated / elapsed:,.0f}x real time")
         finally:
             facts["compute_s"] = time.perf_counter() - t2
-            facts["computed_now"] = progress.done
-            facts["simulated_s"] = progress.simulated_s
+            facts["computed_now"] = int(progress.done)
+            facts["simulated_s"] = simulated
             facts["profile"] = {**busy, "store_s": store_s}
             facts["cpu_s"] = cpu_seconds() - cpu0  # this process and its children: the scheduler, nannies, workers
             pending = [f for f in futures if not f.done()]
@@ -366,7 +327,7 @@ def main(argv: list[str] | None = None) -> int:
         + (f"; {kept} already in {out}" if args.resume else ""))
     out.mkdir(parents=True, exist_ok=True)
     shutil.copyfile(sweep.path, out / "sweep.toml")  # what produced these results
-    progress = Progress(len(todo), enabled=not args.quiet)
+    progress = Progress(len(todo), "scenarios", quiet=args.quiet)
     facts: dict = {"load_s": load_s, "computed_now": 0}
     code, error = 0, None
     _stop_on_sigterm()
@@ -380,7 +341,8 @@ def main(argv: list[str] | None = None) -> int:
     except ChunkFailed as exc:
         code, error = 1, str(exc)
     finally:
-        progress.close()
+        if todo:
+            progress.finish("" if code == 0 else "stopped")
         signal.signal(signal.SIGTERM, signal.SIG_DFL)
     return finish(sweep, store, args, facts, kept, started, code, error, say)
 

@@ -2,7 +2,7 @@
 
     [sweep]
     name = "robustness"                      # required
-    laws = ["passive-mr", "pid", "fuzzy"]    # required: built-in laws, "passive", or "module:Class"
+    laws = ["passive-mr", "pid", "fuzzy"]    # required: built-in laws, "passive", or plug-in laws
     roads = ["bump1", "iso8608-C"]           # required: any --road value (a CSV path is relative to this file)
     seeds = [1, 2, 3]                        # optional, default [0]; only random (ISO 8608) roads use them
     speeds_kmh = [10, 30]                    # optional, default the parameter file's
@@ -31,7 +31,6 @@ from __future__ import annotations
 
 import difflib
 import hashlib
-import importlib
 import itertools
 import json
 import math
@@ -110,6 +109,7 @@ class Sweep:
     calibration: dict[str, list]
     scenarios: list[Scenario]
     calibrations: list = field(default_factory=list)  # [(swept values, Calibration)] of the grid
+    law_specs: dict = field(default_factory=dict)  # a listed law -> what controller.laws runs
 
     @property
     def road_settings(self) -> dict:
@@ -179,37 +179,51 @@ def is_random_road(name: str) -> bool:
     return len(lower) == 9 and lower.startswith("iso8608-") and lower[-1].upper() in ISO_CLASSES
 
 
-def resolve_law(where: str, name) -> str:
-    """A law name as the sweep runs it; "module:Class" must name a controller.laws.Law subclass."""
-    from controller.laws import LAWS, Law
+def resolve_law(where: str, name, base: Path) -> str:
+    """The law spec a sweep runs for a listed name: "passive", a built-in law, or a plug-in law as
+    controller.laws finds it (MODULE:CLASS, path/to/file.py:CLASS relative to the sweep file, or
+    an entry-point name)."""
+    from controller.laws import LAW_FORMS, LAWS, LawError, law_class
 
     if not isinstance(name, str) or not name:
         raise SweepError(f"{where}: {name!r} is not a law name")
-    if name == PASSIVE or name in LAWS:
+    if name == PASSIVE:
         return name
-    if ":" in name:
-        module, _, attr = name.partition(":")
-        try:
-            cls = getattr(importlib.import_module(module), attr)
-        except (ImportError, AttributeError) as exc:
-            raise SweepError(f"{where}: cannot import plug-in law {name!r}: {exc}") from None
-        if not (isinstance(cls, type) and issubclass(cls, Law)):
-            raise SweepError(f"{where}: {name!r} is not a subclass of controller.laws.Law")
-        return name
-    near = _closest(name, [PASSIVE, *LAWS])
-    hint = f"did you mean {near!r}? " if near else ""
-    raise SweepError(f"{where}: unknown law {name!r}; {hint}allowed: {PASSIVE}, {', '.join(LAWS)}, "
-                     f"or module:Class of a Law subclass")
+    source, sep, cls = name.rpartition(":")
+    spec = f"{(base / source).resolve()}:{cls}" if sep and source.endswith(".py") and not Path(source).is_absolute() \
+        else name
+    try:
+        law_class(spec)
+    except LawError as exc:
+        if ":" in name:
+            raise SweepError(f"{where}: {exc}") from None
+        near = _closest(name, [PASSIVE, *LAWS])
+        hint = f"did you mean {near!r}? " if near else ""
+        raise SweepError(f"{where}: unknown law {name!r}; {hint}allowed: {PASSIVE}, {', '.join(LAWS)}, "
+                         f"or {LAW_FORMS}") from None
+    return spec
 
 
-def make_law(name: str, cal, batch: int):
-    """The law object for a batch (built-in by name, or a plug-in "module:Class")."""
-    from controller import laws
+def law_digest(spec: str) -> str | None:
+    """Hash of a plug-in law's source file (None for the built-in laws, covered by code_version)."""
+    from controller.laws import LAWS, law_class
 
-    if ":" in name:
-        module, _, attr = name.partition(":")
-        return getattr(importlib.import_module(module), attr)(cal, batch)
-    return laws.make_law(name, cal, batch)
+    if spec == PASSIVE or spec in LAWS:
+        return None
+    module = sys.modules.get(law_class(spec).__module__)
+    path = getattr(module, "__file__", None)
+    return hashlib.sha256(Path(path).read_bytes()).hexdigest() if path else None
+
+
+def calibration_sections(specs) -> dict:
+    """The calibration sections the sweep's plug-in laws declare (load_calibration's extra)."""
+    from controller.laws import calibration_sections as sections
+
+    out: dict = {}
+    for spec in specs:
+        if spec != PASSIVE:
+            out.update(sections(spec))
+    return out
 
 
 def code_version() -> str:
@@ -268,7 +282,9 @@ def load_sweep(path: str | Path) -> Sweep:
     name = table["name"]
     if not isinstance(name, str) or not name.strip():
         raise SweepError(f"{where('name')} = {name!r}: must be {SWEEP_KEYS['name'][1]}")
-    laws = [resolve_law(where("laws"), law) for law in _list(where("laws"), table["laws"], SWEEP_KEYS["laws"][1])]
+    listed = _list(where("laws"), table["laws"], SWEEP_KEYS["laws"][1])
+    law_specs = {law: resolve_law(where("laws"), law, path.parent) for law in listed}
+    laws = list(law_specs)
     road_names = _list(where("roads"), table["roads"], SWEEP_KEYS["roads"][1])
     seeds = _list(where("seeds"), table.get("seeds", list(DEFAULT_SEEDS)), SWEEP_KEYS["seeds"][1])
     for seed in seeds:
@@ -310,7 +326,7 @@ def load_sweep(path: str | Path) -> Sweep:
                   dt_s=scalars["dt_s"], sine_amplitude_m=scalars["sine_amplitude_m"],
                   sine_frequency_hz=scalars["sine_frequency_hz"], params_file=files["params_file"],
                   calibration_file=files["calibration_file"], params=swept["params"],
-                  calibration=swept["calibration"], scenarios=[])
+                  calibration=swept["calibration"], scenarios=[], law_specs=law_specs)
     sweep.scenarios = _grid(sweep)
     return sweep
 
@@ -329,11 +345,12 @@ def _combinations(sweep: Sweep, section: str) -> list[tuple[tuple, object]]:
         "params": (sweep.params, load_parameters, sweep.params_file, ParameterError),
         "calibration": (sweep.calibration, load_calibration, sweep.calibration_file, CalibrationError),
     }[section]
+    extra = {} if section == "params" else {"extra": calibration_sections(sweep.law_specs.values())}
     out = []
     for combo in itertools.product(*swept.values()):
         values = tuple(zip(swept, combo))
         try:
-            out.append((values, load(base, overrides=dict(values))))
+            out.append((values, load(base, overrides=dict(values), **extra)))
         except error as exc:
             raise SweepError(f"{sweep.path}: [sweep{'.' + section if values else ''}] {exc}") from None
     return out
@@ -382,6 +399,7 @@ def _grid(sweep: Sweep) -> list[Scenario]:
     files = {road: _road_file(sweep, road) for road in sweep.roads}  # every name checked before any run
     digests = {road: _file_digest(f) for road, f in files.items()}
     laws = [PASSIVE] + [law for law in sweep.laws if law != PASSIVE]
+    law_sources = {law: law_digest(sweep.law_specs.get(law, law)) for law in laws}
     out: list[Scenario] = []
     for road in sweep.roads:
         seeds = sweep.seeds if is_random_road(road) else [None]
@@ -397,8 +415,8 @@ def _grid(sweep: Sweep) -> list[Scenario]:
             plant_id = _digest(plant)
             for law in laws:
                 for cal_values, cal in ([((), None)] if law == PASSIVE else cals):
-                    rid = _digest({**plant, "law": law, "rate_hz": None if law == PASSIVE else sweep.rate_hz,
-                                   "calibration": cal_values})
+                    rid = _digest({**plant, "law": law, "law_source": law_sources[law],
+                                   "rate_hz": None if law == PASSIVE else sweep.rate_hz, "calibration": cal_values})
                     out.append(Scenario(len(out), rid, plant_id, law, road, seed, car.speed_kmh, car_values,
                                         cal_values, car, cal, csv_road))
     return out

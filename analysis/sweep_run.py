@@ -14,7 +14,7 @@ import time
 from dataclasses import dataclass, fields, replace
 from functools import lru_cache
 
-from .sweep_file import PASSIVE, Scenario, Sweep, make_law
+from .sweep_file import PASSIVE, Scenario, Sweep
 
 CHUNK = 32  # scenarios per task: task overhead stays small, memory stays bounded
 CHUNK_SAMPLES = CHUNK * 5001  # at most this many recorded samples per chunk (a 5 s run has 5001)
@@ -22,7 +22,7 @@ CHUNK_SAMPLES = CHUNK * 5001  # at most this many recorded samples per chunk (a 
 
 @dataclass
 class Chunk:
-    law: str
+    law: str  # what controller.laws.make_law takes (a plug-in file as an absolute path), or "passive"
     rate_hz: float
     duration_s: float | None  # None: the roads' default (the same for every road of a chunk)
     dt_s: float
@@ -64,7 +64,7 @@ def plan_chunks(sweep: Sweep, scenarios: list[Scenario], size: int) -> list[Chun
     groups: dict[tuple, list[Scenario]] = {}
     for s in scenarios:
         groups.setdefault(_batch_key(sweep, s), []).append(s)
-    return [Chunk(members[0].law, sweep.rate_hz, sweep.duration_s, sweep.dt_s, sweep.road_settings,
+    return [Chunk(sweep.law_specs.get(members[0].law, members[0].law), sweep.rate_hz, sweep.duration_s, sweep.dt_s, sweep.road_settings,
                   members[i : i + size])
             for members in groups.values() for i in range(0, len(members), size)]
 
@@ -96,7 +96,10 @@ def stacked_calibration(cals: list):
         if f.name == "source":  # where each came from: the first names the batch
             continue
         values = [getattr(c, f.name) for c in cals]
-        if f.name == "damper":
+        if f.name == "extra":  # plug-in laws' sections: section -> key -> value
+            changes["extra"] = {sec: {key: np.array([float(v[sec][key]) for v in values])[:, None] for key in keys}
+                                for sec, keys in first.extra.items()}
+        elif f.name == "damper":
             changes["damper"] = replace(first.damper, **{g.name: np.array([getattr(d, g.name) for d in values])[:, None]
                                                         for g in fields(first.damper)})
         elif all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in values):
@@ -120,6 +123,7 @@ def flat_metrics(metrics: dict, prefix: str = "") -> dict:
 def run_batch(chunk: Chunk, roads: list):
     """The chunk's scenarios as one batch run (RunResult), exactly as their single runs."""
     from analysis.closed_loop import run_law
+    from controller.laws import make_law
     from plant_emulator.simulate import simulate
 
     params = [s.params for s in chunk.scenarios]

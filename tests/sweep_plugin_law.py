@@ -16,7 +16,9 @@ class StrokeDamping(Law):
 
 
 class Broken(Law):
+    """Fails where it is built (a law that raises per tick only gets the fail-safe voltage)."""
+
     name = "broken"
 
-    def voltage(self, dt_s, m, ok):
+    def reset(self):
         raise RuntimeError("this law always fails")

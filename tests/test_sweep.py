@@ -71,7 +71,8 @@ def rows(out):
 def single_run(s, sweep):
     """The scenario alone, as plant-emulator runs it (same road construction, same calls)."""
     from analysis.closed_loop import run_law
-    from analysis.sweep_file import make_law
+    from analysis.sweep_file import calibration_sections
+    from controller.laws import make_law
     from plant_emulator.roads import make_road
     from plant_emulator.simulate import simulate
 
@@ -80,8 +81,9 @@ def single_run(s, sweep):
                      wheelbase_m=params.wheelbase_m)
     if s.law == PASSIVE:
         return simulate(params, road, damper="passive", duration_s=sweep.duration_s)
-    cal = load_calibration(overrides=dict(s.calibration_values))
-    law = make_law(s.law, cal, 1)
+    spec = sweep.law_specs[s.law]
+    cal = load_calibration(overrides=dict(s.calibration_values), extra=calibration_sections([spec]))
+    law = make_law(spec, cal, 1)
     return run_law(params, road, law, cal, rate_hz=sweep.rate_hz, duration_s=sweep.duration_s)[0]
 
 
@@ -117,6 +119,36 @@ def test_every_row_equals_its_single_run(full_run):
     assert {r["rate_hz"] for r in table if r["law"] == PASSIVE} == {None}
     record = json.loads((out / "sweep.json").read_text())
     assert record["complete"] and record["computed_now"] == len(table) and record["workers"] == 2
+
+
+def test_a_plug_in_law_with_its_own_calibration_section(cluster, tmp_path):
+    """examples/plugin_law.py, named by file relative to the sweep file, its section swept: each row
+    equals plant-emulator's run of that file with the value in its calibration file."""
+    from plant_emulator.cli import main as plant_main
+
+    text = (SWEEP.replace('laws = ["pid", "skyhook", "sweep_plugin_law:StrokeDamping"]',
+                          'laws = ["plugin_law.py:HybridOnOff"]')
+            .replace('"pid.p_v_per_m" = [50.0, 100.0]', '"hybrid.alpha" = [0.2, 0.8]')
+            .replace('roads = ["bump2", "iso8608-B"]', 'roads = ["bump2"]'))
+    (tmp_path / "plugin_law.py").write_text((ROOT / "examples" / "plugin_law.py").read_text())
+    path = write_sweep(tmp_path, text=text)
+    sweep = load_sweep(path)
+    out = tmp_path / "out"
+    assert run([str(path), "--out", str(out), "--no-figures"], cluster) == 0
+    table = rows(out)
+    assert {r["calibration.hybrid.alpha"] for r in table if r["law"] != PASSIVE} == {0.2, 0.8}
+    for row, s in zip(table, sweep.scenarios):
+        assert_same_metrics(row, single_run(s, sweep).metrics())
+    row = next(r for r in table if r["calibration.hybrid.alpha"] == 0.8 and r["params.body.mass_kg"] == 1300.0)
+    params_file = tmp_path / "car.toml"
+    params_file.write_text(DEFAULT_PARAMETERS.read_text().replace("mass_kg = 1100.0", "mass_kg = 1300.0"))
+    cal_file = tmp_path / "ecu.toml"
+    cal_file.write_text(DEFAULT_CALIBRATION.read_text() + "\n[hybrid]\nalpha = 0.8\n")
+    assert plant_main(["--road", "bump2", "--speed", "20", "--duration", "1", "--params", str(params_file),
+                       "--law", f"{tmp_path / 'plugin_law.py'}:HybridOnOff", "--rate", "250",
+                       "--calibration", str(cal_file), "--timeseries", "none", "--quiet",
+                       "--out", str(tmp_path / "single")]) == 0
+    assert_same_metrics(row, json.loads((tmp_path / "single" / "summary.json").read_text())["metrics"])
 
 
 def test_rows_equal_plant_emulator_summaries(full_run, tmp_path):
@@ -218,7 +250,8 @@ def test_a_stopped_sweep_keeps_its_rows_and_resumes(cluster, tmp_path, signum, c
                              "--chunk", "2", "--no-figures"], cwd=ROOT, env=env, stderr=subprocess.PIPE, text=True)
     try:
         for line in proc.stderr:
-            if "scenarios (" in line and "%)" in line and not line.startswith(f"hil-sweep: {len(sweep.scenarios)}/"):
+            n = len(sweep.scenarios)
+            if "scenarios (" in line and "%)" in line and not line.startswith(f"{n}/{n} "):
                 proc.send_signal(signum)
                 break
         err = proc.stderr.read()
@@ -249,7 +282,8 @@ BAD = [
     ("[sweep]\nname = 'x'\nlaws = 'pid'\nroads = ['bump1']\n", "[sweep] laws = 'pid': must be a non-empty list"),
     ("[sweep]\nname = 'x'\nlaws = ['pdi']\nroads = ['bump1']\n", "[sweep] laws: unknown law 'pdi'; did you mean 'pid'?"),
     ("[sweep]\nname = 'x'\nlaws = ['pid', 'pid']\nroads = ['bump1']\n", "[sweep] laws: 'pid' is listed twice"),
-    ("[sweep]\nname = 'x'\nlaws = ['nosuchmodule:Law']\nroads = ['bump1']\n", "cannot import plug-in law"),
+    ("[sweep]\nname = 'x'\nlaws = ['nosuchmodule:Law']\nroads = ['bump1']\n", "module 'nosuchmodule' failed to import"),
+    ("[sweep]\nname = 'x'\nlaws = ['nofile.py:Law']\nroads = ['bump1']\n", "nofile.py': no such file"),
     ("[sweep]\nname = 'x'\nlaws = ['pid']\nroads = ['bump7']\n", "[sweep] roads: unknown road 'bump7'; did you mean"),
     ("[sweep]\nname = 'x'\nlaws = ['pid']\nroads = ['missing.csv']\n", "missing.csv: no such road file"),
     ("[sweep]\nname = 'x'\nlaw = ['pid']\nroads = ['bump1']\n", "[sweep] law: unknown key; did you mean laws?"),
