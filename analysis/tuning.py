@@ -22,6 +22,7 @@ says how the robust gains differ from the two-bump gains: each set's cost under 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import itertools
 import re
 import sys
@@ -347,11 +348,11 @@ def tune_on_sweep(ap, args, params, cal, say) -> TuneResult:
     except SweepError as exc:
         ap.error(str(exc))
     rate = args.rate or sweep.rate_hz
-    try:
-        engine = Engine(args.workers, args.scheduler).__enter__()
-    except ClusterUnavailable as exc:
-        ap.error(str(exc))
-    with engine:
+    with contextlib.ExitStack() as stack:
+        try:
+            engine = stack.enter_context(Engine(args.workers, args.scheduler))
+        except ClusterUnavailable as exc:
+            ap.error(str(exc))
         engine.warm()
         client = engine.client
         spread = lambda fn, batches: client.gather(client.map(fn, batches, pure=False))  # noqa: E731
