@@ -72,6 +72,7 @@ def fuzzy(quick: bool):
     t_c = best_of(lambda: [law.update_corners(0.002, inputs, out) for _ in range(n_c)], 3) / n_c
     grid = np.linspace(-1, 1, 21 if quick else 61) * 0.997
     ee, dd = np.meshgrid(grid, grid)
+    sim = ctrl.ControlSystemSimulation(system)  # a fresh one: inputs of another shape than the timed ones
     sim.input["e"], sim.input["de"] = ee.ravel(), dd.ravel()
     sim.compute()
     ours = np.empty(ee.size)
