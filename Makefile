@@ -18,12 +18,15 @@ $(STAMP): pyproject.toml
 # The main job: controller and plant as two processes on the host-local virtual bus, on a UDP
 # port of their own (a free one unless PORT=N is given), so two benches on one host never meet.
 DEMO_OUT ?= results/demo
+# SCHED_FIFO for both loops where the OS allows it (skipped quietly where not): on a shared machine it
+# is what keeps a real-time run clean (README, 'The verdict'); `make demo RT=` runs without it.
+RT ?= --rt-priority 10
 demo: $(STAMP)
 	@mkdir -p $(DEMO_OUT)
 	@port=$${PORT:-$$($(BIN)/python -m dbc.bus --free-port)} || exit 2; \
 	$(BIN)/controller --bus virtual --port $$port --law fuzzy --once --out $(DEMO_OUT) --can-log $(DEMO_OUT)/bus.blf \
-	    --save $(DEMO_OUT)/controller.rrd & \
-	$(BIN)/plant-emulator --road bump1 --bus virtual --port $$port --out $(DEMO_OUT) --save $(DEMO_OUT)/plant.rrd; \
+	    --save $(DEMO_OUT)/controller.rrd $(RT) & \
+	$(BIN)/plant-emulator --road bump1 --bus virtual --port $$port --out $(DEMO_OUT) --save $(DEMO_OUT)/plant.rrd $(RT); \
 	status=$$?; wait; test -f $(DEMO_OUT)/plant.rrd || exit $$status; \
 	CI=true $(BIN)/rerun rrd merge $(DEMO_OUT)/plant.rrd $(DEMO_OUT)/controller.rrd -o $(DEMO_OUT)/demo.rrd 2>/dev/null && \
 	echo "recording: $(DEMO_OUT)/demo.rrd (open it with: $(BIN)/rerun $(DEMO_OUT)/demo.rrd)"; \

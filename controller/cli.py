@@ -129,7 +129,7 @@ def main(argv: list[str] | None = None) -> int:
     from dbc import SECURED_DBC, Contract, ContractError, Packer, Parser
     from dbc.bus import BusError, describe, open_bus
     from dbc.busload import bus_load, check_bus_load
-    from dbc.port import BusPort
+    from dbc.port import BusPort, open_can_log
     from loop import realtime_tuning
 
     from .config import CalibrationError, load_calibration
@@ -163,10 +163,7 @@ def main(argv: list[str] | None = None) -> int:
     say = (lambda *a: None) if args.quiet else (lambda *a: print(*a, flush=True))
     can_log = None
     if args.can_log:
-        import can
-
-        Path(args.can_log).parent.mkdir(parents=True, exist_ok=True)
-        can_log = can.Logger(args.can_log)
+        can_log = open_can_log(args.can_log)
     ecu = ECU(contract, law, cal, rate, port=BusPort(bus, contract, "ECU", packer=packer, parser=parser, can_log=can_log))
 
     def on_sigterm(signum, frame):

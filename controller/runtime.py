@@ -210,7 +210,8 @@ class ECU:
             self.internal_fault = True
         v[~usable] = self.cal.failsafe_voltage_v
         self.failsafe_mask = ~usable
-        self.failsafe_ticks += self.failsafe_mask
+        if self.run_state == "running":  # before the plant runs (and after) fail-safe is the rule, not a fault
+            self.failsafe_ticks += self.failsafe_mask
         self.last_update_at = now
         self.ticks += 1
 

@@ -12,10 +12,27 @@ from __future__ import annotations
 
 import time
 from collections import Counter, deque
+from pathlib import Path
 
 from .codec import INTERLEAVE_WINDOW, Contract, Packer, Parser
 
 ECHO_WINDOW = 64  # own frames per id awaiting their echo (a multicast bus returns them in order)
+
+
+
+# A BLF log compresses its frames a container at a time, on the thread that logs: python-can's
+# default (128 KiB at zlib level 6) took 3 ms at a time in the ECU's loop, longer than a tick
+# (overruns every 650 ms). 16 KiB at level 1: about 0.2 ms every 80 ms, files about 20 % larger.
+BLF_OPTIONS = {"max_container_size": 16 * 1024, "compression_level": 1}
+
+
+def open_can_log(path):
+    """python-can's logger for FILE (format by extension), set up so that logging keeps a loop's time."""
+    import can
+
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    return can.Logger(path, **(BLF_OPTIONS if path.suffix.lower() == ".blf" else {}))
 
 
 class BenchInvalid(RuntimeError):

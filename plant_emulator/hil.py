@@ -13,7 +13,7 @@ import numpy as np
 from dbc import CORNERS, SECURED_DBC, Contract, ContractError, Parser
 from dbc.bus import BusError, describe, open_bus
 from dbc.busload import BUS_LOAD_LIMIT, bus_load, check_bus_load
-from dbc.port import BenchInvalid, BusPort
+from dbc.port import BenchInvalid, BusPort, open_can_log
 from loop import CatchUp, Follow, Loop, RingStats, SkipMissed, realtime_tuning
 
 from .faults import FaultInjector, parse_faults
@@ -58,10 +58,7 @@ def run_on_bus(ap, args, params, road) -> int:
     streamer = RerunStream(args, describe(args), run_id, params, road, stepper)
     can_log = None
     if args.can_log:
-        import can
-
-        Path(args.can_log).parent.mkdir(parents=True, exist_ok=True)
-        can_log = can.Logger(args.can_log)
+        can_log = open_can_log(args.can_log)
     try:
         port = BusPort(bus, contract, "PLANT", parser=Parser(contract, accept=contract.receives("PLANT"),
                                                              authenticator=auth), can_log=can_log)
@@ -105,6 +102,7 @@ def run_on_bus(ap, args, params, road) -> int:
         else:
             node = RealTimePlant(frames, stepper)
             policy = CatchUp(1.0 / args.dt)
+            node.read(time.perf_counter())  # the commands sent while we waited: not in the first step's time
         runner = Loop(node, policy, after=after, timing=RingStats(size=stepper.n_steps + 16))  # every step kept
         if not args.lockstep:
             streamer.timing = runner.timing

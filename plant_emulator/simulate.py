@@ -288,7 +288,8 @@ class Stepper:
 
         The damper driver clamps it to [0, V_max].
         """
-        command = np.broadcast_to(np.asarray(voltage_v, dtype=float), (self.batch, N_CORNERS))
+        # A writable copy: a read-only view (broadcast_to) is another type to numba, a second kernel to load
+        command = np.array(np.broadcast_to(np.asarray(voltage_v, dtype=float), (self.batch, N_CORNERS)))
         for b in range(self.batch):
             pk.hold_voltage(self.S[b], np.ascontiguousarray(command[b]), self.v[b])
 
@@ -368,3 +369,4 @@ def warm() -> None:
         st.sensors(0)
         st.step(0, st.n_steps)
         st.result(st.n_steps).qdd
+        st.window(0, 1).signals()  # a HIL plant's rerun stream: the derived signals of strided views

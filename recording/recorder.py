@@ -101,7 +101,7 @@ class _Child:
 class Recorder:
     """The loop's end: a ring of rows shared with a recorder child that owns the rerun stream."""
 
-    def __init__(self, setup: dict, width: int, *, wait_when_full: bool = False):
+    def __init__(self, setup: dict, width: int, *, wait_when_full: bool = False, prefault: bool = True):
         _reap()
         capacity = RING_ROWS
         payload = pickle.dumps(setup, protocol=pickle.HIGHEST_PROTOCOL)
@@ -114,7 +114,8 @@ class Recorder:
         self.data_offset, self.row_bytes = 8 * HEADER + setup_bytes, 8 * width
         self.rows = np.ndarray((capacity, width), dtype=np.float64, buffer=self.mem, offset=self.data_offset)
         self._pack_row = struct.Struct(f"{width}d").pack_into
-        self.rows.fill(0.0)  # touch every page now, so that no write from the loop waits for the kernel
+        if prefault:  # touch every page now (2 ms for 3 MB), so that no write from the loop waits for the kernel;
+            self.rows.fill(0.0)  # a recorder opened inside a loop pays the faults as it goes, 2 us a page instead
         self.capacity, self.width, self.wait_when_full = capacity, width, wait_when_full
         self.written = self.woken = 0
         self.sinks = setup["sinks"]

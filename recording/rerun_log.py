@@ -76,11 +76,11 @@ class Session:
                         "duration_s": getattr(args, "duration", None), "bus": getattr(args, "bus", None)}
         self.logs: list = []
 
-    def recorder(self, setup: dict, width: int, wait_when_full: bool):
+    def recorder(self, setup: dict, width: int, wait_when_full: bool, prefault: bool = True):
         """The recorder child for one log, or a stand-in that records nothing when no sink is left."""
         if not any(self.sinks.values()):
             return _NoRecorder()
-        return Recorder(setup, width, wait_when_full=wait_when_full)
+        return Recorder(setup, width, wait_when_full=wait_when_full, prefault=prefault)
 
     def setup(self, kind: str, layout: dict, **extra) -> dict:
         return {"kind": kind, "application_id": APPLICATION_ID, "recording_id": self.recording_id,
@@ -163,7 +163,8 @@ class ControllerLog:
 
     def __init__(self, session: Session, *, wait_when_full: bool = False):
         setup = session.setup("controller", CONTROLLER_LAYOUT)
-        self.recorder = session.recorder(setup, 2 + sum(CONTROLLER_LAYOUT.values()), wait_when_full)
+        # Opened inside the ECU's loop (when the plant's run id arrives): no 2 ms of page touching in one tick
+        self.recorder = session.recorder(setup, 2 + sum(CONTROLLER_LAYOUT.values()), wait_when_full, prefault=False)
         session.logs.append(self)
 
     def add(self, sim_time_s: float, wall_time_s: float, voltages, failsafe, period_s, lateness_s, compute_s) -> None:
