@@ -102,10 +102,10 @@ def run_on_bus(ap, args, params, road) -> int:
         else:
             node = RealTimePlant(frames, stepper)
             policy = CatchUp(1.0 / args.dt)
-            node.read(time.perf_counter())  # the commands sent while we waited: not in the first step's time
         runner = Loop(node, policy, after=after, timing=RingStats(size=stepper.n_steps + 16))  # every step kept
         if not args.lockstep:
             streamer.timing = runner.timing
+            node.read(time.perf_counter())  # the commands sent while we waited: not in the first step's time
         runner.run()
         gc.enable()
         loop = {"interrupted": False}
