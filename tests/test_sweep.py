@@ -429,3 +429,19 @@ def test_a_gain_searched_only_at_zero_stays_zero(small_search, params, monkeypat
     monkeypatch.setitem(small_search.SEARCH, "pid", {"pid_p": [25, 75], "pid_i": [0], "pid_d": [0.5, 2]})
     result = small_search.Tuner(params, load_calibration()).tune("pid")
     assert result.gains["I"] == 0.0 and result.cost <= result.paper_cost
+
+
+def test_the_local_cluster_listens_on_loopback_only():
+    """Scheduler and workers of hil-sweep's own cluster bind 127.0.0.1 (no dashboard unless asked)."""
+    import psutil
+
+    from analysis.sweep import Engine
+
+    with Engine(workers=1, scheduler=None) as engine:
+        info = engine.client.scheduler_info()
+        addresses = [info["address"], *info["workers"]]
+        assert all(a.startswith("tcp://127.0.0.1:") for a in addresses), addresses
+        pids = {os.getpid(), *(p.pid for p in psutil.Process().children(recursive=True))}
+        listening = [c.laddr for c in psutil.net_connections(kind="inet")
+                     if c.status == psutil.CONN_LISTEN and c.pid in pids]
+        assert listening and all(ip == "127.0.0.1" for ip, _ in listening), listening
