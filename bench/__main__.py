@@ -223,27 +223,33 @@ def empty_loop(rate: float, seconds: float) -> dict:
 
 
 def controller_1khz(quick: bool, tmp: Path):
+    """The ECU at 1 kHz against a real-time plant, with the default scheduling and with SCHED_FIFO
+    (--rt-priority, as make demo asks; where the OS refuses it, the row says so)."""
     seconds = 5 if quick else 60
     base = empty_loop(1000, seconds)
-    summary, ctrl = pair(tmp / "c1k", 1000, ["--road", "iso8608-C", "--duration", seconds, "--seed", 1],
-                         ["--law", "fuzzy"])
-    fixed = ctrl["loops"]["fixed_rate"]
-    t = fixed["timing"]
-    p99, p99_base = t["lateness"]["p99_us"], base["p99"]
-    ticks, overruns = fixed["ticks_while_running"], fixed["overruns_while_running"]
-    over = overruns / max(ticks, 1)
-    parts = ", ".join(f"{k} {t[k]['mean_us']:.0f}" for k in ("read", "update", "write", "log"))
-    plant = summary["loop"]
-    late = plant["step_lateness_us"]
-    return [row(f"controller 1 kHz, {seconds} s vs a running plant: p99 wake-up lateness", p99, "us", p99_base, "us",
-                p99 / p99_base, "<= 1.5x the empty loop", p99 <= 1.5 * p99_base,
-                f"mean us per tick: {parts}; CPU {ctrl['cpu_us_per_tick']:.0f} us/tick"),
-            row("controller 1 kHz: overruns during the run", 100 * over, "% of ticks", None, "", None, "<= 0.05 %",
-                over <= 5e-4, f"{overruns} of {ticks} ticks, {fixed['skipped_ticks']} skipped"),
-            row("plant 1 kHz in that run: step lateness p99 / max", late["p99"], "us", late["max"], "us (max)", None,
-                "p99 <= 300 us, max <= 2000 us", late["p99"] <= 300 and late["max"] <= 2000,
-                f"{plant['late_steps']} of {plant['steps']} steps a whole step late; verdict: "
-                f"{summary['verdict']['line']}")]
+    rows = []
+    for label, extra in (("", []), (", SCHED_FIFO", ["--rt-priority", 10])):
+        summary, ctrl = pair(tmp / f"c1k{len(rows)}", 1000, ["--road", "iso8608-C", "--duration", seconds, "--seed", 1,
+                                                             *extra], ["--law", "fuzzy", *extra])
+        fixed = ctrl["loops"]["fixed_rate"]
+        t = fixed["timing"]
+        p99 = t["lateness"]["p99_us"]
+        ticks, overruns = fixed["ticks_while_running"], fixed["overruns_while_running"]
+        over = overruns / max(ticks, 1)
+        parts = ", ".join(f"{k} {t[k]['mean_us']:.0f}" for k in ("read", "update", "write", "log"))
+        plant, fifo = summary["loop"], summary.get("realtime_tuning", {}).get("sched_fifo")
+        late = plant["step_lateness_us"]
+        note = "" if not extra else f"; SCHED_FIFO {'applied' if fifo else 'refused by the OS'}"
+        rows += [row(f"controller 1 kHz{label}, {seconds} s vs a running plant: p99 wake-up lateness", p99, "us",
+                     base["p99"], "us (empty loop)", None, "<= 50 us (5 % of the period)", p99 <= 50,
+                     f"mean us per tick: {parts}; CPU {ctrl['cpu_us_per_tick']:.0f} us/tick{note}"),
+                 row(f"controller 1 kHz{label}: overruns during the run", 100 * over, "% of ticks", None, "", None,
+                     "<= 0.05 %", over <= 5e-4, f"{overruns} of {ticks} ticks, {fixed['skipped_ticks']} skipped"),
+                 row(f"plant 1 kHz in that run{label}: step lateness p99 / max", late["p99"], "us", late["max"],
+                     "us (max)", None, "p99 <= 300 us, max <= 2000 us", late["p99"] <= 300 and late["max"] <= 2000,
+                     f"{plant['late_steps']} of {plant['steps']} steps a whole step late; verdict: "
+                     f"{summary['verdict']['line']}")]
+    return rows
 
 
 def echo_round_trip(n: int) -> np.ndarray:

@@ -105,7 +105,7 @@ def run_on_bus(ap, args, params, road) -> int:
         runner = Loop(node, policy, after=after, timing=RingStats(size=stepper.n_steps + 16))  # every step kept
         if not args.lockstep:
             streamer.timing = runner.timing
-            node.read(time.perf_counter())  # the commands sent while we waited: not in the first step's time
+            node.drain_backlog(time.perf_counter)  # the commands sent while we set up: not in the first step's time
         runner.run()
         gc.enable()
         loop = {"interrupted": False}

@@ -215,6 +215,17 @@ class RealTimePlant:
         self.frames.port.drain(now)
         self.frames.check_bench()
 
+    def drain_backlog(self, clock, slice_s: float = 5e-4, rounds: int = 1000) -> None:
+        """Before the first step: take what the controller sent while the plant set up, in slices of
+        slice_s, each stamped with its own time. One long read stamps every frame with its start,
+        so the newest commands would look stale (6 ms at 1 kHz) to the first step."""
+        for _ in range(rounds):
+            started = clock()
+            more = self.frames.port.drain(started, until=lambda *_: clock() - started > slice_s)
+            self.frames.check_bench()
+            if not more:
+                break
+
     def update(self, now: float) -> None:
         f, st, k = self.frames, self.stepper, self.k
         parser = f.parser
