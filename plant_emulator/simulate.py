@@ -122,10 +122,11 @@ class RunResult:
     interrupted: bool = False
     substeps: int = 0
     extra_columns: dict | None = None  # scenario 0 only: per-step columns of a HIL run
+    first_step: int = 0  # the step of the first sample (a window of a running plant starts later)
 
     @property
     def t(self) -> np.ndarray:
-        return np.arange(self.states.shape[1]) * self.dt_s
+        return (self.first_step + np.arange(self.states.shape[1])) * self.dt_s
 
     def _view(self, a, lo, hi):
         return a[:, :, lo:hi].transpose(1, 0, 2)
@@ -323,7 +324,7 @@ class Stepper:
         """Samples start..stop-1 as a RunResult (also used to stream a running HIL plant)."""
         sl = slice(start, stop)
         return RunResult(self.params, self.roads, self.damper, self.speed_kmh, self.dt_s, self.S,
-                         self.states[:, sl], self.volts[:, sl], self.road_z[:, sl], **run_fields)
+                         self.states[:, sl], self.volts[:, sl], self.road_z[:, sl], first_step=start, **run_fields)
 
     def result(self, done: int) -> RunResult:
         """The run up to t_done (done == n_steps for a complete run)."""

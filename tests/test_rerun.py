@@ -90,8 +90,8 @@ def sim_rows(path):
     return reader.recordings(), rows
 
 
-def column(rrd, entity: str, suffix: str) -> np.ndarray:
-    """All temporal values of one component of an entity, in time order."""
+def timed(rrd, entity: str, suffix: str):
+    """All temporal values of one component of an entity: sim times [s] and values, in time order."""
     out = []
     for chunk in RrdReader(str(rrd)).stream():
         if chunk.is_static or chunk.entity_path != entity:
@@ -100,7 +100,13 @@ def column(rrd, entity: str, suffix: str) -> np.ndarray:
         name = next(n for n in batch.schema.names if n.endswith(suffix))
         t = batch.column(batch.schema.names.index("sim_time")).to_numpy().astype("int64")
         out += list(zip(t, batch.column(batch.schema.names.index(name)).to_pylist()))
-    return [v for _, v in sorted(out, key=lambda x: x[0])]
+    out.sort(key=lambda x: x[0])
+    return np.array([t for t, _ in out]) * 1e-9, [v for _, v in out]
+
+
+def column(rrd, entity: str, suffix: str) -> list:
+    """All temporal values of one component of an entity, in time order."""
+    return timed(rrd, entity, suffix)[1]
 
 
 def test_both_processes_record_one_run(tmp_path, procs):
@@ -127,6 +133,14 @@ def test_both_processes_record_one_run(tmp_path, procs):
     for path in CONTROLLER_LAYOUT:
         assert c_rows[path] == 1000, path  # 2 s of lockstep ticks at 500 Hz
     assert p_rows["/summary/plant"] and c_rows["/summary/controller"]
+    # each sample at its own time: the recording is the run (a window of the running plant once
+    # restarted its clock at 0, every 100 ms of the run drawn over the first 100 ms)
+    run = np.genfromtxt(tmp_path / "timeseries.csv", delimiter=",", names=True)
+    t, heave = timed(tmp_path / "plant.rrd", "/body/heave", "scalars")
+    assert np.allclose(t, run["t_s"], rtol=0, atol=1e-9)
+    assert np.array_equal(np.array([v[0] for v in heave]), run["x5"])
+    t, _ = timed(tmp_path / "controller.rrd", "/controller/loop", "scalars")
+    assert t[0] < 0.01 and 1.99 < t[-1] <= 2.0 and np.all(np.diff(t) > 0)
     merged = tmp_path / "merged.rrd"
     done = subprocess.run([os.path.join(os.path.dirname(sys.executable), "rerun"), "rrd", "merge",
                            tmp_path / "plant.rrd", tmp_path / "controller.rrd", "-o", merged],

@@ -431,6 +431,7 @@ def test_a_gain_searched_only_at_zero_stays_zero(small_search, params, monkeypat
     assert result.gains["I"] == 0.0 and result.cost <= result.paper_cost
 
 
+@pytest.mark.filterwarnings("ignore:Port 8787 is already in use")  # the module's cluster has the default port
 def test_the_local_cluster_listens_on_loopback_only():
     """Scheduler and workers of hil-sweep's own cluster bind 127.0.0.1 (no dashboard unless asked)."""
     import psutil
