@@ -258,8 +258,10 @@ class RealTimePlant:
         pass
 
     def finish(self) -> None:
-        """Per-step columns for the outputs (command ages, fail-safe flags)."""
-        k, st = self.k, self.stepper
+        """Per-step columns for the outputs (command ages, fail-safe flags), as long as the states:
+        the stepper's count, which is one ahead of ours when Ctrl-C came between a step and its write."""
+        st = self.stepper
+        k = st.completed
         self.age[k], self.failsafe[k] = self.age[k - 1] if k else np.inf, self.failsafe[k - 1] if k else True
         st.extra_columns = {f"cmd_age_ms{i + 1}": self.age[: k + 1, i] * 1e3 for i in range(4)}
         st.extra_columns.update({f"failsafe{i + 1}": self.failsafe[: k + 1, i].astype(float) for i in range(4)})
@@ -349,7 +351,8 @@ class LockstepPlant:
         f.send_status("running", st.time(self.k))  # the tick marker
 
     def finish(self) -> None:
-        k, st = self.k, self.stepper
+        st = self.stepper
+        k = st.completed  # (see RealTimePlant.finish)
         self.failsafe[k] = self.failsafe[k - 1] if k else True
         st.extra_columns = {f"failsafe{i + 1}": self.failsafe[: k + 1, i].astype(float) for i in range(4)}
         st.failsafe = self.failsafe

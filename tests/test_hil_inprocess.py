@@ -156,3 +156,22 @@ def test_catch_up_runs_late_steps_back_to_back():
     starts = [keeper.wait() for _ in range(3)]
     assert starts == [pytest.approx(0.0035)] * 3  # the steps due at 1, 2, 3 ms run at once, none dropped
     assert keeper.wait() == pytest.approx(0.004)  # and then the schedule holds again
+
+
+def test_an_interrupted_real_time_run_writes_columns_as_long_as_its_states(contract, params, tmp_path):
+    """Ctrl-C between a step (update) and its frames (write): the run so far is written whole."""
+    from plant_emulator.runtime import RealTimePlant
+
+    frames = plant_frames(contract, FakeBus(), lockstep=False)
+    stepper = Stepper(params, [make_road("bump1")], damper="mr", duration_s=0.05, dt_s=1e-3, speed_kmh=10.0)
+    plant = RealTimePlant(frames, stepper)
+    for k in range(3):
+        plant.read(1.0 + k * 1e-3)
+        plant.update(1.0 + k * 1e-3)
+        if k < 2:  # the third step's write never comes
+            plant.write(1.0 + k * 1e-3)
+    plant.finish()
+    run = stepper.result(stepper.completed)
+    lengths = {name: len(col) for name, col in run.columns(0).items()}
+    assert stepper.completed == 3 and set(lengths.values()) == {4}, lengths  # t = 0 and three steps
+    run.write_timeseries(tmp_path / "timeseries.parquet", "parquet")
