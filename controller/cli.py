@@ -285,8 +285,10 @@ class ControllerStream:
             self.recording_ids.append(rec_id)
         if ecu.run_state == "running" and ecu.ticks:
             t = loop.timing
-            self.log.add(ecu.sim_time(now), time.time(), ecu.voltages, ecu.failsafe_mask, t.last("period"),
-                         t.last("lateness"), t.last("step"))
+            # In lockstep the plant's ticks set the pace: period and wake-up lateness mean nothing there,
+            # and 0, 0 tells the viewer so (recording.scene: no timing plot, the pace instead)
+            period, late = (0.0, 0.0) if ecu.lockstep else (t.last("period"), t.last("lateness"))
+            self.log.add(ecu.sim_time(now), time.time(), ecu.voltages, ecu.failsafe_mask, period, late, t.last("step"))
 
     def close(self, hurry: bool = False, wait: bool = True) -> None:
         if self.log is not None:

@@ -139,8 +139,9 @@ def test_both_processes_record_one_run(tmp_path, procs):
     t, heave = timed(tmp_path / "plant.rrd", "/body/heave", "scalars")
     assert np.allclose(t, run["t_s"], rtol=0, atol=1e-9)
     assert np.array_equal(np.array([v[0] for v in heave]), run["x5"])
-    t, _ = timed(tmp_path / "controller.rrd", "/controller/loop", "scalars")
+    t, loop = timed(tmp_path / "controller.rrd", "/controller/loop", "scalars")
     assert t[0] < 0.01 and 1.99 < t[-1] <= 2.0 and np.all(np.diff(t) > 0)
+    assert np.isnan([v[:2] for v in loop]).all()  # lockstep: no period or wake-up lateness (the viewer shows the pace)
     merged = tmp_path / "merged.rrd"
     done = subprocess.run([os.path.join(os.path.dirname(sys.executable), "rerun"), "rrd", "merge",
                            tmp_path / "plant.rrd", tmp_path / "controller.rrd", "-o", merged],
