@@ -347,6 +347,7 @@ class CaseRunner:
 
 def build_parser() -> argparse.ArgumentParser:
     from dbc.bus import add_bus_arguments
+    from plant_emulator.cli import positive_float
 
     ap = argparse.ArgumentParser(prog="hil-test", description="Run a test campaign on the HIL bench: every case, "
                                  "its expectations judged; junit.xml, report.md and each case's files in DIR.",
@@ -358,22 +359,12 @@ def build_parser() -> argparse.ArgumentParser:
                                                                 "campaign's")
     ap.add_argument("--case", metavar="NAME", action="append", default=None,
                     help="run only this case (repeatable); the others are reported as not run")
-    ap.add_argument("--wait", type=_positive, metavar="S", default=None,
+    ap.add_argument("--wait", type=positive_float, metavar="S", default=None,
                     help="how long each plant waits for the ECU (default 60 s; an external ECU may need more)")
     ap.add_argument("--quiet", action="store_true", help="no progress display; only the verdicts")
     add_bus_arguments(ap, "; default: virtual, a free port per case (with law 'external': the options given, "
                           "else python-can's default port 43113)")
     return ap
-
-
-def _positive(text: str) -> float:
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"{text!r} is not a number") from None
-    if not (0 < value < float("inf")):
-        raise argparse.ArgumentTypeError(f"{text!r} must be a positive finite number")
-    return value
 
 
 def _refuse(message: str) -> int:

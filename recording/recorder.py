@@ -34,8 +34,8 @@ RING_ROWS = 1 << 15  # 32 s at 1 kHz
 WAKE_ROWS = 10  # wake the child every this many rows (a chunk is FLUSH_S of data anyway)
 POLL_S = 0.1  # the child looks at the ring at least this often
 FLUSH_S = 0.25  # simulated seconds of rows per chunk the child sends
-HEADER = 8  # int64 fields: rows written, rows consumed, setup bytes, width, capacity, rows dropped, spare
-WRITTEN, CONSUMED, SETUP, WIDTH, CAPACITY, DROPPED = range(6)
+HEADER = 8  # int64 fields: rows written, rows consumed, setup bytes, width, capacity, rows dropped,
+WRITTEN, CONSUMED, SETUP, WIDTH, CAPACITY, DROPPED, FOREGROUND = range(7)  # normal priority asked, spare
 _Q = struct.Struct("q")
 DELIVER_S = 0.5  # at the end, a viewer gets this long to take the rest of a recording
 CLOSE_S = 3.0  # the child gets this long to finish before it is ended (it bounds its viewers itself) ...
@@ -74,6 +74,11 @@ class _Child:
         except (AttributeError, OSError):  # no SCHED_IDLE here: the child lowers its priority itself
             self.pid = os.posix_spawn(sys.executable, argv, env, file_actions=actions)
         self.returncode: int | None = None
+
+    def foreground(self) -> None:
+        """Normal scheduling from now on (a SCHED_IDLE process gets next to no CPU while other
+        processes keep the cores busy: it would not finish its file in time)."""
+        to_normal_scheduling(self.pid)
 
     def poll(self) -> int | None:
         if self.returncode is None:
@@ -124,8 +129,16 @@ class Recorder:
         env = dict(os.environ)
         env.setdefault("CI", "true")  # rerun honours CI: the bench's own rerun processes send no usage data
         self.proc = _Child(self.fd, wake_r, env, stdout=bool(self.sinks.get("stdout")))
+        if wait_when_full:  # no loop keeps time here (offline): the writer waits for the child, so it must run
+            self.foreground()
         os.close(wake_r)
         self.closed = False
+
+    def foreground(self) -> None:
+        """The child at normal priority from now on: asked in the ring (a child that has not yet made
+        itself idle reads it after doing so) and set on each of its threads."""
+        self.header[FOREGROUND] = 1
+        self.proc.foreground()
 
     # -- the loop's side: cheap, never blocks (unless asked to wait when full) -------------------
     def put_row(self, *values: float) -> None:
@@ -199,6 +212,7 @@ class Recorder:
 
     def _finish(self, hurry: bool) -> None:
         limit = HURRY_S if hurry else CLOSE_FILE_S if self.sinks.get("save") else CLOSE_S
+        self.foreground()  # the loop is over: on a busy machine an idle-priority child would get no CPU
         try:
             self._wait(limit)
             if self.proc.poll() is None and not hurry:  # late: it sends what it has, closes its file, briefly
@@ -308,12 +322,24 @@ class _Reader:
         return rows
 
 
-def _foreground() -> None:
-    """Back to normal scheduling for the end (the loops are done): where the OS allows."""
+def to_normal_scheduling(pid: int) -> None:
+    """Normal scheduling for every thread of process `pid` (0: this one), where the OS allows. A
+    policy belongs to a thread, and rerun's threads inherited SCHED_IDLE when they were made: on a
+    busy machine they would get next to no CPU and the file would not be finished in time."""
     try:
-        os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
-    except (AttributeError, OSError):
-        pass
+        tasks = [int(t) for t in os.listdir(f"/proc/{pid or os.getpid()}/task")]
+    except OSError:
+        tasks = [pid]
+    for tid in tasks:
+        try:
+            os.sched_setscheduler(tid, os.SCHED_OTHER, os.sched_param(0))
+        except (AttributeError, OSError):
+            pass
+
+
+def _foreground() -> None:
+    """Back to normal scheduling for the end (the loops are done)."""
+    to_normal_scheduling(0)
 
 
 def child_main(fd: int, wake_r: int) -> None:
