@@ -27,6 +27,7 @@ from .simulate import Stepper
 
 BODY = tuple(f"BodySensor_{c}" for c in CORNERS)
 COMMANDS = tuple(f"DamperCmd_{c}" for c in CORNERS)
+COMMAND_INDEX = {name: i for i, name in enumerate(COMMANDS)}
 # BodySensor signals and the kernel's sensor rows they come from.
 SENSOR_SIGNALS = (("BodyAccel", BODY_ACCEL), ("BodyVelocity", BODY_VEL), ("BodyDisplacement", BODY_DISP),
                   ("DeflectionRate", DEFLECTION_RATE))
@@ -64,15 +65,14 @@ class PlantFrames:
         self.failsafe_voltage_v = failsafe_voltage_v
         self.faults = faults  # a FaultInjector, or None
         self._delayed: list[tuple[float, int, bytes]] = []  # (release time, id, payload)
+        self.sensor_counters = np.full(4, -1)  # the alive counter of each corner's last BodySensor frame
+        self.sensor_intact = np.zeros(4, dtype=bool)  # ... and whether it went out unaltered (no fault)
         self.failsafe = np.ones(4, dtype=bool)
         self.events: list[tuple[float, str]] = []
 
     @property
     def parser(self):
         return self.port.parser
-
-    def command_seq(self) -> np.ndarray:
-        return np.array([self.parser.seq[n] for n in COMMANDS])
 
     def command_voltage(self) -> np.ndarray:
         values = self.parser.values
@@ -83,8 +83,11 @@ class PlantFrames:
         unless faults=False (the announcements before and after a run stay clean)."""
         for i, name in enumerate(BODY):
             frame_id, data = self.port.packer.pack(name, {sig: float(rows[row, i]) for sig, row in SENSOR_SIGNALS})
+            self.sensor_counters[i], self.sensor_intact[i] = self.port.packer.last_counter(name), True
             if faults and self.faults is not None:
+                packed = data
                 data, delay = self.faults.sensor_frame(self.contract[name], data, sim_time_s)
+                self.sensor_intact[i] = data is not None and data == packed
                 if data is None:
                     continue
                 if delay > 0:
@@ -280,7 +283,8 @@ class LockstepPlant:
         self.k = self.tick = 0
         self.wait_s = LOCKSTEP_FIRST_WAIT_S
         self.lost_ticks = np.zeros(4, dtype=int)
-        self._seq = frames.command_seq()
+        self._answers = np.zeros(4, dtype=int)  # this tick's commands that echo its sensor frames' counters
+        self._others = np.zeros(4, dtype=int)  # ... and that echo another (late answers to an earlier marker)
         self.done = stepper.n_steps == 0
 
     def begin(self, now: float) -> None:
@@ -290,13 +294,29 @@ class LockstepPlant:
     def answered(self, now: float, timeout: float) -> bool:
         """Follow's ready(): drain (up to `timeout`) until all four commands of this tick came."""
         f = self.frames
-        f.port.drain(now, timeout=timeout)
+        f.port.drain(now, timeout=timeout, until=self._take_command)
         f.check_bench()
-        got = f.command_seq() - self._seq
-        if np.any(got > 1):  # the ECU answers a marker with one command per corner
-            raise BenchInvalid(f"a second controller is on this bench ({', '.join(c for c, n in zip(COMMANDS, got) if n > 1)}"
-                               f" answered one tick marker more than once)")
-        return bool(np.all(got > 0))
+        if np.any(self._answers > 1):  # the ECU answers a marker with one command per corner
+            raise BenchInvalid(f"a second controller is on this bench ("
+                               f"{', '.join(c for c, n in zip(COMMANDS, self._answers) if n > 1)} answered one tick "
+                               f"marker more than once)")
+        return bool(self._answered().all())
+
+    def _take_command(self, name: str, values: dict) -> bool:
+        """Sort a command that came during this tick: an answer to this tick's sensors, or a late
+        answer to an earlier marker (an ECU still working through the markers of the start-up)."""
+        i = COMMAND_INDEX.get(name)
+        if i is not None:
+            if int(values["SensorCounterEcho"]) == self.frames.sensor_counters[i]:
+                self._answers[i] += 1
+            else:
+                self._others[i] += 1
+        return False  # drain on
+
+    def _answered(self) -> np.ndarray:
+        """Per corner: a command answering this tick came. Where this tick's sensor frame was lost or
+        altered (a fault), the ECU answers from an older one, and any command is the answer."""
+        return (self._answers > 0) | ((self._others > 0) & ~self.frames.sensor_intact)
 
     def timeout(self) -> float:
         return self.wait_s
@@ -309,7 +329,7 @@ class LockstepPlant:
 
     def on_timeout(self, now: float) -> None:
         """Not all four commands came in time: fail-safe for the missing ones, and go on."""
-        answered = self.frames.command_seq() > self._seq
+        answered = self._answered()
         if self.wait_s == LOCKSTEP_FIRST_WAIT_S:
             self.frames.events.append((self.stepper.time(self.k), "controller not answering: fail-safe"))
             self.wait_s = LOCKSTEP_LOST_WAIT_S
@@ -339,7 +359,7 @@ class LockstepPlant:
         f, st = self.frames, self.stepper
         rows = st.sensor_rows(self.k)
         f.port.drain(now)  # commands that came late for the last tick must not answer this one
-        self._seq = f.command_seq()
+        self._answers[:], self._others[:] = 0, 0
         f.send_sensors(rows, st.time(self.k))
         f.flood(self.every * st.dt_s)
         if self.schedule.due("SuspensionDeflection", self.tick):

@@ -12,7 +12,7 @@ from controller.config import load_calibration
 from controller.laws import make_law
 from controller.runtime import ECU, run_ecu
 from dbc import Contract, Packer
-from dbc.port import BusPort
+from dbc.port import BenchInvalid, BusPort
 from harness import FakeBus
 from loop import Follow, Loop, SkipMissed
 from plant_emulator.hil import loop_statistics
@@ -175,3 +175,30 @@ def test_an_interrupted_real_time_run_writes_columns_as_long_as_its_states(contr
     lengths = {name: len(col) for name, col in run.columns(0).items()}
     assert stepper.completed == 3 and set(lengths.values()) == {4}, lengths  # t = 0 and three steps
     run.write_timeseries(tmp_path / "timeseries.parquet", "parquet")
+
+
+def test_late_answers_to_earlier_markers_are_not_a_second_controller(contract, params):
+    """An ECU still answering the start-up's markers when tick 0 goes out (a loaded machine): its late
+    commands echo older sensor counters; the answer is the one echoing this tick's, and only two of
+    those make a second controller."""
+    bus = FakeBus()
+    frames = plant_frames(contract, bus)
+    stepper = Stepper(params, [make_road("bump1")], damper="mr", duration_s=0.05, dt_s=1e-3, speed_kmh=10.0)
+    plant = LockstepPlant(frames, stepper, control_every=2)
+    plant.begin(1.0)
+    packer = Packer(contract)
+
+    def answer(echoes, volts):
+        for i, c in enumerate(("FL", "FR", "RL", "RR")):
+            fid, data = packer.pack(f"DamperCmd_{c}", {"Voltage": volts, "SensorCounterEcho": int(echoes[i]), "FailSafe": 0})
+            bus.inbox.append(can.Message(arbitration_id=fid, data=data, is_extended_id=False))
+
+    now = frames.sensor_counters.copy()
+    answer((now - 1) % 15, 1.0)  # late answers to the last start-up marker
+    assert not plant.answered(1.001, 0.0)  # not this tick's: keep waiting
+    answer(now, 2.0)
+    assert plant.answered(1.002, 0.0)
+    np.testing.assert_allclose(frames.command_voltage(), 2.0)
+    answer(now, 2.0)  # a second command echoing this very tick: two controllers
+    with pytest.raises(BenchInvalid, match="answered one tick marker more than once"):
+        plant.answered(1.003, 0.0)
