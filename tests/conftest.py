@@ -1,8 +1,15 @@
 import os
+import signal
 
 import pytest
 
 os.environ["CI"] = "true"  # rerun (SDK and CLI) honours CI: no analytics from tests
+
+# A test run started in the background by a script (`make test &`, nohup) inherits SIGINT ignored,
+# and so would every process the tests start (Python keeps an ignored SIGINT): the tests of Ctrl-C
+# need it delivered. A handled signal is reset to its default in the processes started from here.
+if signal.getsignal(signal.SIGINT) == signal.SIG_IGN:
+    signal.signal(signal.SIGINT, signal.default_int_handler)
 
 
 @pytest.fixture(scope="session")
