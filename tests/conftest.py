@@ -45,6 +45,9 @@ def compiled_kernels():
     from plant_emulator import simulate
 
     jit.warm(lambda: (simulate.warm(), laws.warm(), closed_loop.warm()), "tests")
+    # The processes the tests start load these, even those given an empty HOME (no python-can
+    # configuration, no rerun settings), which would otherwise compile everything again (30 s each)
+    os.environ["MR_HIL_CACHE_DIR"] = str(jit.CACHE_DIR.parent)
 
 
 def pytest_addoption(parser):
