@@ -197,22 +197,13 @@ def metric_paths() -> tuple[str, ...]:
 
     from plant_emulator.metrics import compute_metrics
 
+    from .sweep_run import flat_metrics  # the sweep's columns are the same paths
+
     n = 8
     zeros4 = np.zeros((n, 4))
     metrics = compute_metrics(np.arange(n) * 1e-3, np.zeros((n, 7)), np.zeros((n, 7)), zeros4, zeros4, zeros4,
                               np.ones(4), dt_s=1e-3)
-    return tuple(_flatten(metrics))
-
-
-def _flatten(d: dict, prefix: str = "") -> dict:
-    out = {}
-    for key, value in d.items():
-        name = f"{prefix}{key}"
-        if isinstance(value, dict):
-            out.update(_flatten(value, name + "."))
-        else:
-            out[name] = value
-    return out
+    return tuple(flat_metrics(metrics))
 
 
 def metric_value(metrics: dict, path: str):
