@@ -23,7 +23,7 @@ DEMO_OUT ?= results/demo
 RT ?= --rt-priority 10
 demo: $(STAMP)
 	@mkdir -p $(DEMO_OUT)
-	@port=$${PORT:-$$($(BIN)/python -m dbc.bus --free-port)} || exit 2; \
+	@port=$${PORT:-$$($(BIN)/python -m mr_hil.canbus.bus --free-port)} || exit 2; \
 	$(BIN)/controller --bus virtual --port $$port --law fuzzy --once --out $(DEMO_OUT) --can-log $(DEMO_OUT)/bus.blf \
 	    --save $(DEMO_OUT)/controller.rrd $(RT) & \
 	$(BIN)/plant-emulator --road bump1 --bus virtual --port $$port --out $(DEMO_OUT) --save $(DEMO_OUT)/plant.rrd $(RT); \
@@ -35,7 +35,7 @@ demo: $(STAMP)
 # The README's pictures of the rerun viewer (docs/viewer/), from fresh lockstep runs; needs Chromium
 # (Debian: apt-get install chromium libegl-mesa0 libgl1-mesa-dri fonts-dejavu-core).
 screenshots: $(STAMP)
-	$(BIN)/python -m recording.screenshots --out docs/viewer
+	$(BIN)/python -m mr_hil.recording.screenshots --out docs/viewer
 
 test: $(STAMP)
 	$(BIN)/python -m pytest

@@ -20,7 +20,7 @@ import numpy as np
 
 ROOT = Path(__file__).resolve().parent.parent
 def _free_ports():
-    from dbc.bus import free_port
+    from mr_hil.canbus.bus import free_port
 
     while True:
         yield free_port()
@@ -49,10 +49,10 @@ def row(name, value, unit, baseline, baseline_unit, ratio, target, ok, note=""):
 def fuzzy(quick: bool):
     from skfuzzy import control as ctrl
 
-    from controller import law_kernel as lk
-    from controller.config import load_calibration
-    from controller.fuzzy import build_skfuzzy_system, surface_table
-    from controller.laws import make_law
+    from mr_hil.controller import law_kernel as lk
+    from mr_hil.controller.config import load_calibration
+    from mr_hil.controller.fuzzy import build_skfuzzy_system, surface_table
+    from mr_hil.controller.laws import make_law
 
     system, *_ = build_skfuzzy_system()
     sim = ctrl.ControlSystemSimulation(system)
@@ -86,7 +86,7 @@ def fuzzy(quick: bool):
 
 
 # 2 -----------------------------------------------------------------------------------------
-# Floating-point operations of one 1 ms plant step, counted from plant_emulator.kernel: a rate
+# Floating-point operations of one 1 ms plant step, counted from mr_hil.plant.kernel: a rate
 # evaluation is 4 corners x 28 (deflection and rate 12, LuGre force 10, suspension and wheel
 # 6) + body sums 12 and 3 accelerations = 127; a road evaluation 2 axles x 2 tracks x 4 = 16 plus
 # 2; a step is 3 rates, 2 roads, and 3 x 18 state updates of 3, 4 and 5 flops: 381 + 36 + 216.
@@ -94,10 +94,10 @@ FLOPS_PER_STEP = 633
 
 
 def integrator(quick: bool):
-    from plant_emulator.params import load_parameters
-    from plant_emulator.reference import radau_reference, rk3_reference
-    from plant_emulator.roads import make_road
-    from plant_emulator.simulate import simulate
+    from mr_hil.plant.params import load_parameters
+    from mr_hil.plant.reference import radau_reference, rk3_reference
+    from mr_hil.plant.roads import make_road
+    from mr_hil.plant.simulate import simulate
 
     p, road = load_parameters(), make_road("bump1")
     ours = {}
@@ -128,10 +128,10 @@ def integrator(quick: bool):
 
 # 3 -----------------------------------------------------------------------------------------
 def offline_loop(quick: bool):
-    from analysis.closed_loop import run_law
-    from controller.config import load_calibration
-    from plant_emulator.params import load_parameters
-    from plant_emulator.roads import make_road
+    from mr_hil.offline.closed_loop import run_law
+    from mr_hil.controller.config import load_calibration
+    from mr_hil.plant.params import load_parameters
+    from mr_hil.plant.roads import make_road
 
     p, cal = load_parameters(), load_calibration()
     road = make_road("bump1")
@@ -176,8 +176,8 @@ def startup(quick: bool, tmp: Path):
     if quick:
         return rows
     fresh = dict(ENV, MR_HIL_CACHE_DIR=str(tmp / "fresh-cache"))
-    warm_code = "import jit; from analysis import closed_loop; from plant_emulator import simulate; " \
-                "from controller import laws; jit.warm(lambda: (simulate.warm(), laws.warm(), closed_loop.warm()))"
+    warm_code = "from mr_hil import jit; from mr_hil.offline import closed_loop; from mr_hil.plant import simulate; " \
+                "from mr_hil.controller import laws; jit.warm(lambda: (simulate.warm(), laws.warm(), closed_loop.warm()))"
     t_compile = command_time([sys.executable, "-c", warm_code], 1, fresh)
     t_cached = command_time([sys.executable, "-c", warm_code], 3, fresh)
     rows.append(row("kernels: first run on a machine (compile) vs later runs (load from the cache)", t_compile, "s",
@@ -200,9 +200,9 @@ def start(*args):
 
 def pair(out: Path, rate: float, plant_args, controller_args=()):
     port = next(PORTS)
-    ctrl = start("controller.cli", "--bus", "virtual", "--port", port, "--rate", rate, "--once", "--out", out,
+    ctrl = start("mr_hil.cli.controller", "--bus", "virtual", "--port", port, "--rate", rate, "--once", "--out", out,
                  "--bus-load-limit", 75, "--quiet", *controller_args)
-    plant = start("plant_emulator.cli", "--bus", "virtual", "--port", port, "--out", out, "--quiet",
+    plant = start("mr_hil.cli.plant_emulator", "--bus", "virtual", "--port", port, "--out", out, "--quiet",
                   "--bus-load-limit", 75, *plant_args)
     p_out, _ = plant.communicate(timeout=600)
     c_out, _ = ctrl.communicate(timeout=120)
@@ -213,7 +213,7 @@ def pair(out: Path, rate: float, plant_args, controller_args=()):
 
 def empty_loop(rate: float, seconds: float) -> dict:
     """The baseline: the same fixed-rate loop with no work, in a process of its own."""
-    code = ("import json,time;from loop import SkipMissed;import numpy as np\n"
+    code = ("import json,time;from mr_hil.node.loop import SkipMissed;import numpy as np\n"
             f"k=SkipMissed({rate});k.start(time.perf_counter());n=int({seconds}*{rate})\n"
             "late=np.array([(k.wait(), k.lateness())[1] for _ in range(n)])*1e6\n"
             "print(json.dumps({'p50':float(np.percentile(late,50)),'p99':float(np.percentile(late,99)),"
@@ -300,7 +300,8 @@ def lockstep(quick: bool, tmp: Path):
 
 # 7 -----------------------------------------------------------------------------------------
 def codec(quick: bool):
-    from dbc import Contract, Packer, Parser
+    from mr_hil.canbus.codec import Packer, Parser
+    from mr_hil.dbc.contract import Contract
 
     contract = Contract()
     db = contract.db
@@ -337,13 +338,14 @@ def codec(quick: bool):
 
 def rerun_cost(quick: bool):
     """Per-tick cost of the controller's rerun logging on the loop thread, with and without (in process)."""
-    from controller.config import load_calibration
-    from controller.laws import make_law
-    from controller.runtime import ECU
-    from dbc import Contract, Packer
-    from dbc.port import BusPort
-    from recording import rerun_log
-    from recording.rerun_log import ControllerLog
+    from mr_hil.controller.config import load_calibration
+    from mr_hil.controller.laws import make_law
+    from mr_hil.controller.runtime import ECU
+    from mr_hil.canbus.codec import Packer
+    from mr_hil.dbc.contract import Contract
+    from mr_hil.canbus.port import BusPort
+    from mr_hil.recording import rerun_log
+    from mr_hil.recording.rerun_log import ControllerLog
 
     class Inbox:
         def __init__(self):
@@ -403,7 +405,7 @@ def main(argv=None) -> int:
     ap.add_argument("--only", nargs="*", choices=[n for n, _ in CASES], help="run only these cases")
     ap.add_argument("--out", default=str(ROOT / "bench-results.json"), help="JSON output (default: repo root)")
     args = ap.parse_args(argv)
-    from analysis.progress import Progress
+    from mr_hil.cli.progress import Progress
 
     rows, started = [], time.perf_counter()
     cases = [(name, fn) for name, fn in CASES if not args.only or name in args.only]

@@ -29,7 +29,7 @@ def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--port", type=int, default=43113, help="UDP port of the plant's virtual bus")
     ap.add_argument("--channel", default="239.74.163.2", help="its IPv4 multicast group")
-    ap.add_argument("--dbc", default=Path(__file__).resolve().parents[1] / "dbc" / "suspension.dbc")
+    ap.add_argument("--dbc", default=Path(__file__).resolve().parents[1] / "mr_hil" / "dbc" / "suspension.dbc")
     ap.add_argument("--wait", type=float, default=60.0, help="give up after this many seconds without a frame")
     args = ap.parse_args()
     db = cantools.database.load_file(str(args.dbc))

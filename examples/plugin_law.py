@@ -13,7 +13,7 @@ group (in that package's pyproject.toml):
     hybrid = "my_package.laws:HybridOnOff"
 
 What a law gets, per tick: `m`, a dict of (B, 4) arrays (B scenarios; 1 in the ECU; corners FL,
-FR, RL, RR) with the keys of controller.laws.INPUTS, and the controller period dt_s. `ok` (B, 4)
+FR, RL, RR) with the keys of mr_hil.controller.laws.INPUTS, and the controller period dt_s. `ok` (B, 4)
 marks the corners whose inputs (those in `uses`) are finite; where it is False the ECU puts the
 fail-safe voltage whatever the law returns, and a law with state must not update it there. It
 returns voltages (B, 4); they are clamped to [0, V_max], and a NaN or an exception gives the
@@ -27,7 +27,7 @@ section of the calibration file, with the defaults below:
 
 import numpy as np
 
-from controller.laws import Law
+from mr_hil.controller.laws import Law
 
 
 class HybridOnOff(Law):

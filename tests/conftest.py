@@ -14,14 +14,14 @@ if signal.getsignal(signal.SIGINT) == signal.SIG_IGN:
 
 @pytest.fixture(scope="session")
 def params():
-    from plant_emulator.params import load_parameters
+    from mr_hil.plant.params import load_parameters
 
     return load_parameters()
 
 
 @pytest.fixture(scope="session")
 def model(params):
-    from plant_emulator.model import FullCarModel
+    from mr_hil.plant.model import FullCarModel
 
     return FullCarModel.from_params(params)
 
@@ -39,10 +39,10 @@ def bench(tmp_path):
 @pytest.fixture(scope="session", autouse=True)
 def compiled_kernels():
     """Compile (or load) every kernel once before any test starts processes that need them."""
-    import jit
-    from analysis import closed_loop
-    from controller import laws
-    from plant_emulator import simulate
+    from mr_hil import jit
+    from mr_hil.offline import closed_loop
+    from mr_hil.controller import laws
+    from mr_hil.plant import simulate
 
     jit.warm(lambda: (simulate.warm(), laws.warm(), closed_loop.warm()), "tests")
     # The processes the tests start load these, even those given an empty HOME (no python-can

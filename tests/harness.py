@@ -17,7 +17,7 @@ import threading
 import time
 from pathlib import Path
 
-from dbc.bus import free_port
+from mr_hil.canbus.bus import free_port
 
 ENV = dict(os.environ, CI="true", PYTHONUNBUFFERED="1")  # CI=true: rerun sends no analytics
 START_S = 180.0  # a cold start on a loaded machine (imports, kernels from the cache) can take long
@@ -119,11 +119,11 @@ class Bench:
         return proc
 
     def controller(self, *args, out=None, law="fuzzy") -> Proc:
-        return self.start("controller.cli", "--bus", "virtual", "--port", self.port, "--law", law,
+        return self.start("mr_hil.cli.controller", "--bus", "virtual", "--port", self.port, "--law", law,
                           "--out", out or self.out, *args)
 
     def plant(self, *args, out=None, road="bump1") -> Proc:
-        return self.start("plant_emulator.cli", "--road", road, "--bus", "virtual", "--port", self.port,
+        return self.start("mr_hil.cli.plant_emulator", "--road", road, "--bus", "virtual", "--port", self.port,
                           "--out", out or self.out, *args)
 
     def run(self, *plant_args, controller_args=(), out=None, plant_codes=(0,), controller_codes=(0,)):

@@ -2,7 +2,7 @@
 
 import numpy as np
 
-from controller.laws import Law
+from mr_hil.controller.laws import Law
 
 
 class StrokeDamping(Law):

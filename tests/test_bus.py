@@ -11,7 +11,7 @@ import sys
 
 import pytest
 
-from dbc.bus import BusError, bus_config, describe, free_port, multicast_socket, open_bus, python_can_config, \
+from mr_hil.canbus.bus import BusError, bus_config, describe, free_port, multicast_socket, open_bus, python_can_config, \
     socket_hop_limit
 
 
@@ -125,7 +125,7 @@ def test_free_port_is_not_in_use():
     port = free_port()
     with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
         s.bind(("127.0.0.1", port))  # exclusive bind: fails if any socket holds the port
-    out = subprocess.run([sys.executable, "-m", "dbc.bus", "--free-port"], capture_output=True, text=True, timeout=30)
+    out = subprocess.run([sys.executable, "-m", "mr_hil.canbus.bus", "--free-port"], capture_output=True, text=True, timeout=30)
     assert out.returncode == 0 and 1024 <= int(out.stdout) <= 65535
 
 
@@ -139,10 +139,10 @@ def clean_env(home):
 
 def run_pair(tmp_path, home, plant_bus_args, controller_bus_args):
     env = clean_env(home)
-    ctrl = subprocess.Popen([sys.executable, "-m", "controller.cli", "--once", "--law", "pid", "--out", tmp_path / "c",
+    ctrl = subprocess.Popen([sys.executable, "-m", "mr_hil.cli.controller", "--once", "--law", "pid", "--out", tmp_path / "c",
                              *controller_bus_args], stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=env)
     try:
-        plant = subprocess.run([sys.executable, "-m", "plant_emulator.cli", "--road", "bump1", "--lockstep",
+        plant = subprocess.run([sys.executable, "-m", "mr_hil.cli.plant_emulator", "--road", "bump1", "--lockstep",
                                 "--duration", "0.1", "--wait", "30", "--out", tmp_path / "p", *plant_bus_args],
                                capture_output=True, text=True, env=env, timeout=90)
         c_out, _ = ctrl.communicate(timeout=30)
@@ -169,7 +169,7 @@ def test_commands_without_bus_use_a_canrc(tmp_path, no_can_config):
     assert summary["bus"].endswith("(python-can configuration)") and f":{port}," in summary["bus"]
 
 
-@pytest.mark.parametrize("command", [["controller.cli"], ["plant_emulator.cli", "--road", "bump1"]])
+@pytest.mark.parametrize("command", [["mr_hil.cli.controller"], ["mr_hil.cli.plant_emulator", "--road", "bump1"]])
 def test_bus_config_without_configuration_is_a_usage_error(tmp_path, no_can_config, command):
     out = subprocess.run([sys.executable, "-m", *command, "--bus", "config", "--out", tmp_path],
                          capture_output=True, text=True, env=clean_env(no_can_config), timeout=60)

@@ -13,15 +13,15 @@ from pathlib import Path
 
 import pytest
 
-from analysis.campaign import main, toml_value
-from analysis.closed_loop import run_law
-from controller.config import load_calibration
-from controller.laws import calibration_sections
-from dbc import Contract
-from dbc.bus import free_port
-from plant_emulator.params import load_parameters
-from plant_emulator.roads import make_road
-from plant_emulator.simulate import simulate
+from mr_hil.campaign.runner import main, toml_value
+from mr_hil.offline.closed_loop import run_law
+from mr_hil.controller.config import load_calibration
+from mr_hil.controller.laws import calibration_sections
+from mr_hil.dbc.contract import Contract
+from mr_hil.canbus.bus import free_port
+from mr_hil.plant.params import load_parameters
+from mr_hil.plant.roads import make_road
+from mr_hil.plant.simulate import simulate
 
 ROOT = Path(__file__).resolve().parents[1]
 ENV = dict(os.environ, CI="true", PYTHONUNBUFFERED="1")
@@ -320,15 +320,15 @@ def test_the_papers_claims_and_the_verdicts_this_bench_measures(tmp_path, capsys
 
 
 def test_values_reach_the_command_line_exactly():
-    from plant_emulator.cli import override
+    from mr_hil.cli.plant_emulator import override
 
     for value in (1300.0, 1e-05, 2.5e6, 0.1 + 0.2, 7, [25.0, 25.0, 30.5, 25.0], "one-sided", 'a "quoted" one'):
         assert override(f"a.b={toml_value(value)}") == ("a.b", value)
 
 
 def test_set_options_override_single_keys_on_both_commands(tmp_path, capsys):
-    from controller.cli import main as controller_main
-    from plant_emulator.cli import main as plant_main
+    from mr_hil.cli.controller import main as controller_main
+    from mr_hil.cli.plant_emulator import main as plant_main
 
     assert plant_main(["--road", "bump1", "--duration", "0.2", "--set", "body.mass_kg=1300", "--law", "pid",
                        "--set-calibration", "pid.voltage_map=one-sided", "--out", str(tmp_path), "--quiet"]) == 0
@@ -375,7 +375,7 @@ def test_ctrl_c_stops_the_processes_and_writes_what_was_run(tmp_path):
         road = "bump1"
         """)
     out = tmp_path / "out"
-    proc = subprocess.Popen([sys.executable, "-m", "analysis.campaign", str(path), "--out", str(out), "--port", port],
+    proc = subprocess.Popen([sys.executable, "-m", "mr_hil.campaign.runner", str(path), "--out", str(out), "--port", port],
                             stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=ENV,
                             start_new_session=True)
     try:

@@ -7,7 +7,7 @@ import sys
 
 import pytest
 
-from plant_emulator.cli import main
+from mr_hil.cli.plant_emulator import main
 
 
 def test_offline_run_writes_timeseries_and_summary(tmp_path, capsys):
@@ -47,7 +47,7 @@ def test_usage_errors_exit_2_with_a_message(argv, message, capsys):
 
 
 def test_bad_parameter_file_names_the_key(tmp_path, capsys):
-    from plant_emulator.params import DEFAULT_PARAMETERS
+    from mr_hil.plant.params import DEFAULT_PARAMETERS
 
     text = DEFAULT_PARAMETERS.read_text()
     cases = {
@@ -67,11 +67,11 @@ def test_bad_parameter_file_names_the_key(tmp_path, capsys):
 
 
 def test_help_lists_the_roads():
-    done = subprocess.run([sys.executable, "-m", "plant_emulator.cli", "--help"], capture_output=True, text=True)
+    done = subprocess.run([sys.executable, "-m", "mr_hil.cli.plant_emulator", "--help"], capture_output=True, text=True)
     assert done.returncode == 0 and "iso8608-A..H" in done.stdout
 
 
-@pytest.mark.parametrize("module", ["plant_emulator.cli", "controller.cli"])
+@pytest.mark.parametrize("module", ["mr_hil.cli.plant_emulator", "mr_hil.cli.controller"])
 def test_building_the_parser_imports_nothing_heavy(module):
     """--help answers at once: no numba, CAN, cantools, rerun, scipy or numpy just to parse options."""
     code = (f"import sys, {module} as m; m.build_parser().format_help(); "

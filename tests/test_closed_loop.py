@@ -5,13 +5,13 @@ import json
 import numpy as np
 import pytest
 
-from analysis import tuning
-from analysis.closed_loop import run_law
-from plant_emulator.simulate import control_every
-from analysis.frequency import sine_dwell
-from controller.config import load_calibration
-from plant_emulator.cli import main
-from plant_emulator.roads import make_road
+from mr_hil.paper import tuning
+from mr_hil.offline.closed_loop import run_law
+from mr_hil.plant.simulate import control_every
+from mr_hil.paper.frequency import sine_dwell
+from mr_hil.controller.config import load_calibration
+from mr_hil.cli.plant_emulator import main
+from mr_hil.plant.roads import make_road
 
 CAL = load_calibration()
 

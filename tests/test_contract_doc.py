@@ -6,9 +6,10 @@ from pathlib import Path
 
 import pytest
 
-from dbc.busload import bus_load, frame_bits_worst_case
-from dbc.codec import _CRC_TABLE, SECURED_DBC, Contract, Packer, Parser
-from dbc.secoc import Authenticator
+from mr_hil.canbus.busload import bus_load, frame_bits_worst_case
+from mr_hil.canbus.codec import _CRC_TABLE, Packer, Parser
+from mr_hil.dbc.contract import SECURED_DBC, Contract
+from mr_hil.canbus.secoc import Authenticator
 
 DOC = (Path(__file__).resolve().parents[1] / "docs" / "contract.md").read_text()
 PLAIN, SECURED = Contract(), Contract(SECURED_DBC)

@@ -6,9 +6,11 @@ import cantools
 import numpy as np
 import pytest
 
-from dbc import Contract, ContractError, FrameRejected, Packer, Parser, crc8_sae_j1850
-from dbc.busload import BUS_LOAD_LIMIT, bus_load, check_bus_load, frame_bits_worst_case
-from dbc.codec import DEFAULT_DBC, REQUIRED_SIGNALS
+from mr_hil.canbus.codec import ContractError, FrameRejected, Packer, Parser, crc8_sae_j1850
+from mr_hil.dbc.contract import Contract
+from mr_hil.canbus.busload import BUS_LOAD_LIMIT, bus_load, check_bus_load, frame_bits_worst_case
+from mr_hil.dbc import REQUIRED_SIGNALS
+from mr_hil.dbc.contract import DEFAULT_DBC
 
 
 @pytest.fixture(scope="module")
@@ -168,7 +170,7 @@ def test_frames_are_e2e_profile_1_bit_for_bit(contract):
 def test_profile_1_crc_through_autosar_crc_library_calls():
     """E2E_P01Protect's own formulation: Crc_CalculateCRC8(x, n, start, FALSE) runs the register
     from start ^ 0xFF; the chain over DataId low, high and the data is XORed with 0xFF at the end."""
-    from dbc.codec import crc8_e2e_p01
+    from mr_hil.canbus.codec import crc8_e2e_p01
 
     def crc_calculate_crc8_not_first(data, start):
         return crc8_sae_j1850(data, crc=start ^ 0xFF)

@@ -7,11 +7,11 @@ import subprocess
 import sys
 from pathlib import Path
 
-from analysis.closed_loop import run_law
-from controller.config import load_calibration
-from dbc import Contract
-from dbc.bus import free_port
-from plant_emulator.roads import make_road
+from mr_hil.offline.closed_loop import run_law
+from mr_hil.controller.config import load_calibration
+from mr_hil.dbc.contract import Contract
+from mr_hil.canbus.bus import free_port
+from mr_hil.plant.roads import make_road
 
 EXAMPLE = Path(__file__).resolve().parents[1] / "examples" / "external_ecu.py"
 
@@ -27,7 +27,7 @@ def test_the_example_imports_nothing_from_this_project():
 def test_external_ecu_runs_the_plant_in_lockstep(tmp_path, params):
     port = str(free_port())
     env = dict(os.environ, CI="true", PYTHONUNBUFFERED="1")
-    plant = subprocess.Popen([sys.executable, "-m", "plant_emulator.cli", "--road", "bump1", "--bus", "virtual",
+    plant = subprocess.Popen([sys.executable, "-m", "mr_hil.cli.plant_emulator", "--road", "bump1", "--bus", "virtual",
                               "--port", port, "--lockstep", "--duration", "1", "--wait", "30", "--out", tmp_path],
                              stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=env)
     try:

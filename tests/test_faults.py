@@ -10,10 +10,11 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from controller.config import load_calibration
-from dbc import Contract, FrameRejected, Packer, Parser
-from plant_emulator.faults import FaultSpecError, parse_faults
-from plant_emulator.roads import RoadError, load_road_csv
+from mr_hil.controller.config import load_calibration
+from mr_hil.canbus.codec import FrameRejected, Packer, Parser
+from mr_hil.dbc.contract import Contract
+from mr_hil.plant.faults import FaultSpecError, parse_faults
+from mr_hil.plant.roads import RoadError, load_road_csv
 
 ENV = dict(os.environ, CI="true", PYTHONUNBUFFERED="1")
 CAL = load_calibration()
@@ -120,13 +121,13 @@ def test_bad_input_exits_2_with_a_message(tmp_path):
     dbc = tmp_path / "bad.dbc"
     dbc.write_text(open(CONTRACT.path).read().replace("BO_ 289 RunInfo", "BO_ 289 RunData"))
     cases = [
-        (["plant_emulator.cli", "--road", "bump1", "--bus", "virtual", "--dbc", dbc], "missing message RunInfo"),
-        (["plant_emulator.cli", "--road", "bump1", "--bus", "virtual", "--fault", "loss=5"], "a probability"),
-        (["plant_emulator.cli", "--road", "bump1", "--bus", "virtual", "--lockstep", "--fault", "delay=2"],
+        (["mr_hil.cli.plant_emulator", "--road", "bump1", "--bus", "virtual", "--dbc", dbc], "missing message RunInfo"),
+        (["mr_hil.cli.plant_emulator", "--road", "bump1", "--bus", "virtual", "--fault", "loss=5"], "a probability"),
+        (["mr_hil.cli.plant_emulator", "--road", "bump1", "--bus", "virtual", "--lockstep", "--fault", "delay=2"],
          "apply in real time"),
-        (["plant_emulator.cli", "--road", "bump1", "--speed", "inf"], "positive finite number"),
-        (["controller.cli", "--dbc", dbc], "missing message RunInfo"),
-        (["controller.cli", "--rate", "nan"], "positive finite number"),
+        (["mr_hil.cli.plant_emulator", "--road", "bump1", "--speed", "inf"], "positive finite number"),
+        (["mr_hil.cli.controller", "--dbc", dbc], "missing message RunInfo"),
+        (["mr_hil.cli.controller", "--rate", "nan"], "positive finite number"),
     ]
     for argv, message in cases:
         done = subprocess.run([sys.executable, "-m", *map(str, argv)], capture_output=True, text=True, env=ENV,

@@ -7,18 +7,19 @@ import can
 import numpy as np
 import pytest
 
-from analysis.closed_loop import run_law
-from controller.config import load_calibration
-from controller.laws import make_law
-from controller.runtime import ECU, run_ecu
-from dbc import Contract, Packer
-from dbc.port import BenchInvalid, BusPort
+from mr_hil.offline.closed_loop import run_law
+from mr_hil.controller.config import load_calibration
+from mr_hil.controller.laws import make_law
+from mr_hil.controller.runtime import ECU, run_ecu
+from mr_hil.canbus.codec import Packer
+from mr_hil.dbc.contract import Contract
+from mr_hil.canbus.port import BenchInvalid, BusPort
 from harness import FakeBus
-from loop import Follow, Loop, SkipMissed
-from plant_emulator.hil import loop_statistics
-from plant_emulator.roads import make_road
-from plant_emulator.runtime import Announce, LockstepPlant, PlantFrames, announce_end
-from plant_emulator.simulate import Stepper
+from mr_hil.node.loop import Follow, Loop, SkipMissed
+from mr_hil.plant.on_bus import loop_statistics
+from mr_hil.plant.roads import make_road
+from mr_hil.plant.runtime import Announce, LockstepPlant, PlantFrames, announce_end
+from mr_hil.plant.simulate import Stepper
 
 CAL = load_calibration()
 
@@ -113,7 +114,7 @@ def test_ecu_goes_failsafe_when_sensors_stop_and_recovers(contract):
 
 
 def test_plant_holds_failsafe_for_a_stale_damper(contract, params):
-    from plant_emulator.runtime import RealTimePlant
+    from mr_hil.plant.runtime import RealTimePlant
 
     bus = FakeBus()
     frames = plant_frames(contract, bus, lockstep=False)
@@ -146,7 +147,7 @@ def test_skip_missed_keeps_absolute_deadlines_and_skips_overruns():
 
 
 def test_catch_up_runs_late_steps_back_to_back():
-    from loop import CatchUp
+    from mr_hil.node.loop import CatchUp
 
     now = [0.0]
     keeper = CatchUp(1000.0, clock=lambda: now[0], sleep=lambda s: now.__setitem__(0, now[0] + s), spin_s=0.0)
@@ -160,7 +161,7 @@ def test_catch_up_runs_late_steps_back_to_back():
 
 def test_an_interrupted_real_time_run_writes_columns_as_long_as_its_states(contract, params, tmp_path):
     """Ctrl-C between a step (update) and its frames (write): the run so far is written whole."""
-    from plant_emulator.runtime import RealTimePlant
+    from mr_hil.plant.runtime import RealTimePlant
 
     frames = plant_frames(contract, FakeBus(), lockstep=False)
     stepper = Stepper(params, [make_road("bump1")], damper="mr", duration_s=0.05, dt_s=1e-3, speed_kmh=10.0)

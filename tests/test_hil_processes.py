@@ -17,10 +17,10 @@ import can
 import numpy as np
 import pytest
 
-from analysis.closed_loop import run_law
-from controller.config import load_calibration
-from dbc import Contract
-from plant_emulator.roads import make_road
+from mr_hil.offline.closed_loop import run_law
+from mr_hil.controller.config import load_calibration
+from mr_hil.dbc.contract import Contract
+from mr_hil.plant.roads import make_road
 
 CAL = load_calibration()
 CONTRACT = Contract()
@@ -43,7 +43,7 @@ def test_lockstep_is_repeatable_and_equals_offline(bench, tmp_path, params):
     assert sa["verdict"]["clean"] and ca["verdict"]["clean"]
     assert "fixed_rate" in ca["loops"] and ca["loops"]["lockstep"]["ticks"] >= 2500
     # the same from the command line, offline: --quantize
-    done = subprocess.run([sys.executable, "-m", "plant_emulator.cli", "--road", "bump1", "--law", "fuzzy",
+    done = subprocess.run([sys.executable, "-m", "mr_hil.cli.plant_emulator", "--road", "bump1", "--law", "fuzzy",
                            "--quantize", "--out", tmp_path / "q", "--timeseries", "none", "--quiet"], timeout=300)
     assert done.returncode == 0
     assert json.loads((tmp_path / "q" / "summary.json").read_text())["states_sha256"] == sa["states_sha256"]
@@ -197,18 +197,18 @@ def test_sigterm_stops_the_plant_cleanly_and_keeps_what_ran(bench):
 
 
 @pytest.mark.parametrize("module,args,message", [
-    ("controller.cli", ["--rate", "2000"], "above the supported 1000 Hz"),
-    ("controller.cli", ["--rate", "1000"], "bus load 67.6 % of 1000 kbit/s exceeds the 50 % limit"),
-    ("controller.cli", ["--law", "lqr"], "unknown law 'lqr'"),
-    ("controller.cli", ["--bus", "nosuchbus"], "'nosuchbus' is not a python-can interface"),
-    ("controller.cli", ["--bus", "virtual", "--channel", "10.1.2.3"], "is not an IPv4 multicast group"),
-    ("plant_emulator.cli", ["--road", "bump1", "--bus", "virtual", "--rate", "300", "--lockstep"], "must divide"),
-    ("plant_emulator.cli", ["--road", "bump1", "--bus", "virtual", "--law", "pid"], "the controller process runs it"),
-    ("plant_emulator.cli", ["--road", "bump1", "--bus", "virtual", "--damper", "passive"], "--damper does not apply"),
-    ("plant_emulator.cli", ["--road", "bump1", "--bus", "virtual", "--rate", "250"], "--rate does not apply"),
-    ("plant_emulator.cli", ["--road", "bump1", "--fault", "loss=0.1"], "--fault does not apply"),
-    ("plant_emulator.cli", ["--road", "bump1", "--quantize"], "--quantize does not apply"),
-    ("plant_emulator.cli", ["--road", "bump1", "--law", "pid", "--voltage", "1"], "--voltage does not apply"),
+    ("mr_hil.cli.controller", ["--rate", "2000"], "above the supported 1000 Hz"),
+    ("mr_hil.cli.controller", ["--rate", "1000"], "bus load 67.6 % of 1000 kbit/s exceeds the 50 % limit"),
+    ("mr_hil.cli.controller", ["--law", "lqr"], "unknown law 'lqr'"),
+    ("mr_hil.cli.controller", ["--bus", "nosuchbus"], "'nosuchbus' is not a python-can interface"),
+    ("mr_hil.cli.controller", ["--bus", "virtual", "--channel", "10.1.2.3"], "is not an IPv4 multicast group"),
+    ("mr_hil.cli.plant_emulator", ["--road", "bump1", "--bus", "virtual", "--rate", "300", "--lockstep"], "must divide"),
+    ("mr_hil.cli.plant_emulator", ["--road", "bump1", "--bus", "virtual", "--law", "pid"], "the controller process runs it"),
+    ("mr_hil.cli.plant_emulator", ["--road", "bump1", "--bus", "virtual", "--damper", "passive"], "--damper does not apply"),
+    ("mr_hil.cli.plant_emulator", ["--road", "bump1", "--bus", "virtual", "--rate", "250"], "--rate does not apply"),
+    ("mr_hil.cli.plant_emulator", ["--road", "bump1", "--fault", "loss=0.1"], "--fault does not apply"),
+    ("mr_hil.cli.plant_emulator", ["--road", "bump1", "--quantize"], "--quantize does not apply"),
+    ("mr_hil.cli.plant_emulator", ["--road", "bump1", "--law", "pid", "--voltage", "1"], "--voltage does not apply"),
 ])
 def test_usage_errors_exit_2(module, args, message):
     done = subprocess.run([sys.executable, "-m", module, *args], capture_output=True, text=True, timeout=120)

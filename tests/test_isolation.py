@@ -9,11 +9,12 @@ import time
 import can
 import pytest
 
-from analysis.closed_loop import run_law
-from controller.config import load_calibration
-from dbc import SECURED_DBC, Contract, Packer
-from dbc.secoc import new_key_file
-from plant_emulator.roads import make_road
+from mr_hil.offline.closed_loop import run_law
+from mr_hil.controller.config import load_calibration
+from mr_hil.canbus.codec import Packer
+from mr_hil.dbc.contract import Contract, SECURED_DBC
+from mr_hil.canbus.secoc import new_key_file
+from mr_hil.plant.roads import make_road
 
 CAL = load_calibration()
 CORNERS = ("FL", "FR", "RL", "RR")

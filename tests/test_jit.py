@@ -8,10 +8,10 @@ import ast
 import shutil
 from pathlib import Path
 
-import jit
+from mr_hil import jit
 
-ROOT = Path(jit.__file__).resolve().parent.parent
-PACKAGES = ("plant_emulator", "controller", "analysis", "dbc", "loop", "recording", "jit", "bench")
+ROOT = Path(jit.__file__).resolve().parent.parent  # the mr_hil package
+BENCH = ROOT.parent / "bench"
 
 
 def _compiles(path: Path) -> bool:
@@ -34,7 +34,8 @@ def _compiles(path: Path) -> bool:
 
 
 def test_only_the_listed_kernel_modules_compile_anything():
-    compiling = {str(p.relative_to(ROOT)) for pkg in PACKAGES for p in (ROOT / pkg).rglob("*.py") if _compiles(p)}
+    compiling = {str(p.relative_to(ROOT)) for p in ROOT.rglob("*.py") if _compiles(p)}
+    assert not [p for p in BENCH.rglob("*.py") if _compiles(p)], "the benchmarks compile nothing of their own"
     assert compiling == set(jit.KERNEL_MODULES), (
         "a module that compiles code must be listed in jit.KERNEL_MODULES (the cache key), and only those: "
         f"unlisted {sorted(compiling - set(jit.KERNEL_MODULES))}, listed but compiling nothing "

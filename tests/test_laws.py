@@ -8,10 +8,10 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from hypothesis.extra.numpy import arrays
 
-from controller import law_kernel as lk
-from controller.config import CalibrationError, load_calibration
-from controller.fuzzy import build_skfuzzy_system, mamdani, surface_table
-from controller.laws import INPUTS, LAWS, Law, calibration_vector, make_law
+from mr_hil.controller import law_kernel as lk
+from mr_hil.controller.config import CalibrationError, load_calibration
+from mr_hil.controller.fuzzy import build_skfuzzy_system, mamdani, surface_table
+from mr_hil.controller.laws import INPUTS, LAWS, Law, calibration_vector, make_law
 
 CAL = load_calibration()
 VMAX = CAL.voltage_max_v
@@ -183,7 +183,7 @@ def test_nan_corner_gets_failsafe_and_does_not_poison_state():
 
 
 def test_calibration_errors_name_the_key(tmp_path):
-    from controller.config import DEFAULT_CALIBRATION
+    from mr_hil.controller.config import DEFAULT_CALIBRATION
 
     text = DEFAULT_CALIBRATION.read_text()
     bad = tmp_path / "c.toml"
@@ -216,9 +216,9 @@ def test_a_python_law_runs_through_the_same_interface_and_gets_failsafe_for_nan(
 
 def test_python_and_compiled_forms_of_a_law_agree_in_the_closed_loop(params):
     """The offline loop runs a Python law tick by tick and a built-in law compiled: same numbers."""
-    from analysis.closed_loop import run_law
-    from controller.laws import SkyhookOnOff
-    from plant_emulator.roads import make_road
+    from mr_hil.offline.closed_loop import run_law
+    from mr_hil.controller.laws import SkyhookOnOff
+    from mr_hil.plant.roads import make_road
 
     class PythonSkyhookOnOff(Law):
         name = "skyhook-onoff (python)"

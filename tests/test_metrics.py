@@ -3,9 +3,9 @@
 import numpy as np
 import pytest
 
-from plant_emulator.metrics import settling_time_s, wk_filter, wk_magnitude
-from plant_emulator.roads import make_road
-from plant_emulator.simulate import simulate
+from mr_hil.plant.metrics import settling_time_s, wk_filter, wk_magnitude
+from mr_hil.plant.roads import make_road
+from mr_hil.plant.simulate import simulate
 
 # ISO 2631-1:1997 Table 3, Wk column (factor x 1000 / 1000).
 ISO_WK = {1.0: 0.482, 4.0: 0.967, 8.0: 1.036, 16.0: 0.768}
@@ -33,7 +33,7 @@ def test_wk_filter_equals_scipys_bilinear_transform_and_sosfilt():
     (the analog product, tf2zpk, bilinear_zpk, zpk2sos, sosfilt), on noise and at 4 columns."""
     from scipy import signal
 
-    from plant_emulator.metrics import wk_digital_magnitude, wk_sections
+    from mr_hil.plant.metrics import wk_digital_magnitude, wk_sections
 
     fs = 1000.0
     num, den = np.array([1.0]), np.array([1.0])

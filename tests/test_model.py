@@ -10,12 +10,12 @@ import numpy as np
 import pytest
 from scipy.integrate import solve_ivp
 
-from plant_emulator import kernel as pk
-from plant_emulator.damper import lugre_force, lugre_steady_force, lugre_zdot
-from plant_emulator.model import HEAVE, N_CORNERS, N_DOF, PITCH, ROLL
-from plant_emulator.reference import MatrixCar, rk3_reference
-from plant_emulator.roads import make_road
-from plant_emulator.simulate import Stepper, road_table, scenario_vector, simulate
+from mr_hil.plant import kernel as pk
+from mr_hil.plant.damper import lugre_force, lugre_steady_force, lugre_zdot
+from mr_hil.plant.model import HEAVE, N_CORNERS, N_DOF, PITCH, ROLL
+from mr_hil.plant.reference import MatrixCar, rk3_reference
+from mr_hil.plant.roads import make_road
+from mr_hil.plant.simulate import Stepper, road_table, scenario_vector, simulate
 
 
 def test_matrices_symmetric_positive(model):
@@ -216,10 +216,10 @@ def test_road_heights_equal_numpy_interp(params):
 
 SAME_RUN = """
 import json, sys
-from analysis.closed_loop import run_law
-from controller.config import load_calibration
-from plant_emulator.params import load_parameters
-from plant_emulator.roads import make_road
+from mr_hil.offline.closed_loop import run_law
+from mr_hil.controller.config import load_calibration
+from mr_hil.plant.params import load_parameters
+from mr_hil.plant.roads import make_road
 run, _ = run_law(load_parameters(), make_road("bump2"), "skyhook", load_calibration(), duration_s=0.3)
 print(json.dumps({"sha": run.fingerprint(), "peak": run.metrics()["peak_heave_m"]}))
 """

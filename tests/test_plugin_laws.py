@@ -8,10 +8,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from analysis.closed_loop import run_law
-from controller.config import CalibrationError, load_calibration
-from controller.laws import INPUTS, LawError, calibration_sections, law_class, make_law
-from plant_emulator.roads import make_road
+from mr_hil.offline.closed_loop import run_law
+from mr_hil.controller.config import CalibrationError, load_calibration
+from mr_hil.controller.laws import INPUTS, LawError, calibration_sections, law_class, make_law
+from mr_hil.plant.roads import make_road
 
 ROOT = Path(__file__).resolve().parent.parent
 EXAMPLE = ROOT / "examples" / "plugin_law.py"
@@ -34,7 +34,7 @@ def test_the_example_is_found_by_file_module_and_entry_point(tmp_path, monkeypat
 @pytest.mark.parametrize("spec,message", [
     ("lqr", "unknown law 'lqr'; allowed: passive-mr, pid, fuzzy"),
     ("nowhere.py:Law", "no such file"),
-    ("json:dumps", "is not a subclass of controller.laws.Law"),
+    ("json:dumps", "is not a subclass of mr_hil.controller.laws.Law"),
     ("json:Nothing", "has no 'Nothing'"),
     ("no_such_module_here:Law", "failed to import"),
 ])
@@ -48,7 +48,7 @@ def test_its_calibration_section_is_read_and_checked(tmp_path):
     law = make_law(SPEC, cal)
     assert law.settings == {"alpha": 0.5, "low_voltage_v": 0.0}
     own = tmp_path / "cal.toml"
-    own.write_text((ROOT / "controller" / "data" / "controller.toml").read_text() + "\n[hybrid]\nalpha = 1.0\n")
+    own.write_text((ROOT / "mr_hil" / "controller" / "data" / "controller.toml").read_text() + "\n[hybrid]\nalpha = 1.0\n")
     assert make_law(SPEC, load_calibration(own, extra=calibration_sections(SPEC))).settings["alpha"] == 1.0
     assert load_calibration(overrides={"hybrid.alpha": 0.25}, extra=calibration_sections(SPEC)).section("hybrid") == \
         {"alpha": 0.25, "low_voltage_v": 0.0}
@@ -70,7 +70,7 @@ def test_with_alpha_1_it_is_on_off_skyhook_exactly(params):
 # Laws that fail: the ECU and the offline loop must give the fail-safe voltage and go on.
 BAD_LAWS = '''
 import numpy as np
-from controller.laws import Law
+from mr_hil.controller.laws import Law
 
 class Raises(Law):
     name = "raises"
@@ -95,7 +95,7 @@ def bad_laws(tmp_path):
 
 @pytest.mark.parametrize("cls", ["Raises", "NaNs"])
 def test_a_failing_plug_in_law_gets_fail_safe_offline_and_the_run_goes_on(tmp_path, bad_laws, cls):
-    done = subprocess.run([sys.executable, "-m", "plant_emulator.cli", "--road", "bump1", "--law", f"{bad_laws}:{cls}",
+    done = subprocess.run([sys.executable, "-m", "mr_hil.cli.plant_emulator", "--road", "bump1", "--law", f"{bad_laws}:{cls}",
                            "--out", tmp_path / "o", "--timeseries", "csv", "--quiet"], capture_output=True, text=True,
                           timeout=300)
     assert done.returncode == 0, done.stderr
@@ -108,7 +108,7 @@ def test_a_failing_plug_in_law_gets_fail_safe_offline_and_the_run_goes_on(tmp_pa
 def test_a_plug_in_law_on_the_ecu_in_lockstep_equals_it_offline(bench, params):
     summary, ctrl = bench.run("--lockstep", "--duration", 2, controller_args=("--law", SPEC))
     cal = load_calibration(extra=calibration_sections(SPEC))
-    from dbc import Contract
+    from mr_hil.dbc.contract import Contract
 
     offline, _ = run_law(params, make_road("bump1"), make_law(SPEC, cal), cal, duration_s=2.0, contract=Contract())
     assert summary["states_sha256"] == offline.fingerprint()
@@ -124,5 +124,5 @@ def test_a_failing_plug_in_law_on_the_ecu_is_counted_and_the_ecu_goes_on(bench, 
 
 def test_the_example_documents_what_a_law_gets():
     text = EXAMPLE.read_text()
-    assert "controller.laws.INPUTS" in text and all(k in (ROOT / "controller" / "laws.py").read_text() for k in INPUTS)
+    assert "mr_hil.controller.laws.INPUTS" in text and all(k in (ROOT / "mr_hil" / "controller" / "laws.py").read_text() for k in INPUTS)
     assert "`ok`" in text and "settings" in text and "[hybrid]" in text

@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 from rerun.chunk import RrdReader
 
-from recording import recorder, rerun_log
+from mr_hil.recording import recorder, rerun_log
 
 ENV = dict(os.environ, CI="true")
 
@@ -34,10 +34,10 @@ def test_the_loop_process_never_imports_rerun(tmp_path):
     code = f"""
 import argparse, sys
 import numpy as np
-from recording import rerun_log
-from plant_emulator.params import load_parameters
-from plant_emulator.roads import make_road
-from plant_emulator.simulate import simulate
+from mr_hil.recording import rerun_log
+from mr_hil.plant.params import load_parameters
+from mr_hil.plant.roads import make_road
+from mr_hil.plant.simulate import simulate
 p = load_parameters()
 road = make_road("bump1", speed_kmh=p.speed_kmh, duration_s=0.5, seed=None, sine_amplitude_m=0.01,
                  sine_frequency_hz=1.0, wheelbase_m=p.wheelbase_m)
@@ -124,7 +124,7 @@ def test_the_recorder_runs_without_usage_data(tmp_path, monkeypatch):
         if not proc.exists():
             pytest.skip("reads a process's environment from Linux's /proc")
         end = time.monotonic() + 30
-        while b"recording.recorder_main" not in (proc / "cmdline").read_bytes():  # until the child has exec'd
+        while b"mr_hil.recording.recorder_main" not in (proc / "cmdline").read_bytes():  # until the child has exec'd
             assert time.monotonic() < end
             time.sleep(0.01)
         environ = (proc / "environ").read_bytes().split(b"\0")

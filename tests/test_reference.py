@@ -3,10 +3,10 @@
 import numpy as np
 import pytest
 
-from plant_emulator.model import HEAVE
-from plant_emulator.reference import radau_reference
-from plant_emulator.roads import make_road
-from plant_emulator.simulate import simulate
+from mr_hil.plant.model import HEAVE
+from mr_hil.plant.reference import radau_reference
+from mr_hil.plant.roads import make_road
+from mr_hil.plant.simulate import simulate
 
 
 @pytest.mark.parametrize("damper,voltage", [("passive", 0.0), ("mr", 0.76)])

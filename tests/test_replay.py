@@ -14,11 +14,11 @@ from pathlib import Path
 import can
 import pytest
 
-from controller.config import load_calibration
-from controller.laws import LAWS, make_law
-from controller.runtime import COMMANDS, ECU
-from dbc import Contract
-from dbc.port import BusPort
+from mr_hil.controller.config import load_calibration
+from mr_hil.controller.laws import LAWS, make_law
+from mr_hil.controller.runtime import COMMANDS, ECU
+from mr_hil.dbc.contract import Contract
+from mr_hil.canbus.port import BusPort
 from harness import FakeBus
 
 HERE = Path(__file__).parent / "replay"

@@ -18,8 +18,8 @@ import numpy as np
 import pytest
 from rerun.chunk import RrdReader
 
-from recording.rerun_log import CONTROLLER_LAYOUT, PLANT_LAYOUT, PLANT_OPTIONAL
-from recording.scene import RIDE_HEIGHT_M, WHEEL_RADIUS_M, body_quaternion
+from mr_hil.recording.rerun_log import CONTROLLER_LAYOUT, PLANT_LAYOUT, PLANT_OPTIONAL
+from mr_hil.recording.scene import RIDE_HEIGHT_M, WHEEL_RADIUS_M, body_quaternion
 
 ROOT = Path(__file__).resolve().parents[1]
 ENV = dict(os.environ, CI="true", PYTHONUNBUFFERED="1")  # CI=true: rerun sends no analytics
@@ -111,9 +111,9 @@ def column(rrd, entity: str, suffix: str) -> list:
 
 def test_both_processes_record_one_run(tmp_path, procs):
     port = free_port()
-    ctrl = procs("controller.cli", "--bus", "virtual", "--port", port, "--law", "fuzzy", "--once", "--out", tmp_path,
+    ctrl = procs("mr_hil.cli.controller", "--bus", "virtual", "--port", port, "--law", "fuzzy", "--once", "--out", tmp_path,
                  "--save", tmp_path / "controller.rrd")
-    plant = procs("plant_emulator.cli", "--road", "bump1", "--bus", "virtual", "--port", port, "--lockstep",
+    plant = procs("mr_hil.cli.plant_emulator", "--road", "bump1", "--bus", "virtual", "--port", port, "--lockstep",
                   "--out", tmp_path, "--save", tmp_path / "plant.rrd", "--duration", 2)
     p_out, c_out = plant.finish(), ctrl.finish()
     assert plant.p.returncode == 0 and ctrl.p.returncode == 0, p_out + c_out
@@ -154,7 +154,7 @@ def test_both_processes_record_one_run(tmp_path, procs):
 
 @pytest.mark.parametrize("scale", [1.0, 4.0])
 def test_offline_run_records_and_the_3d_car_follows_the_state(tmp_path, scale):
-    from plant_emulator.cli import main
+    from mr_hil.cli.plant_emulator import main
 
     rrd = tmp_path / "offline.rrd"
     assert main(["--road", "bump2", "--damper", "mr", "--duration", "1.5", "--out", str(tmp_path), "--quiet",
@@ -183,7 +183,7 @@ def test_body_quaternion_signs():
 
 
 def test_rerun_is_off_without_its_flags(tmp_path):
-    from plant_emulator.cli import main
+    from mr_hil.cli.plant_emulator import main
 
     assert main(["--road", "bump1", "--duration", "0.5", "--out", str(tmp_path), "--quiet"]) == 0
     assert "rerun_recording_id" not in json.loads((tmp_path / "summary.json").read_text())
@@ -195,7 +195,7 @@ def test_our_flags_are_rerun_script_flags():
     """The flags are defined without importing rerun; an upgrade of rerun that changes its own is caught."""
     import rerun as rr
 
-    from recording.flags import add_script_args
+    from mr_hil.recording.flags import add_script_args
 
     def flags(parser):
         return {a.dest: (tuple(a.option_strings), type(a).__name__, a.nargs, a.const, a.default, a.type, a.choices,
@@ -208,7 +208,7 @@ def test_our_flags_are_rerun_script_flags():
 
 
 def test_building_the_parsers_does_not_import_rerun():
-    code = ("import sys, plant_emulator.cli as p, controller.cli as c; p.build_parser(); c.build_parser(); "
+    code = ("import sys, mr_hil.cli.plant_emulator as p, mr_hil.cli.controller as c; p.build_parser(); c.build_parser(); "
             "print(sorted(m for m in sys.modules if m.split('.')[0] in ('rerun', 'rerun_bindings')))")
     done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=ENV, timeout=60)
     assert done.returncode == 0 and done.stdout.strip() == "[]", done.stdout + done.stderr
@@ -221,7 +221,7 @@ def test_building_the_parsers_does_not_import_rerun():
     (["--vertical-scale", "0"], "between"),
 ])
 def test_rerun_flags_that_would_be_dropped_are_refused(argv, message, capsys):
-    from plant_emulator.cli import main
+    from mr_hil.cli.plant_emulator import main
 
     with pytest.raises(SystemExit) as exc:
         main(["--road", "bump1", *argv])
@@ -232,9 +232,9 @@ def test_a_viewer_nobody_answers_neither_hangs_the_run_nor_costs_its_files(tmp_p
     """Both processes stream to a loopback port nobody listens on: they run, write their files first,
     exit promptly after them with one warning each."""
     port, url = free_port(), f"rerun+http://127.0.0.1:{free_port(socket.SOCK_STREAM)}/proxy"
-    ctrl = procs("controller.cli", "--bus", "virtual", "--port", port, "--law", "fuzzy", "--once", "--out", tmp_path,
+    ctrl = procs("mr_hil.cli.controller", "--bus", "virtual", "--port", port, "--law", "fuzzy", "--once", "--out", tmp_path,
                  "--connect", "--url", url)
-    plant = procs("plant_emulator.cli", "--road", "bump1", "--bus", "virtual", "--port", port, "--lockstep",
+    plant = procs("mr_hil.cli.plant_emulator", "--road", "bump1", "--bus", "virtual", "--port", port, "--lockstep",
                   "--out", tmp_path, "--url", url, "--duration", 1)
     p_out = plant.finish(timeout=120)
     p_exit = time.time()
@@ -252,9 +252,9 @@ def test_a_viewer_nobody_answers_neither_hangs_the_run_nor_costs_its_files(tmp_p
 
 def test_sigterm_ends_a_recorded_run_within_a_second_with_its_files(tmp_path, procs):
     port, url = free_port(), f"rerun+http://127.0.0.1:{free_port(socket.SOCK_STREAM)}/proxy"
-    ctrl = procs("controller.cli", "--bus", "virtual", "--port", port, "--law", "fuzzy", "--once", "--out", tmp_path,
+    ctrl = procs("mr_hil.cli.controller", "--bus", "virtual", "--port", port, "--law", "fuzzy", "--once", "--out", tmp_path,
                  "--save", tmp_path / "c.rrd", "--url", url)
-    plant = procs("plant_emulator.cli", "--road", "bump1", "--bus", "virtual", "--port", port, "--out", tmp_path,
+    plant = procs("mr_hil.cli.plant_emulator", "--road", "bump1", "--bus", "virtual", "--port", port, "--out", tmp_path,
                   "--save", tmp_path / "p.rrd", "--url", url)
     plant.wait_for("running")
     ctrl.wait_for("plant running")
@@ -295,7 +295,7 @@ def test_serve_listens_on_loopback_only_and_sends_no_usage_data(tmp_path, procs)
     grpc_port, web_port = free_port(socket.SOCK_STREAM), free_port(socket.SOCK_STREAM)
     env = {k: v for k, v in ENV.items() if k not in ("CI", "XDG_CONFIG_HOME", "XDG_DATA_HOME")}
     env["HOME"] = str(tmp_path)
-    plant = procs("plant_emulator.cli", "--road", "bump1", "--duration", "0.5", "--out", tmp_path / "out",
+    plant = procs("mr_hil.cli.plant_emulator", "--road", "bump1", "--duration", "0.5", "--out", tmp_path / "out",
                   "--serve", "--serve-port", grpc_port, "--web-viewer-port", web_port, env=env)
     line = plant.wait_for("web viewer at")
     assert f"http://127.0.0.1:{web_port}/" in line
@@ -320,11 +320,11 @@ def test_a_long_running_ecu_records_each_plant_run_without_stopping_its_loop(tmp
     """Two plant runs in a row against one controller: one recording per run, the first closed
     without waiting in the loop (it finishes on its own), both complete."""
     port = free_port()
-    ctrl = procs("controller.cli", "--bus", "virtual", "--port", port, "--law", "fuzzy", "--out", tmp_path,
+    ctrl = procs("mr_hil.cli.controller", "--bus", "virtual", "--port", port, "--law", "fuzzy", "--out", tmp_path,
                  "--save", tmp_path / "c.rrd")
     ctrl.wait_for("waiting for the plant")
     for run in (1, 2):
-        plant = procs("plant_emulator.cli", "--road", "bump1", "--bus", "virtual", "--port", port, "--lockstep",
+        plant = procs("mr_hil.cli.plant_emulator", "--road", "bump1", "--bus", "virtual", "--port", port, "--lockstep",
                       "--out", tmp_path / f"p{run}", "--duration", 0.5, "--quiet")
         assert plant.finish(timeout=120) is not None and plant.p.returncode == 0, "".join(plant.lines)
     ctrl.p.send_signal(signal.SIGTERM)

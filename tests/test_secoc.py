@@ -11,8 +11,9 @@ import pytest
 from cryptography.hazmat.primitives import cmac
 from cryptography.hazmat.primitives.ciphers import algorithms
 
-from dbc.codec import SECURED_DBC, Contract, ContractError, FrameRejected, Packer, Parser
-from dbc.secoc import Authenticator, FreshnessUnavailable, KeyFileError, load_key, new_key_file
+from mr_hil.canbus.codec import ContractError, FrameRejected, Packer, Parser
+from mr_hil.dbc.contract import SECURED_DBC, Contract
+from mr_hil.canbus.secoc import Authenticator, FreshnessUnavailable, KeyFileError, load_key, new_key_file
 
 KEY = bytes(range(16))
 CMD = {"Voltage": 1.25, "SensorCounterEcho": 3, "FailSafe": 0}
@@ -170,8 +171,7 @@ def test_key_and_contract_must_agree(secured):
     with pytest.raises(ContractError, match="is authenticated; this sender needs the key"):
         Packer(secured).pack("DamperCmd_FL", CMD)
     plain = Contract()
-    with pytest.raises(ContractError, match="authenticates nothing this receiver takes; the authenticated contract "
-                                            "is suspension_secoc.dbc"):
+    with pytest.raises(ContractError, match="authenticates nothing this receiver takes"):
         Parser(plain, accept=plain.receives("PLANT"), authenticator=Authenticator(KEY))
     # An unauthenticated command (4 bytes) on the authenticated contract is the wrong length.
     bench = Bench(secured)
@@ -207,7 +207,7 @@ def test_key_files(tmp_path):
         load_key(path)
     with pytest.raises(KeyFileError, match="no such key file"):
         load_key(tmp_path / "none.key")
-    out = subprocess.run([sys.executable, "-m", "dbc.secoc", "--new-key", tmp_path / "cli.key"], capture_output=True,
+    out = subprocess.run([sys.executable, "-m", "mr_hil.canbus.secoc", "--new-key", tmp_path / "cli.key"], capture_output=True,
                          text=True, timeout=30)
     assert out.returncode == 0 and len(load_key(tmp_path / "cli.key")) == 16
 
@@ -240,7 +240,7 @@ def test_what_the_mac_costs_on_the_wire(secured):
     """Classic CAN keeps the frames at 8 bytes, but four 8-byte commands every 2 ms do not fit
     the 50 % budget at 1 Mbit/s: authenticated, the controller runs at 250 Hz (or the limit is
     raised on a bus without a wire)."""
-    from dbc.busload import BUS_LOAD_LIMIT, bus_load, check_bus_load
+    from mr_hil.canbus.busload import BUS_LOAD_LIMIT, bus_load, check_bus_load
 
     plain = bus_load(Contract())
     at_500 = bus_load(secured, controller_rate_hz=500)

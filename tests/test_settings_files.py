@@ -4,9 +4,9 @@ key, and dotted overrides ("body.mass_kg") are checked exactly like the file's o
 import numpy as np
 import pytest
 
-from controller.config import DEFAULT_CALIBRATION, CalibrationError, load_calibration
-from plant_emulator.cli import main as plant_main
-from plant_emulator.params import DEFAULT_PARAMETERS, ParameterError, load_parameters
+from mr_hil.controller.config import DEFAULT_CALIBRATION, CalibrationError, load_calibration
+from mr_hil.cli.plant_emulator import main as plant_main
+from mr_hil.plant.params import DEFAULT_PARAMETERS, ParameterError, load_parameters
 
 PARAMS = DEFAULT_PARAMETERS.read_text()
 CAL = DEFAULT_CALIBRATION.read_text()

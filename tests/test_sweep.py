@@ -14,11 +14,11 @@ import numpy as np
 import pyarrow.parquet as pq
 import pytest
 
-from analysis import sweep as hil_sweep
-from analysis.sweep_file import PASSIVE, load_sweep
-from analysis.sweep_run import flat_metrics
-from controller.config import DEFAULT_CALIBRATION, load_calibration
-from plant_emulator.params import DEFAULT_PARAMETERS, load_parameters
+from mr_hil.sweep import engine as hil_sweep
+from mr_hil.sweep.file import PASSIVE, load_sweep
+from mr_hil.sweep.chunks import flat_metrics
+from mr_hil.controller.config import DEFAULT_CALIBRATION, load_calibration
+from mr_hil.plant.params import DEFAULT_PARAMETERS, load_parameters
 
 HERE = Path(__file__).resolve().parent
 ROOT = HERE.parent
@@ -70,11 +70,11 @@ def rows(out):
 
 def single_run(s, sweep):
     """The scenario alone, as plant-emulator runs it (same road construction, same calls)."""
-    from analysis.closed_loop import run_law
-    from analysis.sweep_file import calibration_sections
-    from controller.laws import make_law
-    from plant_emulator.roads import make_road
-    from plant_emulator.simulate import simulate
+    from mr_hil.offline.closed_loop import run_law
+    from mr_hil.sweep.file import calibration_sections
+    from mr_hil.controller.laws import make_law
+    from mr_hil.plant.roads import make_road
+    from mr_hil.plant.simulate import simulate
 
     params = load_parameters(overrides=dict(s.params_values)).replace(speed_kmh=s.speed_kmh)
     road = make_road(s.road, speed_kmh=params.speed_kmh, duration_s=sweep.duration_s, seed=s.seed,
@@ -124,7 +124,7 @@ def test_every_row_equals_its_single_run(full_run):
 def test_a_plug_in_law_with_its_own_calibration_section(cluster, tmp_path):
     """examples/plugin_law.py, named by file relative to the sweep file, its section swept: each row
     equals plant-emulator's run of that file with the value in its calibration file."""
-    from plant_emulator.cli import main as plant_main
+    from mr_hil.cli.plant_emulator import main as plant_main
 
     text = (SWEEP.replace('laws = ["pid", "skyhook", "sweep_plugin_law:StrokeDamping"]',
                           'laws = ["plugin_law.py:HybridOnOff"]')
@@ -153,7 +153,7 @@ def test_a_plug_in_law_with_its_own_calibration_section(cluster, tmp_path):
 
 def test_rows_equal_plant_emulator_summaries(full_run, tmp_path):
     """The command line's own numbers: plant-emulator with a parameter and calibration file."""
-    from plant_emulator.cli import main as plant_main
+    from mr_hil.cli.plant_emulator import main as plant_main
 
     out, sweep = full_run
     by_id = {r["scenario_id"]: r for r in rows(out)}
@@ -216,7 +216,7 @@ def test_resume_runs_only_the_missing_scenarios(full_run, cluster, tmp_path):
 
 def test_rows_of_other_code_are_not_taken(full_run, cluster, tmp_path, monkeypatch):
     """A scenario id includes the version of the code: after an edit of the plant, resume recomputes."""
-    import analysis.sweep_file as sf
+    import mr_hil.sweep.file as sf
 
     out, sweep = full_run
     folder = tmp_path / "edited"
@@ -246,7 +246,7 @@ def test_a_stopped_sweep_keeps_its_rows_and_resumes(cluster, tmp_path, signum, c
     sweep = load_sweep(path)
     out = tmp_path / "out"
     env = dict(os.environ, CI="true", PYTHONPATH=os.pathsep.join([str(HERE), os.environ.get("PYTHONPATH", "")]))
-    proc = subprocess.Popen([sys.executable, "-m", "analysis.sweep", str(path), "--out", str(out), "--workers", "2",
+    proc = subprocess.Popen([sys.executable, "-m", "mr_hil.sweep.engine", str(path), "--out", str(out), "--workers", "2",
                              "--chunk", "2", "--no-figures"], cwd=ROOT, env=env, stderr=subprocess.PIPE, text=True)
     try:
         for line in proc.stderr:
@@ -354,7 +354,7 @@ SMALL_PID = {"pid_p": [25, 75], "pid_i": [0, 30], "pid_d": [0.5, 2]}
 
 @pytest.fixture
 def small_search(monkeypatch):
-    from analysis import tuning
+    from mr_hil.paper import tuning
 
     monkeypatch.setitem(tuning.SEARCH, "pid", dict(SMALL_PID))
     monkeypatch.setattr(tuning, "REFINE_FACTORS", (0.8, 1.0))
@@ -373,8 +373,8 @@ def test_the_two_bumps_as_scenarios_give_the_two_bump_cost(small_search, params)
 @pytest.mark.parametrize("quantile", [None, 1.0])
 def test_robust_cost_is_the_criterion_over_single_runs(small_search, tmp_path, quantile):
     """The batched search's J of the gains it chose equals J rebuilt from single runs, scenario by scenario."""
-    from analysis.closed_loop import run_law
-    from plant_emulator.simulate import simulate
+    from mr_hil.offline.closed_loop import run_law
+    from mr_hil.plant.simulate import simulate
 
     tuning = small_search
     text = SWEEP.replace('laws = ["pid", "skyhook", "sweep_plugin_law:StrokeDamping"]', 'laws = ["pid"]').replace(
@@ -399,7 +399,7 @@ def test_robust_cost_is_the_criterion_over_single_runs(small_search, tmp_path, q
 
 
 def test_a_sweep_that_sweeps_a_tuned_gain_is_refused(small_search, tmp_path):
-    from analysis.sweep_file import SweepError
+    from mr_hil.sweep.file import SweepError
 
     sweep = load_sweep(write_sweep(tmp_path))
     with pytest.raises(SweepError, match=r"\[sweep.calibration\] pid.p_v_per_m: the tuner chooses these gains"):
@@ -436,7 +436,7 @@ def test_the_local_cluster_listens_on_loopback_only():
     """Scheduler and workers of hil-sweep's own cluster bind 127.0.0.1 (no dashboard unless asked)."""
     import psutil
 
-    from analysis.sweep import Engine
+    from mr_hil.sweep.engine import Engine
 
     with Engine(workers=1, scheduler=None) as engine:
         info = engine.client.scheduler_info()

@@ -1,11 +1,11 @@
 """What the viewer shows, seen: a fresh lockstep recording opened in rerun's web viewer (headless
-Chromium, loopback only) by recording/tools/rrd-screenshot. Skipped where Chromium is missing
+Chromium, loopback only) by mr_hil/recording/tools/rrd-screenshot. Skipped where Chromium is missing
 (CI need not install it). Slow on a CPU rasterizer: about a minute."""
 
 import numpy as np
 import pytest
 
-from recording import screenshots
+from mr_hil.recording import screenshots
 
 pytestmark = pytest.mark.skipif(screenshots.chromium() is None,
                                 reason="needs Chromium for rrd-screenshot (Debian: apt-get install chromium "

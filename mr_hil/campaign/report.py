@@ -1,0 +1,176 @@
+"""What hil-test writes about a campaign: junit.xml for CI, report.md for people, a figure per case.
+
+junit.xml follows the common JUnit XML schema (Jenkins, GitLab, GitHub test reporters): one
+<testsuite> for the campaign, one <testcase> per case; a failed expectation is a <failure> whose
+message names the metric, the limit and the measured value; a case that could not run is an
+<error>; a case not run (interrupted, or left out with --case) is <skipped>.
+"""
+
+from __future__ import annotations
+
+import datetime
+import os
+import xml.etree.ElementTree as ET
+from pathlib import Path
+
+from .file import PASSIVE, folder_name, law_label
+
+WORDS = {"passed": "PASS", "failed": "FAIL", "error": "ERROR", "interrupted": "INTERRUPTED", "not run": "not run"}
+CORNERS = ("FL", "FR", "RL", "RR")
+
+
+def _counts(results) -> dict:
+    return {s: sum(r.status == s for r in results) for s in ("passed", "failed", "error", "interrupted", "not run")}
+
+
+def write_junit(campaign, results, path: Path, wall_s: float) -> None:
+    n = _counts(results)
+    attrs = {"name": campaign.name, "tests": str(len(results)), "failures": str(n["failed"]),
+             "errors": str(n["error"]), "skipped": str(n["interrupted"] + n["not run"]), "time": f"{wall_s:.3f}"}
+    suites = ET.Element("testsuites", attrs)
+    suite = ET.SubElement(suites, "testsuite", {**attrs, "timestamp": _now(), "file": str(campaign.path)})
+    props = ET.SubElement(suite, "properties")
+    for name, value in (("mode", campaign.mode), ("campaign_file", str(campaign.path)),
+                        ("rate_hz", "" if campaign.rate_hz is None else f"{campaign.rate_hz:g}")):
+        ET.SubElement(props, "property", name=name, value=value)
+    classname = f"hil-test.{folder_name(campaign.name)}"
+    for r in results:
+        case = ET.SubElement(suite, "testcase", name=r.case.name, classname=classname, time=f"{r.wall_s:.3f}")
+        if r.status == "failed":
+            failed = [k for k in r.checks if not k.passed]
+            node = ET.SubElement(case, "failure", message="; ".join(k.text for k in failed), type="expectation")
+            node.text = "\n".join(("ok   " if k.passed else "FAIL ") + k.text for k in r.checks)
+        elif r.status == "error":
+            ET.SubElement(case, "error", message=r.error or "the case could not run", type="run")
+        elif r.status in ("interrupted", "not run"):
+            ET.SubElement(case, "skipped", message=r.error or "not run (left out with --case)")
+        out = [f"{k.text}" for k in r.checks if k.passed] if r.status == "passed" else []
+        out += [f"{name}: {line}" for name, line in r.verdicts.items()]
+        out += [f"files: {r.folder}"] if r.status != "not run" else []
+        if out:
+            ET.SubElement(case, "system-out").text = "\n".join(out)
+    tree = ET.ElementTree(suites)
+    ET.indent(tree)
+    tree.write(path, encoding="utf-8", xml_declaration=True)
+
+
+def _now() -> str:
+    return datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds")
+
+
+def _cell(text) -> str:
+    return str(text).replace("|", "\\|").replace("\n", " ")
+
+
+def _settings(case) -> str:
+    parts = [Path(case.road).name]
+    parts += [f"{case.speed_kmh:g} km/h"] if case.speed_kmh is not None else []
+    parts += [f"{case.run_duration_s:g} s"]
+    parts += [f"seed {case.seed}"] if case.seed is not None else []
+    parts += [f"law `{law_label(case.law)}`"]
+    parts += [f"fault `{case.fault}`"] if case.fault else []
+    parts += [f"params `{k} = {v}`" for k, v in case.params.items()]
+    parts += [f"calibration `{k} = {v}`" for k, v in case.calibration.items()]
+    return ", ".join(parts)
+
+
+def write_report(campaign, results, path: Path, wall_s: float) -> None:
+    n = _counts(results)
+    ran = len(results) - n["not run"]
+    head = [f"# hil-test: {campaign.name}", "",
+            f"Campaign file `{campaign.path}`, mode **{campaign.mode}**, {_now()}, {wall_s:.0f} s: "
+            f"**{n['passed']} of {ran} cases passed**"
+            + "".join(f", {n[s]} {s if s != 'error' else 'could not run'}" for s in ("failed", "error", "interrupted")
+                      if n[s]) + (f" ({n['not run']} not run)" if n["not run"] else "") + ".", "",
+            "| case | law | road | verdict | checks |", "|---|---|---|---|---|"]
+    for r in results:
+        checks = "<br>".join(("✔ " if k.passed else "✘ ") + _cell(k.text) for k in r.checks) or _cell(r.error or "")
+        head.append(f"| {_cell(r.case.name)} | `{_cell(law_label(r.case.law))}` | {_cell(Path(r.case.road).name)} | "
+                    f"**{WORDS[r.status]}** | {checks} |")
+    body = []
+    base = path.parent
+    for i, r in enumerate(results, start=1):
+        if r.status == "not run":
+            continue
+        body += ["", f"## {i}. {r.case.name}: {WORDS[r.status]}", "", _settings(r.case) + f"; {campaign.mode}.", ""]
+        verdicts = [f"{name}: {line}" for name, line in r.verdicts.items()]
+        if verdicts:
+            body += ["Runs: " + "; ".join(verdicts) + ".", ""]
+        if r.error:
+            body += [f"**{r.error}**", ""]
+        if r.checks:
+            body += ["| check | measured | limit | verdict |", "|---|---|---|---|"]
+            for k in r.checks:
+                e = k.expectation
+                measured = "not measured" if k.quantity is None else f"{k.quantity:.6g}"
+                if e.relative_to is not None and k.value is not None and k.reference is not None:
+                    measured += f" ({k.value:.6g} vs {k.reference:.6g} {law_label(e.relative_to)})"
+                body.append(f"| `{_cell(e.quantity)}` | {measured} | {e.limits} | {'pass' if k.passed else '**FAIL**'} |")
+            body.append("")
+        if r.figure is not None:
+            body += [f"![{_cell(r.case.name)}]({_link(r.figure, base)})", ""]
+        files = sorted(p.name for p in r.folder.iterdir() if p.is_file()) if r.folder.is_dir() else []
+        if files:
+            body += [f"Files in [`{_link(r.folder, base)}/`]({_link(r.folder, base)}/): " + ", ".join(files) + ".", ""]
+        if r.commands:
+            body += ["Run by hand:", "", "```sh", *r.commands.values(), "```"]
+    path.write_text("\n".join(head + body) + "\n", encoding="utf-8")
+
+
+def _link(target: Path, base: Path) -> str:
+    return Path(os.path.relpath(target, base)).as_posix()
+
+
+def _columns(folder: Path, names: list[str]) -> dict | None:
+    """Columns of a run's time series (csv or parquet), or None when it wrote none."""
+    for kind in ("csv", "parquet"):
+        path = folder / f"timeseries.{kind}"
+        if path.exists():
+            if kind == "csv":
+                from pyarrow import csv
+
+                table = csv.read_csv(path, convert_options=csv.ConvertOptions(include_columns=names))
+            else:
+                import pyarrow.parquet as pq
+
+                table = pq.read_table(path, columns=names)
+            return {name: table.column(name).to_numpy() for name in names}
+    return None
+
+
+def plot_case(result) -> Path | None:
+    """DIR/<case>/figure.png: body heave of the case against its references, and its damper voltages.
+    None without matplotlib (the report's extra: pip install 'mr-suspension-hil[report]')."""
+    try:
+        import matplotlib
+    except ImportError:
+        return None
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    case_cols = _columns(result.folder, ["t_s", "x5", "v1", "v2", "v3", "v4"])
+    if case_cols is None:
+        return None
+    fig, (heave, volts) = plt.subplots(2, 1, sharex=True, figsize=(8, 5.5), gridspec_kw={"height_ratios": [3, 2]})
+    heave.plot(case_cols["t_s"], 1e3 * case_cols["x5"], color="tab:red", lw=1.6,
+               label=f"{law_label(result.case.law)} (this case)")
+    for ref, (folder, _) in result.references.items():
+        cols = _columns(folder, ["t_s", "x5"])
+        if cols is not None:
+            style = {"color": "k", "lw": 1.0} if ref == PASSIVE else {"lw": 1.0, "ls": "--"}
+            heave.plot(cols["t_s"], 1e3 * cols["x5"], label=f"{law_label(ref)} (reference, offline)", **style)
+    heave.set_ylabel("body heave x5 [mm]")
+    heave.grid(alpha=0.3)
+    heave.legend(loc="upper right", fontsize=8)
+    heave.set_title(f"{result.case.name}: {WORDS[result.status]}", fontsize=10)
+    for i, corner in enumerate(CORNERS, start=1):
+        volts.plot(case_cols["t_s"], case_cols[f"v{i}"], lw=0.8, label=corner)
+    volts.set_ylabel("applied voltage [V]")
+    volts.set_xlabel("time [s]")
+    volts.grid(alpha=0.3)
+    volts.legend(loc="upper right", fontsize=8, ncol=4)
+    fig.tight_layout()
+    path = result.folder / "figure.png"
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+    return path

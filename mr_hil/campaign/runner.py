@@ -1,0 +1,496 @@
+"""`hil-test`: run a test campaign on the bench and judge it: verdicts, junit.xml, report.md.
+
+A campaign (mr_hil.campaign.file) is a list of cases: a road, a law, settings, and
+expectations on the metrics the run reports. Each case runs as the user would run it by hand:
+in lockstep or real time, `controller --once` and `plant-emulator` as two processes on the bus
+(only the plant when law = "external": the user's ECU is already on the bus); offline, the
+closed loop in this process (`plant-emulator --law ... --quantize`). A reference an expectation
+compares with (relative_to = "passive", or a law) runs offline: the same road, speed, duration,
+seed and parameters (with the DBC quantization, so a law reference equals its lockstep run bit
+for bit). Each case's files go to DIR/<case>/, the references' to DIR/<case>/reference-*/.
+"""
+
+from __future__ import annotations
+
+import argparse
+import io
+import json
+import os
+import shlex
+import shutil
+import signal
+import sys
+import time
+from contextlib import redirect_stderr, redirect_stdout
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from .processes import log_tail
+from .file import (EXTERNAL, MODES, PASSIVE, Campaign, CampaignError, Case, Expectation, folder_name,
+                            law_label, load_campaign, metric_value)
+
+EXIT_PASSED, EXIT_FAILED, EXIT_INVALID, EXIT_INTERRUPTED = 0, 1, 2, 130
+PLANT_OK = (0, 3)  # a clean or a degraded run has metrics (a fault case is degraded by design)
+CONTROLLER_OK = (0, 3)
+CONTROLLER_EXIT_S = 30.0  # after the plant's end, the controller (--once) writes its statistics and exits
+OUTPUTS = ("junit.xml", "report.md")
+
+EPILOG = """\
+modes (the campaign's mode, or --mode):
+  lockstep  controller and plant-emulator on the bus, the plant waiting for each tick's commands:
+            deterministic, repeatable bit for bit (default)
+  realtime  the same on the wall clock (the ECU's fixed-rate loop, the plant in real time)
+  offline   plant and law in this process, no bus (with the DBC quantization: the lockstep numbers)
+
+laws: a built-in name (pid, fuzzy, skyhook, ...), MODULE:CLASS, FILE.py:CLASS (relative to the
+campaign file), or "external": an ECU of your own already on the bus; hil-test then starts only
+the plant, on the bus options given here (e.g. --port N, the port your ECU listens on).
+
+bus: without bus options each case runs on a free port of the host-local virtual bus; with them
+(--bus, --channel, --port, --hop-limit) every case runs on that bus.
+
+outputs in DIR (default results/<campaign file name>):
+  junit.xml        one testcase per case; a failure names the metric, the limit, the measured value
+  report.md        a table of every case and, per case, its checks and a figure
+  <case>/          the case's own files: summary.json, timeseries.csv, controller_stats.json,
+                   plant.log, controller.log, case.json (settings, commands, verdicts), figure.png,
+                   and reference-passive/ (and reference-LAW/) with the reference runs' files
+
+exit status: 0 every case passed, 1 a case failed or could not run, 2 the campaign file or an
+option is invalid (one line naming the key), 130 interrupted (Ctrl-C or SIGTERM: the processes
+are stopped, their files and the verdicts so far are written).
+
+examples:
+  hil-test campaigns/example.toml
+  hil-test campaigns/paper.toml --out results/paper
+  hil-test my_campaign.toml --mode offline --case "pid on bump1"
+  hil-test my_ecu.toml --port 47001          with law = "external" and your ECU on port 47001
+"""
+
+
+@dataclass
+class Check:
+    """One expectation against what was measured."""
+
+    expectation: Expectation
+    quantity: float | None  # the compared number: the metric, or metric / reference
+    value: float | None  # the metric of the case
+    reference: float | None  # the metric of the reference run (relative_to)
+    passed: bool
+    text: str
+
+    def to_json(self) -> dict:
+        e = self.expectation
+        return {"metric": e.metric, "relative_to": e.relative_to, "min": e.min, "max": e.max,
+                "measured": self.quantity, "value": self.value, "reference": self.reference,
+                "passed": self.passed, "text": self.text}
+
+
+@dataclass
+class CaseResult:
+    case: Case
+    folder: Path
+    status: str = "not run"  # passed, failed, error, interrupted, not run
+    checks: list[Check] = field(default_factory=list)
+    error: str | None = None
+    wall_s: float = 0.0
+    commands: dict = field(default_factory=dict)  # what a user would type to run it again
+    exit_status: dict = field(default_factory=dict)
+    verdicts: dict = field(default_factory=dict)  # the processes' own verdict lines
+    summary: dict | None = None  # the case's summary.json
+    references: dict = field(default_factory=dict)  # relative_to -> (folder, summary)
+    figure: Path | None = None
+
+    def to_json(self, campaign: Campaign) -> dict:
+        c = self.case
+        return {"campaign": campaign.name, "mode": campaign.mode,
+                "case": {"name": c.name, "road": c.road, "law": c.law, "speed_kmh": c.speed_kmh,
+                         "duration_s": c.duration_s, "seed": c.seed, "fault": c.fault, "params": c.params,
+                         "calibration": c.calibration},
+                "status": self.status, "error": self.error, "wall_s": round(self.wall_s, 3),
+                "checks": [k.to_json() for k in self.checks], "commands": self.commands,
+                "exit_status": self.exit_status, "verdicts": self.verdicts,
+                "references": {ref: str(folder) for ref, (folder, _) in self.references.items()}}
+
+
+def toml_value(value) -> str:
+    """A value of the campaign file as the TOML text --set reads back (floats exactly, via repr)."""
+    if isinstance(value, bool):
+        return "true" if value else "false"
+    if isinstance(value, (int, float)):
+        return repr(value)
+    if isinstance(value, str):
+        return json.dumps(value)  # a JSON string is a TOML basic string
+    if isinstance(value, (list, tuple)):
+        return "[" + ", ".join(toml_value(v) for v in value) + "]"
+    raise TypeError(f"{value!r} cannot be passed on the command line")
+
+
+def calibration_for(law: str, overrides: dict) -> dict:
+    """The case's calibration keys that a law knows: the built-in sections and its own (a reference
+    law runs with the case's calibration, minus the case law's plug-in section)."""
+    from mr_hil.controller.config import SCHEMA
+    from mr_hil.controller.laws import calibration_sections
+
+    known = {*SCHEMA, *calibration_sections(law)}
+    return {k: v for k, v in overrides.items() if k.partition(".")[0] in known}
+
+
+def _sets(flag: str, overrides: dict) -> list[str]:
+    return [arg for key, value in overrides.items() for arg in (flag, f"{key}={toml_value(value)}")]
+
+
+def _format(x: float, limit: float | None = None) -> str:
+    """Enough digits that a value beside its limit never prints as the limit itself."""
+    for digits in (4, 6, 9, 12, 17):
+        text = f"{x:.{digits}g}"
+        if limit is None or x == limit or float(text) != limit:
+            return text
+    return repr(x)
+
+
+def judge(e: Expectation, metrics: dict, reference: dict | None) -> Check:
+    """The expectation's verdict on a run's metrics (and its reference's)."""
+    value = metric_value(metrics, e.metric)
+    ref = metric_value(reference, e.metric) if e.relative_to is not None else None
+    quantity = value
+    if value is None or (e.relative_to is not None and ref is None):
+        who = e.metric if value is None else f"{e.metric} of the {law_label(e.relative_to)} reference"
+        return Check(e, None, value, ref, False, f"{e.quantity}: not measured ({who} is undefined for this run, "
+                                                  "e.g. the body never settled); limit " + e.limits)
+    if e.relative_to is not None:
+        if ref == 0:
+            return Check(e, None, value, ref, False, f"{e.quantity}: the {law_label(e.relative_to)} reference "
+                                                     f"measures 0, so the ratio is undefined; limit {e.limits}")
+        quantity = value / ref
+    low = e.min is not None and quantity < e.min
+    high = e.max is not None and quantity > e.max
+    limit = e.min if low else e.max if high else None
+    shown = _format(quantity, limit)
+    ratio = f" ({_format(value)} / {_format(ref)})" if e.relative_to is not None else ""
+    if low or high:
+        text = f"{e.quantity} = {shown}{ratio}, {'below min' if low else 'above max'} {limit:g}"
+    else:
+        text = f"{e.quantity} = {shown}{ratio}, within {e.limits}"
+    return Check(e, quantity, value, ref, not (low or high), text)
+
+
+class CaseRunner:
+    """Runs one case after another: the case (processes or in process), its references, the checks."""
+
+    def __init__(self, campaign: Campaign, args, out: Path, children):
+        self.campaign, self.args, self.out, self.children = campaign, args, out, children
+        self.python = [sys.executable, "-m"]
+
+    # -- what to run -----------------------------------------------------------------------------
+    def bus_arguments(self) -> list[str]:
+        """The bus of one case: the options given, else a free port of the host-local bus."""
+        a = self.args
+        given = a.bus is not None or a.channel is not None or a.port is not None
+        if not given and not self.campaign.external:
+            from mr_hil.canbus.bus import free_port
+
+            return ["--bus", "virtual", "--port", str(free_port())] + self._hop()
+        out = ["--bus", a.bus or "virtual"]
+        out += ["--channel", a.channel] if a.channel is not None else []
+        out += ["--port", str(a.port)] if a.port is not None else []
+        return out + self._hop()
+
+    def _hop(self) -> list[str]:
+        return ["--hop-limit", str(self.args.hop_limit)] if self.args.hop_limit else []
+
+    def plant_arguments(self, case: Case, out: Path) -> list[str]:
+        argv = ["--road", case.road, "--out", str(out)]
+        for flag, value in (("--speed", case.speed_kmh), ("--duration", case.duration_s), ("--seed", case.seed)):
+            if value is not None:
+                argv += [flag, repr(value)]
+        return argv + _sets("--set", case.params)
+
+    def offline_arguments(self, case: Case, law: str, out: Path) -> list[str]:
+        """plant-emulator with the law in the same process, quantized as on the bus."""
+        argv = self.plant_arguments(case, out) + ["--law", law, "--quantize", "--quiet"]
+        argv += ["--rate", repr(self.campaign.rate_hz)] if self.campaign.rate_hz else []
+        return argv + _sets("--set-calibration", calibration_for(law, case.calibration))
+
+    # -- running ---------------------------------------------------------------------------------
+    def run(self, result: CaseResult) -> CaseResult:
+        """Run result.case, filling in `result` (also when interrupted: KeyboardInterrupt goes on)."""
+        case, folder = result.case, result.folder
+        if folder.exists():
+            shutil.rmtree(folder)  # an earlier run of this case (checked: it has hil-test's case.json)
+        folder.mkdir(parents=True)
+        started = time.perf_counter()
+        try:
+            ok = self.run_offline(case, result) if self.campaign.mode == "offline" else self.run_on_bus(case, result)
+            if ok:
+                result.summary = json.loads((folder / "summary.json").read_text(encoding="utf-8"))
+                if result.summary.get("interrupted"):
+                    raise KeyboardInterrupt
+                ok = self.run_references(case, result)
+            if ok:
+                result.checks = [judge(e, result.summary["metrics"],
+                                       result.references[e.relative_to][1]["metrics"] if e.relative_to else None)
+                                 for e in case.expect]
+                result.status = "passed" if all(k.passed for k in result.checks) else "failed"
+        except KeyboardInterrupt:
+            result.status, result.error = "interrupted", "interrupted (Ctrl-C or SIGTERM); the partial run's files " \
+                                                         "are in " + str(folder)
+            raise
+        finally:
+            self.children.stop_all()
+            result.wall_s = time.perf_counter() - started
+            self.write_case(result)
+        return result
+
+    def write_case(self, result: CaseResult) -> None:
+        if result.status in ("passed", "failed"):
+            from .report import plot_case
+
+            try:
+                result.figure = plot_case(result)
+            except Exception as exc:  # a figure must not cost the verdicts
+                print(f"hil-test: no figure for {result.case.name!r}: {exc!r}", file=sys.stderr)
+        (result.folder / "case.json").write_text(json.dumps(result.to_json(self.campaign), indent=2) + "\n",
+                                                 encoding="utf-8")
+
+    def in_process(self, argv: list[str], log: Path) -> int:
+        """plant-emulator's own main() in this process (its output to `log`); its exit status."""
+        from mr_hil.cli.plant_emulator import main as plant_main
+
+        text = io.StringIO()
+        with redirect_stdout(text), redirect_stderr(text):
+            try:
+                code = plant_main(argv)
+            except SystemExit as exc:
+                code = exc.code if isinstance(exc.code, int) else 2
+        log.write_text(text.getvalue(), encoding="utf-8")
+        return code
+
+    def run_offline(self, case: Case, result: CaseResult) -> bool:
+        argv = self.offline_arguments(case, case.law, result.folder)
+        result.commands["plant-emulator"] = shlex.join(["plant-emulator", *argv])
+        code = result.exit_status["plant-emulator"] = self.in_process(argv, result.folder / "plant.log")
+        if code != 0:
+            result.status, result.error = "error", f"plant-emulator exited with {code}: {log_tail(result.folder / 'plant.log')}"
+            return False
+        return True
+
+    def run_on_bus(self, case: Case, result: CaseResult) -> bool:
+        folder, bus, rate = result.folder, self.bus_arguments(), self.campaign.rate_hz
+        lockstep = self.campaign.mode == "lockstep"
+        plant_argv = self.plant_arguments(case, folder) + bus + (["--lockstep"] if lockstep else [])
+        plant_argv += ["--rate", repr(rate)] if rate and lockstep else []
+        plant_argv += ["--fault", case.fault] if case.fault else []
+        plant_argv += ["--wait", repr(self.args.wait)] if self.args.wait else []
+        controller = None
+        if case.law != EXTERNAL:
+            argv = ["--law", case.law, "--once", "--out", str(folder)] + bus
+            argv += (["--rate", repr(rate)] if rate else []) + _sets("--set", case.calibration)
+            result.commands["controller"] = shlex.join(["controller", *argv])
+            controller = self.children.start("controller", self.python + ["mr_hil.cli.controller", *argv],
+                                             folder / "controller.log")
+        result.commands["plant-emulator"] = shlex.join(["plant-emulator", *plant_argv])
+        plant = self.children.start("plant-emulator", self.python + ["mr_hil.cli.plant_emulator", *plant_argv],
+                                    folder / "plant.log")
+        timeout = 300.0 + 10.0 * case.run_duration_s  # start-up on a loaded machine, then the run
+        code = result.exit_status["plant-emulator"] = plant.wait(timeout)
+        if code is None:
+            result.status, result.error = "error", f"plant-emulator did not finish within {timeout:g} s"
+            return False
+        if controller is not None:
+            if code not in PLANT_OK:
+                controller.stop()  # the plant gave up: --once would wait for the next run
+            c_code = result.exit_status["controller"] = controller.wait(CONTROLLER_EXIT_S)
+            if c_code is None:
+                result.status, result.error = "error", f"the controller did not exit {CONTROLLER_EXIT_S:g} s after " \
+                                                       "the plant's end"
+                return False
+        self.read_verdicts(result)
+        if code not in PLANT_OK:
+            hint = " (is your ECU running on this bus? it must serve one run per case)" \
+                if case.law == EXTERNAL and code == 1 else ""
+            result.status, result.error = "error", f"plant-emulator exited with {code}: {log_tail(plant.log)}{hint}"
+            return False
+        if controller is not None and result.exit_status["controller"] not in CONTROLLER_OK:
+            result.status = "error"
+            result.error = f"controller exited with {result.exit_status['controller']}: {log_tail(controller.log)}"
+            return False
+        return True
+
+    def read_verdicts(self, result: CaseResult) -> None:
+        for name, file in (("plant-emulator", "summary.json"), ("controller", "controller_stats.json")):
+            try:
+                verdict = json.loads((result.folder / file).read_text(encoding="utf-8")).get("verdict") or {}
+            except (OSError, ValueError):
+                continue
+            if verdict.get("line"):
+                result.verdicts[name] = verdict["line"]
+
+    def run_references(self, case: Case, result: CaseResult) -> bool:
+        for ref in case.references:
+            folder = result.folder / f"reference-{folder_name(law_label(ref))}"
+            argv = self.plant_arguments(case, folder) + ["--quiet"] if ref == PASSIVE else \
+                self.offline_arguments(case, ref, folder)
+            folder.mkdir()
+            result.commands[f"reference {law_label(ref)}"] = shlex.join(["plant-emulator", *argv])
+            code = self.in_process(argv, folder / "plant.log")
+            if code != 0:
+                result.status = "error"
+                result.error = f"the {law_label(ref)} reference run exited with {code}: {log_tail(folder / 'plant.log')}"
+                return False
+            summary = json.loads((folder / "summary.json").read_text(encoding="utf-8"))
+            if summary.get("interrupted"):
+                raise KeyboardInterrupt
+            result.references[ref] = (folder, summary)
+        return True
+
+
+def build_parser() -> argparse.ArgumentParser:
+    from mr_hil.canbus.bus import add_bus_arguments
+    from mr_hil.cli.options import positive_float
+
+    ap = argparse.ArgumentParser(prog="hil-test", description="Run a test campaign on the HIL bench: every case, "
+                                 "its expectations judged; junit.xml, report.md and each case's files in DIR.",
+                                 epilog=EPILOG, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("campaign", metavar="CAMPAIGN.toml", help="the campaign file (format: README, 'Test campaigns')")
+    ap.add_argument("--out", metavar="DIR", default=None,
+                    help="output folder (default results/<campaign file name>)")
+    ap.add_argument("--mode", choices=MODES, default=None, help="run every case in this mode instead of the "
+                                                                "campaign's")
+    ap.add_argument("--case", metavar="NAME", action="append", default=None,
+                    help="run only this case (repeatable); the others are reported as not run")
+    ap.add_argument("--wait", type=positive_float, metavar="S", default=None,
+                    help="how long each plant waits for the ECU (default 60 s; an external ECU may need more)")
+    ap.add_argument("--quiet", action="store_true", help="no progress display; only the verdicts")
+    add_bus_arguments(ap, "; default: virtual, a free port per case (with law 'external': the options given, "
+                          "else python-can's default port 43113)")
+    return ap
+
+
+def _refuse(message: str) -> int:
+    print(f"hil-test: {message}", file=sys.stderr)
+    return EXIT_INVALID
+
+
+def _selected(campaign: Campaign, names: list[str] | None) -> list[Case]:
+    if not names:
+        return list(campaign.cases)
+    import difflib
+
+    known = [c.name for c in campaign.cases]
+    for name in names:
+        if name not in known:
+            near = difflib.get_close_matches(name, known, n=1, cutoff=0.5)
+            raise CampaignError(f"--case {name!r}: no such case in {campaign.path}"
+                                + (f"; did you mean {near[0]!r}?" if near else f"; cases: {', '.join(known)}"))
+    return [c for c in campaign.cases if c.name in names]
+
+
+def _check_bus(args, campaign: Campaign) -> None:
+    from mr_hil.canbus.bus import BusError, bus_config
+
+    given = args.bus is not None or args.channel is not None or args.port is not None or args.hop_limit
+    if campaign.mode == "offline":
+        if given or args.wait is not None:
+            raise CampaignError("bus options and --wait do not apply to mode 'offline' (no bus)")
+        return
+    ns = argparse.Namespace(bus=args.bus or "virtual", channel=args.channel, port=args.port, hop_limit=args.hop_limit)
+    try:
+        bus_config(ns)
+    except BusError as exc:
+        raise CampaignError(str(exc)) from None
+
+
+def _bus_phrase(args, campaign: Campaign) -> str:
+    from mr_hil.canbus.bus import describe
+
+    if campaign.mode == "offline":
+        return "offline (in this process, DBC quantization)"
+    given = args.bus is not None or args.channel is not None or args.port is not None
+    if not given and not campaign.external:
+        return f"{campaign.mode}, on the host-local virtual bus (a free port per case)"
+    ns = argparse.Namespace(bus=args.bus or "virtual", channel=args.channel, port=args.port, hop_limit=args.hop_limit)
+    return f"{campaign.mode}, on the {describe(ns)}"
+
+
+def _check_folders(out: Path, cases: list[Case]) -> None:
+    """A case folder hil-test did not write (no case.json) is never replaced."""
+    for case in cases:
+        folder = out / case.folder
+        if folder.exists() and (not folder.is_dir() or (any(folder.iterdir()) and not (folder / "case.json").exists())):
+            raise CampaignError(f"--out {out}: {folder} exists and was not written by hil-test (no case.json); "
+                                "choose another --out")
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = build_parser()
+    args = ap.parse_args(argv)
+    try:
+        campaign = load_campaign(args.campaign, mode=args.mode)
+        cases = _selected(campaign, args.case)
+        _check_bus(args, campaign)
+        out = Path(args.out or Path("results") / Path(args.campaign).stem)
+        _check_folders(out, cases)
+    except CampaignError as exc:
+        return _refuse(str(exc))
+    from .report import write_junit, write_report
+    from .processes import Children
+    from mr_hil.cli.progress import Progress
+
+    from mr_hil import jit
+    from mr_hil.offline import closed_loop
+    from mr_hil.controller import laws
+    from mr_hil.plant import simulate
+
+    jit.warm(lambda: (simulate.warm(), laws.warm(), closed_loop.warm()), "hil-test")  # once, for every process
+    out.mkdir(parents=True, exist_ok=True)
+    print(f"hil-test: {campaign.name!r} ({campaign.path}): {len(cases)} of {len(campaign.cases)} cases, "
+          f"{_bus_phrase(args, campaign)}; outputs in {out}", flush=True)
+    progress = Progress(len(cases), "cases", quiet=args.quiet)
+    results = {c.name: CaseResult(c, out / c.folder) for c in campaign.cases}
+    children = Children(env=dict(os.environ, PYTHONUNBUFFERED="1"))
+    runner = CaseRunner(campaign, args, out, children)
+    previous = signal.signal(signal.SIGTERM, _interrupt)
+    interrupted = False
+    started = time.perf_counter()
+    try:
+        for i, case in enumerate(cases, start=1):
+            progress.message(f"case {i}/{len(cases)}: {case.name} ({law_label(case.law)}, {Path(case.road).name}, "
+                             f"{case.run_duration_s:g} s)")
+            result = runner.run(results[case.name])
+            progress.advance(1, f"{result.status} {case.name}")
+            print_result(result)
+    except KeyboardInterrupt:
+        interrupted = True
+    finally:
+        children.stop_all()
+        signal.signal(signal.SIGTERM, previous)
+    wall = time.perf_counter() - started
+    progress.finish("interrupted" if interrupted else "done")
+    write_junit(campaign, list(results.values()), out / "junit.xml", wall)
+    write_report(campaign, list(results.values()), out / "report.md", wall)
+    counts = {s: sum(r.status == s for r in results.values()) for s in ("passed", "failed", "error")}
+    ran = [r for r in results.values() if r.status != "not run"]
+    print(f"hil-test: {counts['passed']} passed, {counts['failed']} failed, {counts['error']} could not run"
+          f" of {len(ran)} cases" + (" (INTERRUPTED)" if interrupted else "") + f" in {wall:.1f} s; wrote "
+          + " and ".join(str(out / f) for f in OUTPUTS), flush=True)
+    if interrupted:
+        return EXIT_INTERRUPTED
+    return EXIT_PASSED if counts["failed"] == counts["error"] == 0 else EXIT_FAILED
+
+
+def print_result(result: CaseResult) -> None:
+    word = {"passed": "PASS", "failed": "FAIL", "error": "ERROR"}.get(result.status, result.status.upper())
+    lines = [f"{word:<5} {result.case.name}  ({result.wall_s:.1f} s)"]
+    lines += [f"      {'ok  ' if k.passed else 'FAIL'} {k.text}" for k in result.checks]
+    lines += [f"      {result.error}"] if result.error else []
+    lines += [f"      {name}: {line}" for name, line in result.verdicts.items() if line != "run clean"]
+    print("\n".join(lines), flush=True)
+
+
+def _interrupt(signum, frame):
+    raise KeyboardInterrupt
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())

@@ -1,0 +1,1 @@
+"""The ECU: control laws, their calibration, and the controller node on a bus."""

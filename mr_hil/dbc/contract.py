@@ -1,0 +1,66 @@
+"""The suspension's contract loaded: a DBC file as canbus.codec.Contract, checked for what this
+car's plant and ECU need, with the facts they read from it (cycle times, enums, quantization).
+"""
+
+from __future__ import annotations
+
+from importlib import resources
+from pathlib import Path
+
+import numpy as np
+
+from mr_hil.canbus.codec import Contract as CanContract
+from mr_hil.canbus.codec import ContractError
+
+from . import BODY, COMMAND_SIGNAL, COMMANDS, CORNERS, REQUIRED_SIGNALS, RUN_STATES, SENSOR_SIGNALS, STATUS
+
+DEFAULT_DBC = resources.files("mr_hil.dbc") / "suspension.dbc"
+SECURED_DBC = resources.files("mr_hil.dbc") / "suspension_secoc.dbc"  # the same, damper commands authenticated
+
+# quantization table: rows 0..3 the law inputs' BodySensor signals, row 4 the DamperCmd voltage;
+# columns: minimum, maximum, scale, offset, lowest raw, highest raw (offline.loop_kernel.quantize).
+Q_COMMAND = len(SENSOR_SIGNALS)
+Q_MIN, Q_MAX, Q_SCALE, Q_OFFSET, Q_RAW_LO, Q_RAW_HI = 0, 1, 2, 3, 4, 5
+
+
+class Contract(CanContract):
+    """The bus contract of this car: a DBC with every message and signal of REQUIRED_SIGNALS."""
+
+    def __init__(self, path: str | Path | None = None, secured: bool = False):
+        super().__init__((SECURED_DBC if secured else DEFAULT_DBC) if path is None else path,
+                         required=REQUIRED_SIGNALS)
+        states = self.choices(STATUS, "RunState")
+        if tuple(states.get(i) for i in range(len(RUN_STATES))) != RUN_STATES:
+            raise ContractError(f"{self.path}: {STATUS}.RunState must name the values "
+                                + ", ".join(f"{i} {s}" for i, s in enumerate(RUN_STATES)))
+        self.run_state_value = {name: i for i, name in enumerate(RUN_STATES)}
+
+    @property
+    def sensor_cycle_s(self) -> float:
+        """The sensor frames' cycle time (GenMsgCycleTime of BodySensor_FL)."""
+        return self[BODY[0]].cycle_time_s
+
+    @property
+    def command_cycle_s(self) -> float:
+        """The damper commands' cycle time (GenMsgCycleTime of DamperCmd_FL): the ECU's default rate."""
+        return self[COMMANDS[0]].cycle_time_s
+
+    def quantization(self) -> np.ndarray:
+        """The DBC scaling of the law inputs and the damper command per corner, as the table
+        offline.loop_kernel.quantize reads: (corner, row, column), see Q_*."""
+        q = np.zeros((len(CORNERS), Q_COMMAND + 1, 6))
+        for i in range(len(CORNERS)):
+            rows = [(BODY[i], s) for s in SENSOR_SIGNALS] + [(COMMANDS[i], COMMAND_SIGNAL)]
+            for row, (message, signal) in enumerate(rows):
+                s = self[message].signals[signal]
+                q[i, row] = (-np.inf if s.minimum is None else s.minimum, np.inf if s.maximum is None else s.maximum,
+                             s.scale, s.offset, *s.raw_range)
+        return q
+
+
+def no_quantization() -> np.ndarray:
+    """The quantization table that changes nothing (offline runs without the DBC's scaling)."""
+    q = np.zeros((len(CORNERS), Q_COMMAND + 1, 6))
+    q[:, :, Q_MIN], q[:, :, Q_MAX], q[:, :, Q_SCALE] = -np.inf, np.inf, 1.0
+    q[:, :, Q_RAW_LO], q[:, :, Q_RAW_HI] = -np.inf, np.inf
+    return q

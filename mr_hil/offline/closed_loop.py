@@ -1,0 +1,128 @@
+"""The closed loop offline: plant and law in one process, the law at its own rate (zero-order hold).
+
+A built-in law runs inside the compiled loop (mr_hil.offline.loop_kernel), a batch split over threads;
+a law written in Python runs through the same Law interface, tick by tick, with the plant
+kernel integrating between its updates. Both give the same numbers for the same law.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from mr_hil.controller.config import Calibration
+from mr_hil.controller.law_kernel import INPUTS
+from mr_hil.controller.laws import CompiledLaw, Law, make_law
+from mr_hil.dbc import CORNERS
+from mr_hil.plant.params import CarParameters
+from mr_hil.plant.roads import Road
+from mr_hil.plant.simulate import DEFAULT_DT_S, RunResult, Stepper, control_every, in_threads
+
+from . import loop_kernel as lk
+
+DEFAULT_RATE_HZ = 500.0
+# DBC signals of the law inputs (mr_hil.controller.law_kernel.INPUTS order), per BodySensor_XX frame.
+SENSOR_SIGNALS = ("BodyDisplacement", "BodyVelocity", "BodyAccel", "DeflectionRate")
+
+
+def run_law(
+    params: CarParameters | list[CarParameters],
+    roads: Road | list[Road],
+    law: str | Law,
+    cal: Calibration,
+    *,
+    rate_hz: float = DEFAULT_RATE_HZ,
+    duration_s: float | None = None,
+    dt_s: float = DEFAULT_DT_S,
+    speed_kmh: float | list[float] | None = None,
+    contract=None,
+) -> tuple[RunResult, Law]:
+    """Run MR dampers under a law over one road or a batch (one scenario per road).
+
+    With a contract (dbc.Contract), sensors and commands go through the DBC quantization
+    (encode, decode) as they would on the bus, so the run equals a lockstep run over CAN.
+    """
+    roads = [roads] if isinstance(roads, Road) else list(roads)
+    every = control_every(rate_hz, dt_s)
+    if isinstance(law, str):
+        law = make_law(law, cal, batch=len(roads))
+    law.reset()
+    first = params[0] if isinstance(params, (list, tuple)) else params
+    speed_kmh = first.speed_kmh if speed_kmh is None else speed_kmh
+    duration_s = duration_s if duration_s is not None else max(r.default_duration_s for r in roads)
+    run = Stepper(params, roads, damper="mr", duration_s=duration_s, dt_s=dt_s, speed_kmh=speed_kmh)
+    quant = quantization_table(contract)
+    if isinstance(law, CompiledLaw):
+        v0 = np.full((run.batch, 4), cal.failsafe_voltage_v, dtype=float)
+
+        def work(b0, b1):
+            lk.closed_loop(run.S, run.table, law.kernel_id, law.cal_vector, law.state, law.table, every, run.n_steps,
+                           dt_s, v0, quant, contract is not None, b0, b1, run.states, run.volts, run.road_z,
+                           run.substeps, *lk.work_space())
+
+        in_threads(work, run.batch)
+        run.completed = run.n_steps
+        return run.window(0, run.n_steps + 1, substeps=int(run.substeps.sum())), law
+    return _python_loop(run, law, every, quant if contract is not None else None), law
+
+
+def _python_loop(run: Stepper, law: Law, every: int, quant) -> RunResult:
+    """A law in Python: sensors -> law.update -> hold, then the kernel for `every` steps."""
+    period = every * run.dt_s
+    run.set_voltage(law.cal.failsafe_voltage_v)
+    law.faults = 0  # ticks the law raised: fail-safe then, as in the ECU
+    k = 0
+    try:
+        for k in range(0, run.n_steps, every):
+            m = run.sensors(k)
+            if quant is not None:
+                m = {key: _quantize(quant, j, m[key]) for j, key in enumerate(INPUTS)}
+            try:
+                v = law.update(period, m)
+            except Exception:  # a plug-in law must not end the run: fail-safe for this tick
+                law.faults += 1
+                v = np.full((run.batch, 4), law.cal.failsafe_voltage_v)
+            if quant is not None:
+                v = _quantize(quant, lk.Q_COMMAND, v)
+            run.set_voltage(v)
+            run.step(k, every)
+        k = run.n_steps
+    except KeyboardInterrupt:
+        k = run.completed
+    return run.result(k)
+
+
+def _quantize(quant, row: int, values) -> np.ndarray:
+    """The kernel's quantize() over a (B, 4) array (row: a law input or Q_COMMAND)."""
+    values = np.asarray(values, dtype=float)
+    out = np.empty_like(values)
+    for b in range(values.shape[0]):
+        for i in range(values.shape[1]):
+            out[b, i] = lk.quantize(quant[i, row], values[b, i])
+    return out
+
+
+def quantization_table(contract) -> np.ndarray:
+    """The DBC scaling of the law inputs and the damper command per corner (loop_kernel.quant)."""
+    q = np.zeros((len(CORNERS), 5, 6))
+    q[:, :, lk.Q_MIN], q[:, :, lk.Q_MAX], q[:, :, lk.Q_SCALE] = -np.inf, np.inf, 1.0
+    q[:, :, lk.Q_RAW_LO], q[:, :, lk.Q_RAW_HI] = -np.inf, np.inf
+    if contract is None:
+        return q
+    for i, c in enumerate(CORNERS):
+        rows = [(f"BodySensor_{c}", signal) for signal in SENSOR_SIGNALS] + [(f"DamperCmd_{c}", "Voltage")]
+        for row, (message, signal) in enumerate(rows):
+            s = contract[message].signals[signal]
+            lo, hi = (-(1 << (s.length - 1)), (1 << (s.length - 1)) - 1) if s.signed else (0, s.mask)
+            q[i, row] = (-np.inf if s.minimum is None else s.minimum, np.inf if s.maximum is None else s.maximum,
+                         s.scale, s.offset, lo, hi)
+    return q
+
+
+def warm() -> None:
+    """Compile (or load from the cache) the closed loop, for jit.warm()."""
+    from mr_hil.controller.config import load_calibration
+    from mr_hil.plant.params import load_parameters
+    from mr_hil.plant.roads import make_road
+
+    p, road = load_parameters(), make_road("bump1", duration_s=0.01)
+    run_law(p, road, "pid", load_calibration(), duration_s=0.004)

@@ -1,0 +1,77 @@
+"""The closed loop offline, compiled: plant steps and a built-in law in one loop, per scenario.
+
+The law runs every `every` plant steps on the sensors of that instant and its voltages are held
+until the next update (zero-order hold), as the ECU's commands are on the bus. With `quant`,
+sensors and commands pass through the DBC's quantization (the codec's encode and decode: clamp
+to the signal's range, round half to even, back to physical), so the run equals a lockstep run
+over CAN bit for bit. It calls the same kernels as the plant (mr_hil.plant.kernel) and the
+ECU (mr_hil.controller.law_kernel); nothing of either is written again here.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from mr_hil.controller import law_kernel as lk
+from mr_hil.jit import kernel
+from mr_hil.plant import kernel as pk
+
+# quant[corner, row]: rows 0..3 the law inputs' BodySensor signals, row 4 the DamperCmd voltage;
+# columns: minimum, maximum, scale, offset, lowest raw, highest raw.
+Q_COMMAND = 4
+Q_MIN, Q_MAX, Q_SCALE, Q_OFFSET, Q_RAW_LO, Q_RAW_HI = 0, 1, 2, 3, 4, 5
+
+
+@kernel(inline="always")
+def quantize(q, value):
+    """What a value becomes after the DBC codec's encode and decode (see mr_hil.canbus.codec)."""
+    if value < q[Q_MIN]:
+        value = q[Q_MIN]
+    if value > q[Q_MAX]:
+        value = q[Q_MAX]
+    raw = np.rint((value - q[Q_OFFSET]) / q[Q_SCALE])
+    raw = min(max(raw, q[Q_RAW_LO]), q[Q_RAW_HI])
+    return raw * q[Q_SCALE] + q[Q_OFFSET]
+
+
+def work_space() -> tuple:
+    """Scratch for one thread of closed_loop (its last arguments, in order)."""
+    return (pk.work_space(), np.zeros(pk.N_STATES), np.zeros((pk.N_SENSORS, pk.N_CORNERS)), np.zeros((4, pk.N_CORNERS)),
+            np.zeros(pk.N_CORNERS), np.zeros(pk.N_CORNERS), np.zeros(2, dtype=np.int64))
+
+
+@kernel
+def closed_loop(S, roads, law, C, law_state, table, every, n_steps, dt, v0, quant, use_quant, b0, b1,
+                states, volts, zr, substeps, step_w, y, sens, inputs, command, v, cur):
+    """Scenarios b0..b1-1: n_steps plant steps each, the law every `every` steps (see module doc).
+
+    states[b, 0] holds each scenario's initial state; v0 (B, 4) the voltage before the first
+    update; the last seven arguments are this thread's work_space().
+    """
+    period = every * dt
+    for b in range(b0, b1):
+        s = S[b]
+        pk.copy(states[b, 0], y)
+        cur[0] = cur[1] = 0
+        pk.hold_voltage(s, v0[b], v)
+        pk.start(s, roads, 0.0, cur, zr[b, 0])
+        taken = 0
+        countdown = 0
+        for k in range(n_steps):
+            if countdown == 0:
+                countdown = every
+                pk.sensors(s, y, zr[b, k], v, sens, step_w)
+                for j in range(4):
+                    for i in range(pk.N_CORNERS):
+                        inputs[j, i] = quantize(quant[i, j], sens[j, i]) if use_quant else sens[j, i]
+                lk.update(law, C[b], law_state[b], inputs, period, table, command)
+                if use_quant:
+                    for i in range(pk.N_CORNERS):
+                        command[i] = quantize(quant[i, Q_COMMAND], command[i])
+                pk.hold_voltage(s, command, v)
+            countdown -= 1
+            pk.copy(v, volts[b, k])
+            taken += pk.step(s, roads, y, v, k, dt, cur, zr[b, k], zr[b, k + 1], step_w)
+            pk.copy(y, states[b, k + 1])
+        pk.copy(v, volts[b, n_steps])
+        substeps[b] += taken

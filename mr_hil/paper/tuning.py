@@ -1,0 +1,376 @@
+"""Auto-tuning of the paper's controllers (the paper used Simulink's PID auto-tune).
+
+Cost, averaged over the bump roads (bump1, bump2), each term relative to the passive car:
+
+    J = 1/2 · peak heave / peak heave(passive) + 1/2 · Wk-RMS heave accel / Wk-RMS(passive)
+
+so J = 1 is the passive car, J < 1 better. Half displacement (the paper's controlled
+variable), half ISO 2631 comfort, so a tune cannot win by making the ride harsh.
+
+Search: a coarse grid, then two rounds of a finer multiplicative grid around the best point,
+every candidate of a round run in batches (one scenario per candidate and road).
+Run `python -m mr_hil.paper.tuning --law pid` (or fuzzy) to tune and optionally write a
+calibration file the controller can load with --calibration.
+
+Robust tuning (`--sweep FILE`): the same search over the scenarios of a hil-sweep file (every
+road, seed, speed, car and calibration of its grid; its laws are not used), each scenario's
+terms relative to the passive car on that scenario, and J the mean over the scenarios, or with
+`--quantile Q` their Q-quantile (0.9: the gains whose worst tenth of scenarios is best). It then
+says how the robust gains differ from the two-bump gains: each set's cost under both criteria.
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import itertools
+import re
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+
+from mr_hil.controller.config import DEFAULT_CALIBRATION, Calibration, load_calibration
+from mr_hil.plant.metrics import wk_filter
+from mr_hil.plant.params import CarParameters, load_parameters
+from mr_hil.plant.roads import make_road
+from mr_hil.plant.simulate import simulate
+
+from mr_hil.offline.closed_loop import DEFAULT_RATE_HZ, run_law
+
+TUNE_ROADS = ("bump1", "bump2")
+COST_TEXT = "J = mean over bump1, bump2 of (0.5 peak heave + 0.5 Wk-RMS heave accel), each relative to passive"
+
+# law -> (calibration field per gain, coarse grid per gain)
+SEARCH = {
+    "pid": {
+        "pid_p": [0, 10, 25, 50, 75, 100, 150, 200, 300, 500],
+        "pid_i": [0, 30, 100, 300],
+        "pid_d": [0, 0.5, 1, 2, 4, 8, 16, 32],
+    },
+    "fuzzy": {
+        "fuzzy_ke": [0.1, 0.25, 0.5, 1, 2, 5, 10, 20],
+        "fuzzy_kde": [0.25, 0.5, 1, 2, 4, 8, 14],
+        "fuzzy_kf": [2.5, 5, 10, 20, 40],
+    },
+}
+GAIN_LABELS = {"pid_p": "P", "pid_i": "I", "pid_d": "D", "fuzzy_ke": "Ke", "fuzzy_kde": "Kde", "fuzzy_kf": "Kf"}
+REFINE_FACTORS = (0.6, 0.8, 1.0, 1.25, 1.6)
+BATCH = 64  # scenarios (candidate x road) per batch run: bounds the memory of the recorded histories
+
+
+@dataclass(frozen=True)
+class TuneScenario:
+    """One scenario the cost is taken over: a car on a road at a speed, under an ECU calibration
+    (the tuned gains are written over it)."""
+
+    params: CarParameters
+    road: object  # mr_hil.plant.roads.Road
+    speed_kmh: float
+    cal: Calibration
+    duration_s: float | None = None  # None: the road's default
+
+
+@dataclass
+class Batch:
+    """One batch run of the search, as it travels to a Dask worker: the comfort terms of each scenario."""
+
+    law: str
+    scenarios: list[TuneScenario]
+    rate_hz: float
+    dt_s: float = 1e-3
+
+
+def comfort_batch(batch: Batch) -> tuple[np.ndarray, np.ndarray]:
+    """Peak heave and Wk-RMS heave acceleration of each scenario of a batch (one run_law call)."""
+    from mr_hil.sweep.chunks import stacked_calibration
+
+    s = batch.scenarios
+    cal = stacked_calibration([x.cal for x in s])
+    run, _ = run_law([x.params for x in s], [x.road for x in s], batch.law, cal, rate_hz=batch.rate_hz,
+                     duration_s=s[0].duration_s, dt_s=batch.dt_s, speed_kmh=[x.speed_kmh for x in s])
+    return comfort_terms(run)
+
+
+def comfort_terms(run) -> tuple[np.ndarray, np.ndarray]:
+    """Peak heave and Wk-RMS heave acceleration per scenario of a batch run."""
+    peak = np.max(np.abs(run.q[:, :, 4]), axis=0)
+    weighted = wk_filter(run.qdd[:, :, 4], 1.0 / run.dt_s, axis=0)
+    return peak, np.sqrt(np.mean(weighted**2, axis=0))
+
+
+@dataclass
+class TuneResult:
+    law: str
+    gains: dict[str, float]
+    cost: float
+    paper_cost: float
+    evaluations: int
+    seconds: float
+
+    def as_dict(self) -> dict:
+        return {"law": self.law, "cost_definition": COST_TEXT, "gains": self.gains, "cost": self.cost,
+                "paper_gains_cost": self.paper_cost, "evaluations": self.evaluations, "seconds": self.seconds}
+
+
+class Tuner:
+    """The search. By default over the two bumps at the parameter file's speed; with `scenarios`,
+    over those, J aggregated by the mean or, with `quantile`, by that quantile over scenarios.
+    `map_batches(fn, batches)` runs the batches (default: here, one after the other; the batch
+    kernels use MR_HIL_THREADS threads); a Dask client's map-and-gather distributes them."""
+
+    def __init__(self, params: CarParameters, cal: Calibration, rate_hz: float = DEFAULT_RATE_HZ, progress=None,
+                 scenarios: list[TuneScenario] | None = None, quantile: float | None = None,
+                 map_batches: Callable | None = None, dt_s: float = 1e-3):
+        self.params, self.cal, self.rate_hz, self.dt_s = params, cal, rate_hz, dt_s
+        if scenarios is None:
+            scenarios = [TuneScenario(params, make_road(r, speed_kmh=params.speed_kmh, wheelbase_m=params.wheelbase_m),
+                                      params.speed_kmh, cal) for r in TUNE_ROADS]
+        if quantile is not None and not 0.0 < quantile <= 1.0:
+            raise ValueError(f"quantile must be in (0, 1], got {quantile!r}")
+        self.scenarios, self.quantile = scenarios, quantile
+        self.roads = [s.road for s in scenarios]
+        self.progress = progress or (lambda msg: None)
+        self.map_batches = map_batches or (lambda fn, batches: [fn(b) for b in batches])
+        self.ref_peak, self.ref_wk = self._passive()
+        self.evaluations = 0
+
+    @property
+    def criterion(self) -> str:
+        return "mean" if self.quantile is None else f"q{self.quantile:g}"
+
+    def _groups(self) -> dict:
+        """Scenario indices by duration (a batch shares one duration)."""
+        out: dict = {}
+        for i, s in enumerate(self.scenarios):
+            key = s.duration_s if s.duration_s is not None else s.road.default_duration_s
+            out.setdefault(key, []).append(i)
+        return out
+
+    def _passive(self) -> tuple[np.ndarray, np.ndarray]:
+        peak, wk = np.empty(len(self.scenarios)), np.empty(len(self.scenarios))
+        for idx in self._groups().values():
+            for lo in range(0, len(idx), BATCH):
+                part = [self.scenarios[i] for i in idx[lo : lo + BATCH]]
+                run = simulate([s.params for s in part], [s.road for s in part], damper="passive",
+                               duration_s=part[0].duration_s, dt_s=self.dt_s, speed_kmh=[s.speed_kmh for s in part])
+                peak[idx[lo : lo + BATCH]], wk[idx[lo : lo + BATCH]] = comfort_terms(run)
+        return peak, wk
+
+    def scenario_costs(self, law: str, candidates: list[dict[str, float]]) -> np.ndarray:
+        """J of each candidate on each scenario, (candidates, scenarios): batches of BATCH runs."""
+        pairs = [(c, i) for c in range(len(candidates)) for idx in self._groups().values() for i in idx]
+        batches, slots = [], []
+        for lo in range(0, len(pairs), BATCH):
+            part = pairs[lo : lo + BATCH]
+            # a batch never mixes durations: split where the group changes
+            cut = [0] + [k for k in range(1, len(part)) if self._duration(part[k][1]) != self._duration(part[k - 1][1])]
+            for a, b in zip(cut, cut[1:] + [len(part)]):
+                chunk = part[a:b]
+                batches.append(Batch(law, [TuneScenario(self.scenarios[i].params, self.scenarios[i].road,
+                                                        self.scenarios[i].speed_kmh,
+                                                        self.scenarios[i].cal.replace(**candidates[c]),
+                                                        self.scenarios[i].duration_s) for c, i in chunk],
+                                     self.rate_hz, self.dt_s))
+                slots.append(chunk)
+        J = np.empty((len(candidates), len(self.scenarios)))
+        for chunk, (peak, wk) in zip(slots, self.map_batches(comfort_batch, batches)):
+            for (c, i), p, w in zip(chunk, peak, wk):
+                J[c, i] = 0.5 * p / self.ref_peak[i] + 0.5 * w / self.ref_wk[i]
+        self.evaluations += len(candidates)
+        return J
+
+    def _duration(self, i: int):
+        s = self.scenarios[i]
+        return s.duration_s if s.duration_s is not None else s.road.default_duration_s
+
+    def aggregate(self, J: np.ndarray) -> np.ndarray:
+        """The criterion over scenarios: the mean, or the chosen quantile."""
+        return J.mean(axis=1) if self.quantile is None else np.quantile(J, self.quantile, axis=1)
+
+    def costs(self, law: str, candidates: list[dict[str, float]]) -> np.ndarray:
+        """J for each candidate (dict of calibration field -> value)."""
+        return self.aggregate(self.scenario_costs(law, candidates))
+
+    def tune(self, law: str) -> TuneResult:
+        if law not in SEARCH:
+            raise ValueError(f"auto-tune supports {', '.join(SEARCH)}, not {law!r}")
+        started, evaluated = time.perf_counter(), self.evaluations
+        grid = SEARCH[law]
+        paper = {f: float(getattr(self.cal, f)) for f in grid}
+        candidates = [dict(zip(grid, values)) for values in itertools.product(*grid.values())]
+        self.progress(f"tuning {law}: coarse grid, {len(candidates)} candidates x {len(self.scenarios)} scenarios")
+        costs = self.costs(law, candidates + [paper])
+        paper_cost = float(costs[-1])
+        best = int(np.argmin(costs[:-1]))
+        best_gains, best_cost = candidates[best], float(costs[best])
+        for round_no in (1, 2):
+            axes = []
+            for f, start in best_gains.items():
+                coarse = sorted(set(grid[f]))
+                if start == 0:  # refine a zero gain between 0 and the smallest nonzero grid value
+                    nonzero = [v for v in coarse if v > 0]
+                    axes.append([0.0] + ([nonzero[0] * k / 4 for k in (1, 2)] if nonzero else []))
+                else:
+                    axes.append([start * k ** (1 / round_no) for k in REFINE_FACTORS])
+            candidates = [dict(zip(grid, values)) for values in itertools.product(*axes)]
+            self.progress(f"tuning {law}: refinement {round_no}, {len(candidates)} candidates")
+            costs = self.costs(law, candidates)
+            i = int(np.argmin(costs))
+            if costs[i] < best_cost:
+                best_gains, best_cost = candidates[i], float(costs[i])
+        gains = {GAIN_LABELS[f]: round(float(v), 4) for f, v in best_gains.items()}
+        return TuneResult(law, gains, best_cost, paper_cost, self.evaluations - evaluated, time.perf_counter() - started)
+
+
+def fields_of(gains: dict[str, float]) -> dict[str, float]:
+    """A result's gains ({"P": ...}) as calibration fields ({"pid_p": ...})."""
+    fields = {label: f for f, label in GAIN_LABELS.items()}
+    return {fields[k]: v for k, v in gains.items()}
+
+
+def sweep_scenarios(sweep, law: str) -> list[TuneScenario]:
+    """Every road, seed, speed and car of a sweep under each of its calibrations (its laws unused)."""
+    from mr_hil.sweep.file import PASSIVE, SweepError
+    from mr_hil.sweep.chunks import road_of
+
+    tuned = {f"{law}.{key}" for key in ("p_v_per_m", "i_v_per_m_s", "d_v_s_per_m", "ke_per_m", "kde_s_per_m", "kf_v")}
+    clash = sorted(k for k in sweep.calibration if k in tuned)
+    if clash:
+        raise SweepError(f"{sweep.path}: [sweep.calibration] {', '.join(clash)}: the tuner chooses these gains; "
+                         f"leave them out of the sweep")
+    plants = [s for s in sweep.scenarios if s.law == PASSIVE]
+    return [TuneScenario(s.params, road_of(s, sweep.road_settings), s.speed_kmh, cal, sweep.duration_s)
+            for s in plants for _, cal in sweep.calibrations]
+
+
+def calibration_with(cal: Calibration, result: TuneResult) -> Calibration:
+    return cal.replace(**fields_of(result.gains))
+
+
+def write_calibration(source: Path, result: TuneResult, out: Path) -> None:
+    """Copy a calibration file with the tuned gains written in (comments kept)."""
+    keys = {"P": "p_v_per_m", "I": "i_v_per_m_s", "D": "d_v_s_per_m", "Ke": "ke_per_m", "Kde": "kde_s_per_m", "Kf": "kf_v"}
+    text = Path(source).read_text(encoding="utf-8")
+    section = f"[{result.law}]"
+    head, sep, rest = text.partition(section)
+    if not sep:
+        raise ValueError(f"{source}: no {section} section")
+    body, nxt, tail = rest.partition("\n[")
+    for label, value in result.gains.items():
+        body, n = re.subn(rf"^{keys[label]}\s*=\s*[^#\n]*", f"{keys[label]} = {value:<14g}", body, flags=re.M)
+        if n != 1:
+            raise ValueError(f"{source}: {section} has no {keys[label]}")
+    out.write_text(head + sep + body + nxt + tail, encoding="utf-8")
+
+
+def gains_text(gains: dict[str, float]) -> str:
+    return " ".join(f"{k} {v:g}" for k, v in gains.items())
+
+
+def robust_comparison(law: str, paper: dict, bumps: Tuner, robust: Tuner, bump_result: TuneResult,
+                      robust_result: TuneResult) -> str:
+    """The three gain sets (paper, two-bump tuned, robust tuned), each under both criteria."""
+    sets = {"paper gains": paper, "tuned on the two bumps": fields_of(bump_result.gains),
+            f"tuned on the sweep ({robust.criterion})": fields_of(robust_result.gains)}
+    on_bumps = bumps.costs(law, list(sets.values()))
+    on_sweep = robust.costs(law, list(sets.values()))
+    labels = {f: GAIN_LABELS[f] for f in SEARCH[law]}
+    width = max(len(k) for k in sets) + 2
+    lines = [f"{law}: J (1 = passive, lower is better) of each gain set under both criteria",
+             f"  {'':{width}}{'gains':<28}{'two bumps (mean)':>18}{f'sweep ({robust.criterion})':>18}"]
+    for (name, gains), jb, js in zip(sets.items(), on_bumps, on_sweep):
+        text = " ".join(f"{labels[f]} {gains[f]:g}" for f in SEARCH[law])
+        lines.append(f"  {name:{width}}{text:<28}{jb:>18.4f}{js:>18.4f}")
+    change = ", ".join(f"{labels[f]} {sets['tuned on the two bumps'][f]:g} -> {v:g}"
+                       for f, v in fields_of(robust_result.gains).items())
+    lines.append(f"  robust against two-bump gains: {change}; on the sweep J {on_sweep[1]:.4f} -> {on_sweep[2]:.4f} "
+                 f"({100 * (on_sweep[2] / on_sweep[1] - 1):+.1f} %), on the two bumps J {on_bumps[1]:.4f} -> "
+                 f"{on_bumps[2]:.4f} ({100 * (on_bumps[2] / on_bumps[1] - 1):+.1f} %)")
+    return "\n".join(lines)
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(prog="python -m mr_hil.paper.tuning", description=__doc__.split("\n\n")[0],
+                                 epilog=COST_TEXT + ". With --sweep: J over the sweep's scenarios (mean, or "
+                                 "--quantile), and the comparison with the two-bump tune.")
+    ap.add_argument("--law", choices=sorted(SEARCH), required=True)
+    ap.add_argument("--rate", type=float, default=None, help="controller rate in Hz (default 500, or the sweep's)")
+    ap.add_argument("--params", default=None, help="plant parameter file (default: shipped)")
+    ap.add_argument("--calibration", default=None, help="starting calibration (default: shipped)")
+    ap.add_argument("--write-calibration", metavar="FILE", default=None,
+                    help="write a copy of the calibration file with the tuned (with --sweep: the robust) gains")
+    robust = ap.add_argument_group("robust tuning over a sweep")
+    robust.add_argument("--sweep", metavar="FILE", default=None,
+                        help="a hil-sweep file: minimise J over its scenarios (roads, seeds, speeds, cars, "
+                             "calibrations; its laws unused)")
+    robust.add_argument("--quantile", type=float, metavar="Q", default=None,
+                        help="with --sweep: minimise the Q-quantile of J over the scenarios (e.g. 0.9) instead of "
+                             "the mean")
+    engine = robust.add_mutually_exclusive_group()
+    engine.add_argument("--workers", type=int, metavar="N", default=None,
+                        help="with --sweep: worker processes of the local Dask cluster (default: the CPU count)")
+    engine.add_argument("--scheduler", metavar="ADDRESS", default=None, help="with --sweep: an existing Dask cluster")
+    args = ap.parse_args(argv)
+    if args.sweep is None and (args.quantile is not None or args.workers or args.scheduler):
+        ap.error("--quantile, --workers and --scheduler apply to --sweep only")
+    if args.quantile is not None and not 0.0 < args.quantile <= 1.0:
+        ap.error(f"--quantile {args.quantile:g}: must be in (0, 1]")
+    try:
+        params, cal = load_parameters(args.params), load_calibration(args.calibration)
+    except ValueError as exc:
+        ap.error(str(exc))
+    say = lambda m: print(m, file=sys.stderr)  # noqa: E731
+    if args.sweep is None:
+        tuner = Tuner(params, cal, args.rate or DEFAULT_RATE_HZ, progress=say)
+        result = tuner.tune(args.law)
+        print(f"{args.law}: tuned {result.gains}, J = {result.cost:.4f} (paper gains: {result.paper_cost:.4f}; "
+              f"{result.evaluations} candidates in {result.seconds:.1f} s)")
+    else:
+        result = tune_on_sweep(ap, args, params, cal, say)
+    if args.write_calibration:
+        write_calibration(Path(args.calibration or DEFAULT_CALIBRATION), result, Path(args.write_calibration))
+        print(f"wrote {args.write_calibration}")
+    return 0
+
+
+def tune_on_sweep(ap, args, params, cal, say) -> TuneResult:
+    """Robust tune over the sweep on Dask, the two-bump tune, and both under both criteria."""
+    from mr_hil.sweep.engine import ClusterUnavailable, Engine
+    from mr_hil.sweep.file import SweepError, load_sweep
+
+    try:
+        sweep = load_sweep(args.sweep)
+        scenarios = sweep_scenarios(sweep, args.law)
+    except SweepError as exc:
+        ap.error(str(exc))
+    rate = args.rate or sweep.rate_hz
+    with contextlib.ExitStack() as stack:
+        try:
+            engine = stack.enter_context(Engine(args.workers, args.scheduler))
+        except ClusterUnavailable as exc:
+            ap.error(str(exc))
+        engine.warm()
+        client = engine.client
+        spread = lambda fn, batches: client.gather(client.map(fn, batches, pure=False))  # noqa: E731
+        say(f"robust tuning of {args.law} over {len(scenarios)} scenarios of {sweep.path} "
+            f"({'mean' if args.quantile is None else f'{args.quantile:g}-quantile'} of J), on {len(engine.worker_addresses())} "
+            f"Dask workers")
+        robust = Tuner(params, cal, rate, progress=say, scenarios=scenarios, quantile=args.quantile,
+                       map_batches=spread, dt_s=sweep.dt_s)
+        robust_result = robust.tune(args.law)
+        bumps = Tuner(params, cal, rate, progress=say, map_batches=spread)
+        bump_result = bumps.tune(args.law)
+        paper = {f: float(getattr(cal, f)) for f in SEARCH[args.law]}
+        print(f"{args.law}: robust gains {gains_text(robust_result.gains)}, J ({robust.criterion} over "
+              f"{len(scenarios)} scenarios) = {robust_result.cost:.4f} (paper gains {robust_result.paper_cost:.4f}; "
+              f"{robust_result.evaluations} candidates in {robust_result.seconds:.1f} s)")
+        print(robust_comparison(args.law, paper, bumps, robust, bump_result, robust_result))
+    return robust_result
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())

@@ -1,0 +1,400 @@
+"""The plant on the bus: a node (read commands -> update physics -> write sensors) in a loop.
+
+Three phases, one node each, all run by node.loop.Loop:
+- Announce: the car at rest, RunState init, until all four dampers are commanded.
+- Plant in real time: the 1 kHz physics on absolute wall-clock deadlines (node.loop.CatchUp), frames
+  at their DBC cycle times, the latest valid command per damper held (zero-order hold), the
+  fail-safe voltage for a damper whose command is stale (older than `stale_cycles` periods).
+- Plant in lockstep: it sends the sensors of tick k and a PlantStatus tick marker, waits for
+  the four commands that answer it (node.loop.Follow), then integrates to tick k + 1. Both ends
+  compute on the same numbers, so a run is repeatable bit for bit and equals the offline run
+  with the DBC quantization applied.
+The send schedule comes from the DBC's GenMsgCycleTime (Schedule). Nothing here reads a clock:
+the loop passes `now`.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from mr_hil.dbc import CORNERS
+from mr_hil.canbus.port import BenchInvalid, BusPort
+
+from .kernel import BODY_ACCEL, BODY_DISP, BODY_VEL, DEFLECTION, DEFLECTION_RATE
+from .simulate import Stepper
+
+BODY = tuple(f"BodySensor_{c}" for c in CORNERS)
+COMMANDS = tuple(f"DamperCmd_{c}" for c in CORNERS)
+COMMAND_INDEX = {name: i for i, name in enumerate(COMMANDS)}
+# BodySensor signals and the kernel's sensor rows they come from.
+SENSOR_SIGNALS = (("BodyAccel", BODY_ACCEL), ("BodyVelocity", BODY_VEL), ("BodyDisplacement", BODY_DISP),
+                  ("DeflectionRate", DEFLECTION_RATE))
+RUN_STATE = {"init": 0, "running": 1, "finished": 2, "fault": 3}
+LOCKSTEP_FIRST_WAIT_S = 2.0  # waiting for a tick's commands before the controller counts as lost
+LOCKSTEP_LOST_WAIT_S = 0.02  # per tick once it is lost (keeps polling so it can come back)
+ANNOUNCE_ROUNDS = 10  # sensor rounds at rest (and RunInfo) before a run may start
+SYNC = "SecOcSync"  # the freshness of authenticated commands (with a key)
+
+
+class ControllerAbsent(RuntimeError):
+    """No controller answered within the wait time."""
+
+
+class Schedule:
+    """Which messages are due at step k of a grid of `step_s`, from the DBC's cycle times."""
+
+    def __init__(self, contract, names, step_s: float):
+        self.every = {n: max(1, int(round(contract[n].cycle_time_s / step_s))) for n in names}
+
+    def due(self, name: str, k: int) -> bool:
+        return k % self.every[name] == 0
+
+
+class PlantFrames:
+    """The plant's frames out and the commands in, over one BusPort (shared by the phases)."""
+
+    def __init__(self, port: BusPort, *, road_id: int, lockstep: bool, run_id: int, duration_s: float,
+                 failsafe_voltage_v: float, faults=None, authenticator=None):
+        self.port, self.contract = port, port.contract
+        self.auth = authenticator  # mr_hil.canbus.secoc.Authenticator with a key: the plant is the freshness master
+        if self.auth is not None:
+            self.auth.start_trip(run_id)
+        self.road_id, self.lockstep, self.run_id, self.duration_s = road_id, lockstep, run_id, duration_s
+        self.failsafe_voltage_v = failsafe_voltage_v
+        self.faults = faults  # a FaultInjector, or None
+        self._delayed: list[tuple[float, int, bytes]] = []  # (release time, id, payload)
+        self.sensor_counters = np.full(4, -1)  # the alive counter of each corner's last BodySensor frame
+        self.sensor_intact = np.zeros(4, dtype=bool)  # ... and whether it went out unaltered (no fault)
+        self.failsafe = np.ones(4, dtype=bool)
+        self.events: list[tuple[float, str]] = []
+
+    @property
+    def parser(self):
+        return self.port.parser
+
+    def command_voltage(self) -> np.ndarray:
+        values = self.parser.values
+        return np.array([values[n]["Voltage"] if n in values else self.failsafe_voltage_v for n in COMMANDS])
+
+    def send_sensors(self, rows: np.ndarray, sim_time_s: float = 0.0, now: float = 0.0, *, faults: bool = True) -> None:
+        """The four BodySensor frames from the kernel's sensor rows (5, 4); faults applied here,
+        unless faults=False (the announcements before and after a run stay clean)."""
+        for i, name in enumerate(BODY):
+            frame_id, data = self.port.packer.pack(name, {sig: float(rows[row, i]) for sig, row in SENSOR_SIGNALS})
+            self.sensor_counters[i], self.sensor_intact[i] = self.port.packer.last_counter(name), True
+            if faults and self.faults is not None:
+                packed = data
+                data, delay = self.faults.sensor_frame(self.contract[name], data, sim_time_s)
+                self.sensor_intact[i] = data is not None and data == packed
+                if data is None:
+                    continue
+                if delay > 0:
+                    self._delayed.append((now + delay, frame_id, data))
+                    continue
+            self.port.send_frame(frame_id, data)
+
+    def release_delayed(self, now: float) -> None:
+        """Send the delayed frames that are due (real time)."""
+        if self._delayed:
+            due = [d for d in self._delayed if d[0] <= now]
+            if due:
+                self._delayed = [d for d in self._delayed if d[0] > now]
+                for _, frame_id, data in sorted(due):
+                    self.port.send_frame(frame_id, data)
+
+    def flood(self, dt_s: float) -> None:
+        if self.faults is not None:
+            for frame_id, data in self.faults.flood_frames(dt_s):
+                self.port.send_frame(frame_id, data)
+
+    def send_deflection(self, rows: np.ndarray) -> None:
+        self.port.send("SuspensionDeflection", {f"Deflection_{c}": float(rows[DEFLECTION, i]) for i, c in enumerate(CORNERS)})
+
+    def send_status(self, run_state: str, sim_time_s: float) -> None:
+        mask = sum(1 << i for i in range(4) if self.failsafe[i])
+        self.port.send("PlantStatus", {"RunState": RUN_STATE[run_state], "Lockstep": int(self.lockstep),
+                                       "RoadId": self.road_id, "SimTime": sim_time_s, "FailSafeMask": mask})
+
+    def send_run_info(self) -> None:
+        self.port.send("RunInfo", {"RunId": self.run_id, "Duration": self.duration_s})
+
+    def send_sync(self) -> None:
+        """SecOcSync (authenticated commands only): the freshness the ECU must use from now."""
+        if self.auth is not None:
+            self.port.send(SYNC, self.auth.sync_values())
+
+    def sync_schedule(self, schedule_names: tuple[str, ...]) -> tuple[str, ...]:
+        return schedule_names + ((SYNC,) if self.auth is not None else ())
+
+    def check_bench(self) -> None:
+        """Stop the run when the bench holds a second plant or a second controller."""
+        why = self.port.intruder(COMMANDS)
+        if why is not None:
+            who = "plant" if why.startswith("frames with this node's ids") else "controller"
+            raise BenchInvalid(f"a second {who} is on this bench ({why})")
+
+    def set_failsafe(self, failsafe, sim_time_s: float, why: str) -> None:
+        """Take the new per-damper fail-safe mask, recording every change as an event."""
+        failsafe = np.asarray(failsafe, dtype=bool)
+        for i in np.nonzero(failsafe != self.failsafe)[0]:
+            what = f"{why}: fail-safe" if failsafe[i] else "commanded again"
+            self.events.append((sim_time_s, f"damper {CORNERS[i]} {what}"))
+        self.failsafe = failsafe
+
+    def controller_status(self) -> dict:
+        return dict(self.parser.values.get("ControllerStatus", {}))
+
+    def statistics(self) -> dict:
+        return {**self.port.statistics(), "events": [{"t_s": round(t, 6), "event": e} for t, e in self.events]}
+
+
+class Announce:
+    """Node: the car at rest, RunState init, until all four dampers are commanded."""
+
+    def __init__(self, frames: PlantFrames, stepper: Stepper, *, timeout_s: float, stale_cycles: int = 3):
+        self.frames, self.timeout_s, self.stale_cycles = frames, timeout_s, stale_cycles
+        self.at_rest = stepper.sensor_rows(0).copy()
+        self.schedule = Schedule(frames.contract, frames.sync_schedule(("PlantStatus", "RunInfo")),
+                                 frames.contract[BODY[0]].cycle_time_s)
+        self.rounds = 0
+        self.started = None
+        self.done = False
+
+    def read(self, now: float) -> None:
+        # (An ECU still in its fixed-rate loop may answer one announcement round twice: counting
+        # answers per marker is for the run, where the ECU follows the ticks.)
+        f = self.frames
+        f.port.drain(now)
+        f.check_bench()
+        if self.started is None:
+            self.started = now
+
+    def update(self, now: float) -> None:
+        # Found: all four dampers commanded, after the ECU has had a few announcement rounds
+        # (so it has synced the alive counters and seen RunInfo before the first run frame).
+        parser = self.frames.parser
+        commanded = all(parser.valid(n, now, self.stale_cycles) for n in COMMANDS)
+        if self.rounds >= ANNOUNCE_ROUNDS and commanded:
+            self.done = True
+        elif now - self.started > self.timeout_s:
+            raise ControllerAbsent(f"no controller answered within {self.timeout_s:g} s")
+
+    def write(self, now: float) -> None:
+        if self.done:
+            return
+        f = self.frames
+        if f.auth is not None and self.schedule.due(SYNC, self.rounds):
+            f.send_sync()  # first, so the ECU can authenticate its answer to this round already
+        f.send_sensors(self.at_rest, faults=False)  # the car at rest; faults start with the run
+        if f.lockstep or self.schedule.due("PlantStatus", self.rounds):
+            f.send_status("init", 0.0)
+        if f.lockstep or self.schedule.due("RunInfo", self.rounds):
+            f.send_run_info()
+        self.rounds += 1
+
+    def on_timeout(self, now: float) -> None:  # pragma: no cover - clock policies never time out
+        pass
+
+
+class RealTimePlant:
+    """Node: one 1 ms physics step per loop step, frames at their cycle times."""
+
+    def __init__(self, frames: PlantFrames, stepper: Stepper, *, stale_cycles: int = 3):
+        self.frames, self.stepper, self.stale_cycles = frames, stepper, stale_cycles
+        dt = stepper.dt_s
+        self.schedule = Schedule(frames.contract, frames.sync_schedule((BODY[0], "PlantStatus", "SuspensionDeflection",
+                                                                       "RunInfo")), dt)
+        n = stepper.n_steps
+        self.age = np.full((n + 1, 4), np.inf)  # command age per step
+        self.failsafe = np.ones((n + 1, 4), dtype=bool)
+        self.k = 0
+        self.rows = None
+        frames.failsafe = np.zeros(4, dtype=bool)  # the controller was found: all dampers commanded
+        self.done = n == 0
+
+    def read(self, now: float) -> None:
+        self.frames.port.drain(now)
+        self.frames.check_bench()
+
+    def drain_backlog(self, clock, slice_s: float = 5e-4, rounds: int = 1000) -> None:
+        """Before the first step: take what the controller sent while the plant set up, in slices of
+        slice_s, each stamped with its own time. One long read stamps every frame with its start,
+        so the newest commands would look stale (6 ms at 1 kHz) to the first step."""
+        for _ in range(rounds):
+            started = clock()
+            more = self.frames.port.drain(started, until=lambda *_: clock() - started > slice_s)
+            self.frames.check_bench()
+            if not more:
+                break
+
+    def update(self, now: float) -> None:
+        f, st, k = self.frames, self.stepper, self.k
+        parser = f.parser
+        fresh = np.array([parser.valid(n, now, self.stale_cycles) for n in COMMANDS])
+        self.age[k] = [parser.age(n, now) for n in COMMANDS]
+        f.set_failsafe(~fresh, st.time(k), "stale command")
+        self.failsafe[k] = f.failsafe
+        st.set_voltage(np.where(fresh, f.command_voltage(), f.failsafe_voltage_v))
+        self.rows = st.sensor_rows(k) if self.schedule.due(BODY[0], k) else None
+        st.step(k)
+
+    def write(self, now: float) -> None:
+        f, st, k = self.frames, self.stepper, self.k
+        f.release_delayed(now)
+        f.flood(st.dt_s)
+        if self.rows is not None:
+            f.send_sensors(self.rows, st.time(k), now)
+            if self.schedule.due("SuspensionDeflection", k):
+                f.send_deflection(self.rows)
+        if self.schedule.due("PlantStatus", k):
+            f.send_status("running", st.time(k))
+        if self.schedule.due("RunInfo", k):
+            f.send_run_info()
+        if f.auth is not None and self.schedule.due(SYNC, k):
+            f.send_sync()
+        self.k = k + 1
+        self.done = self.k >= st.n_steps
+
+    def on_timeout(self, now: float) -> None:  # pragma: no cover - clock policies never time out
+        pass
+
+    def finish(self) -> None:
+        """Per-step columns for the outputs (command ages, fail-safe flags), as long as the states:
+        the stepper's count, which is one ahead of ours when Ctrl-C came between a step and its write."""
+        st = self.stepper
+        k = st.completed
+        self.age[k], self.failsafe[k] = self.age[k - 1] if k else np.inf, self.failsafe[k - 1] if k else True
+        st.extra_columns = {f"cmd_age_ms{i + 1}": self.age[: k + 1, i] * 1e3 for i in range(4)}
+        st.extra_columns.update({f"failsafe{i + 1}": self.failsafe[: k + 1, i].astype(float) for i in range(4)})
+        st.failsafe = self.failsafe
+
+
+class LockstepPlant:
+    """Node: per tick, the commands answering the last marker -> integrate -> next sensors + marker."""
+
+    def __init__(self, frames: PlantFrames, stepper: Stepper, control_every: int):
+        self.frames, self.stepper, self.every = frames, stepper, control_every
+        tick_s = control_every * stepper.dt_s
+        self.schedule = Schedule(frames.contract, frames.sync_schedule(("SuspensionDeflection", "RunInfo")), tick_s)
+        self.failsafe = np.zeros((stepper.n_steps + 1, 4), dtype=bool)
+        frames.failsafe = np.zeros(4, dtype=bool)
+        self.k = self.tick = 0
+        self.wait_s = LOCKSTEP_FIRST_WAIT_S
+        self.lost_ticks = np.zeros(4, dtype=int)
+        self._answers = np.zeros(4, dtype=int)  # this tick's commands that echo its sensor frames' counters
+        self._others = np.zeros(4, dtype=int)  # ... and that echo another (late answers to an earlier marker)
+        self.done = stepper.n_steps == 0
+
+    def begin(self, now: float) -> None:
+        """Send tick 0 (the loop waits first, then reads, updates and writes the next tick)."""
+        self._send_tick(now)
+
+    def answered(self, now: float, timeout: float) -> bool:
+        """Follow's ready(): drain (up to `timeout`) until all four commands of this tick came."""
+        f = self.frames
+        f.port.drain(now, timeout=timeout, until=self._take_command)
+        f.check_bench()
+        if np.any(self._answers > 1):  # the ECU answers a marker with one command per corner
+            raise BenchInvalid(f"a second controller is on this bench ("
+                               f"{', '.join(c for c, n in zip(COMMANDS, self._answers) if n > 1)} answered one tick "
+                               f"marker more than once)")
+        return bool(self._answered().all())
+
+    def _take_command(self, name: str, values: dict) -> bool:
+        """Sort a command that came during this tick: an answer to this tick's sensors, or a late
+        answer to an earlier marker (an ECU still working through the markers of the start-up)."""
+        i = COMMAND_INDEX.get(name)
+        if i is not None:
+            if int(values["SensorCounterEcho"]) == self.frames.sensor_counters[i]:
+                self._answers[i] += 1
+            else:
+                self._others[i] += 1
+        return False  # drain on
+
+    def _answered(self) -> np.ndarray:
+        """Per corner: a command answering this tick came. Where this tick's sensor frame was lost or
+        altered (a fault), the ECU answers from an older one, and any command is the answer."""
+        return (self._answers > 0) | ((self._others > 0) & ~self.frames.sensor_intact)
+
+    def timeout(self) -> float:
+        return self.wait_s
+
+    def read(self, now: float) -> None:
+        pass  # answered() has drained the commands of this tick
+
+    def update(self, now: float) -> None:
+        self._integrate(np.ones(4, dtype=bool))
+
+    def on_timeout(self, now: float) -> None:
+        """Not all four commands came in time: fail-safe for the missing ones, and go on."""
+        answered = self._answered()
+        if self.wait_s == LOCKSTEP_FIRST_WAIT_S:
+            self.frames.events.append((self.stepper.time(self.k), "controller not answering: fail-safe"))
+            self.wait_s = LOCKSTEP_LOST_WAIT_S
+        self._integrate(answered)
+        self.write(now)
+
+    def _integrate(self, answered: np.ndarray) -> None:
+        f, st = self.frames, self.stepper
+        if answered.all() and self.wait_s != LOCKSTEP_FIRST_WAIT_S:
+            f.events.append((st.time(self.k), "controller answering again"))
+            self.wait_s = LOCKSTEP_FIRST_WAIT_S
+        self.lost_ticks += ~answered
+        f.set_failsafe(~answered, st.time(self.k), "no command this tick")
+        st.set_voltage(np.where(answered, f.command_voltage(), f.failsafe_voltage_v))
+        n = min(self.every, st.n_steps - self.k)
+        self.failsafe[self.k : self.k + n] = f.failsafe
+        st.step(self.k, n)
+        self.k += n
+        self.tick += 1
+
+    def write(self, now: float) -> None:
+        self.done = self.k >= self.stepper.n_steps
+        if not self.done:
+            self._send_tick(now)
+
+    def _send_tick(self, now: float) -> None:
+        f, st = self.frames, self.stepper
+        rows = st.sensor_rows(self.k)
+        f.port.drain(now)  # commands that came late for the last tick must not answer this one
+        self._answers[:], self._others[:] = 0, 0
+        f.send_sensors(rows, st.time(self.k))
+        f.flood(self.every * st.dt_s)
+        if self.schedule.due("SuspensionDeflection", self.tick):
+            f.send_deflection(rows)
+        if self.tick and self.schedule.due("RunInfo", self.tick):
+            f.send_run_info()
+        if f.auth is not None and self.schedule.due(SYNC, self.tick):
+            f.send_sync()
+        f.send_status("running", st.time(self.k))  # the tick marker
+
+    def finish(self) -> None:
+        st = self.stepper
+        k = st.completed  # (see RealTimePlant.finish)
+        self.failsafe[k] = self.failsafe[k - 1] if k else True
+        st.extra_columns = {f"failsafe{i + 1}": self.failsafe[: k + 1, i].astype(float) for i in range(4)}
+        st.failsafe = self.failsafe
+
+
+def announce_end(frames: PlantFrames, state: str, sim_time_s: float, final_rows=None, repeats: int = 3,
+                 sleep=None) -> None:
+    """RunState finished/fault, a few times; first the final sensors, fault-free (so a frame lost
+    at the very end still shows as a counter gap at the receiver)."""
+    import time
+
+    sleep = sleep or time.sleep
+    if final_rows is not None:
+        frames.send_sensors(final_rows, faults=False)
+    for _ in range(repeats):
+        frames.send_status(state, sim_time_s)
+        sleep(frames.contract["PlantStatus"].cycle_time_s)
+
+
+def percentiles(values, scale: float = 1.0) -> dict:
+    v = np.asarray(values, dtype=float)
+    v = v[np.isfinite(v)] * scale
+    if v.size == 0:
+        return {"p50": math.nan, "p99": math.nan, "max": math.nan}
+    return {"p50": float(np.percentile(v, 50)), "p99": float(np.percentile(v, 99)), "max": float(v.max())}

@@ -1,0 +1,373 @@
+"""Runs of the plant: a batch of cars over their roads on the fixed step grid, through the kernel.
+
+`Stepper` packs each scenario (car, dampers, speed, road) for mr_hil.plant.kernel, holds the
+state and records the history; the offline loop, the batch runs, the lockstep plant and the
+real-time plant all step through it, so they integrate the same numbers in the same order.
+Time is an input: step k goes from t_k = k dt to t_k+1; the caller says which k.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass, field
+from functools import cached_property
+from typing import Callable
+
+import numpy as np
+
+from . import kernel as pk
+from .metrics import compute_metrics
+from .params import CORNERS, CarParameters
+from .roads import Road
+
+DEFAULT_DT_S = 1e-3
+DAMPERS = ("passive", "mr")
+N_DOF, N_CORNERS, N_STATES = pk.N_DOF, pk.N_CORNERS, pk.N_STATES
+SENSOR_KEYS = ("body_disp_m", "body_vel_m_s", "body_accel_m_s2", "deflection_rate_m_s", "deflection_m")
+# A batch is split over threads (the kernels release the GIL) when it has at least this many scenarios.
+THREADS_FROM = 8
+
+
+def control_every(rate_hz: float, dt_s: float = DEFAULT_DT_S) -> int:
+    """Plant steps per controller period; the rate must divide the plant rate."""
+    if not (math.isfinite(rate_hz) and rate_hz > 0):
+        raise ValueError(f"controller rate must be a positive number of Hz, got {rate_hz!r}")
+    ratio = 1.0 / (rate_hz * dt_s)
+    n = int(round(ratio))
+    if n < 1 or abs(ratio - n) > 1e-9:
+        plant_hz = 1.0 / dt_s
+        allowed = ", ".join(f"{plant_hz / k:g}" for k in (1, 2, 4, 5, 10, 20))
+        raise ValueError(f"controller rate {rate_hz:g} Hz must divide the plant rate {plant_hz:g} Hz (e.g. {allowed})")
+    return n
+
+
+def worker_threads() -> int:
+    """Threads for batch runs: MR_HIL_THREADS, else the CPUs this process may use."""
+    env = os.environ.get("MR_HIL_THREADS")
+    if env:
+        return max(1, int(env))
+    try:
+        return len(os.sched_getaffinity(0))
+    except AttributeError:  # pragma: no cover - not Linux
+        return os.cpu_count() or 1
+
+
+def in_threads(work: Callable[[int, int], None], batch: int, threads: int | None = None) -> None:
+    """work(b0, b1) over contiguous shares of a batch, in parallel threads for large batches."""
+    threads = min(threads or worker_threads(), batch)
+    if batch < THREADS_FROM or threads <= 1:
+        work(0, batch)
+        return
+    edges = np.linspace(0, batch, threads + 1).round().astype(int)
+    with ThreadPoolExecutor(threads) as pool:
+        for f in [pool.submit(work, int(a), int(b)) for a, b in zip(edges[:-1], edges[1:])]:
+            f.result()
+
+
+def scenario_vector(params: CarParameters, damper: str, speed_kmh: float, road: Road, span: tuple[int, int]) -> np.ndarray:
+    """One scenario's constants as the kernel's vector S (mr_hil.plant.kernel layout)."""
+    if damper not in DAMPERS:
+        raise ValueError(f"unknown damper {damper!r}; allowed: {', '.join(DAMPERS)}")
+    s = np.zeros(pk.N_S)
+    lg = params.lugre
+    s[[pk.BODY_MASS, pk.PITCH_INERTIA, pk.ROLL_INERTIA]] = (params.body_mass_kg, params.pitch_inertia_kg_m2,
+                                                          params.roll_inertia_kg_m2)
+    for start, values in ((pk.WHEEL_MASS, params.wheel_mass_kg), (pk.TYRE_K, params.tyre_stiffness_n_per_m),
+                          (pk.SPRING_K, params.spring_stiffness_n_per_m), (pk.PASSIVE_C, params.passive_damping_n_s_per_m),
+                          (pk.PITCH_LEVER, params.pitch_lever_m), (pk.ROLL_LEVER, params.roll_lever_m)):
+        s[start : start + N_CORNERS] = values
+    s[[pk.SIGMA_A, pk.SIGMA_0, pk.SIGMA_1, pk.SIGMA_2, pk.SIGMA_B, pk.A0, pk.V_MAX]] = (
+        lg.sigma_a, lg.sigma_0, lg.sigma_1, lg.sigma_2, lg.sigma_b, lg.a0, lg.voltage_max_v)
+    s[pk.MR] = float(damper == "mr")
+    s[pk.SPEED] = speed_kmh / 3.6
+    s[pk.WHEELBASE] = params.wheelbase_m
+    s[pk.IN_PHASE] = float(road.in_phase)
+    s[pk.SPAN_START], s[pk.SPAN_LEN] = span
+    masses = np.concatenate([params.wheel_mass_kg, [params.body_mass_kg, params.pitch_inertia_kg_m2,
+                                                    params.roll_inertia_kg_m2]])
+    s[pk.INV_MASS : pk.INV_MASS + N_DOF] = 1.0 / masses
+    return s
+
+
+def road_table(roads: list[Road]) -> tuple[np.ndarray, list[tuple[int, int]]]:
+    """The roads of a batch as one (3, L) table (distance, left, right) and each one's span.
+
+    A road shared by several scenarios is stored once.
+    """
+    spans, parts, index, start = [], [], {}, 0
+    for road in roads:
+        if id(road) not in index:
+            index[id(road)] = (start, len(road.distance_m))
+            parts.append(np.vstack([road.distance_m, road.left_m, road.right_m]))
+            start += len(road.distance_m)
+        spans.append(index[id(road)])
+    return np.ascontiguousarray(np.hstack(parts), dtype=float), spans
+
+
+@dataclass
+class RunResult:
+    """States and derived signals of a batch of runs; arrays are (time, scenario, ...) views."""
+
+    params: list[CarParameters]
+    roads: list[Road]
+    damper: str
+    speed_kmh: np.ndarray  # per scenario
+    dt_s: float
+    S: np.ndarray = field(repr=False)  # (B, N_S) kernel vectors
+    states: np.ndarray = field(repr=False)  # (B, N, 18)
+    volts: np.ndarray = field(repr=False)  # (B, N, 4)
+    road_z: np.ndarray = field(repr=False)  # (B, N, 4)
+    interrupted: bool = False
+    substeps: int = 0
+    extra_columns: dict | None = None  # scenario 0 only: per-step columns of a HIL run
+    first_step: int = 0  # the step of the first sample (a window of a running plant starts later)
+
+    @property
+    def t(self) -> np.ndarray:
+        return (self.first_step + np.arange(self.states.shape[1])) * self.dt_s
+
+    def _view(self, a, lo, hi):
+        return a[:, :, lo:hi].transpose(1, 0, 2)
+
+    @property
+    def q(self):
+        return self._view(self.states, 0, N_DOF)
+
+    @property
+    def qd(self):
+        return self._view(self.states, N_DOF, 2 * N_DOF)
+
+    @property
+    def z(self):
+        return self._view(self.states, 2 * N_DOF, N_STATES)
+
+    @property
+    def zr(self):
+        return self.road_z.transpose(1, 0, 2)
+
+    @property
+    def voltage_v(self):
+        return self.volts.transpose(1, 0, 2)
+
+    @cached_property
+    def _derived(self) -> np.ndarray:
+        out = np.empty(self.states.shape[:2] + (pk.N_DERIVED,))
+        w, sens = pk.work_space(), np.zeros((pk.N_SENSORS, N_CORNERS))
+        for b in range(self.states.shape[0]):
+            pk.derived(self.S[b], self.states[b], self.volts[b], self.road_z[b], out[b], w, sens)
+        return out
+
+    @cached_property
+    def qdd(self):
+        if "_derived" in self.__dict__:  # already computed with everything else
+            return self._view(self._derived, pk.D_QDD, pk.D_QDD + N_DOF)
+        out, w = np.empty(self.states.shape[:2] + (N_DOF,)), pk.work_space()
+        for b in range(self.states.shape[0]):
+            pk.accelerations(self.S[b], self.states[b], self.volts[b], self.road_z[b], out[b], w)
+        return out.transpose(1, 0, 2)
+
+    @cached_property
+    def derived(self) -> dict:
+        """Damper forces, body-point signals, deflections and tyre loads, (time, scenario, corner)."""
+        d = lambda start: self._view(self._derived, start, start + N_CORNERS)  # noqa: E731
+        sensor = lambda row: d(pk.D_SENSORS + N_CORNERS * row)  # noqa: E731
+        return {"f": d(pk.D_FORCE), "zb": sensor(pk.BODY_DISP), "zbd": sensor(pk.BODY_VEL),
+                "zbdd": sensor(pk.BODY_ACCEL), "s": sensor(pk.DEFLECTION), "sd": sensor(pk.DEFLECTION_RATE),
+                "tyre_dyn": d(pk.D_TYRE)}
+
+    def metrics(self, b: int = 0) -> dict:
+        d, p = self.derived, self.params[b]
+        settle = self.roads[b].rear_exit_time_s(self.speed_kmh[b] / 3.6, p.wheelbase_m)
+        return compute_metrics(
+            self.t, self.q[:, b], self.qdd[:, b], d["s"][:, b], self.voltage_v[:, b],
+            d["tyre_dyn"][:, b], p.static_tyre_load_n(), settle_ref_s=settle, dt_s=self.dt_s,
+        )
+
+    def columns(self, b: int = 0) -> dict[str, np.ndarray]:
+        """The time-series columns of scenario b, in order (timeseries.csv / .parquet)."""
+        derived = self.derived  # first: the accelerations come with it
+        cols = {"t_s": self.t}
+        groups = [("x", self.q), ("xd", self.qd), ("xdd", self.qdd), ("zr", self.zr), ("v", self.voltage_v)]
+        groups += [(k, derived[k]) for k in ("f", "zb", "zbd", "zbdd", "s", "sd", "tyre_dyn")]
+        groups.append(("z", self.z))
+        for prefix, arr in groups:
+            for i in range(arr.shape[-1]):
+                cols[f"{prefix}{i + 1}"] = arr[:, b, i]
+        if b == 0 and self.extra_columns:
+            cols.update(self.extra_columns)
+        return cols
+
+    def signals(self, b: int = 0, failsafe=None) -> dict:
+        """Scenario b's signals by rerun entity path (mr_hil.recording.rerun_log.PLANT_LAYOUT)."""
+        d = self.derived
+        out = {"/body/heave": self.q[:, b, 4], "/body/pitch": self.q[:, b, 5], "/body/roll": self.q[:, b, 6],
+               "/road": self.zr[:, b], "/corners/body_displacement": d["zb"][:, b],
+               "/corners/body_velocity": d["zbd"][:, b], "/corners/body_acceleration": d["zbdd"][:, b],
+               "/corners/deflection": d["s"][:, b], "/corners/deflection_rate": d["sd"][:, b],
+               "/corners/damper_force": d["f"][:, b], "/_wheels": self.q[:, b, :4],
+               "/failsafe/plant": np.zeros((len(self.t), 4)) if failsafe is None else failsafe}
+        for i, c in enumerate(CORNERS):
+            out[f"/corners/{c}/voltage/applied"] = self.voltage_v[:, b, i]
+        return out
+
+    def fingerprint(self, b: int = 0) -> str:
+        """SHA-256 of scenario b's states and voltages at full precision (bit-for-bit checks)."""
+        import hashlib
+
+        h = hashlib.sha256()
+        for arr in (self.t, self.q[:, b], self.qd[:, b], self.z[:, b], self.voltage_v[:, b]):
+            h.update(np.ascontiguousarray(arr, dtype=np.float64).tobytes())
+        return h.hexdigest()
+
+    def write_timeseries(self, path, kind: str = "csv", b: int = 0) -> None:
+        """Scenario b's time series as CSV or Parquet (same columns and units), with pyarrow."""
+        import pyarrow as pa
+
+        table = pa.table({name: np.ascontiguousarray(col, dtype=float) for name, col in self.columns(b).items()})
+        if kind == "parquet":
+            import pyarrow.parquet as pq
+
+            pq.write_table(table, path, compression="snappy", use_dictionary=False)  # dictionaries of floats cost 4x the time
+        elif kind == "csv":
+            import pyarrow.csv as pacsv
+
+            with open(path, "wb") as fh:  # the header unquoted, as before (pyarrow quotes names)
+                fh.write((",".join(table.column_names) + "\n").encode())
+                pacsv.write_csv(table, fh, pacsv.WriteOptions(include_header=False))
+        else:
+            raise ValueError(f"unknown time-series format {kind!r}; allowed: csv, parquet")
+
+
+class Stepper:
+    """A batch of cars over their roads on the fixed step grid, recording as it goes.
+
+    params and speed_kmh may be one value for the batch or one per road (scenario).
+    """
+
+    def __init__(self, params: CarParameters | list[CarParameters], roads: list[Road], *, damper: str,
+                 duration_s: float, dt_s: float, speed_kmh: float | list[float]):
+        b = len(roads)
+        params = list(params) if isinstance(params, (list, tuple)) else [params] * b
+        speeds = np.broadcast_to(np.asarray(speed_kmh, dtype=float), (b,)).copy()
+        for label, value in (("duration", duration_s), ("time step", dt_s), *(("speed", s) for s in speeds)):
+            if not (math.isfinite(value) and value > 0):
+                raise ValueError(f"{label} must be a positive finite number, got {value!r}")
+        if len(params) != b:
+            raise ValueError(f"{len(params)} parameter sets for {b} roads")
+        self.params, self.roads, self.damper = params, roads, damper
+        self.dt_s, self.speed_kmh = dt_s, speeds
+        self.n_steps = int(round(duration_s / dt_s))
+        self.table, spans = road_table(roads)
+        self.S = np.array([scenario_vector(p, damper, s, r, span) for p, s, r, span in zip(params, speeds, roads, spans)])
+        n = self.n_steps + 1
+        self.states = np.zeros((b, n, N_STATES))
+        self.volts = np.zeros((b, n, N_CORNERS))
+        self.road_z = np.zeros((b, n, N_CORNERS))
+        self.y = np.zeros((b, N_STATES))  # the current state (from static equilibrium: zero)
+        self.v = np.zeros((b, N_CORNERS))  # the voltage held now
+        self.cursor = np.zeros((b, 2), dtype=np.int64)
+        self.substeps = np.zeros(b, dtype=np.int64)
+        self.completed = 0  # steps integrated so far
+        self.failsafe: np.ndarray | None = None  # per-step fail-safe flags a HIL runtime records
+        self.extra_columns: dict[str, np.ndarray] = {}  # per-step columns a runtime adds (HIL)
+        self._w = pk.work_space()
+        self._sensors = np.zeros((b, pk.N_SENSORS, N_CORNERS))
+        for i in range(b):
+            pk.start(self.S[i], self.table, 0.0, self.cursor[i], self.road_z[i, 0])
+
+    @property
+    def batch(self) -> int:
+        return len(self.roads)
+
+    def time(self, k: int) -> float:
+        return k * self.dt_s
+
+    def set_voltage(self, voltage_v) -> None:
+        """Hold a damper voltage (scalar, (4,) or (B, 4)) until the next call: zero-order hold.
+
+        The damper driver clamps it to [0, V_max].
+        """
+        # A writable copy: a read-only view (broadcast_to) is another type to numba, a second kernel to load
+        command = np.array(np.broadcast_to(np.asarray(voltage_v, dtype=float), (self.batch, N_CORNERS)))
+        for b in range(self.batch):
+            pk.hold_voltage(self.S[b], np.ascontiguousarray(command[b]), self.v[b])
+
+    def sensor_rows(self, k: int, b: int = 0) -> np.ndarray:
+        """Scenario b's sensors at t_k (state after k steps) as rows (5, 4) (kernel order)."""
+        out = self._sensors[b]
+        pk.sensors(self.S[b], self.y[b], self.road_z[b, k], self.v[b], out, self._w)
+        return out
+
+    def sensors(self, k: int) -> dict:
+        """Sensors at t_k for every scenario, by name, each (B, 4)."""
+        for b in range(self.batch):
+            self.sensor_rows(k, b)
+        return {key: self._sensors[:, row].copy() for row, key in enumerate(SENSOR_KEYS)}
+
+    def step(self, k: int, n: int = 1) -> None:
+        """Integrate from t_k to t_k+n with the voltage currently held."""
+        if k == 0:
+            self.states[:, 0] = self.y
+        n = min(n, self.n_steps - k)
+        if self.batch == 1:
+            self.substeps[0] += pk.advance(self.S[0], self.table, self.y[0], self.v[0], k, n, self.dt_s,
+                                           self.cursor[0], self.states[0], self.volts[0], self.road_z[0], self._w)
+        else:
+            in_threads(lambda b0, b1: pk.advance_batch(self.S, self.table, self.y, self.v, self.cursor, k, n, self.dt_s,
+                                                       b0, b1, self.states, self.volts, self.road_z, self.substeps,
+                                                       pk.work_space()), self.batch)
+        self.completed = k + n
+
+    def window(self, start: int, stop: int, **run_fields) -> RunResult:
+        """Samples start..stop-1 as a RunResult (also used to stream a running HIL plant)."""
+        sl = slice(start, stop)
+        return RunResult(self.params, self.roads, self.damper, self.speed_kmh, self.dt_s, self.S,
+                         self.states[:, sl], self.volts[:, sl], self.road_z[:, sl], first_step=start, **run_fields)
+
+    def result(self, done: int) -> RunResult:
+        """The run up to t_done (done == n_steps for a complete run)."""
+        self.volts[:, done] = self.v
+        result = self.window(0, done + 1, interrupted=done < self.n_steps, substeps=int(self.substeps.sum()),
+                             extra_columns={k: v[: done + 1] for k, v in self.extra_columns.items()})
+        return result
+
+
+def simulate(
+    params: CarParameters | list[CarParameters],
+    roads: Road | list[Road],
+    *,
+    damper: str = "passive",
+    voltage_v=0.0,
+    duration_s: float | None = None,
+    dt_s: float = DEFAULT_DT_S,
+    speed_kmh: float | list[float] | None = None,
+) -> RunResult:
+    """Run the plant over one road or a batch of roads (one scenario each), dampers held at voltage_v.
+
+    voltage_v: scalar, (4,) or (B, 4). For a control law, see mr_hil.offline.closed_loop.run_law.
+    """
+    roads = [roads] if isinstance(roads, Road) else list(roads)
+    first = params[0] if isinstance(params, (list, tuple)) else params
+    speed_kmh = first.speed_kmh if speed_kmh is None else speed_kmh
+    duration_s = duration_s if duration_s is not None else max(r.default_duration_s for r in roads)
+    run = Stepper(params, roads, damper=damper, duration_s=duration_s, dt_s=dt_s, speed_kmh=speed_kmh)
+    run.set_voltage(voltage_v)
+    run.step(0, run.n_steps)
+    return run.result(run.n_steps)
+
+
+def warm() -> None:
+    """Compile (or load from the cache) the plant kernels, for jit.warm()."""
+    from .params import load_parameters
+    from .roads import make_road
+
+    p, road = load_parameters(), make_road("bump1", duration_s=0.01)
+    for batch in (1, 2):
+        st = Stepper(p, [road] * batch, damper="mr", duration_s=0.002, dt_s=DEFAULT_DT_S, speed_kmh=10.0)
+        st.set_voltage(0.5)
+        st.sensors(0)
+        st.step(0, st.n_steps)
+        st.result(st.n_steps).qdd
+        st.window(0, 1).signals()  # a HIL plant's rerun stream: the derived signals of strided views

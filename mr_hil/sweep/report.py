@@ -1,0 +1,132 @@
+"""What a sweep found: summary.md (per road and law, median and spread against the passive car) and
+box plots of the same, from results.parquet.
+
+Every law's row is set against the passive car's row of the same road, seed, speed and car
+(the same plant_id): a ratio below 1 is better than passive. Seeds, speeds, cars and
+calibrations of one road are pooled: the spread is how much the law's benefit varies over them.
+"""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import numpy as np
+import pyarrow as pa
+
+from .file import PASSIVE, Sweep
+
+CORNERS = ("FL", "FR", "RL", "RR")
+# (label, unit, scale to the unit, the metric's columns: the worst corner where there are four)
+MAIN_METRICS = {
+    "peak_heave": ("peak heave", "mm", 1e3, ["peak_heave_m"]),
+    "wk_rms_accel": ("Wk-RMS heave accel.", "m/s²", 1.0, ["wk_rms_heave_accel_m_s2"]),
+    "peak_pitch": ("peak pitch", "deg", math.degrees(1.0), ["peak_pitch_rad"]),
+    "peak_roll": ("peak roll", "deg", math.degrees(1.0), ["peak_roll_rad"]),
+    "tyre_load": ("RMS dyn. tyre load / static, worst corner", "", 1.0,
+                  [f"corners.{c}.rms_dynamic_tyre_load_ratio" for c in CORNERS]),
+    "deflection": ("peak deflection, worst corner", "mm", 1e3, [f"corners.{c}.peak_deflection_m" for c in CORNERS]),
+}
+SPREAD = (10, 90)  # percentiles shown as the spread
+
+
+def metric_values(table: pa.Table, key: str) -> np.ndarray:
+    """One main metric per row (the worst of the four corners where it is per corner)."""
+    _, _, _, columns = MAIN_METRICS[key]
+    values = np.column_stack([np.asarray(table.column(c).to_numpy(zero_copy_only=False), dtype=float)
+                              for c in columns])
+    return np.max(values, axis=1)
+
+
+def against_passive(table: pa.Table, key: str) -> np.ndarray:
+    """Each row's metric over its passive car's (NaN where that row is missing)."""
+    values = metric_values(table, key)
+    plant, law = table.column("plant_id").to_pylist(), table.column("law").to_pylist()
+    passive = {p: v for p, l, v in zip(plant, law, values) if l == PASSIVE}
+    ref = np.array([passive.get(p, np.nan) for p in plant])
+    with np.errstate(divide="ignore", invalid="ignore"):
+        return values / ref
+
+
+def groups(table: pa.Table, roads: list[str], laws: list[str]):
+    """(road, law, row mask) for every road and law present, in the sweep's order."""
+    road, law = np.array(table.column("road").to_pylist()), np.array(table.column("law").to_pylist())
+    for r in roads:
+        for name in [PASSIVE, *[x for x in laws if x != PASSIVE]]:
+            mask = (road == r) & (law == name)
+            if mask.any():
+                yield r, name, mask
+
+
+def _spread(x: np.ndarray, fmt: str) -> str:
+    x = x[np.isfinite(x)]
+    if x.size == 0:
+        return "n/a"
+    lo, hi = np.percentile(x, SPREAD)
+    med = np.median(x)
+    return f"{med:{fmt}}" if x.size == 1 or lo == hi else f"{med:{fmt}} [{lo:{fmt}}, {hi:{fmt}}]"
+
+
+def summary_markdown(sweep: Sweep, table: pa.Table, complete: bool, facts: list[str], out_dir: Path) -> str:
+    lines = [f"# Sweep `{sweep.name}`", ""]
+    if not complete:
+        lines += [f"**Incomplete**: {table.num_rows} of {len(sweep.scenarios)} scenarios "
+                  f"(`hil-sweep {sweep.path} --out {out_dir} --resume` finishes it).", ""]
+    lines += facts + [""]
+    lines += ["Each cell: median [p10, p90] over the road's seeds, speeds, cars and calibrations. "
+              "\"vs passive\" is each scenario's value over the passive car's on the same road, seed, speed "
+              "and car (below 1 is better than passive).", ""]
+    keys = list(MAIN_METRICS)
+    ratios = {k: against_passive(table, k) for k in keys}
+    values = {k: metric_values(table, k) for k in keys}
+    for road in sweep.roads:
+        header = "| law | n | " + " | ".join(
+            f"{MAIN_METRICS[k][0]}{f' ({MAIN_METRICS[k][1]})' if MAIN_METRICS[k][1] else ''} | vs passive"
+            for k in keys) + " |"
+        body = []
+        for r, law, mask in groups(table, [road], sweep.laws):
+            cells = []
+            for k in keys:
+                scale = MAIN_METRICS[k][2]
+                cells.append(_spread(values[k][mask] * scale, ".3g"))
+                cells.append("1" if law == PASSIVE else _spread(ratios[k][mask], ".3f"))
+            body.append(f"| {law} | {int(mask.sum())} | " + " | ".join(cells) + " |")
+        if body:
+            lines += [f"## {road}", "", header, "|" + "---|" * (2 + 2 * len(keys)), *body, ""]
+    return "\n".join(lines) + "\n"
+
+
+def box_plots(sweep: Sweep, table: pa.Table, out_dir: Path) -> list[Path]:
+    """figures/<metric>.png: one panel per road, one box per law of its ratio to passive."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    out_dir.mkdir(parents=True, exist_ok=True)
+    laws = [law for law in sweep.laws if law != PASSIVE]
+    written = []
+    for key, (label, _, _, _) in MAIN_METRICS.items():
+        ratio = against_passive(table, key)
+        panels = [(road, [(law, ratio[mask]) for r, law, mask in groups(table, [road], laws) if law != PASSIVE])
+                  for road in sweep.roads]
+        panels = [(road, boxes) for road, boxes in panels if boxes]
+        if not panels:
+            continue
+        fig, axes = plt.subplots(1, len(panels), figsize=(2.2 + 1.1 * max(len(b) for _, b in panels) * len(panels), 3.6),
+                                 squeeze=False, sharey=True)
+        for ax, (road, boxes) in zip(axes[0], panels):
+            data = [b[np.isfinite(b)] for _, b in boxes]
+            ax.boxplot(data, tick_labels=[law for law, _ in boxes], whis=(SPREAD[0], SPREAD[1]), showfliers=True)
+            ax.axhline(1.0, color="0.4", linestyle="--", linewidth=1)
+            ax.set_title(road)
+            ax.tick_params(axis="x", labelrotation=30)
+        axes[0][0].set_ylabel(f"{label}\nover passive")
+        fig.suptitle(f"{sweep.name}: {label} against the passive car (whiskers p{SPREAD[0]}-p{SPREAD[1]})",
+                     fontsize=10)
+        fig.tight_layout()
+        path = out_dir / f"{key}.png"
+        fig.savefig(path, dpi=100)
+        plt.close(fig)
+        written.append(path)
+    return written

@@ -1,0 +1,133 @@
+"""A sweep's results on disk: one Parquet part per finished chunk, merged into results.parquet.
+
+A part is written to a temporary name and renamed when complete, so whatever stops the sweep
+(Ctrl-C, a kill, a lost machine) leaves only whole parts behind. A row is keyed by its
+scenario id (a hash of its inputs and of the code that computed it), so a resumed sweep runs
+exactly the scenarios whose rows are missing, and a row of other inputs or other code is
+never taken for this sweep's.
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import pyarrow as pa
+import pyarrow.parquet as pq
+
+from .file import Sweep
+
+RESULTS = "results.parquet"
+PARTS = "parts"
+INPUT_TYPES = {"scenario_id": pa.string(), "plant_id": pa.string(), "law": pa.string(), "road": pa.string(),
+               "seed": pa.int64(), "speed_kmh": pa.float64(), "duration_s": pa.float64(), "rate_hz": pa.float64()}
+
+
+def _value_type(values: list) -> pa.DataType:
+    """Column type of a swept key from all its values: numbers, per-corner lists, or text."""
+    if all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in values):
+        return pa.float64()
+    if all(isinstance(v, list) for v in values):
+        return pa.list_(pa.float64())
+    return pa.string()
+
+
+def _cast(value, kind: pa.DataType):
+    if value is None:
+        return None
+    if kind == pa.float64():
+        return float(value)
+    if kind == pa.string():
+        return str(value)
+    return [float(v) for v in value]
+
+
+class Store:
+    """The results folder of one sweep."""
+
+    def __init__(self, sweep: Sweep, out_dir: Path):
+        self.sweep, self.dir = sweep, Path(out_dir)
+        self.parts = self.dir / PARTS
+        self.results = self.dir / RESULTS
+        self.by_id = {s.id: s for s in sweep.scenarios}
+        self.swept = {**{f"params.{k}": _value_type(v) for k, v in sweep.params.items()},
+                      **{f"calibration.{k}": _value_type(v) for k, v in sweep.calibration.items()}}
+
+    def has_results(self) -> bool:
+        return self.results.exists() or (self.parts.is_dir() and any(self.parts.glob("*.parquet")))
+
+    def _files(self) -> list[Path]:
+        files = sorted(self.parts.glob("*.parquet")) if self.parts.is_dir() else []
+        return ([self.results] if self.results.exists() else []) + files
+
+    def done_ids(self) -> set[str]:
+        """Ids of the rows already on disk (of this sweep or not)."""
+        done: set[str] = set()
+        for path in self._files():
+            done.update(pq.read_table(path, columns=["scenario_id"]).column("scenario_id").to_pylist())
+        return done
+
+    def table(self, ids: list[str], rows: list[dict]) -> pa.Table:
+        """Rows as a table: the scenario's inputs, then its duration and metrics."""
+        scenarios = [self.by_id[i] for i in ids]
+        columns: dict[str, pa.Array] = {}
+        inputs = {"scenario_id": ids, "plant_id": [s.plant_id for s in scenarios],
+                  "law": [s.law for s in scenarios], "road": [s.road for s in scenarios],
+                  "seed": [s.seed for s in scenarios], "speed_kmh": [s.speed_kmh for s in scenarios],
+                  "duration_s": [r["duration_s"] for r in rows],
+                  "rate_hz": [None if s.calibration is None else self.sweep.rate_hz for s in scenarios]}
+        for name, values in inputs.items():
+            columns[name] = pa.array(values, type=INPUT_TYPES[name])
+        for name, kind in self.swept.items():
+            group, _, key = name.partition(".")
+            values = [dict(s.params_values if group == "params" else s.calibration_values).get(key) for s in scenarios]
+            columns[name] = pa.array([_cast(v, kind) for v in values], type=kind)
+        for name in rows[0]:
+            if name != "duration_s":
+                columns[name] = pa.array([r[name] for r in rows], type=pa.float64())
+        return pa.table(columns)
+
+    def write_part(self, ids: list[str], rows: list[dict]) -> Path:
+        """One finished chunk, atomically (a temporary name, renamed when whole)."""
+        self.parts.mkdir(parents=True, exist_ok=True)
+        final = self.parts / f"part-{ids[0]}.parquet"
+        _write_atomic(self.table(ids, rows), final)
+        return final
+
+    def merge(self) -> tuple[pa.Table, int]:
+        """results.parquet from every row on disk that belongs to this sweep, in grid order; the
+        parts are removed once merged. Returns the table and how many rows on disk were dropped
+        (computed for other inputs or by other code)."""
+        tables, dropped = [], 0
+        for path in self._files():
+            t = pq.read_table(path)
+            keep = [i for i, sid in enumerate(t.column("scenario_id").to_pylist()) if sid in self.by_id]
+            dropped += t.num_rows - len(keep)
+            if keep:
+                tables.append(t.take(keep))
+        if tables:
+            merged = pa.concat_tables(tables, promote_options="permissive")
+            order, seen = {}, set()
+            for i, sid in enumerate(merged.column("scenario_id").to_pylist()):
+                if sid not in seen:
+                    seen.add(sid)
+                    order[self.by_id[sid].index] = i
+            merged = merged.take([order[k] for k in sorted(order)])
+            _write_atomic(merged, self.results)
+        else:
+            merged = None
+            self.results.unlink(missing_ok=True)  # nothing on disk belongs to this sweep
+        for path in self._files():
+            if path != self.results:
+                path.unlink()
+        for leftover in self.parts.glob("*.tmp") if self.parts.is_dir() else []:
+            leftover.unlink()
+        if self.parts.is_dir() and not any(self.parts.iterdir()):
+            self.parts.rmdir()
+        return merged, dropped
+
+
+def _write_atomic(table: pa.Table, path: Path) -> None:
+    tmp = path.with_name(path.name + ".tmp")
+    pq.write_table(table, tmp, compression="zstd")
+    os.replace(tmp, path)
