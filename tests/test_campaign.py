@@ -13,7 +13,8 @@ from pathlib import Path
 
 import pytest
 
-from mr_hil.campaign.runner import main, toml_value
+from mr_hil.campaign.runner import toml_value
+from mr_hil.cli.hil_test import main
 from mr_hil.offline.closed_loop import run_law
 from mr_hil.controller.config import load_calibration
 from mr_hil.controller.laws import calibration_sections
@@ -320,10 +321,11 @@ def test_the_papers_claims_and_the_verdicts_this_bench_measures(tmp_path, capsys
 
 
 def test_values_reach_the_command_line_exactly():
-    from mr_hil.cli.plant_emulator import override
+    from mr_hil.cli.options import override
 
+    parse = override("a.b=1")  # the type of plant-emulator's and the controller's --set
     for value in (1300.0, 1e-05, 2.5e6, 0.1 + 0.2, 7, [25.0, 25.0, 30.5, 25.0], "one-sided", 'a "quoted" one'):
-        assert override(f"a.b={toml_value(value)}") == ("a.b", value)
+        assert parse(f"a.b={toml_value(value)}") == ("a.b", value)
 
 
 def test_set_options_override_single_keys_on_both_commands(tmp_path, capsys):
@@ -375,7 +377,7 @@ def test_ctrl_c_stops_the_processes_and_writes_what_was_run(tmp_path):
         road = "bump1"
         """)
     out = tmp_path / "out"
-    proc = subprocess.Popen([sys.executable, "-m", "mr_hil.campaign.runner", str(path), "--out", str(out), "--port", port],
+    proc = subprocess.Popen([sys.executable, "-m", "mr_hil.cli.hil_test", str(path), "--out", str(out), "--port", port],
                             stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=ENV,
                             start_new_session=True)
     try:

@@ -1,4 +1,5 @@
-"""`hil-test`: run a test campaign on the bench and judge it: verdicts, junit.xml, report.md.
+"""Running a test campaign on the bench and judging it: verdicts, junit.xml, report.md (`hil-test`,
+whose command line is mr_hil.cli.hil_test).
 
 A campaign (mr_hil.campaign.file) is a list of cases: a road, a law, settings, and
 expectations on the metrics the run reports. Each case runs as the user would run it by hand:
@@ -12,7 +13,7 @@ for bit). Each case's files go to DIR/<case>/, the references' to DIR/<case>/ref
 
 from __future__ import annotations
 
-import argparse
+import difflib
 import io
 import json
 import os
@@ -24,49 +25,20 @@ import time
 from contextlib import redirect_stderr, redirect_stdout
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Callable
 
-from .processes import log_tail
-from .file import (EXTERNAL, MODES, PASSIVE, Campaign, CampaignError, Case, Expectation, folder_name,
-                            law_label, load_campaign, metric_value)
+from mr_hil.canbus.bus import BusError, bus_config, describe, free_port
+from mr_hil.controller.config import SCHEMA
+
+from .file import EXTERNAL, PASSIVE, Campaign, CampaignError, Case, Expectation, folder_name, law_label, metric_value
+from .processes import Children, log_tail
+from .report import plot_case, write_junit, write_report
 
 EXIT_PASSED, EXIT_FAILED, EXIT_INVALID, EXIT_INTERRUPTED = 0, 1, 2, 130
 PLANT_OK = (0, 3)  # a clean or a degraded run has metrics (a fault case is degraded by design)
 CONTROLLER_OK = (0, 3)
 CONTROLLER_EXIT_S = 30.0  # after the plant's end, the controller (--once) writes its statistics and exits
 OUTPUTS = ("junit.xml", "report.md")
-
-EPILOG = """\
-modes (the campaign's mode, or --mode):
-  lockstep  controller and plant-emulator on the bus, the plant waiting for each tick's commands:
-            deterministic, repeatable bit for bit (default)
-  realtime  the same on the wall clock (the ECU's fixed-rate loop, the plant in real time)
-  offline   plant and law in this process, no bus (with the DBC quantization: the lockstep numbers)
-
-laws: a built-in name (pid, fuzzy, skyhook, ...), MODULE:CLASS, FILE.py:CLASS (relative to the
-campaign file), or "external": an ECU of your own already on the bus; hil-test then starts only
-the plant, on the bus options given here (e.g. --port N, the port your ECU listens on).
-
-bus: without bus options each case runs on a free port of the host-local virtual bus; with them
-(--bus, --channel, --port, --hop-limit) every case runs on that bus.
-
-outputs in DIR (default results/<campaign file name>):
-  junit.xml        one testcase per case; a failure names the metric, the limit, the measured value
-  report.md        a table of every case and, per case, its checks and a figure
-  <case>/          the case's own files: summary.json, timeseries.csv, controller_stats.json,
-                   plant.log, controller.log, case.json (settings, commands, verdicts), figure.png,
-                   and reference-passive/ (and reference-LAW/) with the reference runs' files
-
-exit status: 0 every case passed, 1 a case failed or could not run, 2 the campaign file or an
-option is invalid (one line naming the key), 130 interrupted (Ctrl-C or SIGTERM: the processes
-are stopped, their files and the verdicts so far are written).
-
-examples:
-  hil-test campaigns/example.toml
-  hil-test campaigns/paper.toml --out results/paper
-  hil-test my_campaign.toml --mode offline --case "pid on bump1"
-  hil-test my_ecu.toml --port 47001          with law = "external" and your ECU on port 47001
-"""
-
 
 @dataclass
 class Check:
@@ -129,8 +101,7 @@ def toml_value(value) -> str:
 def calibration_for(law: str, overrides: dict) -> dict:
     """The case's calibration keys that a law knows: the built-in sections and its own (a reference
     law runs with the case's calibration, minus the case law's plug-in section)."""
-    from mr_hil.controller.config import SCHEMA
-    from mr_hil.controller.laws import calibration_sections
+    from mr_hil.controller.laws import calibration_sections  # lazy: it loads numba (0.3 s); --help must not wait
 
     known = {*SCHEMA, *calibration_sections(law)}
     return {k: v for k, v in overrides.items() if k.partition(".")[0] in known}
@@ -175,29 +146,54 @@ def judge(e: Expectation, metrics: dict, reference: dict | None) -> Check:
     return Check(e, quantity, value, ref, not (low or high), text)
 
 
+@dataclass(frozen=True)
+class BusChoice:
+    """The bus options given to hil-test (None: not given); what mr_hil.canbus.bus.bus_config reads."""
+
+    bus: str | None = None
+    channel: str | None = None
+    port: int | None = None
+    hop_limit: int = 0
+
+    @property
+    def given(self) -> bool:
+        return self.bus is not None or self.channel is not None or self.port is not None
+
+    def resolved(self) -> "BusChoice":
+        """The bus the options name (virtual where --bus is not given)."""
+        return BusChoice(self.bus or "virtual", self.channel, self.port, self.hop_limit)
+
+
+@dataclass(frozen=True)
+class RunOptions:
+    """How the cases run, from hil-test's command line."""
+
+    bus: BusChoice = BusChoice()
+    wait_s: float | None = None  # how long each plant waits for the ECU (None: plant-emulator's default)
+
+
+PlantMain = Callable[[list[str]], int]  # plant-emulator's main(argv): the offline runs, in this process
+
+
 class CaseRunner:
     """Runs one case after another: the case (processes or in process), its references, the checks."""
 
-    def __init__(self, campaign: Campaign, args, out: Path, children):
-        self.campaign, self.args, self.out, self.children = campaign, args, out, children
+    def __init__(self, campaign: Campaign, options: RunOptions, plant_main: PlantMain):
+        self.campaign, self.options, self.plant_main = campaign, options, plant_main
+        self.children = Children(env=dict(os.environ, PYTHONUNBUFFERED="1"))  # unbuffered: whole logs however they end
         self.python = [sys.executable, "-m"]
 
     # -- what to run -----------------------------------------------------------------------------
     def bus_arguments(self) -> list[str]:
         """The bus of one case: the options given, else a free port of the host-local bus."""
-        a = self.args
-        given = a.bus is not None or a.channel is not None or a.port is not None
-        if not given and not self.campaign.external:
-            from mr_hil.canbus.bus import free_port
-
-            return ["--bus", "virtual", "--port", str(free_port())] + self._hop()
-        out = ["--bus", a.bus or "virtual"]
-        out += ["--channel", a.channel] if a.channel is not None else []
-        out += ["--port", str(a.port)] if a.port is not None else []
-        return out + self._hop()
-
-    def _hop(self) -> list[str]:
-        return ["--hop-limit", str(self.args.hop_limit)] if self.args.hop_limit else []
+        b = self.options.bus
+        hop = ["--hop-limit", str(b.hop_limit)] if b.hop_limit else []
+        if not b.given and not self.campaign.external:
+            return ["--bus", "virtual", "--port", str(free_port())] + hop
+        out = ["--bus", b.bus or "virtual"]
+        out += ["--channel", b.channel] if b.channel is not None else []
+        out += ["--port", str(b.port)] if b.port is not None else []
+        return out + hop
 
     def plant_arguments(self, case: Case, out: Path) -> list[str]:
         argv = ["--road", case.road, "--out", str(out)]
@@ -244,8 +240,6 @@ class CaseRunner:
 
     def write_case(self, result: CaseResult) -> None:
         if result.status in ("passed", "failed"):
-            from .report import plot_case
-
             try:
                 result.figure = plot_case(result)
             except Exception as exc:  # a figure must not cost the verdicts
@@ -255,12 +249,10 @@ class CaseRunner:
 
     def in_process(self, argv: list[str], log: Path) -> int:
         """plant-emulator's own main() in this process (its output to `log`); its exit status."""
-        from mr_hil.cli.plant_emulator import main as plant_main
-
         text = io.StringIO()
         with redirect_stdout(text), redirect_stderr(text):
             try:
-                code = plant_main(argv)
+                code = self.plant_main(argv)
             except SystemExit as exc:
                 code = exc.code if isinstance(exc.code, int) else 2
         log.write_text(text.getvalue(), encoding="utf-8")
@@ -281,7 +273,7 @@ class CaseRunner:
         plant_argv = self.plant_arguments(case, folder) + bus + (["--lockstep"] if lockstep else [])
         plant_argv += ["--rate", repr(rate)] if rate and lockstep else []
         plant_argv += ["--fault", case.fault] if case.fault else []
-        plant_argv += ["--wait", repr(self.args.wait)] if self.args.wait else []
+        plant_argv += ["--wait", repr(self.options.wait_s)] if self.options.wait_s else []
         controller = None
         if case.law != EXTERNAL:
             argv = ["--law", case.law, "--once", "--out", str(folder)] + bus
@@ -345,38 +337,10 @@ class CaseRunner:
         return True
 
 
-def build_parser() -> argparse.ArgumentParser:
-    from mr_hil.canbus.bus import add_bus_arguments
-    from mr_hil.cli.options import positive_float
-
-    ap = argparse.ArgumentParser(prog="hil-test", description="Run a test campaign on the HIL bench: every case, "
-                                 "its expectations judged; junit.xml, report.md and each case's files in DIR.",
-                                 epilog=EPILOG, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("campaign", metavar="CAMPAIGN.toml", help="the campaign file (format: README, 'Test campaigns')")
-    ap.add_argument("--out", metavar="DIR", default=None,
-                    help="output folder (default results/<campaign file name>)")
-    ap.add_argument("--mode", choices=MODES, default=None, help="run every case in this mode instead of the "
-                                                                "campaign's")
-    ap.add_argument("--case", metavar="NAME", action="append", default=None,
-                    help="run only this case (repeatable); the others are reported as not run")
-    ap.add_argument("--wait", type=positive_float, metavar="S", default=None,
-                    help="how long each plant waits for the ECU (default 60 s; an external ECU may need more)")
-    ap.add_argument("--quiet", action="store_true", help="no progress display; only the verdicts")
-    add_bus_arguments(ap, "; default: virtual, a free port per case (with law 'external': the options given, "
-                          "else python-can's default port 43113)")
-    return ap
-
-
-def _refuse(message: str) -> int:
-    print(f"hil-test: {message}", file=sys.stderr)
-    return EXIT_INVALID
-
-
-def _selected(campaign: Campaign, names: list[str] | None) -> list[Case]:
+def selected(campaign: Campaign, names: list[str] | None) -> list[Case]:
+    """The cases named (all without names); an unknown name is refused with the nearest one."""
     if not names:
         return list(campaign.cases)
-    import difflib
-
     known = [c.name for c in campaign.cases]
     for name in names:
         if name not in known:
@@ -386,34 +350,27 @@ def _selected(campaign: Campaign, names: list[str] | None) -> list[Case]:
     return [c for c in campaign.cases if c.name in names]
 
 
-def _check_bus(args, campaign: Campaign) -> None:
-    from mr_hil.canbus.bus import BusError, bus_config
-
-    given = args.bus is not None or args.channel is not None or args.port is not None or args.hop_limit
+def check_options(options: RunOptions, campaign: Campaign) -> None:
+    """Bus options and --wait only where there is a bus, and a bus that resolves."""
     if campaign.mode == "offline":
-        if given or args.wait is not None:
+        if options.bus.given or options.bus.hop_limit or options.wait_s is not None:
             raise CampaignError("bus options and --wait do not apply to mode 'offline' (no bus)")
         return
-    ns = argparse.Namespace(bus=args.bus or "virtual", channel=args.channel, port=args.port, hop_limit=args.hop_limit)
     try:
-        bus_config(ns)
+        bus_config(options.bus.resolved())
     except BusError as exc:
         raise CampaignError(str(exc)) from None
 
 
-def _bus_phrase(args, campaign: Campaign) -> str:
-    from mr_hil.canbus.bus import describe
-
+def bus_phrase(bus: BusChoice, campaign: Campaign) -> str:
     if campaign.mode == "offline":
         return "offline (in this process, DBC quantization)"
-    given = args.bus is not None or args.channel is not None or args.port is not None
-    if not given and not campaign.external:
+    if not bus.given and not campaign.external:
         return f"{campaign.mode}, on the host-local virtual bus (a free port per case)"
-    ns = argparse.Namespace(bus=args.bus or "virtual", channel=args.channel, port=args.port, hop_limit=args.hop_limit)
-    return f"{campaign.mode}, on the {describe(ns)}"
+    return f"{campaign.mode}, on the {describe(bus.resolved())}"
 
 
-def _check_folders(out: Path, cases: list[Case]) -> None:
+def check_folders(out: Path, cases: list[Case]) -> None:
     """A case folder hil-test did not write (no case.json) is never replaced."""
     for case in cases:
         folder = out / case.folder
@@ -422,35 +379,21 @@ def _check_folders(out: Path, cases: list[Case]) -> None:
                                 "choose another --out")
 
 
-def main(argv: list[str] | None = None) -> int:
-    ap = build_parser()
-    args = ap.parse_args(argv)
-    try:
-        campaign = load_campaign(args.campaign, mode=args.mode)
-        cases = _selected(campaign, args.case)
-        _check_bus(args, campaign)
-        out = Path(args.out or Path("results") / Path(args.campaign).stem)
-        _check_folders(out, cases)
-    except CampaignError as exc:
-        return _refuse(str(exc))
-    from .report import write_junit, write_report
-    from .processes import Children
-    from mr_hil.cli.progress import Progress
-
+def run_campaign(campaign: Campaign, cases: list[Case], out: Path, runner: CaseRunner, progress) -> int:
+    """Run `cases` (checked: selected, check_options, check_folders) into `out`; the exit status.
+    progress: advance(n, note), message(note), finish(note), e.g. mr_hil.cli.progress.Progress."""
+    # lazy: the kernels load numba (0.3 s); hil-test --help and a refused file must not wait
     from mr_hil import jit
-    from mr_hil.offline import closed_loop
     from mr_hil.controller import laws
+    from mr_hil.offline import closed_loop
     from mr_hil.plant import simulate
 
     jit.warm(lambda: (simulate.warm(), laws.warm(), closed_loop.warm()), "hil-test")  # once, for every process
     out.mkdir(parents=True, exist_ok=True)
     print(f"hil-test: {campaign.name!r} ({campaign.path}): {len(cases)} of {len(campaign.cases)} cases, "
-          f"{_bus_phrase(args, campaign)}; outputs in {out}", flush=True)
-    progress = Progress(len(cases), "cases", quiet=args.quiet)
+          f"{bus_phrase(runner.options.bus, campaign)}; outputs in {out}", flush=True)
     results = {c.name: CaseResult(c, out / c.folder) for c in campaign.cases}
-    children = Children(env=dict(os.environ, PYTHONUNBUFFERED="1"))
-    runner = CaseRunner(campaign, args, out, children)
-    previous = signal.signal(signal.SIGTERM, _interrupt)
+    previous = signal.signal(signal.SIGTERM, _interrupt)  # TODO(node.life): its SIGTERM -> KeyboardInterrupt
     interrupted = False
     started = time.perf_counter()
     try:
@@ -463,7 +406,7 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt:
         interrupted = True
     finally:
-        children.stop_all()
+        runner.children.stop_all()
         signal.signal(signal.SIGTERM, previous)
     wall = time.perf_counter() - started
     progress.finish("interrupted" if interrupted else "done")
@@ -490,7 +433,3 @@ def print_result(result: CaseResult) -> None:
 
 def _interrupt(signum, frame):
     raise KeyboardInterrupt
-
-
-if __name__ == "__main__":  # pragma: no cover
-    sys.exit(main())
