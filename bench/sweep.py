@@ -55,7 +55,7 @@ def write_sweep(folder: Path, scenarios: int) -> Path:
 
 
 def whole_command(path: Path, out: Path, workers: int, figures: bool = True) -> dict:
-    argv = [sys.executable, "-m", "mr_hil.sweep.engine", str(path), "--out", str(out), "--workers", str(workers), "--quiet"]
+    argv = [sys.executable, "-m", "mr_hil.cli.hil_sweep", str(path), "--out", str(out), "--workers", str(workers), "--quiet"]
     t0 = time.perf_counter()
     subprocess.run(argv + ([] if figures else ["--no-figures"]), check=True, env=dict(os.environ, CI="true"),
                    stdout=subprocess.DEVNULL)

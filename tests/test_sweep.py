@@ -14,7 +14,7 @@ import numpy as np
 import pyarrow.parquet as pq
 import pytest
 
-from mr_hil.sweep import engine as hil_sweep
+from mr_hil.cli import hil_sweep
 from mr_hil.sweep.file import PASSIVE, load_sweep
 from mr_hil.sweep.chunks import flat_metrics
 from mr_hil.controller.config import DEFAULT_CALIBRATION, load_calibration
@@ -246,7 +246,7 @@ def test_a_stopped_sweep_keeps_its_rows_and_resumes(cluster, tmp_path, signum, c
     sweep = load_sweep(path)
     out = tmp_path / "out"
     env = dict(os.environ, CI="true", PYTHONPATH=os.pathsep.join([str(HERE), os.environ.get("PYTHONPATH", "")]))
-    proc = subprocess.Popen([sys.executable, "-m", "mr_hil.sweep.engine", str(path), "--out", str(out), "--workers", "2",
+    proc = subprocess.Popen([sys.executable, "-m", "mr_hil.cli.hil_sweep", str(path), "--out", str(out), "--workers", "2",
                              "--chunk", "2", "--no-figures"], cwd=ROOT, env=env, stderr=subprocess.PIPE, text=True)
     try:
         for line in proc.stderr:

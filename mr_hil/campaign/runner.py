@@ -25,7 +25,7 @@ import time
 from contextlib import redirect_stderr, redirect_stdout
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Callable
+from collections.abc import Callable
 
 from mr_hil.canbus.bus import BusError, bus_config, describe, free_port
 from mr_hil.controller.config import SCHEMA

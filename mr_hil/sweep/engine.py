@@ -1,4 +1,5 @@
-"""`hil-sweep SWEEP.toml --out DIR`: a grid of scenarios through the compiled batch kernels, on Dask.
+"""A grid of scenarios through the compiled batch kernels, on Dask (`hil-sweep SWEEP.toml --out DIR`,
+whose command line is mr_hil.cli.hil_sweep).
 
 By default a local Dask cluster on this machine (one single-threaded worker process per core,
 everything bound to 127.0.0.1); `--scheduler ADDRESS` sends the same work to an existing Dask
@@ -10,7 +11,6 @@ of plant-emulator's summary.json), DIR/summary.md, DIR/figures/*.png, DIR/sweep.
 
 from __future__ import annotations
 
-import argparse
 import contextlib
 import json
 import os
@@ -19,11 +19,12 @@ import signal
 import sys
 import threading
 import time
+from dataclasses import dataclass
 from pathlib import Path
+from collections.abc import Callable
 
-from mr_hil.cli.options import positive_int
-from mr_hil.cli.progress import Progress
-from .file import PASSIVE, SweepError, load_sweep
+from .chunks import chunk_size, plan_chunks, run_chunk, warm_kernels
+from .file import PASSIVE, Scenario, Sweep, SweepError
 
 EXIT_INTERRUPTED = {signal.SIGINT: 130, signal.SIGTERM: 143}
 # A local cluster without a dashboard needs no statistical profile of its tasks and no fine-grained
@@ -32,43 +33,33 @@ EXIT_INTERRUPTED = {signal.SIGINT: 130, signal.SIGTERM: 143}
 QUIET_CLUSTER = {"distributed.worker.profile.enabled": False, "distributed.admin.system-monitor.interval": "5s",
                  "distributed.worker.memory.monitor-interval": "1s"}
 
-EPILOG = """\
-the sweep file (TOML; every list is one axis of the grid):
-  [sweep]
-  name = "robustness"                        # required
-  laws = ["passive-mr", "pid", "fuzzy"]      # required: built-in laws, "passive", or plug-in laws
-  roads = ["bump1", "iso8608-C"]             # required: any --road value; CSV paths relative to the file
-  seeds = [1, 2, 3]                          # optional, default [0]; only ISO 8608 roads use them
-  speeds_kmh = [10, 30]                      # optional, default the parameter file's
-  duration_s = 5                             # optional, default each road's
-  rate_hz = 500                              # optional, controller rate
-  params_file = "car.toml"                   # optional base files, as --params and --calibration
-  calibration_file = "ecu.toml"
-  [sweep.params]                             # optional: parameters.toml keys, each a list
-  "body.mass_kg" = [1000.0, 1100.0, 1300.0]
-  [sweep.calibration]                        # optional: controller.toml keys, each a list
-  "pid.p_v_per_m" = [50.0, 75.0, 100.0]
-  "damper_model.sigma_b_n_s_per_m_v" = [1000.0, 1250.0, 1500.0]   # the ECU's damper model off by 20 %
+@dataclass(frozen=True)
+class SweepOptions:
+    """How a sweep runs, from hil-sweep's command line."""
 
-A plug-in law is named as on plant-emulator: MODULE:CLASS, path/to/file.py:CLASS (relative to the
-sweep file) or an entry-point name; its own calibration keys can be swept ("hybrid.alpha").
-The passive car (law "passive") is always run once per road, seed, speed and car: summary.md
-and the figures compare every law with it. A road that is not random runs once, whatever the
-seeds. Each row equals the single run `plant-emulator --road R --law L --seed S --speed V
---duration D --rate H` with the row's parameters and calibration, to the last bit.
+    out: Path
+    resume: bool = False  # finish the sweep already in `out`
+    workers: int | None = None  # of the local cluster (None: the CPU count)
+    scheduler: str | None = None  # an existing Dask cluster instead of a local one
+    chunk: int | None = None  # scenarios per task (None: chunks.chunk_size's choice)
+    dashboard: int | None = None  # the local cluster's dashboard port (None: no dashboard)
+    figures: bool = True
+    quiet: bool = False
 
-results.parquet columns: scenario_id, plant_id (shared with the row's passive reference), law,
-road, seed, speed_kmh, duration_s, rate_hz, params.KEY and calibration.KEY for every swept key,
-then the metrics: peak_heave_m, ..., corners.FL.peak_deflection_m, ... (as in summary.json).
 
-exit status: 0 done; 2 a bad sweep file or option (the message names the key); 1 a run failed;
-130 (Ctrl-C) or 143 (SIGTERM): stopped, the finished rows are kept, --resume finishes the sweep.
+@dataclass
+class Job:
+    """A loaded sweep, its results folder and what is left to run."""
 
-examples:
-  hil-sweep sweeps/robustness.toml --out results/robustness
-  hil-sweep sweeps/robustness.toml --out results/robustness --resume     after Ctrl-C
-  hil-sweep sweeps/robustness.toml --out results/r --scheduler tcp://127.0.0.1:8786
-"""
+    sweep: Sweep
+    store: object  # mr_hil.sweep.store.Store
+    todo: list[Scenario]
+    kept: int  # scenarios already in the folder (--resume)
+    started: float  # time.perf_counter() when the command started
+    load_s: float  # reading the sweep file
+
+
+Say = Callable[[str], None]
 
 
 class ClusterUnavailable(RuntimeError):
@@ -92,29 +83,6 @@ def default_workers() -> int:
         return len(os.sched_getaffinity(0))
     except AttributeError:  # pragma: no cover - not Linux
         return os.cpu_count() or 1
-
-
-def build_parser() -> argparse.ArgumentParser:
-    ap = argparse.ArgumentParser(prog="hil-sweep", description="Run a grid of scenarios (laws x roads x seeds x speeds x parameters x "
-                                             "calibrations) through the compiled batch kernels, on Dask.",
-                                 epilog=EPILOG, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("sweep", metavar="SWEEP.toml", help="the sweep file (format below)")
-    ap.add_argument("--out", metavar="DIR", required=True, help="results folder (created)")
-    ap.add_argument("--resume", action="store_true",
-                    help="finish the sweep already in DIR: run only the scenarios whose rows are missing")
-    engine = ap.add_mutually_exclusive_group()
-    engine.add_argument("--workers", type=positive_int, metavar="N", default=None,
-                        help=f"worker processes of the local Dask cluster (default: the CPU count, {default_workers()})")
-    engine.add_argument("--scheduler", metavar="ADDRESS", default=None,
-                        help="use an existing Dask cluster (e.g. tcp://127.0.0.1:8786) instead of a local one; its "
-                             "workers need this package installed")
-    ap.add_argument("--chunk", type=positive_int, metavar="N", default=None,
-                    help="scenarios per task, one batch each (default 32, fewer for long runs to bound memory)")
-    ap.add_argument("--dashboard", type=positive_int, metavar="PORT", default=None,
-                    help="serve the local cluster's Dask dashboard on 127.0.0.1:PORT (needs bokeh); default: none")
-    ap.add_argument("--no-figures", action="store_true", help="skip the box plots (no matplotlib needed)")
-    ap.add_argument("--quiet", action="store_true", help="no progress, only the final lines and errors")
-    return ap
 
 
 def _silence_distributed_logs() -> None:
@@ -202,9 +170,7 @@ class Engine:
         """Every worker compiles or loads the kernels before any timed work. Where the kernels may not
         be cached yet (a remote cluster, or no cache here), the first worker warms alone, so that they
         are compiled once and the others load them (on one machine, or a shared home)."""
-        from mr_hil import jit
-
-        from .chunks import warm_kernels
+        from mr_hil import jit  # lazy: numba costs 0.3 s at start-up; --help must not wait
 
         addresses = self.worker_addresses()
         if not addresses:
@@ -216,21 +182,19 @@ class Engine:
         return first + self.client.gather([submit(a) for a in addresses[len(first):]])
 
 
-def run_sweep(args, sweep, store, todo, progress: Progress, facts: dict) -> dict:
+def run_sweep(job: Job, options: SweepOptions, progress, facts: dict) -> dict:
     """Run the missing scenarios on Dask, writing each finished chunk; `facts` gets how it went
-    (also when stopped half-way)."""
-    from distributed import as_completed
+    (also when stopped half-way). progress: advance(n, note), started, clock, done (mr_hil.cli.progress)."""
+    from distributed import as_completed  # lazy: distributed costs a second at start-up; --help must not wait
 
-    from .chunks import chunk_size, plan_chunks, run_chunk
-
-    size = chunk_size(sweep, args.chunk)
-    chunks = plan_chunks(sweep, todo, size)
+    size = chunk_size(job.sweep, options.chunk)
+    chunks = plan_chunks(job.sweep, job.todo, size)
     facts.update(chunks=len(chunks), chunk_size=size)
     t0 = time.perf_counter()
-    with Engine(args.workers, args.scheduler, args.dashboard) as engine:
+    with Engine(options.workers, options.scheduler, options.dashboard) as engine:
         facts["engine_start_s"] = time.perf_counter() - t0
         facts["workers"] = len(engine.worker_addresses())
-        facts["scheduler"] = args.scheduler or "local cluster (127.0.0.1)"
+        facts["scheduler"] = options.scheduler or "local cluster (127.0.0.1)"
         t1 = time.perf_counter()
         facts["warm"] = engine.warm()
         facts["warm_s"] = time.perf_counter() - t1
@@ -251,7 +215,7 @@ def run_sweep(args, sweep, store, todo, progress: Progress, facts: dict) -> dict
                     raise ChunkFailed(f"a chunk failed (law {c.law}, {len(c.scenarios)} scenarios from "
                                       f"{c.scenarios[0].road}): {type(exc).__name__}: {exc}") from exc
                 t = time.perf_counter()
-                store.write_part(result.ids, result.rows)
+                job.store.write_part(result.ids, result.rows)
                 store_s += time.perf_counter() - t
                 for k, v in result.seconds.items():
                     busy[k] = busy.get(k, 0.0) + v
@@ -275,7 +239,7 @@ def run_sweep(args, sweep, store, todo, progress: Progress, facts: dict) -> dict
 
 def cpu_seconds() -> float:
     """CPU time of this process and of its live children (a local cluster's nannies and workers)."""
-    import psutil
+    import psutil  # lazy: 20 ms at start-up, wanted only once a sweep runs
 
     me = psutil.Process()
     total = sum(me.cpu_times()[:2])
@@ -288,42 +252,41 @@ def cpu_seconds() -> float:
 
 
 def _stop_on_sigterm() -> None:
+    # Not node.life's SIGTERM -> KeyboardInterrupt: hil-sweep documents its own exit status for SIGTERM (143).
     def handler(signum, frame):
         raise Stopped(signum)
 
     signal.signal(signal.SIGTERM, handler)
 
 
-def main(argv: list[str] | None = None) -> int:
-    ap = build_parser()
-    args = ap.parse_args(argv)
-    started = time.perf_counter()
-    try:
-        sweep = load_sweep(args.sweep)
-    except SweepError as exc:
-        ap.error(str(exc))
-    load_s = time.perf_counter() - started
-    from .store import Store
+def plan(sweep: Sweep, options: SweepOptions, started: float, load_s: float) -> Job:
+    """The sweep's results folder and what is left to run; SweepError where `out` holds another run's
+    results and --resume is not given."""
+    from .store import Store  # lazy: pyarrow costs 0.15 s at start-up; --help must not wait
 
-    out = Path(args.out)
-    store = Store(sweep, out)
-    if store.has_results() and not args.resume:
-        ap.error(f"{out} already holds sweep results: --resume finishes that sweep, or choose another --out")
-    done = store.done_ids() if args.resume else set()
+    store = Store(sweep, options.out)
+    if store.has_results() and not options.resume:
+        raise SweepError(f"{options.out} already holds sweep results: --resume finishes that sweep, or choose "
+                         "another --out")
+    done = store.done_ids() if options.resume else set()
     todo = [s for s in sweep.scenarios if s.id not in done]
-    kept = len(sweep.scenarios) - len(todo)
-    say = (lambda m: None) if args.quiet else (lambda m: print(f"hil-sweep: {m}", file=sys.stderr, flush=True))
+    return Job(sweep, store, todo, len(sweep.scenarios) - len(todo), started, load_s)
+
+
+def run(job: Job, options: SweepOptions, progress, say: Say) -> int:
+    """Run what is left of the job and write the results; the exit status (0, 1 a chunk failed,
+    2 no cluster, 130/143 stopped)."""
+    sweep, out = job.sweep, options.out
     say(f"{sweep.name}: {len(sweep.scenarios)} scenarios ({', '.join(f'{n} {law}' for law, n in sweep.counts().items())})"
-        + (f"; {kept} already in {out}" if args.resume else ""))
+        + (f"; {job.kept} already in {out}" if options.resume else ""))
     out.mkdir(parents=True, exist_ok=True)
     shutil.copyfile(sweep.path, out / "sweep.toml")  # what produced these results
-    progress = Progress(len(todo), "scenarios", quiet=args.quiet)
-    facts: dict = {"load_s": load_s, "computed_now": 0}
+    facts: dict = {"load_s": job.load_s, "computed_now": 0}
     code, error = 0, None
     _stop_on_sigterm()
     try:
-        if todo:
-            facts.update(run_sweep(args, sweep, store, todo, progress, facts))
+        if job.todo:
+            facts.update(run_sweep(job, options, progress, facts))
     except (KeyboardInterrupt, Stopped) as exc:
         code = exc.code if isinstance(exc, Stopped) else 130
     except ClusterUnavailable as exc:
@@ -331,44 +294,58 @@ def main(argv: list[str] | None = None) -> int:
     except ChunkFailed as exc:
         code, error = 1, str(exc)
     finally:
-        if todo:
+        if job.todo:
             progress.finish("" if code == 0 else "stopped")
         signal.signal(signal.SIGTERM, signal.SIG_DFL)
-    return finish(sweep, store, args, facts, kept, started, code, error, say)
+    return finish(job, options, facts, code, error, say)
 
 
-def finish(sweep, store, args, facts: dict, kept: int, started: float, code: int, error, say) -> int:
+def grid_text(sweep: Sweep) -> list[str]:
+    """The grid in words, for summary.md."""
+    grid = [f"{len(sweep.scenarios)} scenarios: laws {', '.join([PASSIVE] + [x for x in sweep.laws if x != PASSIVE])}; "
+            f"roads {', '.join(sweep.roads)}; seeds {sweep.seeds} (random roads); speeds "
+            f"{sweep.speeds_kmh or 'of the parameter file'} km/h; duration "
+            f"{f'{sweep.duration_s:g} s' if sweep.duration_s else 'the default of each road'}; "
+            f"controller at {sweep.rate_hz:g} Hz."]
+    grid += [f"Swept parameters: {', '.join(f'`{k}` {v}' for k, v in sweep.params.items())}."] if sweep.params else []
+    grid += [f"Swept calibration: {', '.join(f'`{k}` {v}' for k, v in sweep.calibration.items())}."] \
+        if sweep.calibration else []
+    return grid
+
+
+def write_summary(job: Job, table, figures: bool, say: Say) -> list[Path]:
+    """summary.md and (unless figures is False) the box plots; the figures written."""
+    from .report import box_plots, summary_markdown  # lazy: numpy and pyarrow; --help must not wait
+
+    sweep, folder = job.sweep, job.store.dir
+    complete = table.num_rows == len(sweep.scenarios)
+    (folder / "summary.md").write_text(summary_markdown(sweep, table, complete, grid_text(sweep), folder),
+                                       encoding="utf-8")
+    if not figures:
+        return []
+    try:
+        return box_plots(sweep, table, folder / "figures")
+    except ImportError:
+        say("figures skipped: matplotlib is not installed (pip install 'mr-suspension-hil[report]')")
+        return []
+
+
+def finish(job: Job, options: SweepOptions, facts: dict, code: int, error: str | None, say: Say) -> int:
     """Merge what is on disk into results.parquet, write summary.md, figures and sweep.json."""
-    from .report import box_plots, summary_markdown
-
+    sweep, store = job.sweep, job.store
     t_finish = time.perf_counter()
     table, dropped = store.merge()
     rows = 0 if table is None else table.num_rows
-    complete = rows == len(sweep.scenarios)
     if dropped:
         say(f"{dropped} rows in {store.dir} were computed for other inputs or by other code: left out")
-    figures = []
-    if table is not None:
-        grid = [f"{len(sweep.scenarios)} scenarios: laws {', '.join([PASSIVE] + [x for x in sweep.laws if x != PASSIVE])}; "
-                f"roads {', '.join(sweep.roads)}; seeds {sweep.seeds} (random roads); speeds "
-                f"{sweep.speeds_kmh or 'of the parameter file'} km/h; duration "
-                f"{f'{sweep.duration_s:g} s' if sweep.duration_s else 'the default of each road'}; "
-                f"controller at {sweep.rate_hz:g} Hz."]
-        grid += [f"Swept parameters: {', '.join(f'`{k}` {v}' for k, v in sweep.params.items())}."] if sweep.params else []
-        grid += [f"Swept calibration: {', '.join(f'`{k}` {v}' for k, v in sweep.calibration.items())}."] \
-            if sweep.calibration else []
-        (store.dir / "summary.md").write_text(summary_markdown(sweep, table, complete, grid, store.dir), encoding="utf-8")
-        if not args.no_figures:
-            try:
-                figures = box_plots(sweep, table, store.dir / "figures")
-            except ImportError:
-                say("figures skipped: matplotlib is not installed (pip install 'mr-suspension-hil[report]')")
-    wall = time.perf_counter() - started
+    figures = [] if table is None else write_summary(job, table, options.figures, say)
+    wall = time.perf_counter() - job.started
     facts["finish_s"] = time.perf_counter() - t_finish  # merge, summary, figures
     simulated = facts.get("simulated_s", 0.0)
     record = {"name": sweep.name, "sweep_file": str(sweep.path), "scenarios": len(sweep.scenarios), "rows": rows,
-              "complete": complete, "from_earlier_runs": kept, "dropped_rows": dropped, **facts,
-              "wall_s": wall, "real_time_factor_compute": simulated / facts["compute_s"] if facts.get("compute_s") else None,
+              "complete": rows == len(sweep.scenarios), "from_earlier_runs": job.kept, "dropped_rows": dropped,
+              **facts, "wall_s": wall,
+              "real_time_factor_compute": simulated / facts["compute_s"] if facts.get("compute_s") else None,
               "real_time_factor_whole": simulated / wall if simulated else None, "error": error}
     (store.dir / "sweep.json").write_text(json.dumps(record, indent=2, default=str) + "\n", encoding="utf-8")
     if error:
@@ -376,7 +353,7 @@ def finish(sweep, store, args, facts: dict, kept: int, started: float, code: int
     if code in (130, 143):
         say(f"stopped: {rows} of {len(sweep.scenarios)} scenarios kept in {store.results}; "
             f"run again with --resume to finish")
-    if not args.quiet or code == 0:
+    if not options.quiet or code == 0:
         ran = facts.get("computed_now", 0)
         speed = (f"; {simulated:,.0f} s simulated in {wall:.1f} s, {simulated / wall:,.0f}x real time "
                  f"({facts.get('workers', 0)} workers)") if ran else ""
@@ -385,7 +362,3 @@ def finish(sweep, store, args, facts: dict, kept: int, started: float, code: int
             [f"figures/{p.name}" for p in figures] + ["sweep.json"]
         print(f"  wrote {store.dir}/: {', '.join(written)}")
     return code
-
-
-if __name__ == "__main__":  # pragma: no cover
-    sys.exit(main())

@@ -1,0 +1,93 @@
+"""`hil-sweep SWEEP.toml --out DIR`: the command line of mr_hil.sweep (a grid of scenarios on Dask)."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from pathlib import Path
+
+from mr_hil.cli.options import positive_int
+from mr_hil.cli.progress import Progress
+from mr_hil.sweep.engine import SweepOptions, default_workers, plan, run
+from mr_hil.sweep.file import SweepError, load_sweep
+
+EPILOG = """\
+the sweep file (TOML; every list is one axis of the grid):
+  [sweep]
+  name = "robustness"                        # required
+  laws = ["passive-mr", "pid", "fuzzy"]      # required: built-in laws, "passive", or plug-in laws
+  roads = ["bump1", "iso8608-C"]             # required: any --road value; CSV paths relative to the file
+  seeds = [1, 2, 3]                          # optional, default [0]; only ISO 8608 roads use them
+  speeds_kmh = [10, 30]                      # optional, default the parameter file's
+  duration_s = 5                             # optional, default each road's
+  rate_hz = 500                              # optional, controller rate
+  params_file = "car.toml"                   # optional base files, as --params and --calibration
+  calibration_file = "ecu.toml"
+  [sweep.params]                             # optional: parameters.toml keys, each a list
+  "body.mass_kg" = [1000.0, 1100.0, 1300.0]
+  [sweep.calibration]                        # optional: controller.toml keys, each a list
+  "pid.p_v_per_m" = [50.0, 75.0, 100.0]
+  "damper_model.sigma_b_n_s_per_m_v" = [1000.0, 1250.0, 1500.0]   # the ECU's damper model off by 20 %
+
+A plug-in law is named as on plant-emulator: MODULE:CLASS, path/to/file.py:CLASS (relative to the
+sweep file) or an entry-point name; its own calibration keys can be swept ("hybrid.alpha").
+The passive car (law "passive") is always run once per road, seed, speed and car: summary.md
+and the figures compare every law with it. A road that is not random runs once, whatever the
+seeds. Each row equals the single run `plant-emulator --road R --law L --seed S --speed V
+--duration D --rate H` with the row's parameters and calibration, to the last bit.
+
+results.parquet columns: scenario_id, plant_id (shared with the row's passive reference), law,
+road, seed, speed_kmh, duration_s, rate_hz, params.KEY and calibration.KEY for every swept key,
+then the metrics: peak_heave_m, ..., corners.FL.peak_deflection_m, ... (as in summary.json).
+
+exit status: 0 done; 2 a bad sweep file or option (the message names the key); 1 a run failed;
+130 (Ctrl-C) or 143 (SIGTERM): stopped, the finished rows are kept, --resume finishes the sweep.
+
+examples:
+  hil-sweep sweeps/robustness.toml --out results/robustness
+  hil-sweep sweeps/robustness.toml --out results/robustness --resume     after Ctrl-C
+  hil-sweep sweeps/robustness.toml --out results/r --scheduler tcp://127.0.0.1:8786
+"""
+
+
+def build_parser() -> argparse.ArgumentParser:
+    ap = argparse.ArgumentParser(prog="hil-sweep", description="Run a grid of scenarios (laws x roads x seeds x speeds x parameters x "
+                                             "calibrations) through the compiled batch kernels, on Dask.",
+                                 epilog=EPILOG, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("sweep", metavar="SWEEP.toml", help="the sweep file (format below)")
+    ap.add_argument("--out", metavar="DIR", required=True, help="results folder (created)")
+    ap.add_argument("--resume", action="store_true",
+                    help="finish the sweep already in DIR: run only the scenarios whose rows are missing")
+    engine = ap.add_mutually_exclusive_group()
+    engine.add_argument("--workers", type=positive_int, metavar="N", default=None,
+                        help=f"worker processes of the local Dask cluster (default: the CPU count, {default_workers()})")
+    engine.add_argument("--scheduler", metavar="ADDRESS", default=None,
+                        help="use an existing Dask cluster (e.g. tcp://127.0.0.1:8786) instead of a local one; its "
+                             "workers need this package installed")
+    ap.add_argument("--chunk", type=positive_int, metavar="N", default=None,
+                    help="scenarios per task, one batch each (default 32, fewer for long runs to bound memory)")
+    ap.add_argument("--dashboard", type=positive_int, metavar="PORT", default=None,
+                    help="serve the local cluster's Dask dashboard on 127.0.0.1:PORT (needs bokeh); default: none")
+    ap.add_argument("--no-figures", action="store_true", help="skip the box plots (no matplotlib needed)")
+    ap.add_argument("--quiet", action="store_true", help="no progress, only the final lines and errors")
+    return ap
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = build_parser()
+    args = ap.parse_args(argv)
+    started = time.perf_counter()
+    options = SweepOptions(Path(args.out), args.resume, args.workers, args.scheduler, args.chunk, args.dashboard,
+                           figures=not args.no_figures, quiet=args.quiet)
+    try:
+        sweep = load_sweep(args.sweep)
+        job = plan(sweep, options, started, load_s=time.perf_counter() - started)
+    except SweepError as exc:
+        ap.error(str(exc))
+    say = (lambda m: None) if args.quiet else (lambda m: print(f"hil-sweep: {m}", file=sys.stderr, flush=True))
+    return run(job, options, Progress(len(job.todo), "scenarios", quiet=args.quiet), say)
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())
