@@ -14,7 +14,7 @@ import numpy as np
 import pyarrow.parquet as pq
 import pytest
 
-from mr_hil.cli import hil_sweep
+from mr_hil.cli import hil_sweep, hil_tune
 from mr_hil.sweep.file import PASSIVE, load_sweep
 from mr_hil.sweep.chunks import flat_metrics
 from mr_hil.controller.config import DEFAULT_CALIBRATION, load_calibration
@@ -410,7 +410,7 @@ def test_robust_tuning_on_dask_compares_both_gain_sets(small_search, cluster, tm
     text = SWEEP.replace('"pid.p_v_per_m" = [50.0, 100.0]', '"pid.d_v_s_per_m" = [2.0]').replace(
         '"pid.d_v_s_per_m" = [2.0]', "").replace("[sweep.calibration]", "")
     path = write_sweep(tmp_path, seeds="[1]", text=text)
-    assert small_search.main(["--law", "pid", "--sweep", str(path), "--quantile", "0.9", "--scheduler", cluster]) == 0
+    assert hil_tune.main(["--law", "pid", "--sweep", str(path), "--quantile", "0.9", "--scheduler", cluster]) == 0
     out = capsys.readouterr().out
     assert "robust gains P" in out and "J (q0.9 over 4 scenarios)" in out
     table = out.split("under both criteria")[1]

@@ -1,0 +1,5 @@
+"""The paper's results reproduced offline: the comparison report (`hil-report`), the auto-tuner and the
+sine-dwell frequency response."""
+
+# The tuner's cost in words (also the help of hil-report and the tuner, which must not load the kernels for it).
+COST_TEXT = "J = mean over bump1, bump2 of (0.5 peak heave + 0.5 Wk-RMS heave accel), each relative to passive"

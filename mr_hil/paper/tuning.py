@@ -9,7 +9,7 @@ variable), half ISO 2631 comfort, so a tune cannot win by making the ride harsh.
 
 Search: a coarse grid, then two rounds of a finer multiplicative grid around the best point,
 every candidate of a round run in batches (one scenario per candidate and road).
-Run `python -m mr_hil.paper.tuning --law pid` (or fuzzy) to tune and optionally write a
+Run `python -m mr_hil.cli.hil_tune --law pid` (or fuzzy) to tune and optionally write a
 calibration file the controller can load with --calibration.
 
 Robust tuning (`--sweep FILE`): the same search over the scenarios of a hil-sweep file (every
@@ -21,28 +21,28 @@ says how the robust gains differ from the two-bump gains: each set's cost under 
 
 from __future__ import annotations
 
-import argparse
-import contextlib
 import itertools
 import re
-import sys
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Callable
 
 import numpy as np
 
-from mr_hil.controller.config import DEFAULT_CALIBRATION, Calibration, load_calibration
+from mr_hil.controller.config import Calibration
+from mr_hil.offline.closed_loop import DEFAULT_RATE_HZ, run_law
 from mr_hil.plant.metrics import wk_filter
-from mr_hil.plant.params import CarParameters, load_parameters
+from mr_hil.plant.params import CarParameters
 from mr_hil.plant.roads import make_road
 from mr_hil.plant.simulate import simulate
+from mr_hil.sweep.chunks import road_of, stacked_calibration
+from mr_hil.sweep.engine import Engine
+from mr_hil.sweep.file import PASSIVE, Sweep, SweepError
 
-from mr_hil.offline.closed_loop import DEFAULT_RATE_HZ, run_law
+from . import COST_TEXT
 
 TUNE_ROADS = ("bump1", "bump2")
-COST_TEXT = "J = mean over bump1, bump2 of (0.5 peak heave + 0.5 Wk-RMS heave accel), each relative to passive"
 
 # law -> (calibration field per gain, coarse grid per gain)
 SEARCH = {
@@ -86,8 +86,6 @@ class Batch:
 
 def comfort_batch(batch: Batch) -> tuple[np.ndarray, np.ndarray]:
     """Peak heave and Wk-RMS heave acceleration of each scenario of a batch (one run_law call)."""
-    from mr_hil.sweep.chunks import stacked_calibration
-
     s = batch.scenarios
     cal = stacked_calibration([x.cal for x in s])
     run, _ = run_law([x.params for x in s], [x.road for x in s], batch.law, cal, rate_hz=batch.rate_hz,
@@ -116,15 +114,27 @@ class TuneResult:
                 "paper_gains_cost": self.paper_cost, "evaluations": self.evaluations, "seconds": self.seconds}
 
 
+def one_after_the_other(fn: Callable, batches: list) -> list:
+    return [fn(b) for b in batches]
+
+
+@dataclass(frozen=True)
+class SearchHooks:
+    """Where the search says what it does, and how it runs a list of batches: map_batches(fn, batches)
+    (default: here, one after the other, the batch kernels on MR_HIL_THREADS threads; a Dask
+    client's map-and-gather distributes them)."""
+
+    say: Callable[[str], None] = lambda message: None
+    map_batches: Callable[[Callable, list], list] = one_after_the_other
+
+
 class Tuner:
     """The search. By default over the two bumps at the parameter file's speed; with `scenarios`,
-    over those, J aggregated by the mean or, with `quantile`, by that quantile over scenarios.
-    `map_batches(fn, batches)` runs the batches (default: here, one after the other; the batch
-    kernels use MR_HIL_THREADS threads); a Dask client's map-and-gather distributes them."""
+    over those, J aggregated by the mean or, with `quantile`, by that quantile over scenarios."""
 
-    def __init__(self, params: CarParameters, cal: Calibration, rate_hz: float = DEFAULT_RATE_HZ, progress=None,
-                 scenarios: list[TuneScenario] | None = None, quantile: float | None = None,
-                 map_batches: Callable | None = None, dt_s: float = 1e-3):
+    def __init__(self, params: CarParameters, cal: Calibration, rate_hz: float = DEFAULT_RATE_HZ,
+                 scenarios: list[TuneScenario] | None = None, quantile: float | None = None, dt_s: float = 1e-3,
+                 hooks: SearchHooks = SearchHooks()):
         self.params, self.cal, self.rate_hz, self.dt_s = params, cal, rate_hz, dt_s
         if scenarios is None:
             scenarios = [TuneScenario(params, make_road(r, speed_kmh=params.speed_kmh, wheelbase_m=params.wheelbase_m),
@@ -133,8 +143,7 @@ class Tuner:
             raise ValueError(f"quantile must be in (0, 1], got {quantile!r}")
         self.scenarios, self.quantile = scenarios, quantile
         self.roads = [s.road for s in scenarios]
-        self.progress = progress or (lambda msg: None)
-        self.map_batches = map_batches or (lambda fn, batches: [fn(b) for b in batches])
+        self.progress, self.map_batches = hooks.say, hooks.map_batches
         self.ref_peak, self.ref_wk = self._passive()
         self.evaluations = 0
 
@@ -200,7 +209,7 @@ class Tuner:
             raise ValueError(f"auto-tune supports {', '.join(SEARCH)}, not {law!r}")
         started, evaluated = time.perf_counter(), self.evaluations
         grid = SEARCH[law]
-        paper = {f: float(getattr(self.cal, f)) for f in grid}
+        paper = paper_gains(self.cal, law)
         candidates = [dict(zip(grid, values)) for values in itertools.product(*grid.values())]
         self.progress(f"tuning {law}: coarse grid, {len(candidates)} candidates x {len(self.scenarios)} scenarios")
         costs = self.costs(law, candidates + [paper])
@@ -234,9 +243,6 @@ def fields_of(gains: dict[str, float]) -> dict[str, float]:
 
 def sweep_scenarios(sweep, law: str) -> list[TuneScenario]:
     """Every road, seed, speed and car of a sweep under each of its calibrations (its laws unused)."""
-    from mr_hil.sweep.file import PASSIVE, SweepError
-    from mr_hil.sweep.chunks import road_of
-
     tuned = {f"{law}.{key}" for key in ("p_v_per_m", "i_v_per_m_s", "d_v_s_per_m", "ke_per_m", "kde_s_per_m", "kf_v")}
     clash = sorted(k for k in sweep.calibration if k in tuned)
     if clash:
@@ -293,84 +299,42 @@ def robust_comparison(law: str, paper: dict, bumps: Tuner, robust: Tuner, bump_r
     return "\n".join(lines)
 
 
-def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(prog="python -m mr_hil.paper.tuning", description=__doc__.split("\n\n")[0],
-                                 epilog=COST_TEXT + ". With --sweep: J over the sweep's scenarios (mean, or "
-                                 "--quantile), and the comparison with the two-bump tune.")
-    ap.add_argument("--law", choices=sorted(SEARCH), required=True)
-    ap.add_argument("--rate", type=float, default=None, help="controller rate in Hz (default 500, or the sweep's)")
-    ap.add_argument("--params", default=None, help="plant parameter file (default: shipped)")
-    ap.add_argument("--calibration", default=None, help="starting calibration (default: shipped)")
-    ap.add_argument("--write-calibration", metavar="FILE", default=None,
-                    help="write a copy of the calibration file with the tuned (with --sweep: the robust) gains")
-    robust = ap.add_argument_group("robust tuning over a sweep")
-    robust.add_argument("--sweep", metavar="FILE", default=None,
-                        help="a hil-sweep file: minimise J over its scenarios (roads, seeds, speeds, cars, "
-                             "calibrations; its laws unused)")
-    robust.add_argument("--quantile", type=float, metavar="Q", default=None,
-                        help="with --sweep: minimise the Q-quantile of J over the scenarios (e.g. 0.9) instead of "
-                             "the mean")
-    engine = robust.add_mutually_exclusive_group()
-    engine.add_argument("--workers", type=int, metavar="N", default=None,
-                        help="with --sweep: worker processes of the local Dask cluster (default: the CPU count)")
-    engine.add_argument("--scheduler", metavar="ADDRESS", default=None, help="with --sweep: an existing Dask cluster")
-    args = ap.parse_args(argv)
-    if args.sweep is None and (args.quantile is not None or args.workers or args.scheduler):
-        ap.error("--quantile, --workers and --scheduler apply to --sweep only")
-    if args.quantile is not None and not 0.0 < args.quantile <= 1.0:
-        ap.error(f"--quantile {args.quantile:g}: must be in (0, 1]")
-    try:
-        params, cal = load_parameters(args.params), load_calibration(args.calibration)
-    except ValueError as exc:
-        ap.error(str(exc))
-    say = lambda m: print(m, file=sys.stderr)  # noqa: E731
-    if args.sweep is None:
-        tuner = Tuner(params, cal, args.rate or DEFAULT_RATE_HZ, progress=say)
-        result = tuner.tune(args.law)
-        print(f"{args.law}: tuned {result.gains}, J = {result.cost:.4f} (paper gains: {result.paper_cost:.4f}; "
-              f"{result.evaluations} candidates in {result.seconds:.1f} s)")
-    else:
-        result = tune_on_sweep(ap, args, params, cal, say)
-    if args.write_calibration:
-        write_calibration(Path(args.calibration or DEFAULT_CALIBRATION), result, Path(args.write_calibration))
-        print(f"wrote {args.write_calibration}")
-    return 0
+def paper_gains(cal: Calibration, law: str) -> dict[str, float]:
+    """The gains of `law` that a calibration holds (the paper's, in the shipped one)."""
+    return {f: float(getattr(cal, f)) for f in SEARCH[law]}
 
 
-def tune_on_sweep(ap, args, params, cal, say) -> TuneResult:
-    """Robust tune over the sweep on Dask, the two-bump tune, and both under both criteria."""
-    from mr_hil.sweep.engine import ClusterUnavailable, Engine
-    from mr_hil.sweep.file import SweepError, load_sweep
+@dataclass(frozen=True)
+class RobustTuning:
+    """A robust tune: `law` over the scenarios of a sweep (sweep_scenarios), J their mean or their `quantile`."""
 
-    try:
-        sweep = load_sweep(args.sweep)
-        scenarios = sweep_scenarios(sweep, args.law)
-    except SweepError as exc:
-        ap.error(str(exc))
-    rate = args.rate or sweep.rate_hz
-    with contextlib.ExitStack() as stack:
-        try:
-            engine = stack.enter_context(Engine(args.workers, args.scheduler))
-        except ClusterUnavailable as exc:
-            ap.error(str(exc))
-        engine.warm()
-        client = engine.client
-        spread = lambda fn, batches: client.gather(client.map(fn, batches, pure=False))  # noqa: E731
-        say(f"robust tuning of {args.law} over {len(scenarios)} scenarios of {sweep.path} "
-            f"({'mean' if args.quantile is None else f'{args.quantile:g}-quantile'} of J), on {len(engine.worker_addresses())} "
-            f"Dask workers")
-        robust = Tuner(params, cal, rate, progress=say, scenarios=scenarios, quantile=args.quantile,
-                       map_batches=spread, dt_s=sweep.dt_s)
-        robust_result = robust.tune(args.law)
-        bumps = Tuner(params, cal, rate, progress=say, map_batches=spread)
-        bump_result = bumps.tune(args.law)
-        paper = {f: float(getattr(cal, f)) for f in SEARCH[args.law]}
-        print(f"{args.law}: robust gains {gains_text(robust_result.gains)}, J ({robust.criterion} over "
-              f"{len(scenarios)} scenarios) = {robust_result.cost:.4f} (paper gains {robust_result.paper_cost:.4f}; "
-              f"{robust_result.evaluations} candidates in {robust_result.seconds:.1f} s)")
-        print(robust_comparison(args.law, paper, bumps, robust, bump_result, robust_result))
+    law: str
+    sweep: Sweep
+    scenarios: list[TuneScenario]
+    params: CarParameters
+    cal: Calibration
+    rate_hz: float | None = None  # None: the sweep's
+    quantile: float | None = None
+
+
+def tune_on_sweep(job: RobustTuning, engine: Engine, say: Callable[[str], None]) -> TuneResult:
+    """Robust tune over the sweep on `engine` (entered), the two-bump tune, and both gain sets under
+    both criteria (printed); the robust result."""
+    scenarios = job.scenarios
+    rate = job.rate_hz or job.sweep.rate_hz
+    engine.warm()
+    client = engine.client
+    spread = SearchHooks(say, lambda fn, batches: client.gather(client.map(fn, batches, pure=False)))
+    say(f"robust tuning of {job.law} over {len(scenarios)} scenarios of {job.sweep.path} "
+        f"({'mean' if job.quantile is None else f'{job.quantile:g}-quantile'} of J), on "
+        f"{len(engine.worker_addresses())} Dask workers")
+    robust = Tuner(job.params, job.cal, rate, scenarios=scenarios, quantile=job.quantile, dt_s=job.sweep.dt_s,
+                   hooks=spread)
+    robust_result = robust.tune(job.law)
+    bumps = Tuner(job.params, job.cal, rate, hooks=spread)
+    bump_result = bumps.tune(job.law)
+    print(f"{job.law}: robust gains {gains_text(robust_result.gains)}, J ({robust.criterion} over "
+          f"{len(scenarios)} scenarios) = {robust_result.cost:.4f} (paper gains {robust_result.paper_cost:.4f}; "
+          f"{robust_result.evaluations} candidates in {robust_result.seconds:.1f} s)")
+    print(robust_comparison(job.law, paper_gains(job.cal, job.law), bumps, robust, bump_result, robust_result))
     return robust_result
-
-
-if __name__ == "__main__":  # pragma: no cover
-    sys.exit(main())
