@@ -1,4 +1,5 @@
-"""`hil-report`: the paper's comparison as one command, plus the reference laws.
+"""The paper's comparison as one command (`hil-report`, whose command line is mr_hil.cli.hil_report),
+plus the reference laws.
 
 Passive vs PID vs fuzzy (paper gains and auto-tuned) and skyhook, groundhook, SH-ADD on
 bump1 and bump2: response and control-signal figures like the paper's Figures 6-9, a
@@ -9,23 +10,24 @@ a minute on a 2-core machine.
 
 from __future__ import annotations
 
-import argparse
 import csv
 import json
-import sys
 import time
+from collections.abc import Callable
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
-from mr_hil.controller.config import CalibrationError, load_calibration
-from mr_hil.plant.params import CORNERS, ParameterError, load_parameters
+from mr_hil.controller.config import load_calibration
+from mr_hil.controller.laws import calibration_sections
+from mr_hil.offline.closed_loop import DEFAULT_RATE_HZ, run_law
+from mr_hil.plant.params import CORNERS, load_parameters
 from mr_hil.plant.roads import make_road
 from mr_hil.plant.simulate import simulate
 
-from mr_hil.offline.closed_loop import DEFAULT_RATE_HZ, run_law
 from .frequency import DEFAULT_AMPLITUDE_M, sine_dwell
-from .tuning import COST_TEXT, Tuner, calibration_with
+from .tuning import SearchHooks, Tuner, calibration_with
 
 ROADS = ("bump1", "bump2")
 REFERENCE_LAWS = ("passive-mr", "skyhook", "skyhook-onoff", "groundhook", "sh-add")
@@ -42,16 +44,22 @@ STYLE = {"passive": ("k", "-"), "pid": ("tab:blue", "-"), "fuzzy": ("tab:red", "
          "pid (tuned)": ("tab:blue", "--"), "fuzzy (tuned)": ("tab:red", "--")}
 
 
-class Steps:
-    """The report's phases on the project's progress display (one step per phase)."""
+@dataclass(frozen=True)
+class ReportOptions:
+    """What hil-report writes, from its command line."""
 
-    def __init__(self, total: int, quiet: bool = False):
-        from mr_hil.cli.progress import Progress
+    out: Path
+    rate_hz: float = DEFAULT_RATE_HZ
+    params_file: str | None = None  # None: the shipped files
+    calibration_file: str | None = None
+    laws: tuple[str, ...] = ()  # plug-in laws compared as well
+    frequency: bool = True  # the sine-dwell frequency response
 
-        self.progress = Progress(total, "steps", quiet=quiet, every_s=0.0)
-
-    def __call__(self, message: str) -> None:
-        self.progress.advance(1, message)
+    @property
+    def steps(self) -> int:
+        """Phases the report announces: tuning rounds, runs, sine dwells, report.json."""
+        extra = len(self.laws)
+        return 2 * 3 + 1 + 4 + len(REFERENCE_LAWS) + extra + (8 + extra if self.frequency else 0) + 1
 
 
 def pct(value, base):
@@ -227,48 +235,32 @@ def headline(rows) -> dict:
     return out
 
 
-def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(prog="hil-report", description=__doc__.split("\n\n")[0],
-                                 formatter_class=argparse.RawDescriptionHelpFormatter,
-                                 epilog="tuning cost: " + COST_TEXT)
-    ap.add_argument("--out", metavar="DIR", default="report", help="output folder (default report/)")
-    ap.add_argument("--rate", type=float, default=DEFAULT_RATE_HZ, help="controller rate in Hz (default 500)")
-    ap.add_argument("--params", metavar="FILE", default=None, help="plant parameter file (default: shipped)")
-    ap.add_argument("--calibration", metavar="FILE", default=None, help="ECU calibration (default: shipped)")
-    ap.add_argument("--law", metavar="SPEC", action="append", default=[],
-                    help="also compare this law (repeatable): a plug-in, MODULE:CLASS or path/to/file.py:CLASS, "
-                         "or a registered name")
-    ap.add_argument("--no-frequency", action="store_true", help="skip the sine-dwell frequency response")
-    ap.add_argument("--quiet", action="store_true", help="no progress display")
-    args = ap.parse_args(argv)
-    from mr_hil.controller.laws import LawError, calibration_sections
+def load_inputs(options: ReportOptions):
+    """The car and the calibration (with the plug-in laws' sections); ParameterError, CalibrationError
+    or LawError where a file or a law is wrong."""
+    sections = {}
+    for spec in options.laws:
+        sections.update(calibration_sections(spec))
+    return load_parameters(options.params_file), load_calibration(options.calibration_file, extra=sections)
 
-    try:
-        sections = {}
-        for spec in args.law:
-            sections.update(calibration_sections(spec))
-        params, cal = load_parameters(args.params), load_calibration(args.calibration, extra=sections)
-    except (ParameterError, CalibrationError, LawError) as exc:
-        ap.error(str(exc))
-    out = Path(args.out)
+
+def make_report(options: ReportOptions, params, cal, progress: Callable[[str], None]) -> dict:
+    """Tune, run every law, write metrics, figures and report.json into options.out; the report."""
+    out, rate = options.out, options.rate_hz
     out.mkdir(parents=True, exist_ok=True)
-    extra = len(args.law)
-    steps = 2 * 3 + 1 + 4 + len(REFERENCE_LAWS) + extra + (0 if args.no_frequency else 8 + extra) + 1
-    progress = Steps(steps, args.quiet)  # tuning rounds, runs, sine dwells, json
     started = time.perf_counter()
-
-    tuner = Tuner(params, cal, args.rate, progress=progress)
+    tuner = Tuner(params, cal, rate, hooks=SearchHooks(progress))
     pid_tune, fuzzy_tune = tuner.tune("pid"), tuner.tune("fuzzy")
     tuned_cal = calibration_with(calibration_with(cal, pid_tune), fuzzy_tune)
-    runs = run_variants(params, cal, tuned_cal, args.rate, progress, args.law)
+    runs = run_variants(params, cal, tuned_cal, rate, progress, options.laws)
     rows = metrics_rows(runs)
     write_metrics(rows, out)
     figures = plot_time(runs, out)
-    if not args.no_frequency:
-        figures.append(write_frequency(frequency_response(params, cal, tuned_cal, args.rate, progress, args.law), out))
+    if options.frequency:
+        figures.append(write_frequency(frequency_response(params, cal, tuned_cal, rate, progress, options.laws), out))
     progress("writing report.json")
     report = {
-        "rate_hz": args.rate,
+        "rate_hz": rate,
         "tuning": {"pid": pid_tune.as_dict(), "fuzzy": fuzzy_tune.as_dict()},
         "laws": {label: desc for label, (_, desc) in runs.items()},
         "headline": headline(rows),
@@ -276,19 +268,19 @@ def main(argv=None) -> int:
         "seconds": time.perf_counter() - started,
     }
     (out / "report.json").write_text(json.dumps(report, indent=2, default=float) + "\n", encoding="utf-8")
-    if not args.quiet:
-        print((out / "metrics.md").read_text(encoding="utf-8"))
-        for road, h in report["headline"].items():
-            for which in ("paper_gains", "tuned_gains"):
-                g = h[which]
-                print(f"{road}, {which.replace('_', ' ')}: PID {g['pid_vs_passive_pct']:+.1f} % vs passive, "
-                      f"fuzzy {g['fuzzy_vs_passive_pct']:+.1f} % vs passive, fuzzy {g['fuzzy_vs_pid_pct']:+.1f} % vs PID")
-        print(f"tuned PID {pid_tune.gains} (J {pid_tune.cost:.3f}, paper {pid_tune.paper_cost:.3f}); "
-              f"tuned fuzzy {fuzzy_tune.gains} (J {fuzzy_tune.cost:.3f}, paper {fuzzy_tune.paper_cost:.3f})")
-        print(f"wrote {out}/ in {report['seconds']:.1f} s: metrics.md, metrics.csv, "
-              + ", ".join(figures) + ", report.json")
-    return 0
+    return report
 
 
-if __name__ == "__main__":  # pragma: no cover
-    sys.exit(main())
+def print_report(report: dict, out: Path) -> None:
+    """The metrics table, the headline and what was written, on stdout."""
+    print((out / "metrics.md").read_text(encoding="utf-8"))
+    for road, h in report["headline"].items():
+        for which in ("paper_gains", "tuned_gains"):
+            g = h[which]
+            print(f"{road}, {which.replace('_', ' ')}: PID {g['pid_vs_passive_pct']:+.1f} % vs passive, "
+                  f"fuzzy {g['fuzzy_vs_passive_pct']:+.1f} % vs passive, fuzzy {g['fuzzy_vs_pid_pct']:+.1f} % vs PID")
+    pid_tune, fuzzy_tune = report["tuning"]["pid"], report["tuning"]["fuzzy"]
+    print(f"tuned PID {pid_tune['gains']} (J {pid_tune['cost']:.3f}, paper {pid_tune['paper_gains_cost']:.3f}); "
+          f"tuned fuzzy {fuzzy_tune['gains']} (J {fuzzy_tune['cost']:.3f}, paper {fuzzy_tune['paper_gains_cost']:.3f})")
+    print(f"wrote {out}/ in {report['seconds']:.1f} s: metrics.md, metrics.csv, "
+          + ", ".join(report["figures"]) + ", report.json")
