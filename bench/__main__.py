@@ -14,14 +14,18 @@ import subprocess
 import sys
 import tempfile
 import time
+from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import numpy as np
 
-ROOT = Path(__file__).resolve().parent.parent
-def _free_ports():
-    from mr_hil.canbus.bus import free_port
+from mr_hil.canbus.bus import free_port
+from mr_hil.cli.progress import Progress
 
+ROOT = Path(__file__).resolve().parent.parent
+
+
+def _free_ports():
     while True:
         yield free_port()
 
@@ -40,9 +44,22 @@ def best_of(fn, repeat: int) -> float:
     return min(times)
 
 
-def row(name, value, unit, baseline, baseline_unit, ratio, target, ok, note=""):
-    return {"name": name, "value": value, "unit": unit, "baseline": baseline, "baseline_unit": baseline_unit,
-            "ratio": ratio, "target": target, "met": bool(ok), "note": note}
+@dataclass
+class Row:
+    """One figure of the table, against its baseline measured in the same run."""
+
+    name: str
+    value: float
+    unit: str
+    baseline: float | None
+    baseline_unit: str
+    ratio: float | None
+    target: str
+    met: bool
+    note: str = ""
+
+    def __post_init__(self):
+        self.met = bool(self.met)  # a comparison of numpy numbers gives numpy's bool, which JSON does not take
 
 
 # 1 -----------------------------------------------------------------------------------------
@@ -79,9 +96,9 @@ def fuzzy(quick: bool):
     lk.fuzzy_surface_many(surface_table()[2], ee.ravel().copy(), dd.ravel().copy(), ours)
     dev = np.max(np.abs(ours - np.asarray(sim.output["u"]))) / 2.0
     ratio = t_sk / t_c
-    return [row("fuzzy law, 4 corners (the ECU's call): compiled vs scikit-fuzzy", t_c * 1e6, "us", t_sk * 1e3, "ms",
+    return [Row("fuzzy law, 4 corners (the ECU's call): compiled vs scikit-fuzzy", t_c * 1e6, "us", t_sk * 1e3, "ms",
                 ratio, ">= 1000x", ratio >= 1000, f"max deviation {100 * dev:.3f} % of the output span (target <= 0.5 %)"),
-            row("fuzzy: max deviation from scikit-fuzzy", 100 * dev, "% of span", None, "", None, "<= 0.5 %",
+            Row("fuzzy: max deviation from scikit-fuzzy", 100 * dev, "% of span", None, "", None, "<= 0.5 %",
                 dev <= 0.005, f"{ee.size} grid points")]
 
 
@@ -107,10 +124,10 @@ def integrator(quick: bool):
     numpy_path = rk3_reference(p, road, damper="mr", voltage_v=0.76)
     t_numpy = time.perf_counter() - t0
     agree = np.max(np.abs(run.states[0] - numpy_path)) / np.max(np.abs(numpy_path[:, 4]))
-    rows = [row("plant kernel vs the numpy RK3 on the matrix form (MR, bump1 5 s): time, agreement", t_ours, "s",
+    rows = [Row("plant kernel vs the numpy RK3 on the matrix form (MR, bump1 5 s): time, agreement", t_ours, "s",
                 t_numpy, "s", t_numpy / t_ours, "agree <= 1e-12 of peak heave", agree <= 1e-12,
                 f"largest state difference {agree:.1e} of the peak heave"),
-            row("plant kernel: ns per 1 ms step (MR, bump1)", 1e9 * t_ours / 5000, "ns", FLOPS_PER_STEP, "flops",
+            Row("plant kernel: ns per 1 ms step (MR, bump1)", 1e9 * t_ours / 5000, "ns", FLOPS_PER_STEP, "flops",
                 None, "the arithmetic floor", True,
                 f"{FLOPS_PER_STEP * 5000 / t_ours / 1e9:.2f} Gflop/s; {5.0 / t_ours:,.0f}x real time")]
     if quick:
@@ -121,7 +138,7 @@ def integrator(quick: bool):
     peak, peak_ref = np.max(np.abs(run.q[:, 0, 4])), np.max(np.abs(ref.y[4]))
     err = abs(peak - peak_ref) / peak_ref
     ratio = t_ref / t_ours
-    return rows + [row("plant: RK3 1 ms vs solve_ivp Radau rtol 1e-9 (MR, bump1, 5 s)", t_ours, "s", t_ref, "s", ratio,
+    return rows + [Row("plant: RK3 1 ms vs solve_ivp Radau rtol 1e-9 (MR, bump1, 5 s)", t_ours, "s", t_ref, "s", ratio,
                        ">= 50x, peak-heave error <= 0.1 %", ratio >= 50 and err <= 1e-3,
                        f"peak-heave error {100 * err:.2e} %")]
 
@@ -147,12 +164,12 @@ def offline_loop(quick: bool):
         diff = np.abs(batch["r"].states[b] - one.states[0]) / np.maximum(np.max(np.abs(one.states[0]), axis=0), 1e-300)
         worst = max(worst, float(diff.max()))
     rtf1, rtfb = 5.0 / t1, n * 5.0 / tb
-    return [row("offline closed loop, fuzzy, bump1 5 s, 500 Hz: one scenario", rtf1, "x real time", 1.0,
+    return [Row("offline closed loop, fuzzy, bump1 5 s, 500 Hz: one scenario", rtf1, "x real time", 1.0,
                 "real time", rtf1, ">= 2000x", rtf1 >= 2000, f"{1e3 * t1:.2f} ms wall, {1e9 * t1 / 5000:.0f} ns per step"),
-            row(f"offline closed loop: batch of {n} scenarios (aggregate, {os.cpu_count()} CPUs)", rtfb, "x real time",
+            Row(f"offline closed loop: batch of {n} scenarios (aggregate, {os.cpu_count()} CPUs)", rtfb, "x real time",
                 1.0, "real time", rtfb, ">= 10000x (256)", rtfb >= 10000 and n == 256,
                 f"{tb:.2f} s wall, {1e3 * tb / n:.2f} ms per scenario"),
-            row("a scenario in the batch vs its single run: largest state difference", worst, "of the state's peak",
+            Row("a scenario in the batch vs its single run: largest state difference", worst, "of the state's peak",
                 None, "", None, "<= 1e-12", worst <= 1e-12, f"{len(range(0, n, max(1, n // 16)))} scenarios compared")]
 
 
@@ -169,9 +186,9 @@ def startup(quick: bool, tmp: Path):
     rows = []
     for tool in ("plant-emulator", "controller"):
         t = command_time([str(bin_ / tool), "--help"], 5)
-        rows.append(row(f"`{tool} --help`", t, "s", t_py, "s (python -c pass)", t / t_py, "<= 0.3 s", t <= 0.3))
+        rows.append(Row(f"`{tool} --help`", t, "s", t_py, "s (python -c pass)", t / t_py, "<= 0.3 s", t <= 0.3))
     t_run = command_time([str(bin_ / "plant-emulator"), "--road", "bump1", "--out", str(tmp / "b1"), "--quiet"], 5)
-    rows.append(row("`plant-emulator --road bump1` (5 s passive, CSV), whole process, warm cache", t_run, "s", t_py,
+    rows.append(Row("`plant-emulator --road bump1` (5 s passive, CSV), whole process, warm cache", t_run, "s", t_py,
                     "s (python -c pass)", t_run / t_py, "<= 1 s", t_run <= 1.0))
     if quick:
         return rows
@@ -180,14 +197,14 @@ def startup(quick: bool, tmp: Path):
                 "from mr_hil.controller import laws; jit.warm(lambda: (simulate.warm(), laws.warm(), closed_loop.warm()))"
     t_compile = command_time([sys.executable, "-c", warm_code], 1, fresh)
     t_cached = command_time([sys.executable, "-c", warm_code], 3, fresh)
-    rows.append(row("kernels: first run on a machine (compile) vs later runs (load from the cache)", t_compile, "s",
+    rows.append(Row("kernels: first run on a machine (compile) vs later runs (load from the cache)", t_compile, "s",
                     t_cached, "s (cached)", t_compile / t_cached, "reported", True))
     t_long = command_time([str(bin_ / "plant-emulator"), "--road", "iso8608-C", "--law", "fuzzy", "--duration", "600",
                            "--timeseries", "parquet", "--out", str(tmp / "long"), "--quiet"], 1)
-    rows.append(row("`plant-emulator --road iso8608-C --law fuzzy --duration 600 --timeseries parquet`", t_long, "s",
+    rows.append(Row("`plant-emulator --road iso8608-C --law fuzzy --duration 600 --timeseries parquet`", t_long, "s",
                     600.0, "s simulated", 600.0 / t_long, "<= 5 s", t_long <= 5.0))
     t_report = command_time([str(bin_ / "hil-report"), "--out", str(tmp / "report"), "--quiet"], 1)
-    rows.append(row("`hil-report` (make report): tuning, every law, sine dwell, figures", t_report, "s", None, "", None,
+    rows.append(Row("`hil-report` (make report): tuning, every law, sine dwell, figures", t_report, "s", None, "", None,
                     "<= 10 s", t_report <= 10.0))
     return rows
 
@@ -240,12 +257,12 @@ def controller_1khz(quick: bool, tmp: Path):
         plant, fifo = summary["loop"], summary.get("realtime_tuning", {}).get("sched_fifo")
         late = plant["step_lateness_us"]
         note = "" if not extra else f"; SCHED_FIFO {'applied' if fifo else 'refused by the OS'}"
-        rows += [row(f"controller 1 kHz{label}, {seconds} s vs a running plant: p99 wake-up lateness", p99, "us",
+        rows += [Row(f"controller 1 kHz{label}, {seconds} s vs a running plant: p99 wake-up lateness", p99, "us",
                      base["p99"], "us (empty loop)", None, "<= 50 us (5 % of the period)", p99 <= 50,
                      f"mean us per tick: {parts}; CPU {ctrl['cpu_us_per_tick']:.0f} us/tick{note}"),
-                 row(f"controller 1 kHz{label}: overruns during the run", 100 * over, "% of ticks", None, "", None,
+                 Row(f"controller 1 kHz{label}: overruns during the run", 100 * over, "% of ticks", None, "", None,
                      "<= 0.05 %", over <= 5e-4, f"{overruns} of {ticks} ticks, {fixed['skipped_ticks']} skipped"),
-                 row(f"plant 1 kHz in that run{label}: step lateness p99 / max", late["p99"], "us", late["max"],
+                 Row(f"plant 1 kHz in that run{label}: step lateness p99 / max", late["p99"], "us", late["max"],
                      "us (max)", None, "p99 <= 300 us, max <= 2000 us", late["p99"] <= 300 and late["max"] <= 2000,
                      f"{plant['late_steps']} of {plant['steps']} steps a whole step late; verdict: "
                      f"{summary['verdict']['line']}")]
@@ -289,11 +306,11 @@ def lockstep(quick: bool, tmp: Path):
     e50, e99 = float(np.percentile(echo, 50)), float(np.percentile(echo, 99))
     rtf = loop["realtime_factor"]
     compute = loop["tick_compute_us"]
-    return [row("sensor-to-command latency p50 (lockstep tick: 5 frames out, 4 commands back)", lat["p50"], "ms", e50,
+    return [Row("sensor-to-command latency p50 (lockstep tick: 5 frames out, 4 commands back)", lat["p50"], "ms", e50,
                 "ms (echo p50)", lat["p50"] / e50, "", True),
-            row("sensor-to-command latency p99", lat["p99"], "ms", e99, "ms (echo p99)", lat["p99"] / e99,
+            Row("sensor-to-command latency p99", lat["p99"], "ms", e99, "ms (echo p99)", lat["p99"] / e99,
                 "<= 2x the echo", lat["p99"] <= 2 * e99),
-            row(f"lockstep over the bus, bump1 {duration} s", rtf, "x real time", 1.0, "real time", rtf, ">= 10x",
+            Row(f"lockstep over the bus, bump1 {duration} s", rtf, "x real time", 1.0, "real time", rtf, ">= 10x",
                 rtf >= 10, f"{loop['ticks']} ticks in {loop['wall_s']:.2f} s; plant compute per tick p50 "
                            f"{compute['p50']:.0f} us")]
 
@@ -331,7 +348,7 @@ def codec(quick: bool):
     n = 200 if quick else 2000
     t_ours = best_of(lambda: [ours() for _ in range(n)], 3) / n
     t_ct = best_of(lambda: [cantools_default() for _ in range(n)], 3) / n
-    return [row(f"DBC codec: encode + check + decode of {len(per_tick)} frames (one tick)", t_ours * 1e6, "us",
+    return [Row(f"DBC codec: encode + check + decode of {len(per_tick)} frames (one tick)", t_ours * 1e6, "us",
                 t_ct * 1e6, "us (cantools default, no E2E)", t_ct / t_ours, "faster than cantools", t_ours < t_ct,
                 "ours includes the CRC-8 and counter work cantools does not do")]
 
@@ -384,7 +401,7 @@ def rerun_cost(quick: bool):
     t_without = best_of(lambda: [tick(False) for _ in range(n)], 3) / n
     t_with = best_of(lambda: [tick(True) for _ in range(n)], 3) / n
     log.close()
-    return [row("controller tick (read, update, write) with rerun logging", t_with * 1e6, "us", t_without * 1e6,
+    return [Row("controller tick (read, update, write) with rerun logging", t_with * 1e6, "us", t_without * 1e6,
                 "us without", t_with / t_without, "small against the 2 ms period", (t_with - t_without) < 200e-6,
                 f"logging adds {1e6 * (t_with - t_without):.1f} us per tick (the recorder child does the rest)")]
 
@@ -405,8 +422,6 @@ def main(argv=None) -> int:
     ap.add_argument("--only", nargs="*", choices=[n for n, _ in CASES], help="run only these cases")
     ap.add_argument("--out", default=str(ROOT / "bench-results.json"), help="JSON output (default: repo root)")
     args = ap.parse_args(argv)
-    from mr_hil.cli.progress import Progress
-
     rows, started = [], time.perf_counter()
     cases = [(name, fn) for name, fn in CASES if not args.only or name in args.only]
     progress = Progress(len(cases), "cases", every_s=0.0)
@@ -417,17 +432,18 @@ def main(argv=None) -> int:
             rows += fn(*params)
             progress.advance(1, f"{name} done")
         progress.finish()
-    width = max(len(r["name"]) for r in rows)
+    width = max(len(r.name) for r in rows)
     print(f"{'benchmark':<{width}}  {'value':>10} {'unit':<12} {'baseline':>10} {'unit':<22} {'ratio':>8}  target / met")
     for r in rows:
-        print(f"{r['name']:<{width}}  {fmt(r['value']):>10} {r['unit']:<12} {fmt(r['baseline']):>10} "
-              f"{r['baseline_unit']:<22} {fmt(r['ratio']):>8}  {r['target']} {'yes' if r['met'] else 'NO'}"
-              + (f"  ({r['note']})" if r["note"] else ""))
+        print(f"{r.name:<{width}}  {fmt(r.value):>10} {r.unit:<12} {fmt(r.baseline):>10} "
+              f"{r.baseline_unit:<22} {fmt(r.ratio):>8}  {r.target} {'yes' if r.met else 'NO'}"
+              + (f"  ({r.note})" if r.note else ""))
     result = {"quick": args.quick, "python": sys.version.split()[0], "cpus": os.cpu_count(),
-              "seconds": time.perf_counter() - started, "date": time.strftime("%Y-%m-%d %H:%M:%S"), "rows": rows}
+              "seconds": time.perf_counter() - started, "date": time.strftime("%Y-%m-%d %H:%M:%S"),
+              "rows": [asdict(r) for r in rows]}
     Path(args.out).parent.mkdir(parents=True, exist_ok=True)
     Path(args.out).write_text(json.dumps(result, indent=2) + "\n", encoding="utf-8")
-    print(f"wrote {args.out} in {result['seconds']:.0f} s; {sum(not r['met'] for r in rows)} target(s) not met")
+    print(f"wrote {args.out} in {result['seconds']:.0f} s; {sum(not r.met for r in rows)} target(s) not met")
     return 0
 
 

@@ -26,6 +26,14 @@ import tempfile
 import time
 from pathlib import Path
 
+import pyarrow.parquet as pq
+
+from mr_hil.offline.closed_loop import run_law
+from mr_hil.plant.simulate import simulate
+from mr_hil.sweep.chunks import chunk_size, flat_metrics, forget_roads, plan_chunks, road_of, run_chunk, warm_kernels
+from mr_hil.sweep.file import PASSIVE, load_sweep
+from mr_hil.sweep.store import Store
+
 SWEEP = """\
 [sweep]
 name = "bench"
@@ -67,13 +75,9 @@ def whole_command(path: Path, out: Path, workers: int, figures: bool = True) -> 
 def direct(path: Path, out: Path, threads: int = 1) -> dict:
     """The same chunks, called here one after the other (no Dask), rows written as hil-sweep does;
     threads: the batch kernels' threads (run_law's own parallelism)."""
-    from mr_hil.sweep.file import load_sweep
-    from mr_hil.sweep.chunks import _road, chunk_size, plan_chunks, run_chunk, warm_kernels
-    from mr_hil.sweep.store import Store
-
     sweep = load_sweep(path)
     warm_kernels()
-    _road.cache_clear()  # build the roads as a fresh worker does
+    forget_roads()  # build the roads as a fresh worker does
     store = Store(sweep, out)
     chunks = plan_chunks(sweep, sweep.scenarios, chunk_size(sweep))
     t0, cpu0 = time.perf_counter(), time.process_time()
@@ -92,14 +96,6 @@ def direct(path: Path, out: Path, threads: int = 1) -> dict:
 
 def worst_row_difference(path: Path, results: Path) -> tuple[float, int]:
     """Max relative difference, over every metric of every row, against the scenario run alone."""
-    import pyarrow.parquet as pq
-
-    from mr_hil.offline.closed_loop import run_law
-    from mr_hil.plant.simulate import simulate
-
-    from mr_hil.sweep.file import PASSIVE, load_sweep
-    from mr_hil.sweep.chunks import flat_metrics, road_of
-
     sweep = load_sweep(path)
     rows = {r["scenario_id"]: r for r in pq.read_table(results).to_pylist()}
     worst = 0.0
@@ -118,35 +114,35 @@ def worst_row_difference(path: Path, results: Path) -> tuple[float, int]:
     return worst, len(sweep.scenarios)
 
 
-def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(prog="python -m bench.sweep", description=__doc__.split("\n\n")[0])
-    ap.add_argument("--scenarios", type=int, default=1024, help="sweep size (a multiple of 64; default 1024)")
-    ap.add_argument("--repeat", type=int, default=2, help="rounds of the alternating runs (default 2)")
-    ap.add_argument("--out", default="results/sweep-bench.json", help="JSON results (default results/sweep-bench.json)")
-    args = ap.parse_args(argv)
-    os.environ["CI"] = "true"
+def measure(scenarios: int, repeat: int) -> tuple[dict, dict]:
+    """The alternating runs (each kind `repeat` times) and the rows' check; the runs by kind and the
+    facts of the machine."""
     with tempfile.TemporaryDirectory(prefix="sweep-bench-") as tmp:
         tmp = Path(tmp)
-        path = write_sweep(tmp, args.scenarios)
-        load_before = load()
+        path = write_sweep(tmp, scenarios)
+        machine = {"load_before": load()}
         runs: dict[str, list[dict]] = {"direct": [], "direct2": [], "dask1": [], "dask2": []}
-        for i in range(args.repeat):
+        for i in range(repeat):
             runs["dask2"].append(whole_command(path, tmp / f"d2-{i}", 2))
             runs["dask1"].append(whole_command(path, tmp / f"d1-{i}", 1, figures=False))
             runs["direct"].append(direct(path, tmp / f"direct-{i}"))
             runs["direct2"].append(direct(path, tmp / f"direct2-{i}", threads=2))
-        worst, checked = worst_row_difference(path, tmp / "d2-0" / "results.parquet")
-        load_after = load()
+        machine["worst"], machine["checked"] = worst_row_difference(path, tmp / "d2-0" / "results.parquet")
+        machine["load_after"] = load()
+    return runs, machine
+
+
+def figures_of(runs: dict, machine: dict) -> dict:
+    """The benchmark's figures: the best run of each kind (wall and CPU), ratios, the targets met."""
     best = {k: min(v, key=lambda r: r["compute_s"]) for k, v in runs.items()}
     least = {k: min(v, key=lambda r: r["cpu_s"]) for k, v in runs.items()}
     whole = min(runs["dask2"], key=lambda r: r["command_wall_s"])
-    simulated = whole["simulated_s"]
-    n = whole["scenarios"]
+    simulated, n, worst = whole["simulated_s"], whole["scenarios"], machine["worst"]
     cpu_profiles = {name: {k.removesuffix("_cpu_s"): v for k, v in r["profile"].items() if k.endswith("_cpu_s")}
                     for name, r in least.items()}
-    cpu_profile = cpu_profiles["dask2"]
     figures = {
-        "scenarios": n, "simulated_s": simulated, "load_before": load_before, "load_after": load_after,
+        "scenarios": n, "simulated_s": simulated, "load_before": machine["load_before"],
+        "load_after": machine["load_after"],
         "whole_command_s": whole["command_wall_s"], "whole_real_time": simulated / whole["command_wall_s"],
         "whole_phases_s": {k: whole.get(k) for k in ("load_s", "engine_start_s", "warm_s", "compute_s", "finish_s")},
         "compile_s": max(w["compile_s"] for r in runs["dask2"] + runs["dask1"] for w in r.get("warm", [])),
@@ -163,27 +159,30 @@ def main(argv=None) -> int:
         "real_time_per_core_cpu": simulated / least["direct"]["cpu_s"],
         "chunk_cpu_profile_s": cpu_profiles,
         "profile_2_workers_s": best["dask2"]["profile"],
-        "worst_row_difference": worst, "rows_checked": checked,
+        "worst_row_difference": worst, "rows_checked": machine["checked"],
     }
-    met = {"whole": figures["whole_real_time"] >= TARGETS["whole"],
-           "scaling": figures["scaling_1_to_2_workers"] >= TARGETS["scaling"],
-           "overhead": figures["dask_overhead_1_worker"] <= TARGETS["overhead"],
-           "rows": worst <= TARGETS["rows"]}
-    figures["met"] = met
-    Path(args.out).parent.mkdir(parents=True, exist_ok=True)
-    Path(args.out).write_text(json.dumps(figures, indent=2) + "\n", encoding="utf-8")
+    figures["met"] = {"whole": figures["whole_real_time"] >= TARGETS["whole"],
+                      "scaling": figures["scaling_1_to_2_workers"] >= TARGETS["scaling"],
+                      "overhead": figures["dask_overhead_1_worker"] <= TARGETS["overhead"],
+                      "rows": worst <= TARGETS["rows"]}
+    return figures
+
+
+def print_figures(figures: dict, out: str) -> None:
+    met, n, simulated = figures["met"], figures["scenarios"], figures["simulated_s"]
+    compute, worst = figures["compute_s"], figures["worst_row_difference"]
     verdict = lambda ok: "met" if ok else "missed"  # noqa: E731
     phases = ", ".join(f"{k.removesuffix('_s')} {v:.1f} s" for k, v in figures["whole_phases_s"].items() if v is not None)
     prof = "; ".join(f"{name} " + ", ".join(f"{k} {1e3 * v / n:.2f}" for k, v in p.items())
-                     for name, p in cpu_profiles.items())
+                     for name, p in figures["chunk_cpu_profile_s"].items())
     ms = figures["cpu_ms_per_scenario"]
-    print(f"hil-sweep benchmark: {n} scenarios of 5 s ({simulated:,.0f} s simulated); load average {load_before} -> "
-          f"{load_after} on {os.cpu_count()} CPUs")
+    print(f"hil-sweep benchmark: {n} scenarios of 5 s ({simulated:,.0f} s simulated); load average "
+          f"{figures['load_before']} -> {figures['load_after']} on {os.cpu_count()} CPUs")
     print(f"  whole command, 2 workers: {figures['whole_command_s']:.1f} s, {figures['whole_real_time']:,.0f}x real time "
           f"(target >= {TARGETS['whole']:,.0f}x: {verdict(met['whole'])}); phases: {phases}")
-    print(f"  compute phase, wall: direct {best['direct']['compute_s']:.2f} s (batch kernels on 2 threads: "
-          f"{best['direct2']['compute_s']:.2f} s), 1 worker {best['dask1']['compute_s']:.2f} s, "
-          f"2 workers {best['dask2']['compute_s']:.2f} s ({figures['compute_real_time_2_workers']:,.0f}x real time)")
+    print(f"  compute phase, wall: direct {compute['direct']:.2f} s (batch kernels on 2 threads: "
+          f"{compute['direct2']:.2f} s), 1 worker {compute['dask1']:.2f} s, "
+          f"2 workers {compute['dask2']:.2f} s ({figures['compute_real_time_2_workers']:,.0f}x real time)")
     print(f"  1 -> 2 workers, wall: {figures['scaling_1_to_2_workers']:.2f}x (target >= {TARGETS['scaling']}: "
           f"{verdict(met['scaling'])}); CPU-bound estimate {figures['scaling_cpu_bound']:.2f}x")
     print(f"  Dask overhead, wall (1 worker vs direct): {100 * figures['dask_overhead_1_worker']:+.1f} % (target <= 10 %: "
@@ -193,9 +192,22 @@ def main(argv=None) -> int:
           f"({figures['real_time_per_core_cpu']:,.0f}x real time per core)")
     print(f"  CPU per scenario inside the chunks, ms: {prof}")
     print(f"  kernels compiled in {figures['compile_s']:.1f} s at most (0: loaded from the cache); rows vs single runs: "
-          f"worst relative difference {worst:.1e} over every metric of {checked} rows (target <= 1e-12: "
+          f"worst relative difference {worst:.1e} over every metric of {figures['rows_checked']} rows (target <= 1e-12: "
           f"{verdict(met['rows'])})")
-    print(f"  wrote {args.out}")
+    print(f"  wrote {out}")
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(prog="python -m bench.sweep", description=__doc__.split("\n\n")[0])
+    ap.add_argument("--scenarios", type=int, default=1024, help="sweep size (a multiple of 64; default 1024)")
+    ap.add_argument("--repeat", type=int, default=2, help="rounds of the alternating runs (default 2)")
+    ap.add_argument("--out", default="results/sweep-bench.json", help="JSON results (default results/sweep-bench.json)")
+    args = ap.parse_args(argv)
+    os.environ["CI"] = "true"
+    figures = figures_of(*measure(args.scenarios, args.repeat))
+    Path(args.out).parent.mkdir(parents=True, exist_ok=True)
+    Path(args.out).write_text(json.dumps(figures, indent=2) + "\n", encoding="utf-8")
+    print_figures(figures, args.out)
     return 0
 
 

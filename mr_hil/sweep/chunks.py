@@ -79,6 +79,11 @@ def _road(name: str, speed_kmh: float, seed, wheelbase_m: float, duration_s, sin
                      sine_frequency_hz=sine_frequency_hz, wheelbase_m=wheelbase_m)
 
 
+def forget_roads() -> None:
+    """Build every road afresh from here on, as a new worker does (the benchmark's direct runs)."""
+    _road.cache_clear()
+
+
 def road_of(s: Scenario, road_settings: dict):
     if s.road_object is not None:
         return s.road_object
