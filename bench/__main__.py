@@ -17,10 +17,27 @@ import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
+import can
 import numpy as np
+from skfuzzy import control as ctrl
 
 from mr_hil.canbus.bus import free_port
+from mr_hil.canbus.codec import Packer, Parser
+from mr_hil.canbus.port import BusPort
 from mr_hil.cli.progress import Progress
+from mr_hil.controller import law_kernel as lk
+from mr_hil.controller.config import load_calibration
+from mr_hil.controller.fuzzy import build_skfuzzy_system, surface_table
+from mr_hil.controller.laws import make_law
+from mr_hil.controller.runtime import ECU
+from mr_hil.dbc.contract import Contract
+from mr_hil.offline.closed_loop import run_law
+from mr_hil.plant.params import load_parameters
+from mr_hil.plant.reference import radau_reference, rk3_reference
+from mr_hil.plant.roads import make_road
+from mr_hil.plant.simulate import simulate
+from mr_hil.recording import rerun_log
+from mr_hil.recording.rerun_log import ControllerLog
 
 ROOT = Path(__file__).resolve().parent.parent
 
@@ -64,13 +81,6 @@ class Row:
 
 # 1 -----------------------------------------------------------------------------------------
 def fuzzy(quick: bool):
-    from skfuzzy import control as ctrl
-
-    from mr_hil.controller import law_kernel as lk
-    from mr_hil.controller.config import load_calibration
-    from mr_hil.controller.fuzzy import build_skfuzzy_system, surface_table
-    from mr_hil.controller.laws import make_law
-
     system, *_ = build_skfuzzy_system()
     sim = ctrl.ControlSystemSimulation(system)
     rng = np.random.default_rng(0)
@@ -111,11 +121,6 @@ FLOPS_PER_STEP = 633
 
 
 def integrator(quick: bool):
-    from mr_hil.plant.params import load_parameters
-    from mr_hil.plant.reference import radau_reference, rk3_reference
-    from mr_hil.plant.roads import make_road
-    from mr_hil.plant.simulate import simulate
-
     p, road = load_parameters(), make_road("bump1")
     ours = {}
     t_ours = best_of(lambda: ours.setdefault("r", simulate(p, road, damper="mr", voltage_v=0.76)), 5)
@@ -145,11 +150,6 @@ def integrator(quick: bool):
 
 # 3 -----------------------------------------------------------------------------------------
 def offline_loop(quick: bool):
-    from mr_hil.offline.closed_loop import run_law
-    from mr_hil.controller.config import load_calibration
-    from mr_hil.plant.params import load_parameters
-    from mr_hil.plant.roads import make_road
-
     p, cal = load_parameters(), load_calibration()
     road = make_road("bump1")
     single = {}
@@ -271,8 +271,6 @@ def controller_1khz(quick: bool, tmp: Path):
 
 def echo_round_trip(n: int) -> np.ndarray:
     """The baseline: a bare python-can echo (one frame out, one back) on the same virtual bus."""
-    import can
-
     port = next(PORTS)
     code = ("import can\nb=can.Bus(interface='udp_multicast',channel='239.74.163.2',port=%d,hop_limit=0,fd=False)\n"
             "while True:\n m=b.recv()\n if m.arbitration_id==0x7F0: b.send(can.Message(arbitration_id=0x7F1,data=m.data,"
@@ -317,9 +315,6 @@ def lockstep(quick: bool, tmp: Path):
 
 # 7 -----------------------------------------------------------------------------------------
 def codec(quick: bool):
-    from mr_hil.canbus.codec import Packer, Parser
-    from mr_hil.dbc.contract import Contract
-
     contract = Contract()
     db = contract.db
     per_tick = [f"BodySensor_{c}" for c in ("FL", "FR", "RL", "RR")] + [f"DamperCmd_{c}" for c in ("FL", "FR", "RL", "RR")]
@@ -355,15 +350,6 @@ def codec(quick: bool):
 
 def rerun_cost(quick: bool):
     """Per-tick cost of the controller's rerun logging on the loop thread, with and without (in process)."""
-    from mr_hil.controller.config import load_calibration
-    from mr_hil.controller.laws import make_law
-    from mr_hil.controller.runtime import ECU
-    from mr_hil.canbus.codec import Packer
-    from mr_hil.dbc.contract import Contract
-    from mr_hil.canbus.port import BusPort
-    from mr_hil.recording import rerun_log
-    from mr_hil.recording.rerun_log import ControllerLog
-
     class Inbox:
         def __init__(self):
             self.frames = []
@@ -373,8 +359,6 @@ def rerun_cost(quick: bool):
 
         def send(self, msg):
             pass
-
-    import can
 
     contract, cal = Contract(), load_calibration()
     bus = Inbox()

@@ -1,4 +1,4 @@
-"""`python -m recording.cost`: what recording costs a real-time loop, measured.
+"""`python -m bench.recording`: what recording costs a real-time loop, measured.
 
 A 1 kHz loop on absolute deadlines (as the plant's) does a fixed amount of numerical work per
 step and hands PlantLog a window of 100 steps every 100 steps; a 500 Hz loop (as the ECU's)
@@ -17,10 +17,13 @@ from pathlib import Path
 
 import numpy as np
 
+from mr_hil.plant.params import load_parameters
+from mr_hil.plant.roads import make_road
+from mr_hil.recording import rerun_log
+from mr_hil.recording.rerun_log import PLANT_LAYOUT, PLANT_OPTIONAL
+
 
 def _signals(n: int, k0: int, dt: float) -> tuple[np.ndarray, dict]:
-    from mr_hil.recording.rerun_log import PLANT_LAYOUT, PLANT_OPTIONAL
-
     t = (k0 + np.arange(n)) * dt
     s = np.sin(2 * np.pi * t)[:, None]
     return t, {p: np.repeat(s, w, axis=1) * 0.01 for p, w in PLANT_LAYOUT.items() if p not in PLANT_OPTIONAL}
@@ -33,8 +36,6 @@ def _work(x: np.ndarray, reps: int) -> np.ndarray:
 
 
 def run_loop(kind: str, record: bool, seconds: float, out: Path) -> dict:
-    from mr_hil.recording import rerun_log
-
     rate = 1000.0 if kind == "plant" else 500.0
     dt, n = 1 / rate, int(seconds * rate)
     log = None
@@ -43,9 +44,6 @@ def run_loop(kind: str, record: bool, seconds: float, out: Path) -> dict:
                                   recording_id=None, bind="127.0.0.1", vertical_scale=4.0, dt=dt, duration=seconds)
         session = rerun_log.start(args, f"cost-{kind}")
         if kind == "plant":
-            from mr_hil.plant.params import load_parameters
-            from mr_hil.plant.roads import make_road
-
             p = load_parameters()
             road = make_road("bump1", speed_kmh=p.speed_kmh, duration_s=seconds, seed=None, sine_amplitude_m=0.01,
                              sine_frequency_hz=1.0, wheelbase_m=p.wheelbase_m)
@@ -88,7 +86,7 @@ def run_loop(kind: str, record: bool, seconds: float, out: Path) -> dict:
 
 
 def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(prog="python -m recording.cost", description=__doc__.split("\n")[0])
+    ap = argparse.ArgumentParser(prog="python -m bench.recording", description=__doc__.split("\n")[0])
     ap.add_argument("--seconds", type=float, default=5.0, help="length of each loop run (default 5)")
     ap.add_argument("--rounds", type=int, default=3, help="alternating rounds without and with recording (default 3)")
     ap.add_argument("--fifo", type=int, metavar="PRIO", default=None,

@@ -126,7 +126,7 @@ def _columns(folder: Path, names: list[str]) -> dict | None:
     for kind in ("csv", "parquet"):
         path = folder / f"timeseries.{kind}"
         if path.exists():
-            if kind == "csv":
+            if kind == "csv":  # lazy, as below: pyarrow costs 0.15 s at start-up; hil-test --help must not wait
                 from pyarrow import csv
 
                 table = csv.read_csv(path, convert_options=csv.ConvertOptions(include_columns=names))
@@ -142,7 +142,7 @@ def plot_case(result) -> Path | None:
     """DIR/<case>/figure.png: body heave of the case against its references, and its damper voltages.
     None without matplotlib (the report's extra: pip install 'mr-suspension-hil[report]')."""
     try:
-        import matplotlib
+        import matplotlib  # lazy: an optional extra, 0.2 s at start-up
     except ImportError:
         return None
     matplotlib.use("Agg")

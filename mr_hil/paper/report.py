@@ -124,7 +124,7 @@ def write_metrics(rows, out: Path) -> None:
 def figure(rows: int, cols: int, *, figsize, margins, **subplot_kw):
     """A figure and its axes without pyplot (no GUI backend, nothing global) and with fixed margins
     (left, right, bottom, top): tight_layout measured every text of every figure, half the report's time."""
-    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.backends.backend_agg import FigureCanvasAgg  # lazy: an optional extra, 0.2 s at start-up
     from matplotlib.figure import Figure
 
     fig = Figure(figsize=figsize)
@@ -187,7 +187,7 @@ def frequency_response(params, cal, tuned_cal, rate_hz, progress, extra_laws=())
 
 
 def write_frequency(results, out: Path) -> str:
-    import matplotlib
+    import matplotlib  # lazy: an optional extra, 0.2 s at start-up
 
     labels = list(results)
     freqs = results[labels[0]]["frequency_hz"]

@@ -4,7 +4,8 @@ A chunk holds scenarios that can share a batch: the same law, the same duration 
 voltage maps (the only calibration values that are not numbers); everything else (car, speed,
 road, seed, gains, the ECU's damper model) differs freely per scenario, since each scenario of
 a batch gives exactly its single run. The functions here run on Dask workers as well as in the
-calling process; they import the numerical code only when called.
+calling process; they import the numerical code only when called (hil-sweep imports this module:
+its --help and a refused sweep file must not wait for numpy and numba).
 """
 
 from __future__ import annotations
@@ -73,7 +74,7 @@ def plan_chunks(sweep: Sweep, scenarios: list[Scenario], size: int) -> list[Chun
 def _road(name: str, speed_kmh: float, seed, wheelbase_m: float, duration_s, sine_amplitude_m, sine_frequency_hz):
     """A built-in road as plant-emulator builds it (same arguments); shared by the scenarios that
     drive it (a worker keeps the last few: the laws of a sweep drive the same roads)."""
-    from mr_hil.plant.roads import make_road
+    from mr_hil.plant.roads import make_road  # lazy (numpy): see the module's docstring
 
     return make_road(name, speed_kmh=speed_kmh, duration_s=duration_s, seed=seed, sine_amplitude_m=sine_amplitude_m,
                      sine_frequency_hz=sine_frequency_hz, wheelbase_m=wheelbase_m)
@@ -93,7 +94,7 @@ def road_of(s: Scenario, road_settings: dict):
 
 def stacked_calibration(cals: list):
     """One Calibration for a batch: every number a (B, 1) array, one row per scenario."""
-    import numpy as np
+    import numpy as np  # lazy: see the module's docstring
 
     first = cals[0]
     changes = {}
@@ -127,8 +128,9 @@ def flat_metrics(metrics: dict, prefix: str = "") -> dict:
 
 def run_batch(chunk: Chunk, roads: list):
     """The chunk's scenarios as one batch run (RunResult), exactly as their single runs."""
-    from mr_hil.offline.closed_loop import run_law
+    # lazy: the kernels load numba (0.3 s); hil-sweep --help must not wait
     from mr_hil.controller.laws import make_law
+    from mr_hil.offline.closed_loop import run_law
     from mr_hil.plant.simulate import simulate
 
     params = [s.params for s in chunk.scenarios]
@@ -164,17 +166,17 @@ def run_chunk(chunk: Chunk, threads: int = 1) -> ChunkResult:
 
 def warm_kernels() -> dict:
     """Compile (first use on a machine) or load every kernel a chunk calls; how long that took."""
+    # lazy: the kernels load numba (0.3 s); hil-sweep --help must not wait
     from mr_hil import jit
+    from mr_hil.controller.config import load_calibration
     from mr_hil.offline import closed_loop
     from mr_hil.plant import simulate
+    from mr_hil.plant.params import load_parameters
+    from mr_hil.plant.roads import make_road
 
     def calls():
         closed_loop.warm()
         simulate.warm()
-        from mr_hil.controller.config import load_calibration
-        from mr_hil.plant.params import load_parameters
-        from mr_hil.plant.roads import make_road
-
         p = load_parameters()
         road = make_road("bump1", duration_s=0.01, wheelbase_m=p.wheelbase_m)
         closed_loop.run_law(p, road, "pid", load_calibration(), duration_s=0.004)[0].metrics()  # metrics' kernels

@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import contextlib
 import json
+import logging
 import os
 import shutil
 import signal
@@ -88,8 +89,6 @@ def default_workers() -> int:
 def _silence_distributed_logs() -> None:
     """Stopping on purpose: the scheduler and workers need not report, at any level, the comms that
     the stop closes under them."""
-    import logging
-
     for name in ["distributed", *(n for n in logging.root.manager.loggerDict if n.startswith("distributed."))]:
         logging.getLogger(name).setLevel(logging.CRITICAL + 1)
 
@@ -119,9 +118,7 @@ class Engine:
         self.cluster = self.client = None
 
     def __enter__(self) -> "Engine":
-        import logging
-
-        from distributed import Client, LocalCluster
+        from distributed import Client, LocalCluster  # lazy: dask and distributed cost a second at start-up
 
         if self.scheduler:  # the connect timeout is dask's (distributed.comm.timeouts.connect)
             try:
@@ -129,7 +126,7 @@ class Engine:
             except (OSError, ValueError) as exc:  # unreachable, or not an address
                 raise ClusterUnavailable(f"cannot reach the Dask scheduler at {self.scheduler}: {exc}") from None
         else:
-            import dask
+            import dask  # lazy: as distributed
 
             dashboard = None if self.dashboard_port is None else f"127.0.0.1:{self.dashboard_port}"
             # Dask fixes glibc's trim threshold in its workers, which also stops glibc adapting its mmap

@@ -98,7 +98,7 @@ def summary_markdown(sweep: Sweep, table: pa.Table, complete: bool, facts: list[
 
 def box_plots(sweep: Sweep, table: pa.Table, out_dir: Path) -> list[Path]:
     """figures/<metric>.png: one panel per road, one box per law of its ratio to passive."""
-    import matplotlib
+    import matplotlib  # lazy: an optional extra (ImportError: no figures), 0.2 s at start-up
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
