@@ -22,10 +22,10 @@ import shutil
 import signal
 import sys
 import time
+from collections.abc import Callable
 from contextlib import redirect_stderr, redirect_stdout
 from dataclasses import dataclass, field
 from pathlib import Path
-from collections.abc import Callable
 
 from mr_hil.canbus.bus import BusError, bus_config, describe, free_port
 from mr_hil.controller.config import SCHEMA

@@ -7,8 +7,8 @@ import sys
 from pathlib import Path
 
 from mr_hil.campaign.file import MODES, CampaignError, load_campaign
-from mr_hil.campaign.runner import EXIT_INVALID, BusChoice, CaseRunner, RunOptions, check_folders, check_options, \
-    run_campaign, selected
+from mr_hil.campaign.runner import (EXIT_INVALID, BusChoice, CaseRunner, RunOptions, check_folders, check_options,
+                                    run_campaign, selected)
 from mr_hil.canbus.bus import add_bus_arguments
 from mr_hil.cli.options import positive_float
 from mr_hil.cli.plant_emulator import main as plant_main

@@ -20,9 +20,9 @@ import signal
 import sys
 import threading
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
-from collections.abc import Callable
 
 from .chunks import chunk_size, plan_chunks, run_chunk, warm_kernels
 from .file import PASSIVE, Scenario, Sweep, SweepError
