@@ -320,7 +320,7 @@ def test_the_papers_claims_and_the_verdicts_this_bench_measures(tmp_path, capsys
 
 
 def test_values_reach_the_command_line_exactly():
-    from mr_hil.cli.plant_emulator import override
+    from mr_hil.cli.options import override
 
     for value in (1300.0, 1e-05, 2.5e6, 0.1 + 0.2, 7, [25.0, 25.0, 30.5, 25.0], "one-sided", 'a "quoted" one'):
         assert override(f"a.b={toml_value(value)}") == ("a.b", value)

@@ -14,7 +14,7 @@ from pathlib import Path
 
 from mr_hil import __version__
 
-from .options import override, positive_float
+from .options import calibration_override, positive_float
 
 MAX_RATE_HZ = 1000.0
 LAW_NAMES = ("passive-mr", "pid", "fuzzy", "skyhook", "skyhook-onoff", "groundhook", "sh-add")
@@ -67,7 +67,7 @@ def build_parser() -> argparse.ArgumentParser:
                          "250 Hz with --key); above it the contract needs --bus-load-limit raised (1000 Hz needs "
                          "67.6 %%; a virtual bus has no wire)")
     ap.add_argument("--calibration", metavar="FILE", default=None, help="ECU calibration (TOML; default: shipped)")
-    ap.add_argument("--set", dest="overrides", type=override("pid.p_v_per_m=50"), action="append", metavar="SECTION.KEY=VALUE",
+    ap.add_argument("--set", dest="overrides", type=calibration_override, action="append", metavar="SECTION.KEY=VALUE",
                     default=None, help="override one key of the calibration, checked like the file (repeatable), "
                                        "e.g. --set pid.p_v_per_m=50 --set pid.voltage_map=one-sided")
     ap.add_argument("--dbc", metavar="FILE", default=None,

@@ -38,16 +38,20 @@ def positive_int(text: str) -> int:
     return value
 
 
-def override(example: str):
-    """An argparse type for --set SECTION.KEY=VALUE -> ("section.key", value); VALUE is read as TOML,
-    else taken as text; the key and the value are checked where the file is loaded."""
+def _override(text: str, example: str) -> tuple[str, object]:
+    key, sep, value = text.partition("=")
+    key = key.strip()
+    if not sep or "." not in key:
+        raise argparse.ArgumentTypeError(f"{text!r}: expected SECTION.KEY=VALUE, e.g. {example}")
+    return key, parse_value(value)
 
-    def parse(text: str) -> tuple[str, object]:
-        key, sep, value = text.partition("=")
-        key = key.strip()
-        if not sep or "." not in key:
-            raise argparse.ArgumentTypeError(f"{text!r}: expected SECTION.KEY=VALUE, e.g. {example}")
-        return key, parse_value(value)
 
-    parse.__name__ = "SECTION.KEY=VALUE"  # what argparse names in its error message
-    return parse
+def override(text: str) -> tuple[str, object]:
+    """--set SECTION.KEY=VALUE of the car's parameters -> ("section.key", value); VALUE is read as
+    TOML (1300, [30, 30, 30, 30], "abs"), else taken as text; checked where the file is loaded."""
+    return _override(text, "body.mass_kg=1300")
+
+
+def calibration_override(text: str) -> tuple[str, object]:
+    """--set SECTION.KEY=VALUE of the ECU's calibration, as `override`."""
+    return _override(text, "pid.p_v_per_m=50")

@@ -22,7 +22,7 @@ from pathlib import Path
 
 from mr_hil import __version__
 
-from .options import nonnegative_float, override, positive_float
+from .options import calibration_override, nonnegative_float, override, positive_float
 from mr_hil.plant.faults import HELP as FAULTS_HELP
 
 DEFAULT_DT_S = 1e-3
@@ -125,10 +125,10 @@ def build_parser() -> argparse.ArgumentParser:
                     help="sine road frequency in Hz (default 1)")
     ap.add_argument("--params", metavar="FILE", default=None,
                     help="parameter file (TOML; default: the shipped Table 1 file, parameters.toml)")
-    ap.add_argument("--set", dest="overrides", type=override("body.mass_kg=1300"), action="append", metavar="SECTION.KEY=VALUE",
+    ap.add_argument("--set", dest="overrides", type=override, action="append", metavar="SECTION.KEY=VALUE",
                     default=None, help="override one key of the parameter file, checked like the file (repeatable), "
                                        "e.g. --set body.mass_kg=1300 --set corners.wheel_mass_kg=[30,30,30,30]")
-    ap.add_argument("--set-calibration", dest="calibration_overrides", type=override("pid.p_v_per_m=50"), action="append",
+    ap.add_argument("--set-calibration", dest="calibration_overrides", type=calibration_override, action="append",
                     metavar="SECTION.KEY=VALUE", default=None,
                     help="with --law: override one key of the calibration file (repeatable), e.g. pid.p_v_per_m=50")
     ap.add_argument("--out", metavar="DIR", default=None, help="output folder (default results/ROAD-WHAT)")
