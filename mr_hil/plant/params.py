@@ -9,19 +9,15 @@ campaigns and sweeps go through the same checks.
 
 from __future__ import annotations
 
-import difflib
-import math
-import sys
 from dataclasses import dataclass, field, fields
 from importlib import resources
 from pathlib import Path
 
 import numpy as np
 
-if sys.version_info >= (3, 11):
-    import tomllib
-else:  # pragma: no cover - Python 3.10
-    import tomli as tomllib
+from mr_hil.settings import read_toml
+from mr_hil.settings.kinds import Number, PerCorner
+from mr_hil.settings.schema import Key, Sections
 
 DEFAULT_PARAMETERS = resources.files("mr_hil.plant") / "data" / "parameters.toml"
 CORNERS = ("FL", "FR", "RL", "RR")
@@ -105,139 +101,45 @@ class CarParameters:
         return CarParameters(**values)
 
 
-POSITIVE, NONNEGATIVE, PER_CORNER = "positive", "zero or positive", "per corner"
+POSITIVE = Number(0.0, strict=True, what="positive")
+NONNEGATIVE = Number(0.0, what="zero or positive")
+PER_CORNER = PerCorner(POSITIVE)
 
 # Every key a parameter file may hold: section -> key -> what it must be. Anything else is an
 # error (a typo must never give a different car without a word).
-SCHEMA: dict[str, dict[str, str]] = {
-    "body": {"mass_kg": POSITIVE, "pitch_inertia_kg_m2": POSITIVE, "roll_inertia_kg_m2": POSITIVE},
-    "geometry": {"a_m": POSITIVE, "b_m": POSITIVE, "c_m": POSITIVE, "d_m": POSITIVE},
-    "corners": {"wheel_mass_kg": PER_CORNER, "tyre_stiffness_n_per_m": PER_CORNER,
-                "spring_stiffness_n_per_m": PER_CORNER, "passive_damping_n_s_per_m": PER_CORNER},
-    "lugre": {"sigma_a_n_per_m": NONNEGATIVE, "sigma_0_n_per_m_v": NONNEGATIVE, "sigma_1_n_s_per_m": NONNEGATIVE,
-              "sigma_2_n_s_per_m": NONNEGATIVE, "sigma_b_n_s_per_m_v": POSITIVE, "a0_per_m": POSITIVE,
-              "voltage_max_v": POSITIVE},
-    "vehicle": {"speed_kmh": POSITIVE, "gravity_m_per_s2": POSITIVE},
-}
-DEFAULTS = {("vehicle", "speed_kmh"): 10.0, ("vehicle", "gravity_m_per_s2"): 9.81}  # optional keys
-OPTIONAL_SECTIONS = {s for s, _ in DEFAULTS}
-DOTTED = tuple(f"{s}.{k}" for s, keys in SCHEMA.items() for k in keys)
-
-
-def _closest(name: str, candidates) -> str | None:
-    match = difflib.get_close_matches(name, list(candidates), n=1, cutoff=0.6)
-    return match[0] if match else None
-
-
-def _near_dotted(name: str) -> str | None:
-    """The valid "section.key" closest to `name`; for a known key in the wrong section, that key."""
-    key = name.rpartition(".")[2]
-    same_key = [d for d in DOTTED if d.endswith("." + key)]
-    return same_key[0] if len(same_key) == 1 else _closest(name, DOTTED)
-
-
-def _file_tables(data: dict, where: str) -> dict:
-    """The file's sections, every section and key known (else the error names the closest)."""
-    for section, table in data.items():
-        if not isinstance(table, dict):
-            near = _near_dotted(section)
-            hint = "; did you mean [{}] {}?".format(*near.split(".")) if near else ""
-            raise ParameterError(f"{where}: {section}: unknown key outside any section{hint}")
-        if section not in SCHEMA:
-            near = _closest(section, SCHEMA)
-            hint = f"did you mean [{near}]?" if near else "allowed: " + ", ".join(f"[{s}]" for s in SCHEMA)
-            raise ParameterError(f"{where}: [{section}]: unknown section; {hint}")
-        for key in table:
-            if key not in SCHEMA[section]:
-                near = _near_dotted(f"{section}.{key}")
-                hint = "did you mean [{}] {}?".format(*near.split(".")) if near else \
-                    "allowed: " + ", ".join(SCHEMA[section])
-                raise ParameterError(f"{where}: [{section}] {key}: unknown key; {hint}")
-    return data
-
-
-def _override_tables(overrides) -> dict:
-    """Dotted "section.key" overrides as tables, every name known (else the error names the closest)."""
-    tables: dict = {}
-    for name, value in dict(overrides or {}).items():
-        section, _, key = str(name).partition(".")
-        if section not in SCHEMA or key not in SCHEMA[section]:
-            near = _near_dotted(str(name))
-            hint = f"did you mean '{near}'?" if near else "allowed: " + ", ".join(DOTTED)
-            raise ParameterError(f"parameter override '{name}': unknown key; {hint}")
-        tables.setdefault(section, {})[key] = list(value) if isinstance(value, (tuple, np.ndarray)) else value
-    return tables
-
-
-def _checked(value, kind: str, label: str) -> float:
-    if isinstance(value, bool) or not isinstance(value, (int, float)):
-        raise ParameterError(f"{label} = {value!r} is not a number")
-    if not math.isfinite(value):
-        raise ParameterError(f"{label} = {value!r} is not finite")
-    if value < 0 or (value == 0 and kind == POSITIVE):
-        raise ParameterError(f"{label} = {value!r} must be {kind}")
-    return float(value)
-
-
-def _values(data: dict, where: str, overrides) -> dict:
-    """(section, key) -> validated value, from the file with the overrides applied."""
-    file_tables = _file_tables(data, where)
-    over = _override_tables(overrides)
-    out = {}
-    for section, keys in SCHEMA.items():
-        if section not in OPTIONAL_SECTIONS and section not in file_tables and section not in over:
-            raise ParameterError(f"{where}: missing section [{section}]")
-        for key, kind in keys.items():
-            if key in over.get(section, {}):
-                value, label = over[section][key], f"parameter override '{section}.{key}'"
-            elif key in file_tables.get(section, {}):
-                value, label = file_tables[section][key], f"{where}: [{section}] {key}"
-            elif (section, key) in DEFAULTS:
-                out[section, key] = DEFAULTS[section, key]
-                continue
-            else:
-                raise ParameterError(f"{where}: missing [{section}] {key}")
-            if kind == PER_CORNER:
-                if not isinstance(value, list) or len(value) != 4:
-                    raise ParameterError(f"{label} must be a list of 4 numbers ({', '.join(CORNERS)})")
-                out[section, key] = np.array([_checked(v, POSITIVE, f"{label}[{i}]") for i, v in enumerate(value)])
-            else:
-                out[section, key] = _checked(value, kind, label)
-    return out
+SCHEMA = Sections({
+    "body": {"mass_kg": Key(POSITIVE), "pitch_inertia_kg_m2": Key(POSITIVE), "roll_inertia_kg_m2": Key(POSITIVE)},
+    "geometry": {"a_m": Key(POSITIVE), "b_m": Key(POSITIVE), "c_m": Key(POSITIVE), "d_m": Key(POSITIVE)},
+    "corners": {"wheel_mass_kg": Key(PER_CORNER), "tyre_stiffness_n_per_m": Key(PER_CORNER),
+                "spring_stiffness_n_per_m": Key(PER_CORNER), "passive_damping_n_s_per_m": Key(PER_CORNER)},
+    "lugre": {"sigma_a_n_per_m": Key(NONNEGATIVE), "sigma_0_n_per_m_v": Key(NONNEGATIVE),
+              "sigma_1_n_s_per_m": Key(NONNEGATIVE), "sigma_2_n_s_per_m": Key(NONNEGATIVE),
+              "sigma_b_n_s_per_m_v": Key(POSITIVE), "a0_per_m": Key(POSITIVE), "voltage_max_v": Key(POSITIVE)},
+    "vehicle": {"speed_kmh": Key(POSITIVE, 10.0), "gravity_m_per_s2": Key(POSITIVE, 9.81)},
+}, overrides_of="parameter")
 
 
 def load_parameters(path: str | Path | None = None, overrides: dict | None = None) -> CarParameters:
     """Load and validate a parameter file (default: the shipped Table 1 file).
 
     `overrides` maps dotted "section.key" names of the file to values, e.g.
-    {"body.mass_kg": 1300.0, "corners.wheel_mass_kg": [30, 30, 30, 30]}; they are checked like
+    {"body.mass_kg": 1300.0, "corners.wheel_mass_kg": [30, 30, 30, 31]}; they are checked like
     the file's own values (unknown names are refused with the closest valid one).
     """
-    source = DEFAULT_PARAMETERS if path is None else Path(path)
     where = str(path) if path is not None else "parameters.toml (shipped)"
-    try:
-        data = tomllib.loads(source.read_text(encoding="utf-8"))
-    except FileNotFoundError:
-        raise ParameterError(f"{where}: no such parameter file") from None
-    except tomllib.TOMLDecodeError as exc:
-        raise ParameterError(f"{where}: not valid TOML: {exc}") from None
-    v = _values(data, where, overrides)
-    lugre = LuGre(
-        sigma_a=v["lugre", "sigma_a_n_per_m"], sigma_0=v["lugre", "sigma_0_n_per_m_v"],
-        sigma_1=v["lugre", "sigma_1_n_s_per_m"], sigma_2=v["lugre", "sigma_2_n_s_per_m"],
-        sigma_b=v["lugre", "sigma_b_n_s_per_m_v"], a0=v["lugre", "a0_per_m"], voltage_max_v=v["lugre", "voltage_max_v"],
-    )
+    data = read_toml(DEFAULT_PARAMETERS if path is None else Path(path), where, ParameterError, "parameter file")
+    v = SCHEMA.read(data, where, overrides, ParameterError)
+    body, geometry, corners, lugre, vehicle = (v[s] for s in ("body", "geometry", "corners", "lugre", "vehicle"))
     return CarParameters(
-        body_mass_kg=v["body", "mass_kg"],
-        pitch_inertia_kg_m2=v["body", "pitch_inertia_kg_m2"],
-        roll_inertia_kg_m2=v["body", "roll_inertia_kg_m2"],
-        a_m=v["geometry", "a_m"], b_m=v["geometry", "b_m"], c_m=v["geometry", "c_m"], d_m=v["geometry", "d_m"],
-        wheel_mass_kg=v["corners", "wheel_mass_kg"],
-        tyre_stiffness_n_per_m=v["corners", "tyre_stiffness_n_per_m"],
-        spring_stiffness_n_per_m=v["corners", "spring_stiffness_n_per_m"],
-        passive_damping_n_s_per_m=v["corners", "passive_damping_n_s_per_m"],
-        lugre=lugre,
-        speed_kmh=v["vehicle", "speed_kmh"],
-        gravity_m_per_s2=v["vehicle", "gravity_m_per_s2"],
+        body_mass_kg=body["mass_kg"],
+        pitch_inertia_kg_m2=body["pitch_inertia_kg_m2"],
+        roll_inertia_kg_m2=body["roll_inertia_kg_m2"],
+        **{k: geometry[k] for k in ("a_m", "b_m", "c_m", "d_m")},
+        **{k: np.array(corners[k]) for k in corners},
+        lugre=LuGre(sigma_a=lugre["sigma_a_n_per_m"], sigma_0=lugre["sigma_0_n_per_m_v"],
+                    sigma_1=lugre["sigma_1_n_s_per_m"], sigma_2=lugre["sigma_2_n_s_per_m"],
+                    sigma_b=lugre["sigma_b_n_s_per_m_v"], a0=lugre["a0_per_m"], voltage_max_v=lugre["voltage_max_v"]),
+        speed_kmh=vehicle["speed_kmh"],
+        gravity_m_per_s2=vehicle["gravity_m_per_s2"],
         source=where + (f" with overrides {dict(overrides)}" if overrides else ""),
     )

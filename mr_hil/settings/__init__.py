@@ -1,9 +1,12 @@
-"""Settings files: one way to read a TOML file and to name what is wrong in it.
+"""Settings files: one way to read a TOML file, check it against a declared schema and name what
+is wrong in it.
 
 Every settings file of the bench (the car's parameters, the ECU's calibration, campaigns,
-sweeps) is read by `read_toml`, and every unknown name is answered with the closest valid one
-(`did_you_mean`). Dotted names ("body.mass_kg") and nested tables ({body = {mass_kg = ...}})
-are one thing (`flatten`); `--set SECTION.KEY=VALUE` values are TOML (`parse_value`).
+sweeps) is read by `read_toml` and checked against a schema declared once (`mr_hil.settings.schema`: `Sections` for files of
+[section] tables, `Table` for one flat table, `kinds` for what a value must be). Every unknown
+name is answered with the closest valid one (`did_you_mean`). Dotted names ("body.mass_kg") and
+nested tables ({body = {mass_kg = ...}}) are one thing (`flatten`); `--set SECTION.KEY=VALUE`
+values are TOML (`parse_value`).
 """
 
 from __future__ import annotations
@@ -20,11 +23,14 @@ else:  # pragma: no cover - Python 3.10
 TOMLDecodeError = tomllib.TOMLDecodeError
 
 
-def read_toml(path, where: str, error: type[Exception], what: str = "settings file") -> dict:
-    """The TOML file at `path` as a dict; `error(message)` naming `where` when it is missing, not
-    text or not TOML."""
+class Invalid(ValueError):
+    """A value or name a schema refuses; the message names where and what is allowed."""
+
+
+def read_text(path, where: str, error: type[Exception], what: str = "settings file") -> str:
+    """The text of the file at `path`; `error(message)` naming `where` when it is missing or not text."""
     try:
-        text = Path(str(path)).read_text(encoding="utf-8") if not hasattr(path, "read_text") else \
+        return Path(str(path)).read_text(encoding="utf-8") if not hasattr(path, "read_text") else \
             path.read_text(encoding="utf-8")
     except FileNotFoundError:
         raise error(f"{where}: no such {what}") from None
@@ -34,7 +40,12 @@ def read_toml(path, where: str, error: type[Exception], what: str = "settings fi
         raise error(f"{where}: not a text file (a {what} is TOML text)") from None
     except OSError as exc:
         raise error(f"{where}: cannot read it ({exc.strerror})") from None
-    return parse_toml(text, where, error)
+
+
+def read_toml(path, where: str, error: type[Exception], what: str = "settings file") -> dict:
+    """The TOML file at `path` as a dict; `error(message)` naming `where` when it is missing, not
+    text or not TOML."""
+    return parse_toml(read_text(path, where, error, what), where, error)
 
 
 def parse_toml(text: str, where: str, error: type[Exception]) -> dict:
@@ -74,3 +85,4 @@ def parse_value(text: str):
         return tomllib.loads(f"v = {text}")["v"]
     except tomllib.TOMLDecodeError:
         return text.strip()
+
