@@ -11,7 +11,7 @@ from dataclasses import dataclass, field, replace
 from importlib import resources
 from pathlib import Path
 
-from mr_hil.settings import read_toml
+from mr_hil.settings import flatten, read_toml
 from mr_hil.settings.kinds import Choice, Number
 from mr_hil.settings.schema import Key, Sections
 
@@ -84,6 +84,17 @@ SCHEMA = {
     "sh_add": {"alpha_rad_s": POSITIVE},
 }
 CALIBRATION = Sections(SCHEMA, overrides_of="calibration")
+# Calibration's fields: which key of the file each one holds
+CALIBRATION_KEYS = {
+    "voltage_max_v": "limits.voltage_max_v", "failsafe_voltage_v": "limits.failsafe_voltage_v",
+    "passive_mr_voltage_v": "passive_mr.voltage_v",
+    "pid_p": "pid.p_v_per_m", "pid_i": "pid.i_v_per_m_s", "pid_d": "pid.d_v_s_per_m", "pid_voltage_map": "pid.voltage_map",
+    "fuzzy_ke": "fuzzy.ke_per_m", "fuzzy_kde": "fuzzy.kde_s_per_m", "fuzzy_kf": "fuzzy.kf_v",
+    "fuzzy_voltage_map": "fuzzy.voltage_map",
+    "c_sky": "skyhook.c_sky_n_s_per_m", "c_ground": "groundhook.c_ground_n_s_per_m", "sh_add_alpha_rad_s": "sh_add.alpha_rad_s",
+}
+DAMPER_KEYS = {"sigma_a": "sigma_a_n_per_m", "sigma_0": "sigma_0_n_per_m_v", "sigma_1": "sigma_1_n_s_per_m",
+               "sigma_2": "sigma_2_n_s_per_m", "sigma_b": "sigma_b_n_s_per_m_v", "a0": "a0_per_m"}  # [damper_model]
 
 
 def load_calibration(path: str | Path | None = None, overrides: dict | None = None,
@@ -99,25 +110,10 @@ def load_calibration(path: str | Path | None = None, overrides: dict | None = No
     data = read_toml(DEFAULT_CALIBRATION if path is None else Path(path), where, CalibrationError, "calibration file")
     laws = {s: {k: Key(LAW_NUMBER, d) for k, d in keys.items()} for s, keys in (extra or {}).items()}
     v = CALIBRATION.with_sections(laws).read(data, where, overrides, CalibrationError)
-    damper = v["damper_model"]
+    flat = flatten(v)
     cal = Calibration(
-        voltage_max_v=v["limits"]["voltage_max_v"],
-        failsafe_voltage_v=v["limits"]["failsafe_voltage_v"],
-        damper=DamperModel(sigma_a=damper["sigma_a_n_per_m"], sigma_0=damper["sigma_0_n_per_m_v"],
-                           sigma_1=damper["sigma_1_n_s_per_m"], sigma_2=damper["sigma_2_n_s_per_m"],
-                           sigma_b=damper["sigma_b_n_s_per_m_v"], a0=damper["a0_per_m"]),
-        passive_mr_voltage_v=v["passive_mr"]["voltage_v"],
-        pid_p=v["pid"]["p_v_per_m"],
-        pid_i=v["pid"]["i_v_per_m_s"],
-        pid_d=v["pid"]["d_v_s_per_m"],
-        pid_voltage_map=v["pid"]["voltage_map"],
-        fuzzy_ke=v["fuzzy"]["ke_per_m"],
-        fuzzy_kde=v["fuzzy"]["kde_s_per_m"],
-        fuzzy_kf=v["fuzzy"]["kf_v"],
-        fuzzy_voltage_map=v["fuzzy"]["voltage_map"],
-        c_sky=v["skyhook"]["c_sky_n_s_per_m"],
-        c_ground=v["groundhook"]["c_ground_n_s_per_m"],
-        sh_add_alpha_rad_s=v["sh_add"]["alpha_rad_s"],
+        damper=DamperModel(**{name: flat[f"damper_model.{key}"] for name, key in DAMPER_KEYS.items()}),
+        **{name: flat[dotted] for name, dotted in CALIBRATION_KEYS.items()},
         source=where + (f" with overrides {dict(overrides)}" if overrides else ""),
         extra={section: v[section] for section in laws},
     )
