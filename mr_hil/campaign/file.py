@@ -32,25 +32,19 @@ metrics a run reports); a bad file is refused with one line naming the key (Camp
 
 from __future__ import annotations
 
-import difflib
-import math
 import re
-import sys
 from dataclasses import dataclass
 from pathlib import Path
 
-if sys.version_info >= (3, 11):
-    import tomllib
-else:  # pragma: no cover - Python 3.10
-    import tomli as tomllib
+from mr_hil.controller.config import CalibrationError, load_calibration
+from mr_hil.plant.faults import parse_faults
+from mr_hil.settings import Invalid, closest, read_toml
+from mr_hil.settings.kinds import Choice, DottedTable, Number, Text, Whole
+from mr_hil.settings.schema import Key, Table
 
 MODES = ("lockstep", "realtime", "offline")
 EXTERNAL = "external"  # an ECU already on the bus, not started by hil-test
 PASSIVE = "passive"  # the passive car (viscous dampers), the usual reference
-TOP_KEYS = ("campaign", "case")
-CAMPAIGN_KEYS = ("name", "mode", "law", "rate_hz")
-CASE_KEYS = ("name", "road", "speed_kmh", "duration_s", "seed", "law", "fault", "params", "calibration", "expect")
-EXPECT_KEYS = ("metric", "min", "max", "relative_to")
 MAX_RATE_HZ = 1000.0  # the controller's own limit
 
 
@@ -122,64 +116,28 @@ def folder_name(case_name: str) -> str:
     return re.sub(r"[^a-z0-9]+", "-", case_name.lower()).strip("-") or "case"
 
 
-def _closest(name: str, allowed) -> str:
-    near = difflib.get_close_matches(str(name), list(allowed), n=1, cutoff=0.6)
-    return f"did you mean {near[0]!r}?" if near else "allowed: " + ", ".join(allowed)
-
-
-def _check_keys(table: dict, allowed, where: str) -> None:
-    for key in table:
-        if key not in allowed:
-            raise CampaignError(f"{where}: unknown key {key!r}; {_closest(key, allowed)}")
-
-
-def _string(table: dict, key: str, where: str, required: bool = False) -> str | None:
-    if key not in table:
-        if required:
-            raise CampaignError(f"{where}: missing key {key!r} (required)")
-        return None
-    value = table[key]
-    if not isinstance(value, str) or not value.strip():
-        raise CampaignError(f"{where}: {key} = {value!r}: must be a non-empty string")
-    return value.strip()
-
-
-def _number(table: dict, key: str, where: str, positive: bool = True) -> float | None:
-    if key not in table:
-        return None
-    value = table[key]
-    if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
-        raise CampaignError(f"{where}: {key} = {value!r}: must be a finite number")
-    if positive and value <= 0:
-        raise CampaignError(f"{where}: {key} = {value!r}: must be a positive number")
-    return float(value)
-
-
-def _dotted(table, key: str, where: str) -> dict:
-    """A table of dotted keys ({"body.mass_kg" = 1300}; nested tables {body = {mass_kg = 1300}} too)."""
-    if key not in table:
-        return {}
-    if not isinstance(table[key], dict):
-        raise CampaignError(f"{where}: {key} = {table[key]!r}: must be a table of dotted keys, e.g. "
-                            + ('{ "body.mass_kg" = 1300.0 }' if key == "params" else '{ "pid.p_v_per_m" = 50.0 }'))
-    out: dict = {}
-
-    def walk(prefix: str, t: dict) -> None:
-        for k, v in t.items():
-            name = f"{prefix}.{k}" if prefix else k
-            if isinstance(v, dict):
-                walk(name, v)
-            else:
-                out[name] = v
-
-    walk("", table[key])
-    return out
+_FINITE = "{label} = {value!r}: must be a finite number"
+FINITE = Number(not_number=_FINITE, not_finite=_FINITE)
+POSITIVE = Number(0.0, strict=True, what="a positive number", out_of_range="{label} = {value!r}: must be {what}",
+                  not_number=_FINITE, not_finite=_FINITE)
+TEXT = Text()
+TOP = Table({"campaign": Key(None, None), "case": Key(None, None)}, unknown="unknown top-level key {key!r}; {hint}")
+HEAD = Table({"name": Key(TEXT), "mode": Key(TEXT, None), "law": Key(TEXT, None), "rate_hz": Key(POSITIVE, None)})
+CASE = Table({
+    "name": Key(TEXT), "road": Key(TEXT), "speed_kmh": Key(POSITIVE, None), "duration_s": Key(POSITIVE, None),
+    "seed": Key(Whole(), None), "law": Key(TEXT, None), "fault": Key(TEXT, None),
+    "params": Key(DottedTable('a table of dotted keys, e.g. { "body.mass_kg" = 1300.0 }'), {}),
+    "calibration": Key(DottedTable('a table of dotted keys, e.g. { "pid.p_v_per_m" = 50.0 }'), {}),
+    "expect": Key(None, []),
+})
+EXPECT = Table({"metric": Key(TEXT), "min": Key(FINITE, None), "max": Key(FINITE, None),
+                "relative_to": Key(TEXT, None)})
 
 
 def _law(spec: str, where: str, base: Path) -> str:
     """The law spec with a FILE.py path made absolute (relative to the campaign file), loaded once
     to check it (LawError names what is wrong)."""
-    from mr_hil.controller.laws import LawError, law_class
+    from mr_hil.controller.laws import LawError, law_class  # lazy: the laws load numba (about 1 s)
 
     source, sep, name = spec.rpartition(":")
     if sep and source.endswith(".py") and not Path(source).is_absolute():
@@ -193,10 +151,10 @@ def _law(spec: str, where: str, base: Path) -> str:
 
 def metric_paths() -> tuple[str, ...]:
     """Every dotted path of summary.json's "metrics", from the metrics code itself (a tiny run)."""
+    # lazy: numpy and the metrics cost about 0.2 s; hil-test --help must not wait
     import numpy as np
 
     from mr_hil.plant.metrics import compute_metrics
-
     from mr_hil.sweep.chunks import flat_metrics  # the sweep's columns are the same paths
 
     n = 8
@@ -214,28 +172,25 @@ def metric_value(metrics: dict, path: str):
     return value
 
 
-def _expectations(table: dict, where: str, base: Path, metrics: tuple[str, ...]) -> tuple[Expectation, ...]:
-    raw = table.get("expect", [])
+def _expectations(raw, where: str, base: Path, metrics: tuple[str, ...]) -> tuple[Expectation, ...]:
     if isinstance(raw, dict):  # a single [case.expect] table
         raw = [raw]
     if not isinstance(raw, list) or not all(isinstance(e, dict) for e in raw):
         raise CampaignError(f"{where}: expect must be an array of tables ([[case.expect]] with metric, min/max)")
     out = []
-    for j, e in enumerate(raw, start=1):
+    for j, table in enumerate(raw, start=1):
         here = f"{where}: expect {j}"
-        _check_keys(e, EXPECT_KEYS, here)
-        metric = _string(e, "metric", here, required=True)
+        e = EXPECT.read(table, here, CampaignError)
+        metric, low, high, ref = e["metric"], e["min"], e["max"], e["relative_to"]
         if metric not in metrics:
-            near = difflib.get_close_matches(metric, metrics, n=1, cutoff=0.6)
-            hint = f"did you mean {near[0]!r}?" if near else "a dotted path in summary.json's metrics, e.g. " \
-                                                             "peak_heave_m or corners.FL.peak_deflection_m"
+            near = closest(metric, metrics)
+            hint = f"did you mean {near!r}?" if near else "a dotted path in summary.json's metrics, e.g. " \
+                                                          "peak_heave_m or corners.FL.peak_deflection_m"
             raise CampaignError(f"{here}: metric = {metric!r}: unknown metric; {hint}")
-        low, high = _number(e, "min", here, positive=False), _number(e, "max", here, positive=False)
         if low is None and high is None:
             raise CampaignError(f"{here}: metric {metric!r} needs min or max (or both)")
         if low is not None and high is not None and low > high:
             raise CampaignError(f"{here}: min = {low:g} is above max = {high:g}")
-        ref = _string(e, "relative_to", here)
         if ref == EXTERNAL:
             raise CampaignError(f"{here}: relative_to = 'external': a reference runs offline; allowed: "
                                 f"'{PASSIVE}' or a law")
@@ -245,76 +200,92 @@ def _expectations(table: dict, where: str, base: Path, metrics: tuple[str, ...])
     return tuple(out)
 
 
-def _case(table, index: int, defaults: dict, base: Path, metrics: tuple[str, ...]) -> Case:
-    from mr_hil.controller.config import CalibrationError, load_calibration
-    from mr_hil.controller.laws import calibration_sections
-    from mr_hil.plant.faults import parse_faults
-    from mr_hil.plant.params import ParameterError, load_parameters
-    from mr_hil.plant.roads import BUILTIN_ROADS, RoadError, make_road
-
-    if not isinstance(table, dict):
-        raise CampaignError(f"[[case]] {index}: must be a table (name, road, law, expect, ...)")
-    name = _string(table, "name", f"[[case]] {index}", required=True)
-    where = f"[[case]] {index} {name!r}"
-    _check_keys(table, CASE_KEYS, where)
-    mode = defaults["mode"]
-    law = _string(table, "law", where) or defaults["law"]
+def _case_law(law: str | None, mode: str, where: str, base: Path) -> str:
+    """The case's law spec (its own or the campaign's), or EXTERNAL where a bus has one."""
     if law is None:
         raise CampaignError(f"{where}: missing key 'law' (and [campaign] names no law for its cases)")
     if law == EXTERNAL and mode == "offline":
         raise CampaignError(f"{where}: law = 'external' needs a bus; mode 'offline' runs the law in this process")
-    if law != EXTERNAL:
-        law = _law(law, f"{where}: law", base)
-    speed, duration = _number(table, "speed_kmh", where), _number(table, "duration_s", where)
-    seed = table.get("seed")
-    if seed is not None and (isinstance(seed, bool) or not isinstance(seed, int) or seed < 0):
-        raise CampaignError(f"{where}: seed = {seed!r}: must be a whole number >= 0")
-    fault = _string(table, "fault", where)
-    if fault is not None:
-        if mode == "offline":
-            raise CampaignError(f"{where}: fault: faults are injected on the bus; mode 'offline' has none")
-        try:
-            kinds = parse_faults(fault)
-        except ValueError as exc:
-            raise CampaignError(f"{where}: fault = {fault!r}: {exc}") from None
-        if mode == "lockstep" and {"delay", "jitter"} & set(kinds):
-            raise CampaignError(f"{where}: fault = {fault!r}: delay and jitter apply in real time (mode "
-                                "'realtime'); in lockstep the plant waits for every tick anyway")
-    params = _dotted(table, "params", where)
-    calibration = _dotted(table, "calibration", where)
+    return law if law == EXTERNAL else _law(law, f"{where}: law", base)
+
+
+def _check_fault(fault: str | None, mode: str, where: str) -> None:
+    if fault is None:
+        return
+    if mode == "offline":
+        raise CampaignError(f"{where}: fault: faults are injected on the bus; mode 'offline' has none")
     try:
-        car = load_parameters(overrides=params)
-    except ParameterError as exc:
-        raise CampaignError(f"{where}: params: {exc}") from None
-    expect = _expectations(table, where, base, metrics)
-    if calibration and law == EXTERNAL:
+        kinds = parse_faults(fault)
+    except ValueError as exc:
+        raise CampaignError(f"{where}: fault = {fault!r}: {exc}") from None
+    if mode == "lockstep" and {"delay", "jitter"} & set(kinds):
+        raise CampaignError(f"{where}: fault = {fault!r}: delay and jitter apply in real time (mode "
+                            "'realtime'); in lockstep the plant waits for every tick anyway")
+
+
+def _check_calibration(overrides: dict, law: str, expect: tuple[Expectation, ...], where: str) -> None:
+    """The case's calibration overrides, checked with the sections of every law it runs."""
+    from mr_hil.controller.laws import calibration_sections  # lazy: the laws load numba (about 1 s)
+
+    if overrides and law == EXTERNAL:
         raise CampaignError(f"{where}: calibration: law 'external' is your own ECU, with its own calibration")
     sections: dict = {}
     for spec in (law, *(e.relative_to for e in expect)):
         if spec not in (None, PASSIVE, EXTERNAL):
             sections.update(calibration_sections(spec))
     try:
-        load_calibration(overrides=calibration, extra=sections)
+        load_calibration(overrides=overrides, extra=sections)
     except CalibrationError as exc:
         raise CampaignError(f"{where}: calibration: {exc}") from None
-    road = _string(table, "road", where, required=True)
-    beside = base / road  # a road file is relative to the campaign file
+
+
+def _road(case: dict, where: str, base: Path, params: dict) -> tuple[str, float]:
+    """The case's road (a CSV path made absolute, relative to the campaign file), built once to
+    check it, and how long the case runs."""
+    # lazy: the car and the roads need numpy (about 0.1 s); hil-test --help must not wait
+    from mr_hil.plant.params import ParameterError, load_parameters
+    from mr_hil.plant.roads import BUILTIN_ROADS, RoadError, make_road
+
+    try:
+        car = load_parameters(overrides=params)
+    except ParameterError as exc:
+        raise CampaignError(f"{where}: params: {exc}") from None
+    road, beside = case["road"], base / case["road"]
     if road.lower() not in BUILTIN_ROADS and not Path(road).is_absolute() and \
             (beside.suffix.lower() == ".csv" or beside.exists()):
         road = str(beside.resolve())
     try:
-        built = make_road(road, speed_kmh=speed or car.speed_kmh, duration_s=duration, seed=seed,
-                          wheelbase_m=car.wheelbase_m)
+        built = make_road(road, speed_kmh=case["speed_kmh"] or car.speed_kmh, duration_s=case["duration_s"],
+                          seed=case["seed"], wheelbase_m=car.wheelbase_m)
     except RoadError as exc:
         raise CampaignError(f"{where}: road: {exc}") from None
-    return Case(index, name, folder_name(name), road, law, speed, duration, seed, fault, params, calibration, expect,
-                duration or built.default_duration_s)
+    return road, case["duration_s"] or built.default_duration_s
 
 
-def _rate(head: dict, mode: str) -> float | None:
+def _case(table, index: int, campaign: dict, base: Path, metrics: tuple[str, ...]) -> Case:
+    """One [[case]], checked whole; `campaign` has the [campaign] mode and law."""
+    if not isinstance(table, dict):
+        raise CampaignError(f"[[case]] {index}: must be a table (name, road, law, expect, ...)")
+    if "name" not in table:
+        raise CampaignError(f"[[case]] {index}: missing key 'name' (required)")
+    name = TEXT.check(table["name"], f"[[case]] {index}: name")
+    where = f"[[case]] {index} {name!r}"
+    v = CASE.read(table, where, CampaignError)
+    law = _case_law(v["law"] or campaign["law"], campaign["mode"], where, base)
+    _check_fault(v["fault"], campaign["mode"], where)
+    road, run_duration_s = _road(v, where, base, v["params"])
+    expect = _expectations(v["expect"], where, base, metrics)
+    _check_calibration(v["calibration"], law, expect, where)
+    return Case(index, name, folder_name(name), road, law, v["speed_kmh"], v["duration_s"], v["seed"], v["fault"],
+                v["params"], v["calibration"], expect, run_duration_s)
+
+
+def _rate(rate: float | None, mode: str) -> float | None:
+    # lazy: the plant's step and the contract need numpy and cantools; hil-test --help must not wait
+    from mr_hil.canbus.busload import bus_load, check_bus_load
+    from mr_hil.dbc.contract import Contract
     from mr_hil.plant.simulate import control_every
 
-    rate = _number(head, "rate_hz", "[campaign]")
     if rate is None:
         return None
     if rate > MAX_RATE_HZ:
@@ -322,9 +293,6 @@ def _rate(head: dict, mode: str) -> float | None:
     try:
         control_every(rate)
         if mode != "offline":  # the controller refuses a rate whose commands overload the bus
-            from mr_hil.dbc.contract import Contract
-            from mr_hil.canbus.busload import bus_load, check_bus_load
-
             check_bus_load(bus_load(Contract(), controller_rate_hz=rate))
     except ValueError as exc:
         raise CampaignError(f"[campaign]: rate_hz = {rate:g}: {exc}") from None
@@ -334,43 +302,35 @@ def _rate(head: dict, mode: str) -> float | None:
 def load_campaign(path: str | Path, mode: str | None = None) -> Campaign:
     """Read and check a campaign file whole; `mode` overrides its [campaign] mode."""
     path = Path(path)
-    try:
-        data = tomllib.loads(path.read_text(encoding="utf-8"))
-    except FileNotFoundError:
-        raise CampaignError(f"{path}: no such campaign file") from None
-    except (OSError, UnicodeDecodeError) as exc:
-        raise CampaignError(f"{path}: cannot read: {exc}") from None
-    except tomllib.TOMLDecodeError as exc:
-        raise CampaignError(f"{path}: not valid TOML: {exc}") from None
+    data = read_toml(path, str(path), CampaignError, "campaign file")
     try:
         return _campaign(data, path, mode)
-    except CampaignError as exc:
+    except (CampaignError, Invalid) as exc:
         raise CampaignError(f"{path}: {exc}") from None
 
 
 def _campaign(data: dict, path: Path, mode_override: str | None) -> Campaign:
-    for key in data:
-        if key not in TOP_KEYS:
-            raise CampaignError(f"unknown top-level key {key!r}; {_closest(key, TOP_KEYS)}")
-    head = data.get("campaign")
-    if not isinstance(head, dict):
+    top = TOP.read(data, "", CampaignError)
+    if not isinstance(top["campaign"], dict):
         raise CampaignError("missing [campaign] table (with at least name = \"...\")")
-    _check_keys(head, CAMPAIGN_KEYS, "[campaign]")
-    name = _string(head, "name", "[campaign]", required=True)
-    mode = mode_override or _string(head, "mode", "[campaign]") or MODES[0]
-    if mode not in MODES:
-        raise CampaignError(f"[campaign]: mode = {mode!r}; allowed: {', '.join(MODES)}")
-    law = _string(head, "law", "[campaign]")
+    head = HEAD.read(top["campaign"], "[campaign]", CampaignError)
+    mode = Choice(MODES).check(mode_override or head["mode"] or MODES[0], "[campaign]: mode")
+    law = head["law"]
     if law not in (None, EXTERNAL):
         law = _law(law, "[campaign]: law", path.parent)
-    rate = _rate(head, mode)
-    raw = data.get("case")
+    rate = _rate(head["rate_hz"], mode)
+    raw = top["case"]
     if isinstance(raw, dict):
         raise CampaignError("case must be an array of tables: write [[case]], not [case]")
     if not raw:
         raise CampaignError("no cases: add at least one [[case]] with name, road and expectations")
     metrics = metric_paths()
     cases = [_case(t, i, {"mode": mode, "law": law}, path.parent, metrics) for i, t in enumerate(raw, start=1)]
+    _check_names_unique(cases)
+    return Campaign(head["name"], path, mode, rate, tuple(cases))
+
+
+def _check_names_unique(cases: list[Case]) -> None:
     names: dict = {}
     folders: dict = {}
     for c in cases:
@@ -382,4 +342,3 @@ def _campaign(data: dict, path: Path, mode_override: str | None) -> Campaign:
             raise CampaignError(f"{where}: its folder {c.folder!r} is that of [[case]] {other.index} {other.name!r}; "
                                 "names must differ in more than case and punctuation")
         names[c.name] = folders[c.folder] = c
-    return Campaign(name, path, mode, rate, tuple(cases))

@@ -17,7 +17,7 @@ REQUIRED = object()  # a Key without a default
 
 @dataclass(frozen=True)
 class Key:
-    kind: object  # .check(value, label) -> value (mr_hil.settings.kinds)
+    kind: object  # .check(value, label) -> value (mr_hil.settings.kinds); None: any value
     default: object = REQUIRED
 
 
@@ -130,7 +130,7 @@ class Table:
     def _value(self, table: dict, where: str, key: str, spec: Key):
         label = self.label.format(where=where, key=key)
         if key in table:
-            return spec.kind.check(table[key], label)
+            return table[key] if spec.kind is None else spec.kind.check(table[key], label)
         if spec.default is REQUIRED:
             raise Invalid(self.missing.format(where=where, key=key, label=label, what=getattr(spec.kind, "what", "")))
         return spec.default
