@@ -137,6 +137,12 @@ def iso8608_direct(x, road_class: str, seed: int | None, n_components: int = ISO
     return np.cos(arg + phases[0]) @ amp, np.cos(arg + phases[1]) @ amp
 
 
+def is_random_road(name: str) -> bool:
+    """Roads whose profile depends on the seed (the ISO 8608 classes)."""
+    lower = name.strip().lower()
+    return len(lower) == 9 and lower.startswith("iso8608-") and lower[-1].upper() in ISO_CLASSES
+
+
 def _fade_in(x):
     return 0.5 * (1 - np.cos(np.pi * np.clip(np.asarray(x) / ISO_FADE_IN_M, 0.0, 1.0)))
 
@@ -179,7 +185,7 @@ def make_road(
         h = np.where(x >= 0, sine_amplitude_m * np.sin(2 * np.pi * x / wavelength), 0.0)
         desc = f"sine {sine_amplitude_m} m at {sine_frequency_hz} Hz ({wavelength:.3g} m wavelength)"
         return Road("sine", x, h, h.copy(), 10.0, description=desc)
-    if lower.startswith("iso8608-") and lower[-1:].upper() in ISO_CLASSES and len(lower) == 9:
+    if is_random_road(lower):
         cls = lower[-1].upper()
         duration = duration_s or 10.0
         x = _grid(speed * duration + wheelbase_m + 1.0, ISO_SPACING_M)

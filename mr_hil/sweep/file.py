@@ -29,42 +29,49 @@ A bad file is refused with one line that names the key (SweepError).
 
 from __future__ import annotations
 
-import difflib
 import hashlib
 import itertools
 import json
-import math
 import sys
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
-if sys.version_info >= (3, 11):
-    import tomllib
-else:  # pragma: no cover - Python 3.10
-    import tomli as tomllib
+from mr_hil.controller.config import CalibrationError, load_calibration
+from mr_hil.settings import Invalid, closest, parse_toml, read_text
+from mr_hil.settings.kinds import DottedTable, ListOf, Number, Text, Whole
+from mr_hil.settings.schema import Key, Table
 
 PASSIVE = "passive"  # the passive car: viscous dampers, no law (plant-emulator without --law)
 DEFAULT_RATE_HZ = 500.0
 DEFAULT_DT_S = 1e-3
 DEFAULT_SEEDS = (0,)
 
-# key -> (required, what it must be)
-SWEEP_KEYS = {
-    "name": (True, "a non-empty string"),
-    "laws": (True, "a non-empty list of law names"),
-    "roads": (True, "a non-empty list of road names or CSV files"),
-    "seeds": (False, "a non-empty list of integers >= 0"),
-    "speeds_kmh": (False, "a non-empty list of positive numbers"),
-    "duration_s": (False, "a positive number"),
-    "rate_hz": (False, "a positive number of Hz"),
-    "dt_s": (False, "a positive number of s"),
-    "params_file": (False, "a path to a parameter file"),
-    "calibration_file": (False, "a path to a calibration file"),
-    "sine_amplitude_m": (False, "a positive number"),
-    "sine_frequency_hz": (False, "a positive number"),
-    "params": (False, "a table of parameters.toml keys, each a list of values"),
-    "calibration": (False, "a table of controller.toml keys, each a list of values"),
-}
+_MUST = "{label} = {value!r}: must be {what}"
+
+
+def _positive(what: str) -> Number:
+    return Number(0.0, strict=True, what=what, out_of_range=_MUST, not_number=_MUST, not_finite=_MUST)
+
+
+SWEEP = Table({
+    "name": Key(Text()),
+    "laws": Key(ListOf("a non-empty list of law names")),
+    "roads": Key(ListOf("a non-empty list of road names or CSV files")),
+    "seeds": Key(ListOf("a non-empty list of integers >= 0", Whole(wrong="{label}: {value!r} is not an integer >= 0")),
+                 DEFAULT_SEEDS),
+    "speeds_kmh": Key(ListOf("a non-empty list of positive numbers", _positive("a positive number of km/h")), None),
+    "duration_s": Key(_positive("a positive number"), None),
+    "rate_hz": Key(_positive("a positive number of Hz"), DEFAULT_RATE_HZ),
+    "dt_s": Key(_positive("a positive number of s"), DEFAULT_DT_S),
+    "params_file": Key(Text("a path to a parameter file"), None),
+    "calibration_file": Key(Text("a path to a calibration file"), None),
+    "sine_amplitude_m": Key(_positive("a positive number"), 0.01),
+    "sine_frequency_hz": Key(_positive("a positive number"), 1.0),
+    "params": Key(DottedTable("a table of parameters.toml keys, each a list of values"), {}),
+    "calibration": Key(DottedTable("a table of controller.toml keys, each a list of values"), {}),
+}, label="{where} {key}", unknown="{where} {key}: unknown key; {hint}", missing="{label} is missing: it must be {what}",
+    quote=str)
+SWEPT_VALUES = ListOf("a non-empty list of values")  # each key of [sweep.params] and [sweep.calibration]
 
 
 class SweepError(ValueError):
@@ -124,32 +131,6 @@ class Sweep:
         return out
 
 
-def _closest(name, candidates) -> str | None:
-    match = difflib.get_close_matches(str(name), list(candidates), n=1, cutoff=0.6)
-    return match[0] if match else None
-
-
-def _number(where: str, value, what: str, minimum_exclusive: float | None = 0.0) -> float:
-    if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
-        raise SweepError(f"{where} = {value!r}: must be {what}")
-    if minimum_exclusive is not None and value <= minimum_exclusive:
-        raise SweepError(f"{where} = {value!r}: must be {what}")
-    return float(value)
-
-
-def _list(where: str, value, what: str) -> list:
-    if not isinstance(value, list):
-        raise SweepError(f"{where} = {value!r}: must be {what}")
-    if not value:
-        raise SweepError(f"{where} is empty: must be {what}")
-    seen = []
-    for item in value:
-        if item in seen:
-            raise SweepError(f"{where}: {item!r} is listed twice")
-        seen.append(item)
-    return value
-
-
 def _as_float(value):
     """Whole numbers as floats (1000 and 1000.0 are one car: one id, one column type)."""
     if isinstance(value, int) and not isinstance(value, bool):
@@ -159,31 +140,11 @@ def _as_float(value):
     return value
 
 
-def _dotted(table: dict, prefix: str = "") -> dict:
-    """{"body": {"mass_kg": [...]}} and {"body.mass_kg": [...]} alike -> {"body.mass_kg": [...]}."""
-    out = {}
-    for key, value in table.items():
-        name = f"{prefix}{key}"
-        if isinstance(value, dict):
-            out.update(_dotted(value, name + "."))
-        else:
-            out[name] = value
-    return out
-
-
-def is_random_road(name: str) -> bool:
-    """Roads whose profile depends on the seed (the ISO 8608 classes)."""
-    from mr_hil.plant.roads import ISO_CLASSES
-
-    lower = name.strip().lower()
-    return len(lower) == 9 and lower.startswith("iso8608-") and lower[-1].upper() in ISO_CLASSES
-
-
 def resolve_law(where: str, name, base: Path) -> str:
     """The law spec a sweep runs for a listed name: "passive", a built-in law, or a plug-in law as
     mr_hil.controller.laws finds it (MODULE:CLASS, path/to/file.py:CLASS relative to the sweep file, or
     an entry-point name)."""
-    from mr_hil.controller.laws import LAW_FORMS, LAWS, LawError, law_class
+    from mr_hil.controller.laws import LAW_FORMS, LAWS, LawError, law_class  # lazy: numba, about 1 s
 
     if not isinstance(name, str) or not name:
         raise SweepError(f"{where}: {name!r} is not a law name")
@@ -197,7 +158,7 @@ def resolve_law(where: str, name, base: Path) -> str:
     except LawError as exc:
         if ":" in name:
             raise SweepError(f"{where}: {exc}") from None
-        near = _closest(name, [PASSIVE, *LAWS])
+        near = closest(name, [PASSIVE, *LAWS])
         hint = f"did you mean {near!r}? " if near else ""
         raise SweepError(f"{where}: unknown law {name!r}; {hint}allowed: {PASSIVE}, {', '.join(LAWS)}, "
                          f"or {LAW_FORMS}") from None
@@ -206,7 +167,7 @@ def resolve_law(where: str, name, base: Path) -> str:
 
 def law_digest(spec: str) -> str | None:
     """Hash of a plug-in law's source file (None for the built-in laws, covered by code_version)."""
-    from mr_hil.controller.laws import LAWS, law_class
+    from mr_hil.controller.laws import LAWS, law_class  # lazy: the laws load numba
 
     if spec == PASSIVE or spec in LAWS:
         return None
@@ -217,7 +178,7 @@ def law_digest(spec: str) -> str | None:
 
 def calibration_sections(specs) -> dict:
     """The calibration sections the sweep's plug-in laws declare (load_calibration's extra)."""
-    from mr_hil.controller.laws import calibration_sections as sections
+    from mr_hil.controller.laws import calibration_sections as sections  # lazy: the laws load numba
 
     out: dict = {}
     for spec in specs:
@@ -229,7 +190,7 @@ def calibration_sections(specs) -> dict:
 def code_version() -> str:
     """Hash of the source that computes a row (plant, laws, closed loop, kernels) and of the
     numerical libraries: a row computed by other code is never taken for this code's."""
-    import numba
+    import numba  # lazy: numba costs about 0.5 s at start-up
     import numpy
 
     root = Path(__file__).resolve().parent.parent
@@ -251,83 +212,43 @@ def load_sweep(path: str | Path) -> Sweep:
     """Read and validate a sweep file; build every car and calibration of the grid (so a bad value
     anywhere is reported now, by key, and not by a worker an hour later)."""
     path = Path(path)
-    try:
-        text = path.read_text(encoding="utf-8")
-    except FileNotFoundError:
-        raise SweepError(f"{path}: no such sweep file") from None
-    except (OSError, UnicodeDecodeError) as exc:
-        raise SweepError(f"{path}: cannot read: {exc}") from None
-    try:
-        data = tomllib.loads(text)
-    except tomllib.TOMLDecodeError as exc:
-        raise SweepError(f"{path}: not valid TOML: {exc}") from None
+    text = read_text(path, str(path), SweepError, "sweep file")
+    data = parse_toml(text, str(path), SweepError)
     for key in data:
         if key != "sweep":
-            near = "; did you mean [sweep]?" if _closest(key, ["sweep"]) else ""
+            near = "; did you mean [sweep]?" if closest(key, ["sweep"]) else ""
             raise SweepError(f"{path}: [{key}]: unknown table; a sweep file has one [sweep] table{near}")
-    table = data.get("sweep")
-    if not isinstance(table, dict):
+    if not isinstance(data.get("sweep"), dict):
         raise SweepError(f"{path}: no [sweep] table")
-    for key in table:
-        if key not in SWEEP_KEYS:
-            near = _closest(key, SWEEP_KEYS)
-            hint = f"did you mean {near}?" if near else "allowed: " + ", ".join(SWEEP_KEYS)
-            raise SweepError(f"{path}: [sweep] {key}: unknown key; {hint}")
-    for key, (required, what) in SWEEP_KEYS.items():
-        if required and key not in table:
-            raise SweepError(f"{path}: [sweep] {key} is missing: it must be {what}")
-    where = lambda key: f"{path}: [sweep] {key}"  # noqa: E731
-
-    name = table["name"]
-    if not isinstance(name, str) or not name.strip():
-        raise SweepError(f"{where('name')} = {name!r}: must be {SWEEP_KEYS['name'][1]}")
-    listed = _list(where("laws"), table["laws"], SWEEP_KEYS["laws"][1])
-    law_specs = {law: resolve_law(where("laws"), law, path.parent) for law in listed}
-    laws = list(law_specs)
-    road_names = _list(where("roads"), table["roads"], SWEEP_KEYS["roads"][1])
-    seeds = _list(where("seeds"), table.get("seeds", list(DEFAULT_SEEDS)), SWEEP_KEYS["seeds"][1])
-    for seed in seeds:
-        if isinstance(seed, bool) or not isinstance(seed, int) or seed < 0:
-            raise SweepError(f"{where('seeds')}: {seed!r} is not an integer >= 0")
-    speeds = None
-    if "speeds_kmh" in table:
-        speeds = [_number(where("speeds_kmh"), v, "a positive number of km/h")
-                  for v in _list(where("speeds_kmh"), table["speeds_kmh"], SWEEP_KEYS["speeds_kmh"][1])]
-    scalars = {}
-    for key, default in (("duration_s", None), ("rate_hz", DEFAULT_RATE_HZ), ("dt_s", DEFAULT_DT_S),
-                         ("sine_amplitude_m", 0.01), ("sine_frequency_hz", 1.0)):
-        scalars[key] = default if key not in table else _number(where(key), table[key], SWEEP_KEYS[key][1])
-    from mr_hil.plant.simulate import control_every
-
     try:
-        control_every(scalars["rate_hz"], scalars["dt_s"])
-    except ValueError as exc:
-        raise SweepError(f"{where('rate_hz')}: {exc}") from None
-    files = {}
-    for key in ("params_file", "calibration_file"):
-        value = table.get(key)
-        if value is not None and (not isinstance(value, str) or not value):
-            raise SweepError(f"{where(key)} = {value!r}: must be {SWEEP_KEYS[key][1]}")
-        files[key] = None if value is None else (path.parent / value)
-    swept = {}
-    for key in ("params", "calibration"):
-        sub = table.get(key, {})
-        if not isinstance(sub, dict):
-            raise SweepError(f"{where(key)} = {sub!r}: must be {SWEEP_KEYS[key][1]}")
-        swept[key] = {k: [_as_float(x) for x in _list(f"{path}: [sweep.{key}] '{k}'", v, "a non-empty list of values")]
-                      for k, v in _dotted(sub).items()}
-    if speeds is not None and "vehicle.speed_kmh" in swept["params"]:
-        raise SweepError(f"{where('speeds_kmh')}: give the speed in speeds_kmh or in [sweep.params] "
-                         f"'vehicle.speed_kmh', not both")
-
-    sweep = Sweep(name=name.strip(), path=path, text=text, laws=laws, roads=list(road_names), seeds=list(seeds),
-                  speeds_kmh=speeds, duration_s=scalars["duration_s"], rate_hz=scalars["rate_hz"],
-                  dt_s=scalars["dt_s"], sine_amplitude_m=scalars["sine_amplitude_m"],
-                  sine_frequency_hz=scalars["sine_frequency_hz"], params_file=files["params_file"],
-                  calibration_file=files["calibration_file"], params=swept["params"],
-                  calibration=swept["calibration"], scenarios=[], law_specs=law_specs)
+        sweep = _sweep(SWEEP.read(data["sweep"], f"{path}: [sweep]", SweepError), path, text)
+    except Invalid as exc:
+        raise SweepError(str(exc)) from None
     sweep.scenarios = _grid(sweep)
     return sweep
+
+
+def _sweep(v: dict, path: Path, text: str) -> Sweep:
+    """The Sweep of a checked [sweep] table `v` (its laws loaded, rate and plant step checked)."""
+    from mr_hil.plant.simulate import control_every  # lazy: the plant's step loads numba (about 1 s)
+
+    where = f"{path}: [sweep]"
+    law_specs = {law: resolve_law(f"{where} laws", law, path.parent) for law in v["laws"]}
+    try:
+        control_every(v["rate_hz"], v["dt_s"])
+    except ValueError as exc:
+        raise SweepError(f"{where} rate_hz: {exc}") from None
+    swept = {key: {k: [_as_float(x) for x in SWEPT_VALUES.check(values, f"{path}: [sweep.{key}] '{k}'")]
+                   for k, values in v[key].items()} for key in ("params", "calibration")}
+    if v["speeds_kmh"] is not None and "vehicle.speed_kmh" in swept["params"]:
+        raise SweepError(f"{where} speeds_kmh: give the speed in speeds_kmh or in [sweep.params] "
+                         f"'vehicle.speed_kmh', not both")
+    files = {key: None if v[key] is None else path.parent / v[key] for key in ("params_file", "calibration_file")}
+    return Sweep(name=v["name"], path=path, text=text, laws=list(law_specs), roads=list(v["roads"]),
+                 seeds=list(v["seeds"]), speeds_kmh=v["speeds_kmh"], duration_s=v["duration_s"], rate_hz=v["rate_hz"],
+                 dt_s=v["dt_s"], sine_amplitude_m=v["sine_amplitude_m"], sine_frequency_hz=v["sine_frequency_hz"],
+                 params_file=files["params_file"], calibration_file=files["calibration_file"],
+                 params=swept["params"], calibration=swept["calibration"], scenarios=[], law_specs=law_specs)
 
 
 def _file_digest(p: Path | None) -> str | None:
@@ -337,8 +258,7 @@ def _file_digest(p: Path | None) -> str | None:
 def _combinations(sweep: Sweep, section: str) -> list[tuple[tuple, object]]:
     """Every combination of the values swept in [sweep.params] or [sweep.calibration], loaded and
     checked like a file's own values: [(((key, value), ...), CarParameters or Calibration)]."""
-    from mr_hil.controller.config import CalibrationError, load_calibration
-    from mr_hil.plant.params import ParameterError, load_parameters
+    from mr_hil.plant.params import ParameterError, load_parameters  # lazy: the car needs numpy (about 0.1 s)
 
     swept, load, base, error = {
         "params": (sweep.params, load_parameters, sweep.params_file, ParameterError),
@@ -357,7 +277,7 @@ def _combinations(sweep: Sweep, section: str) -> list[tuple[tuple, object]]:
 
 def _road_file(sweep: Sweep, name) -> Path | None:
     """None for a built-in road name; the path of a CSV road (relative to the sweep file)."""
-    from mr_hil.plant.roads import BUILTIN_ROADS
+    from mr_hil.plant.roads import BUILTIN_ROADS  # lazy: the roads need numpy (about 0.1 s)
 
     where = f"{sweep.path}: [sweep] roads"
     if not isinstance(name, str) or not name.strip():
@@ -366,7 +286,7 @@ def _road_file(sweep: Sweep, name) -> Path | None:
         return None
     csv_path = Path(name) if Path(name).is_absolute() else sweep.path.parent / name
     if Path(name).suffix.lower() != ".csv" and not csv_path.exists():
-        near = _closest(name.strip(), BUILTIN_ROADS)
+        near = closest(name.strip(), BUILTIN_ROADS)
         hint = f"did you mean {near!r}? " if near else ""
         raise SweepError(f"{where}: unknown road {name!r}; {hint}allowed: {', '.join(BUILTIN_ROADS)}, "
                          f"or a CSV file (relative to the sweep file)")
@@ -377,7 +297,7 @@ def _road_file(sweep: Sweep, name) -> Path | None:
 
 def _csv_road(sweep: Sweep, csv_path: Path, car):
     """A CSV road for this car's speed and wheelbase (as plant-emulator loads it)."""
-    from mr_hil.plant.roads import RoadError, load_road_csv
+    from mr_hil.plant.roads import RoadError, load_road_csv  # lazy: the roads need numpy
 
     try:
         return load_road_csv(csv_path, speed_kmh=car.speed_kmh, wheelbase_m=car.wheelbase_m)
@@ -388,7 +308,7 @@ def _csv_road(sweep: Sweep, csv_path: Path, car):
 def _grid(sweep: Sweep) -> list[Scenario]:
     """The scenarios in results order: road, seed, speed, car, then the passive car and each law
     with each calibration."""
-    from dataclasses import replace
+    from mr_hil.plant.roads import is_random_road  # lazy: the roads need numpy (about 0.1 s)
 
     cars, cals = _combinations(sweep, "params"), _combinations(sweep, "calibration")
     sweep.calibrations = cals
