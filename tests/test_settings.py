@@ -34,7 +34,8 @@ def test_values_defaults_and_overrides():
 @pytest.mark.parametrize("data, overrides, message", [
     ({**FILE, "bdy": {}}, None, "f.toml: [bdy]: unknown section; did you mean [body]?"),
     ({**FILE, "xyz": {}}, None, "f.toml: [xyz]: unknown section; allowed: [body], [corners], [drive]"),
-    ({**FILE, "body": {"mass_kg": 1, "mas_kg": 1}}, None, "f.toml: [body] mas_kg: unknown key; did you mean [body] mass_kg?"),
+    ({**FILE, "body": {"mass_kg": 1, "mas_kg": 1}}, None,
+     "f.toml: [body] mas_kg: unknown key; did you mean [body] mass_kg?"),
     ({**FILE, "drive": {"mass_kg": 1}}, None, "f.toml: [drive] mass_kg: unknown key; did you mean [body] mass_kg?"),
     ({**FILE, "mode": "eco"}, None, "f.toml: mode: unknown key outside any section; did you mean [drive] mode?"),
     (FILE, {"body.mode": "eco"}, "test override 'body.mode': unknown key; did you mean 'drive.mode'?"),
@@ -91,7 +92,8 @@ def test_a_flat_table_refuses_naming_the_key(table, message):
 
 
 def test_a_kind_alone_raises_invalid_with_its_own_words():
-    sweep_like = Number(0.0, strict=True, what="a positive number of Hz", out_of_range="{label} = {value!r}: must be {what}")
+    sweep_like = Number(0.0, strict=True, what="a positive number of Hz",
+                        out_of_range="{label} = {value!r}: must be {what}")
     with pytest.raises(Invalid, match=r"^\[sweep\] rate_hz = -1: must be a positive number of Hz$"):
         sweep_like.check(-1, "[sweep] rate_hz")
     assert Number(0.0).check(0, "x") == 0.0  # at least 0, not above it

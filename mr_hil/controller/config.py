@@ -88,10 +88,12 @@ CALIBRATION = Sections(SCHEMA, overrides_of="calibration")
 CALIBRATION_KEYS = {
     "voltage_max_v": "limits.voltage_max_v", "failsafe_voltage_v": "limits.failsafe_voltage_v",
     "passive_mr_voltage_v": "passive_mr.voltage_v",
-    "pid_p": "pid.p_v_per_m", "pid_i": "pid.i_v_per_m_s", "pid_d": "pid.d_v_s_per_m", "pid_voltage_map": "pid.voltage_map",
+    "pid_p": "pid.p_v_per_m", "pid_i": "pid.i_v_per_m_s", "pid_d": "pid.d_v_s_per_m",
+    "pid_voltage_map": "pid.voltage_map",
     "fuzzy_ke": "fuzzy.ke_per_m", "fuzzy_kde": "fuzzy.kde_s_per_m", "fuzzy_kf": "fuzzy.kf_v",
     "fuzzy_voltage_map": "fuzzy.voltage_map",
-    "c_sky": "skyhook.c_sky_n_s_per_m", "c_ground": "groundhook.c_ground_n_s_per_m", "sh_add_alpha_rad_s": "sh_add.alpha_rad_s",
+    "c_sky": "skyhook.c_sky_n_s_per_m", "c_ground": "groundhook.c_ground_n_s_per_m",
+    "sh_add_alpha_rad_s": "sh_add.alpha_rad_s",
 }
 DAMPER_KEYS = {"sigma_a": "sigma_a_n_per_m", "sigma_0": "sigma_0_n_per_m_v", "sigma_1": "sigma_1_n_s_per_m",
                "sigma_2": "sigma_2_n_s_per_m", "sigma_b": "sigma_b_n_s_per_m_v", "a0": "a0_per_m"}  # [damper_model]

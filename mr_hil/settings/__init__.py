@@ -2,8 +2,9 @@
 is wrong in it.
 
 Every settings file of the bench (the car's parameters, the ECU's calibration, campaigns,
-sweeps) is read by `read_toml` and checked against a schema declared once (`mr_hil.settings.schema`: `Sections` for files of
-[section] tables, `Table` for one flat table, `kinds` for what a value must be). Every unknown
+sweeps) is read by `read_toml` and checked against a schema declared once
+(`mr_hil.settings.schema`: `Sections` for files of [section] tables, `Table` for one flat table;
+`mr_hil.settings.kinds` for what a value must be). Every unknown
 name is answered with the closest valid one (`did_you_mean`). Dotted names ("body.mass_kg") and
 nested tables ({body = {mass_kg = ...}}) are one thing (`flatten`); `--set SECTION.KEY=VALUE`
 values are TOML (`parse_value`).
