@@ -1,7 +1,6 @@
 """Opening the bus: the documented fallback without configuration, hop limit 0 whatever the
 configuration says, free ports, and the real processes on a machine with no python-can setup."""
 
-import argparse
 import ipaddress
 import json
 import os
@@ -11,12 +10,12 @@ import sys
 
 import pytest
 
-from mr_hil.canbus.bus import BusError, bus_config, describe, free_port, multicast_socket, open_bus, python_can_config, \
-    socket_hop_limit
+from mr_hil.canbus.bus import BusError, BusOptions, bus_config, describe, free_port, multicast_socket, open_bus, \
+    python_can_config, socket_hop_limit
 
 
 def options(bus=None, channel=None, port=None, hop_limit=0):
-    return argparse.Namespace(bus=bus, channel=channel, port=port, hop_limit=hop_limit)
+    return BusOptions(interface=bus, channel=channel, port=port, hop_limit=hop_limit)
 
 
 @pytest.fixture

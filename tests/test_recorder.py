@@ -1,7 +1,6 @@
 """The recorder child: the loop pays a row copy, never imports rerun, never waits on it; a full ring
 drops (and counts) instead of blocking; closing is bounded even with a child that does not move."""
 
-import argparse
 import os
 import signal
 import subprocess
@@ -14,14 +13,13 @@ import pytest
 from rerun.chunk import RrdReader
 
 from mr_hil.recording import recorder, rerun_log
+from mr_hil.recording.options import RerunOptions
 
 ENV = dict(os.environ, CI="true")
 
 
-def session(tmp_path, **kw):
-    args = argparse.Namespace(save=str(tmp_path / "r.rrd"), connect=False, url=None, serve=False, stdout=False,
-                              recording_id="test", bind="127.0.0.1", **kw)
-    return rerun_log.start(args, "test")
+def session(tmp_path):
+    return rerun_log.start(RerunOptions(save=str(tmp_path / "r.rrd"), recording_id="test"), "test")
 
 
 def controller_rows(rrd) -> int:
@@ -32,9 +30,10 @@ def controller_rows(rrd) -> int:
 def test_the_loop_process_never_imports_rerun(tmp_path):
     """PlantLog and ControllerLog with a file: rerun runs in the child only, and the file is complete."""
     code = f"""
-import argparse, sys
+import sys
 import numpy as np
 from mr_hil.recording import rerun_log
+from mr_hil.recording.options import RerunOptions, RunContext
 from mr_hil.plant.params import load_parameters
 from mr_hil.plant.roads import make_road
 from mr_hil.plant.simulate import simulate
@@ -42,17 +41,16 @@ p = load_parameters()
 road = make_road("bump1", speed_kmh=p.speed_kmh, duration_s=0.5, seed=None, sine_amplitude_m=0.01,
                  sine_frequency_hz=1.0, wheelbase_m=p.wheelbase_m)
 run = simulate(p, road, damper="mr", voltage_v=0.76, duration_s=0.5, dt_s=0.001)
-args = argparse.Namespace(save={str(tmp_path / "p.rrd")!r}, connect=False, url=None, serve=False, stdout=False,
-                          recording_id="x", bind="127.0.0.1", vertical_scale=2.0, dt=0.001, duration=0.5)
-s = rerun_log.start(args, "x")
+options = RerunOptions(save={str(tmp_path / "p.rrd")!r}, recording_id="x", vertical_scale=2.0)
+s = rerun_log.start(options, "x", RunContext(dt_s=0.001, duration_s=0.5))
 log = rerun_log.PlantLog(s, p, road, p.speed_kmh / 3.6)
 for i in range(0, len(run.t), 100):
     w = slice(i, i + 100)
     log.add(run.t[w], {{k: v[w] for k, v in run.signals().items()}})
-c = rerun_log.ControllerLog(rerun_log.start(argparse.Namespace(**{{**vars(args), "save": {str(tmp_path / "c.rrd")!r}}}), "x"))
+c = rerun_log.ControllerLog(rerun_log.start(RerunOptions(save={str(tmp_path / "c.rrd")!r}, recording_id="x"), "x"))
 for k in range(250):
     c.add(k * 0.002, 1e9 + k * 0.002, [1.0] * 4, [0.0] * 4, 0.002, 1e-5, 1e-4)
-rerun_log.stop(args, s)
+rerun_log.stop(s)
 c.close()
 print(sorted(m for m in sys.modules if m.split(".")[0] in ("rerun", "rerun_bindings")))
 """

@@ -195,7 +195,7 @@ def test_our_flags_are_rerun_script_flags():
     """The flags are defined without importing rerun; an upgrade of rerun that changes its own is caught."""
     import rerun as rr
 
-    from mr_hil.recording.flags import add_script_args
+    from mr_hil.cli.options import add_script_args
 
     def flags(parser):
         return {a.dest: (tuple(a.option_strings), type(a).__name__, a.nargs, a.const, a.default, a.type, a.choices,

@@ -22,11 +22,11 @@ so two benches on one host do not meet by accident.
 
 from __future__ import annotations
 
-import argparse
 import ipaddress
 import socket
 import struct
 import sys
+from dataclasses import dataclass
 
 VIRTUAL = "virtual"
 CONFIG = "config"
@@ -41,20 +41,14 @@ class BusError(ValueError):
     """A bus that cannot be opened as asked (message names the argument and what is allowed)."""
 
 
-def add_bus_arguments(ap: argparse.ArgumentParser, default_note: str = "") -> None:
-    g = ap.add_argument_group("CAN bus")
-    g.add_argument("--bus", metavar="INTERFACE", default=None,
-                   help="'virtual' (host-local, between processes, no setup), 'config' (python-can's "
-                        "configuration: ~/.canrc, CAN_INTERFACE), or any python-can interface (socketcan, pcan, "
-                        "vector, ...)" + default_note)
-    g.add_argument("--channel", metavar="CH", default=None,
-                   help=f"interface channel; for virtual, the IPv4 multicast group (default {VIRTUAL_GROUP})")
-    g.add_argument("--port", type=int, metavar="N", default=None,
-                   help=f"UDP port of the virtual bus (default {VIRTUAL_PORT}); give each bench its own: "
-                        "`python -m mr_hil.canbus.bus --free-port` names a free one")
-    g.add_argument("--hop-limit", type=int, metavar="N", default=HOST_LOCAL_HOP_LIMIT,
-                   help="multicast hop limit of a udp_multicast bus, from whichever source (default 0: frames "
-                        "never leave this host); N > 0 sends every frame onto the network, N routers far")
+@dataclass(frozen=True)
+class BusOptions:
+    """Which bus to open: --bus (None: python-can's configuration, else virtual), --channel, --port, --hop-limit."""
+
+    interface: str | None = None
+    channel: str | None = None
+    port: int | None = None
+    hop_limit: int = HOST_LOCAL_HOP_LIMIT
 
 
 def free_port() -> int:
@@ -100,7 +94,7 @@ def _check_port(port: int, option: str = "--port") -> int:
     return port
 
 
-def bus_config(ns: argparse.Namespace, bitrate: int | None = None) -> dict:
+def bus_config(options: BusOptions, bitrate: int | None = None) -> dict:
     """The keyword arguments for can.Bus that the options resolve to (opens nothing).
 
     Always complete (`ignore_config` is set): what this returns is exactly what is opened.
@@ -108,14 +102,14 @@ def bus_config(ns: argparse.Namespace, bitrate: int | None = None) -> dict:
     """
     import can
 
-    hop_limit = getattr(ns, "hop_limit", HOST_LOCAL_HOP_LIMIT)
+    hop_limit = options.hop_limit
     if not 0 <= hop_limit <= 255:
         raise BusError(f"--hop-limit {hop_limit} is not a hop limit (0..255; 0 keeps every frame on this host)")
-    interface = ns.bus
+    interface = options.interface
     if interface in (None, CONFIG):
         cfg = python_can_config()
         if cfg.get("interface"):
-            cfg.update({k: v for k, v in (("channel", ns.channel), ("port", ns.port)) if v is not None})
+            cfg.update({k: v for k, v in (("channel", options.channel), ("port", options.port)) if v is not None})
             cfg["source"] = CONFIG
             if cfg["interface"] == MULTICAST:
                 cfg.update(hop_limit=hop_limit, fd=False)
@@ -127,7 +121,7 @@ def bus_config(ns: argparse.Namespace, bitrate: int | None = None) -> dict:
                            "CAN_INTERFACE, or use --bus virtual)")
         interface = VIRTUAL
     if interface == VIRTUAL:
-        group = ns.channel or VIRTUAL_GROUP
+        group = options.channel or VIRTUAL_GROUP
         try:
             ipv4_multicast = ipaddress.ip_address(group).version == 4 and ipaddress.ip_address(group).is_multicast
         except ValueError:
@@ -135,27 +129,27 @@ def bus_config(ns: argparse.Namespace, bitrate: int | None = None) -> dict:
                            f"group such as {VIRTUAL_GROUP}") from None
         if not ipv4_multicast:
             raise BusError(f"--channel {group} is not an IPv4 multicast group (224.0.0.0/4), e.g. {VIRTUAL_GROUP}")
-        return {"interface": MULTICAST, "channel": group, "port": _check_port(ns.port or VIRTUAL_PORT),
+        return {"interface": MULTICAST, "channel": group, "port": _check_port(options.port or VIRTUAL_PORT),
                 "hop_limit": hop_limit, "fd": False, "source": VIRTUAL}
     if interface not in can.VALID_INTERFACES:
         raise BusError(f"--bus {interface!r} is not a python-can interface; allowed: virtual, config, "
                        + ", ".join(sorted(can.VALID_INTERFACES)))
     kwargs = {"interface": interface, "source": "option"}
-    if ns.channel is not None:
-        kwargs["channel"] = ns.channel
+    if options.channel is not None:
+        kwargs["channel"] = options.channel
     if interface == MULTICAST:
-        if ns.channel is not None:
-            _multicast_group(ns.channel, "--channel")
-        kwargs.update(hop_limit=hop_limit, port=_check_port(ns.port or VIRTUAL_PORT), fd=False)
+        if options.channel is not None:
+            _multicast_group(options.channel, "--channel")
+        kwargs.update(hop_limit=hop_limit, port=_check_port(options.port or VIRTUAL_PORT), fd=False)
     elif bitrate and interface != "virtual":
         kwargs["bitrate"] = bitrate
     return kwargs
 
 
-def describe(ns: argparse.Namespace) -> str:
+def describe(options: BusOptions) -> str:
     """One phrase naming the bus the options resolve to (for the start-up line and the outputs)."""
     try:
-        cfg = bus_config(ns)
+        cfg = bus_config(options)
     except BusError as exc:
         return f"unusable bus ({exc})"
     where = {CONFIG: " (python-can configuration)", VIRTUAL: "", "option": ""}[cfg["source"]]
@@ -182,13 +176,13 @@ def socket_hop_limit(sock: socket.socket) -> int:
     return raw[0] if len(raw) == 1 else struct.unpack("@i", raw)[0]
 
 
-def open_bus(ns: argparse.Namespace, bitrate: int | None = None):
-    """Open the bus named by add_bus_arguments' options (a can.BusABC)."""
+def open_bus(options: BusOptions, bitrate: int | None = None):
+    """Open the bus the options name (a can.BusABC)."""
     import can
 
-    cfg = bus_config(ns, bitrate)
+    cfg = bus_config(options, bitrate)
     source = cfg.pop("source")
-    what = "the bus of python-can's configuration" if source == CONFIG else f"--bus {ns.bus or VIRTUAL}"
+    what = "the bus of python-can's configuration" if source == CONFIG else f"--bus {options.interface or VIRTUAL}"
     try:
         bus = can.Bus(ignore_config=True, **cfg)
     except (can.CanError, OSError, ValueError, TypeError) as exc:
@@ -206,23 +200,8 @@ def open_bus(ns: argparse.Namespace, bitrate: int | None = None):
     return bus
 
 
-def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(prog="python -m mr_hil.canbus.bus",
-                                 description="Name a free UDP port for a bench, or show the bus that bus options open.")
-    ap.add_argument("--free-port", action="store_true", help="print a UDP port no socket on this host uses, and exit")
-    add_bus_arguments(ap)
-    args = ap.parse_args(argv)
-    if args.free_port:
-        print(free_port())
-        return 0
-    try:
-        cfg = bus_config(args)
-    except BusError as exc:
-        ap.error(str(exc))
-    print(describe(args))
-    print("can.Bus(" + ", ".join(f"{k}={v!r}" for k, v in cfg.items() if k != "source") + ", ignore_config=True)")
-    return 0
-
-
 if __name__ == "__main__":  # pragma: no cover
-    sys.exit(main())
+    # `python -m mr_hil.canbus.bus` (the name the messages give): its options are the command-line layer's
+    from mr_hil.cli.options import bus_main
+
+    sys.exit(bus_main())

@@ -7,18 +7,18 @@ from __future__ import annotations
 
 import argparse
 import json
-import signal
 import sys
 import time
+from dataclasses import dataclass, field
 from pathlib import Path
 
 from mr_hil import __version__
+from mr_hil.recording.options import RerunOptions, RunContext
 
-from .options import override, positive_float
+from .options import add_bus_arguments, add_rerun_arguments, bus_options, override, positive_float, rerun_options
 
 MAX_RATE_HZ = 1000.0
 LAW_NAMES = ("passive-mr", "pid", "fuzzy", "skyhook", "skyhook-onoff", "groundhook", "sh-add")
-EXIT_DEGRADED, EXIT_INVALID = 3, 4
 EPILOG = f"""\
 laws: {", ".join(LAW_NAMES)} (gains from the calibration file; see plant-emulator --help),
 or a plug-in law of your own: --law my_laws.py:MyLaw (a subclass of mr_hil.controller.laws.Law, with its
@@ -52,12 +52,25 @@ OVERRUN_SHARE_LIMIT = 0.01
 
 
 def build_parser() -> argparse.ArgumentParser:
-    from mr_hil.canbus.bus import add_bus_arguments
-    from mr_hil.recording.flags import add_rerun_arguments
-
     ap = argparse.ArgumentParser(prog="controller", description=__doc__.split("\n")[0] + " " + __doc__.split("\n")[1],
                                  epilog=EPILOG, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--version", action="version", version=f"%(prog)s {__version__}")
+    add_law_arguments(ap)
+    ap.add_argument("--dbc", metavar="FILE", default=None,
+                    help="bus contract (default: the shipped DBC; with --key, its authenticated variant)")
+    ap.add_argument("--key", metavar="FILE", default=None,
+                    help="authenticate the damper commands (AES-CMAC, SecOC) with this key file, the plant's too; "
+                         "make one with: python -m mr_hil.canbus.secoc --new-key FILE (it must be private: chmod 600)")
+    ap.add_argument("--bus-load-limit", type=positive_float, default=50.0, metavar="PCT",
+                    help="refuse to start above this bus load, worst-case stuffing (default 50)")
+    add_bus_arguments(ap, "; default: python-can's configuration if it names an interface, else virtual")
+    add_process_arguments(ap)
+    add_rerun_arguments(ap)
+    return ap
+
+
+def add_law_arguments(ap: argparse.ArgumentParser) -> None:
+    """The law, its rate and its calibration."""
     ap.add_argument("--law", default="fuzzy", metavar="LAW",
                     help="control law (default fuzzy): a built-in name, MODULE:CLASS or path/to/file.py:CLASS (a "
                          "plug-in law, examples/plugin_law.py), or a name an installed package registers in the "
@@ -70,14 +83,10 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--set", dest="overrides", type=override("pid.p_v_per_m=50"), action="append", metavar="SECTION.KEY=VALUE",
                     default=None, help="override one key of the calibration, checked like the file (repeatable), "
                                        "e.g. --set pid.p_v_per_m=50 --set pid.voltage_map=one-sided")
-    ap.add_argument("--dbc", metavar="FILE", default=None,
-                    help="bus contract (default: the shipped DBC; with --key, its authenticated variant)")
-    ap.add_argument("--key", metavar="FILE", default=None,
-                    help="authenticate the damper commands (AES-CMAC, SecOC) with this key file, the plant's too; "
-                         "make one with: python -m mr_hil.canbus.secoc --new-key FILE (it must be private: chmod 600)")
-    ap.add_argument("--bus-load-limit", type=positive_float, default=50.0, metavar="PCT",
-                    help="refuse to start above this bus load, worst-case stuffing (default 50)")
-    add_bus_arguments(ap, "; default: python-can's configuration if it names an interface, else virtual")
+
+
+def add_process_arguments(ap: argparse.ArgumentParser) -> None:
+    """How the process runs and what it leaves."""
     ap.add_argument("--once", action="store_true", help="exit after the plant announces the end of its run")
     ap.add_argument("--out", metavar="DIR", default="results/controller", help="where controller_stats.json goes")
     ap.add_argument("--can-log", metavar="FILE", default=None,
@@ -86,108 +95,102 @@ def build_parser() -> argparse.ArgumentParser:
                     help="SCHED_FIFO priority where the OS allows (skipped quietly where not)")
     ap.add_argument("--cpu", type=int, metavar="N", default=None, help="pin to this CPU where the OS allows")
     ap.add_argument("--quiet", action="store_true", help="print only errors and the last line")
-    add_rerun_arguments(ap)
-    return ap
+
+
+@dataclass(frozen=True)
+class ControllerRun:
+    """The ECU process as the command line asked for it (node: mr_hil.node.life.NodeSettings)."""
+
+    node: object
+    law: str = "fuzzy"
+    rate_hz: float | None = None  # None: the contract's command cycle
+    calibration: str | None = None
+    overrides: dict = field(default_factory=dict)
+    once: bool = False
+    out_dir: Path = Path("results/controller")
+    quiet: bool = False
+    rerun: RerunOptions = field(default_factory=RerunOptions)
 
 
 def main(argv: list[str] | None = None) -> int:
-    from mr_hil.recording.flags import check_arguments as check_rerun_arguments
-
     ap = build_parser()
     args = ap.parse_args(argv)
-    check_rerun_arguments(ap, args)
+    rerun = rerun_options(ap, args)
     if args.rate is not None and args.rate > MAX_RATE_HZ:
         ap.error(f"--rate {args.rate:g} Hz is above the supported {MAX_RATE_HZ:g} Hz")
-    import gc
+    # lazy: cantools, python-can and numba cost about a second; --help must not wait
+    from mr_hil.node.life import NodeSettings, SetupError
 
+    node = NodeSettings("ECU", bus_options(args), dbc=args.dbc, key_file=args.key, can_log=args.can_log,
+                        bus_load_limit_pct=args.bus_load_limit, rt_priority=args.rt_priority, cpu=args.cpu)
+    run = ControllerRun(node, law=args.law, rate_hz=args.rate, calibration=args.calibration,
+                        overrides=dict(args.overrides or ()), once=args.once, out_dir=Path(args.out),
+                        quiet=args.quiet, rerun=rerun)
+    try:
+        return run_controller(run)
+    except SetupError as exc:
+        ap.error(str(exc))
+
+
+def run_controller(run: ControllerRun) -> int:
+    """The ECU process: bench opened (SetupError before anything runs), the law run, stats and verdict."""
     from mr_hil import jit
-    from mr_hil.canbus.codec import ContractError, Packer, Parser
-    from mr_hil.dbc.contract import Contract, SECURED_DBC
-    from mr_hil.canbus.bus import BusError, describe, open_bus
-    from mr_hil.canbus.busload import bus_load, check_bus_load
-    from mr_hil.canbus.port import BusPort, open_can_log
-    from mr_hil.node.loop import realtime_tuning
-
     from mr_hil.controller.config import CalibrationError, load_calibration
     from mr_hil.controller.laws import LawError, calibration_sections, make_law, warm
     from mr_hil.controller.runtime import ECU, run_ecu
+    from mr_hil.node.life import NodeProcess, SetupError, exit_code, freeze_gc, say_unless
 
+    process = NodeProcess(run.node)
+    rate = run.rate_hz or process.command_rate_hz
+    load = process.check_bus_load(controller_rate_hz=rate)
     try:
-        auth = None
-        if args.key is not None:
-            from mr_hil.canbus.secoc import Authenticator, load_key
-
-            auth = Authenticator(load_key(args.key))
-        contract = Contract(args.dbc if args.dbc or auth is None else SECURED_DBC)
-        rate = args.rate or 1.0 / contract["DamperCmd_FL"].cycle_time_s
-        load = bus_load(contract, controller_rate_hz=rate)
-        check_bus_load(load, args.bus_load_limit / 100)
-        cal = load_calibration(args.calibration, overrides=dict(args.overrides or ()),
-                               extra=calibration_sections(args.law))
-        packer = Packer(contract, authenticator=auth)
-        parser = Parser(contract, accept=contract.receives("ECU"), authenticator=auth)
-    except (ContractError, CalibrationError, LawError, ValueError) as exc:
-        ap.error(str(exc))
-    try:
-        bus = open_bus(args, contract.bitrate)
-    except BusError as exc:
-        ap.error(str(exc))
-    jit.warm(warm, "controller")
-    law = make_law(args.law, cal)
-    out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
-    say = (lambda *a: None) if args.quiet else (lambda *a: print(*a, flush=True))
-    can_log = None
-    if args.can_log:
-        can_log = open_can_log(args.can_log)
-    ecu = ECU(contract, law, cal, rate, port=BusPort(bus, contract, "ECU", packer=packer, parser=parser, can_log=can_log))
-
-    def on_sigterm(signum, frame):
-        raise KeyboardInterrupt
-
-    signal.signal(signal.SIGTERM, on_sigterm)
-    rt = realtime_tuning(args.rt_priority, args.cpu)
-    gc.collect()
-    gc.freeze()  # start-up objects stay out of collections: the loop allocates little
-    say(f"controller: {args.law} at {rate:g} Hz on the {describe(args)}; bus load {100 * load.fraction:.1f} % "
-        f"of {contract.bitrate / 1e3:g} kbit/s; waiting for the plant (Ctrl-C to stop)")
-    stream = ControllerStream(args, describe(args))
-    record = stream.after(ecu)
-    printed = [0]
-
-    def after(now, loop):
-        """Run-level events as lines (a plant run starting or ending: readiness for scripts); the
-        corners' stale episodes go in the verdict, not one line each."""
-        events = ecu.events
-        while printed[0] < len(events):
-            text = events[printed[0]][1]
-            if text.startswith(("plant ", "a second", "run invalid", "law error")):
-                say(f"  {text}")
-            printed[0] += 1
-        if record is not None:
-            record(now, loop)
-
-    try:
-        stats = run_ecu(ecu, rate_hz=rate, once=args.once, after=after)
-    finally:
-        if can_log is not None:
-            can_log.stop()
-        bus.shutdown()
-    verdict = judge(stats)
-    stats.update({"tool": "controller", "version": __version__, "law": law.describe(), "bus": describe(args),
-                  "dbc": contract.path, "calibration": cal.source, "realtime": rt, "verdict": verdict,
-                  "bus_load_pct": 100 * load.fraction, "can_log": args.can_log,
+        cal = load_calibration(run.calibration, overrides=run.overrides, extra=calibration_sections(run.law))
+    except (CalibrationError, LawError, ValueError) as exc:
+        raise SetupError(str(exc)) from None
+    with process:
+        port = process.open()
+        jit.warm(warm, "controller")
+        law = make_law(run.law, cal)
+        run.out_dir.mkdir(parents=True, exist_ok=True)
+        say = say_unless(run.quiet)
+        ecu = ECU(process.contract, law, cal, rate, port=port)
+        rt = process.start()
+        freeze_gc()
+        say(f"controller: {run.law} at {rate:g} Hz on the {process.bench}; bus load {100 * load.fraction:.1f} % "
+            f"of {process.contract.bitrate / 1e3:g} kbit/s; waiting for the plant (Ctrl-C to stop)")
+        stream = ControllerStream(run.rerun, process.bench, RunContext(law=run.law, bus=run.node.bus.interface))
+        stats = run_ecu(ecu, rate_hz=rate, once=run.once, after=EventLines(ecu, say, stream.after(ecu)))
+    judged = judge(stats)
+    stats.update({"tool": "controller", "version": __version__, "law": law.describe(), "bus": process.bench,
+                  "dbc": process.contract.path, "calibration": cal.source, "realtime": rt, "verdict": judged,
+                  "bus_load_pct": 100 * load.fraction, "can_log": run.node.can_log,
                   "rerun_recording_ids": stream.recording_ids})
-    path = out / "controller_stats.json"
+    path = run.out_dir / "controller_stats.json"
     path.write_text(json.dumps(stats, indent=2) + "\n", encoding="utf-8")
     stream.close(hurry=stats["stopped_by"] == "interrupted")  # after the outputs: a viewer cannot cost them
     say(f"controller: {summary_line(stats)}; stopped ({stats['stopped_by']}); wrote {path}")
-    print(f"controller: {verdict['line']}", flush=True)
-    if stats["invalid"]:
-        return EXIT_INVALID
-    if verdict["clean"] or stats["stopped_by"] == "interrupted":
-        return 0
-    return EXIT_DEGRADED
+    print(f"controller: {judged['line']}", flush=True)
+    return exit_code(judged, interrupted=stats["stopped_by"] == "interrupted")
+
+
+class EventLines:
+    """The loop's after-step hook: run-level events as lines (a plant run starting or ending: readiness
+    for scripts; the corners' stale episodes go in the verdict, not one line each), then rerun's hook."""
+
+    SHOWN = ("plant ", "a second", "run invalid", "law error")
+
+    def __init__(self, ecu, say, record=None):
+        self.ecu, self.say, self.record, self.printed = ecu, say, record, 0
+
+    def __call__(self, now, loop) -> None:
+        events = self.ecu.events
+        while self.printed < len(events):
+            text = events[self.printed][1]
+            if text.startswith(self.SHOWN):
+                self.say(f"  {text}")
+            self.printed += 1
+        if self.record is not None:
+            self.record(now, loop)
 
 
 def summary_line(stats: dict) -> str:
@@ -208,10 +211,10 @@ def summary_line(stats: dict) -> str:
 
 def judge(stats: dict) -> dict:
     """Clean, degraded with the figures (stale or invalid sensors, overruns), or invalid."""
+    from mr_hil.node.life import verdict
+
     if stats["invalid"]:
-        return {"clean": False, "invalid": True, "reasons": [stats["invalid"]],
-                "line": f"run INVALID, stopped: {stats['invalid']}; give each bench its own port "
-                        "(python -m mr_hil.canbus.bus --free-port)"}
+        return verdict([], stats["invalid"])
     reasons = []
     episodes = {c: n for c, n in stats["stale_episodes"].items() if n}
     if episodes:
@@ -227,19 +230,18 @@ def judge(stats: dict) -> dict:
     ticks, over = fixed["ticks_while_running"], fixed["overruns_while_running"]
     if ticks and over > OVERRUN_SHARE_LIMIT * ticks:
         reasons.append(f"{over} of {ticks} fixed-rate ticks of the run overran (limit {100 * OVERRUN_SHARE_LIMIT:g} %)")
-    line = "run clean" if not reasons else "run DEGRADED: " + "; ".join(reasons)
-    return {"clean": not reasons, "invalid": False, "reasons": reasons, "line": line}
+    return verdict(reasons)
 
 
 class ControllerStream:
     """rerun for the ECU: one recording per plant run (id from the plant's RunInfo), when enabled."""
 
-    def __init__(self, args, bench: str):
-        from mr_hil.recording import rerun_log
+    def __init__(self, options: RerunOptions, bench: str, context: RunContext):
+        from mr_hil.recording import rerun_log  # lazy: numpy; --help must not wait
 
         self.rerun_log = rerun_log
-        self.args, self.bench = args, bench
-        self.enabled = rerun_log.enabled(args)
+        self.options, self.bench, self.context = options, bench, context
+        self.enabled = options.enabled
         self.run_id = self.rec = self.log = None
         self.recording_ids: list[str] = []
 
@@ -254,9 +256,9 @@ class ControllerStream:
         if ecu.run_id != self.run_id:
             self.close(wait=False)  # the last run's recording finishes on its own: not in the loop
             self.run_id = ecu.run_id
-            rec_id = self.args.recording_id or rl.recording_id(self.bench, ecu.run_id)
+            rec_id = self.options.recording_id or rl.recording_id(self.bench, ecu.run_id)
             suffix = f"-run{len(self.recording_ids) + 1}" if self.recording_ids else ""
-            self.rec = rl.start(self.args, rec_id, save_suffix=suffix)
+            self.rec = rl.start(self.options, rec_id, self.context, save_suffix=suffix)
             self.log = rl.ControllerLog(self.rec)
             self.recording_ids.append(rec_id)
         if ecu.run_state == "running" and ecu.ticks:
@@ -269,7 +271,7 @@ class ControllerStream:
     def close(self, hurry: bool = False, wait: bool = True) -> None:
         if self.log is not None:
             self.log.close(hurry, wait)
-            self.rerun_log.stop(self.args, self.rec)
+            self.rerun_log.stop(self.rec)
             self.log = self.rec = None
 
 

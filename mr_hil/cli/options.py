@@ -1,10 +1,20 @@
-"""What the command lines share: argparse types for numbers and overrides, one definition each."""
+"""What the command lines share: argparse types for numbers and overrides, and the option groups
+of the bus and of rerun with the typed values they turn into (one definition each).
+
+rerun's flags are defined without importing rerun: importing it costs about 0.6 s, which `--help`
+and every run without rerun should not pay. `add_script_args` defines the flags of
+`rr.script_add_args` (same names, destinations, actions, types and defaults: a test compares them
+with rerun's own, so an upgrade that changes them is caught); only the help texts are this bench's.
+"""
 
 from __future__ import annotations
 
 import argparse
 import math
 
+from mr_hil.canbus.bus import HOST_LOCAL_HOP_LIMIT, VIRTUAL_GROUP, VIRTUAL_PORT, BusError, BusOptions, bus_config, \
+    describe, free_port
+from mr_hil.recording.options import DEFAULT_URL, DEFAULT_VERTICAL_SCALE, GRPC_PORT, WEB_PORT, RerunOptions
 from mr_hil.settings import parse_value
 
 
@@ -51,3 +61,120 @@ def override(example: str):
 
     parse.__name__ = "SECTION.KEY=VALUE"  # what argparse names in its error message
     return parse
+
+
+def _port(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a port number") from None
+    if not 1 <= value <= 65535:
+        raise argparse.ArgumentTypeError(f"{text!r} must be a port number, 1..65535")
+    return value
+
+
+def _scale(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a number") from None
+    if not (math.isfinite(value) and 0.1 <= value <= 50):
+        raise argparse.ArgumentTypeError(f"{text!r} must be between 0.1 and 50")
+    return value
+
+
+# -- the bus -------------------------------------------------------------------------------------
+def add_bus_arguments(ap: argparse.ArgumentParser, default_note: str = "") -> None:
+    g = ap.add_argument_group("CAN bus")
+    g.add_argument("--bus", metavar="INTERFACE", default=None,
+                   help="'virtual' (host-local, between processes, no setup), 'config' (python-can's "
+                        "configuration: ~/.canrc, CAN_INTERFACE), or any python-can interface (socketcan, pcan, "
+                        "vector, ...)" + default_note)
+    g.add_argument("--channel", metavar="CH", default=None,
+                   help=f"interface channel; for virtual, the IPv4 multicast group (default {VIRTUAL_GROUP})")
+    g.add_argument("--port", type=int, metavar="N", default=None,
+                   help=f"UDP port of the virtual bus (default {VIRTUAL_PORT}); give each bench its own: "
+                        "`python -m mr_hil.canbus.bus --free-port` names a free one")
+    g.add_argument("--hop-limit", type=int, metavar="N", default=HOST_LOCAL_HOP_LIMIT,
+                   help="multicast hop limit of a udp_multicast bus, from whichever source (default 0: frames "
+                        "never leave this host); N > 0 sends every frame onto the network, N routers far")
+
+
+def bus_options(args: argparse.Namespace) -> BusOptions:
+    return BusOptions(interface=args.bus, channel=args.channel, port=args.port, hop_limit=args.hop_limit)
+
+
+def bus_main(argv: list[str] | None = None) -> int:
+    """`python -m mr_hil.canbus.bus`: a free port, or what a set of bus options opens."""
+    ap = argparse.ArgumentParser(prog="python -m mr_hil.canbus.bus",
+                                 description="Name a free UDP port for a bench, or show the bus that bus options open.")
+    ap.add_argument("--free-port", action="store_true", help="print a UDP port no socket on this host uses, and exit")
+    add_bus_arguments(ap)
+    args = ap.parse_args(argv)
+    if args.free_port:
+        print(free_port())
+        return 0
+    options = bus_options(args)
+    try:
+        cfg = bus_config(options)
+    except BusError as exc:
+        ap.error(str(exc))
+    print(describe(options))
+    print("can.Bus(" + ", ".join(f"{k}={v!r}" for k, v in cfg.items() if k != "source") + ", ignore_config=True)")
+    return 0
+
+
+# -- rerun ---------------------------------------------------------------------------------------
+def add_script_args(parser) -> None:
+    """The flags of rerun's `rr.script_add_args`, with help that says what they do here."""
+    parser.add_argument("--headless", action="store_true",
+                        help="accepted for rerun's scripts; this bench never opens a viewer by itself")
+    parser.add_argument("--connect", dest="connect", action="store_true",
+                        help=f"stream to a running viewer (start one with `rerun`); default {DEFAULT_URL}")
+    parser.add_argument("--serve", dest="serve", action="store_true",
+                        help="host rerun's web viewer and its gRPC server (on --bind, ports --web-viewer-port and "
+                             "--serve-port) and stream to it; after the run it keeps serving until Ctrl-C")
+    parser.add_argument("--url", type=str, default=None,
+                        help="stream to the viewer at this rerun URL (implies --connect)")
+    parser.add_argument("--save", type=str, default=None, metavar="FILE", help="write the recording to this .rrd file")
+    parser.add_argument("--stdout", dest="stdout", action="store_true",
+                        help="write the recording to standard output, e.g. `| rerun -` (add --quiet)")
+
+
+def add_rerun_arguments(ap: argparse.ArgumentParser, *, scene: bool = False) -> None:
+    """rerun's standard flags plus the shared recording id, --bind and (where drawn) the 3D scale."""
+    group = ap.add_argument_group("rerun (off unless one of --save, --connect, --url, --serve, --stdout is given; "
+                                  "--save combines with --connect/--url/--serve)")
+    add_script_args(group)
+    group.add_argument("--recording-id", metavar="ID", default=None,
+                       help="rerun recording id (default: derived from the bus and the plant's run id, "
+                            "so both processes of one run share it)")
+    group.add_argument("--bind", metavar="IP", default="127.0.0.1",
+                       help="address --serve listens on (default 127.0.0.1: this machine only; from another "
+                            "machine use an SSH tunnel, see the README; 0.0.0.0 opens it to the network)")
+    group.add_argument("--serve-port", metavar="PORT", type=_port, default=GRPC_PORT,
+                       help=f"--serve: the gRPC port viewers and the other process connect to (default {GRPC_PORT})")
+    group.add_argument("--web-viewer-port", metavar="PORT", type=_port, default=WEB_PORT,
+                       help=f"--serve: the web viewer's HTTP port (default {WEB_PORT})")
+    if scene:
+        group.add_argument("--vertical-scale", metavar="K", type=_scale, default=DEFAULT_VERTICAL_SCALE,
+                           help="exaggerate vertical motion in rerun's 3D view K times (road, wheels, body heave, "
+                                f"pitch and roll; labelled in the view; default {DEFAULT_VERTICAL_SCALE:g}, "
+                                "1 = true scale); plots stay in true units")
+
+
+def rerun_options(ap: argparse.ArgumentParser, args: argparse.Namespace) -> RerunOptions:
+    """The rerun options given, refusing combinations that would drop one of them (exit 2 with the reason)."""
+    if args.stdout and (args.save or args.connect or args.url or args.serve):
+        ap.error("--stdout streams the recording to standard output; it combines with none of "
+                 "--save, --connect, --url, --serve")
+    if args.serve and (args.connect or args.url):
+        ap.error("--serve hosts a viewer and streams to it; --connect/--url stream to another one: pick one")
+    if args.serve and args.serve_port == args.web_viewer_port:
+        ap.error(f"--serve-port and --web-viewer-port must differ (both {args.serve_port})")
+    if args.url is not None and not args.url.startswith(("rerun://", "rerun+http://", "rerun+https://")):
+        ap.error(f"--url {args.url!r}: a rerun URL starts with rerun://, rerun+http:// or rerun+https:// "
+                 f"and ends in /proxy, e.g. {DEFAULT_URL}")
+    return RerunOptions(save=args.save, connect=args.connect, url=args.url, serve=args.serve, stdout=args.stdout,
+                        recording_id=args.recording_id, bind=args.bind, serve_port=args.serve_port,
+                        web_viewer_port=args.web_viewer_port, vertical_scale=getattr(args, "vertical_scale", None))

@@ -13,17 +13,16 @@ so `--help` answers at once.
 from __future__ import annotations
 
 import argparse
-import json
-import math
-import signal
 import sys
 import time
 from pathlib import Path
 
 from mr_hil import __version__
-
-from .options import nonnegative_float, override, positive_float
 from mr_hil.plant.faults import HELP as FAULTS_HELP
+from mr_hil.recording.options import RerunOptions, RunContext
+
+from .options import add_bus_arguments, add_rerun_arguments, bus_options, nonnegative_float, override, \
+    positive_float, rerun_options
 
 DEFAULT_DT_S = 1e-3
 DEFAULT_RATE_HZ = 500.0
@@ -85,9 +84,6 @@ later runs load them from the cache.
 
 
 def build_parser() -> argparse.ArgumentParser:
-    from mr_hil.canbus.bus import add_bus_arguments
-    from mr_hil.recording.flags import add_rerun_arguments
-
     ap = argparse.ArgumentParser(
         prog="plant-emulator",
         description="7-DOF full-car plant with passive or MR (LuGre) dampers.",
@@ -95,6 +91,17 @@ def build_parser() -> argparse.ArgumentParser:
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     ap.add_argument("--version", action="version", version=f"%(prog)s {__version__}")
+    add_run_arguments(ap)
+    add_car_arguments(ap)
+    add_output_arguments(ap)
+    add_hil_arguments(ap.add_argument_group("HIL on a bus"))
+    add_bus_arguments(ap, "; without --bus (and --lockstep) the plant runs offline")
+    add_rerun_arguments(ap, scene=True)
+    return ap
+
+
+def add_run_arguments(ap: argparse.ArgumentParser) -> None:
+    """The road, the dampers and the law of an offline run."""
     ap.add_argument("--road", required=True, metavar="NAME", help="road name or CSV file (see below)")
     ap.add_argument("--damper", choices=("passive", "mr"), default=None,
                     help="offline: damper type (default passive; MR with --law and on a bus)")
@@ -111,6 +118,10 @@ def build_parser() -> argparse.ArgumentParser:
                          "equals the lockstep run bit for bit (same states_sha256)")
     ap.add_argument("--voltage", type=nonnegative_float, metavar="V", default=None,
                     help="offline, --damper mr: constant voltage (default: the passive-equal voltage, about 0.76 V)")
+
+
+def add_car_arguments(ap: argparse.ArgumentParser) -> None:
+    """The car, the drive and the integration."""
     ap.add_argument("--speed", type=positive_float, metavar="KMH", default=None,
                     help="vehicle speed in km/h (default from the parameter file: 10)")
     ap.add_argument("--duration", type=positive_float, metavar="S", default=None,
@@ -131,12 +142,18 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--set-calibration", dest="calibration_overrides", type=override("pid.p_v_per_m=50"), action="append",
                     metavar="SECTION.KEY=VALUE", default=None,
                     help="with --law: override one key of the calibration file (repeatable), e.g. pid.p_v_per_m=50")
+
+
+def add_output_arguments(ap: argparse.ArgumentParser) -> None:
     ap.add_argument("--out", metavar="DIR", default=None, help="output folder (default results/ROAD-WHAT)")
     ap.add_argument("--timeseries", choices=TIMESERIES, default="csv",
                     help="time-series output: csv (default), parquet (same columns, much faster for long runs), "
                          "or none (summary.json only)")
     ap.add_argument("--quiet", action="store_true", help="print nothing but errors")
-    hil = ap.add_argument_group("HIL on a bus")
+
+
+def add_hil_arguments(hil) -> None:
+    """The plant on a bus: lockstep, contract, fail-safe, faults, key, real-time tuning."""
     hil.add_argument("--lockstep", action="store_true",
                      help="wait for the four commands of each tick before advancing (tick = 1/--rate)")
     hil.add_argument("--dbc", metavar="FILE", default=None,
@@ -159,9 +176,6 @@ def build_parser() -> argparse.ArgumentParser:
     hil.add_argument("--rt-priority", type=int, metavar="N", default=None,
                      help="SCHED_FIFO priority for the physics loop where the OS allows (skipped quietly where not)")
     hil.add_argument("--cpu", type=int, metavar="N", default=None, help="pin to this CPU where the OS allows")
-    add_bus_arguments(ap, "; without --bus (and --lockstep) the plant runs offline")
-    add_rerun_arguments(ap, scene=True)
-    return ap
 
 
 # Options that only some modes take: (attribute, flag, modes). A mode is offline, law (offline
@@ -209,84 +223,14 @@ def check_mode_options(ap, args, mode: str) -> None:
         ap.error("--voltage applies to --damper mr only")
 
 
-def summary_dict(run, args, extra: dict | None = None) -> dict:
-    road = run.roads[0]
-    out = {
-        "tool": "plant-emulator",
-        "version": __version__,
-        "mode": "offline",
-        "road": {"name": road.name, "description": road.description, "seed": args.seed},
-        "damper": run.damper,
-        "speed_kmh": float(run.speed_kmh[0]),
-        "duration_s": float(run.t[-1]),
-        "dt_s": run.dt_s,
-        "integrator": {"method": "rk3 (Kutta), fixed step, compiled kernel", "steps": len(run.t) - 1,
-                       "substeps": run.substeps},
-        "parameters": run.params[0].source,
-        "interrupted": run.interrupted,
-        "states_sha256": run.fingerprint(),
-        "metrics": run.metrics(),
-        "timeseries": args.timeseries,
-    }
-    out.update(extra or {})
-    return out
-
-
-def write_outputs(run, out_dir: Path, summary: dict, args=None) -> None:
-    out_dir.mkdir(parents=True, exist_ok=True)
-    recording = record_offline(run, args, summary) if args is not None and summary.get("mode") == "offline" else None
-    kind = summary.get("timeseries", "csv")
-    if kind != "none":
-        run.write_timeseries(out_dir / f"timeseries.{kind}", kind)
-    (out_dir / "summary.json").write_text(json.dumps(summary, indent=2) + "\n", encoding="utf-8")
-    if recording is not None:  # the outputs first: a viewer that does not answer cannot cost them
-        from mr_hil.recording import rerun_log
-
-        rerun_log.stop(args, recording, hurry=run.interrupted)
-
-
-def record_offline(run, args, summary: dict):
-    """An offline run handed to rerun (when a rerun flag is given), whole; returns the recording."""
-    import secrets
-
-    from mr_hil.recording import rerun_log
-
-    if not rerun_log.enabled(args):
-        return None
-    rec_id = args.recording_id or rerun_log.recording_id("offline", secrets.randbits(32))
-    rec = rerun_log.start(args, rec_id)
-    log = rerun_log.PlantLog(rec, run.params[0], run.roads[0], float(run.speed_kmh[0]) / 3.6,
-                             wait_when_full=not run.interrupted)
-    log.add(run.t, run.signals())
-    summary["rerun_recording_id"] = rec.recording_id
-    return rec
-
-
-def print_summary(summary: dict, out_dir: Path) -> None:
-    m = summary["metrics"]
-    what = summary["damper"] + (f" at {summary['voltage_v']:.2f} V" if "voltage_v" in summary else "")
-    if "law" in summary:
-        what = summary["law"]["name"]
-    print(f"{summary['road']['name']}, {what}, {summary['speed_kmh']:g} km/h, {summary['duration_s']:g} s"
-          + (" (interrupted)" if summary["interrupted"] else ""))
-    settle = m["settling_time_s"]
-    print(f"  peak heave {m['peak_heave_m'] * 1000:.2f} mm, pitch {math.degrees(m['peak_pitch_rad']):.3f} deg, "
-          f"roll {math.degrees(m['peak_roll_rad']):.3f} deg")
-    print(f"  RMS heave accel {m['rms_heave_accel_m_s2']:.3f} m/s2, Wk RMS {m['wk_rms_heave_accel_m_s2']:.3f} m/s2, "
-          f"VDV {m['wk_vdv_heave_m_s1_75']:.3f} m/s1.75, settling "
-          + (f"{settle:.2f} s" if settle is not None else "n/a"))
-    files = ([f"timeseries.{summary['timeseries']}"] if summary.get("timeseries", "csv") != "none" else []) + ["summary.json"]
-    print("  wrote " + " and ".join(str(out_dir / f) for f in files))
-
-
 def main(argv: list[str] | None = None) -> int:
-    from mr_hil.recording.flags import check_arguments as check_rerun_arguments
-
     ap = build_parser()
     args = ap.parse_args(argv)
-    check_rerun_arguments(ap, args)
+    rerun = rerun_options(ap, args)
     mode = run_mode(args)
     check_mode_options(ap, args, mode)
+    # lazy: the model, numba and (on a bus) cantools and python-can cost seconds; --help must not wait
+    from mr_hil.node.life import SetupError
     from mr_hil.plant.params import ParameterError, load_parameters
     from mr_hil.plant.roads import RoadError, make_road
 
@@ -302,13 +246,29 @@ def main(argv: list[str] | None = None) -> int:
     except (ParameterError, RoadError) as exc:
         ap.error(str(exc))
     warm_kernels(mode)
-    if mode in ("realtime", "lockstep"):
-        from mr_hil.plant.on_bus import run_on_bus
+    try:
+        if mode in ("realtime", "lockstep"):
+            from mr_hil.plant.on_bus import run_on_bus
 
-        return run_on_bus(ap, args, params, road)
-    if mode == "law":
-        return run_law_offline(ap, args, params, road)
-    return run_offline(ap, args, params, road)
+            return run_on_bus(bus_run(args, road.name, rerun), params, road)
+        if mode == "law":
+            return run_law_offline(args, params, road, rerun)
+        return run_offline(args, params, road, rerun)
+    except SetupError as exc:
+        ap.error(str(exc))
+
+
+def bus_run(args: argparse.Namespace, road_name: str, rerun: RerunOptions):
+    """The options of a run on a bus, typed."""
+    from mr_hil.node.life import NodeSettings
+    from mr_hil.plant.on_bus import BusRun
+
+    node = NodeSettings("PLANT", bus_options(args), dbc=args.dbc, key_file=args.key, can_log=args.can_log,
+                        bus_load_limit_pct=args.bus_load_limit or 50.0, rt_priority=args.rt_priority, cpu=args.cpu)
+    return BusRun(node, Path(args.out or f"results/{road_name}-hil"), lockstep=args.lockstep, rate_hz=args.rate,
+                  dt_s=args.dt, duration_s=args.duration, seed=args.seed, fault=args.fault,
+                  failsafe_voltage_v=args.failsafe_voltage, wait_s=args.wait, timeseries=args.timeseries,
+                  quiet=args.quiet, rerun=rerun)
 
 
 def warm_kernels(mode: str) -> None:
@@ -324,62 +284,59 @@ def warm_kernels(mode: str) -> None:
         jit.warm(simulate.warm, "plant-emulator")
 
 
-def run_offline(ap, args, params, road) -> int:
+def run_offline(args: argparse.Namespace, params, road, rerun: RerunOptions) -> int:
+    from mr_hil.node.life import SetupError, interrupt_on_sigterm
+    from mr_hil.plant.outputs import print_summary, summary_dict, write_outputs
     from mr_hil.plant.simulate import simulate
 
     damper = args.damper or "passive"
     voltage = params.passive_equal_voltage_v() if args.voltage is None else args.voltage
     if damper == "mr" and voltage > params.lugre.voltage_max_v:
-        ap.error(f"--voltage {voltage:g} exceeds the damper's V_max {params.lugre.voltage_max_v:g} V")
+        raise SetupError(f"--voltage {voltage:g} exceeds the damper's V_max {params.lugre.voltage_max_v:g} V")
     out_dir = Path(args.out or f"results/{road.name}-{damper}")
-    signal.signal(signal.SIGTERM, _interrupt)  # SIGTERM as Ctrl-C: what was computed is written
+    interrupt_on_sigterm()  # SIGTERM as Ctrl-C: what was computed is written
     started = time.perf_counter()
     run = simulate(params, road, damper=damper, voltage_v=voltage if damper == "mr" else 0.0,
                    duration_s=args.duration, dt_s=args.dt)
     extra = {"voltage_v": voltage} if damper == "mr" else {}
     extra["wall_time_s"] = time.perf_counter() - started
-    summary = summary_dict(run, args, extra)
-    write_outputs(run, out_dir, summary, args)
+    summary = summary_dict(run, args.seed, args.timeseries, extra)
+    write_outputs(run, out_dir, summary, rerun, RunContext(dt_s=args.dt, duration_s=args.duration))
     if not args.quiet:
         print_summary(summary, out_dir)
     return 0  # Ctrl-C is a clean stop: what was computed is written
 
 
-def _interrupt(signum, frame):
-    raise KeyboardInterrupt
-
-
-def run_law_offline(ap, args, params, road) -> int:
+def run_law_offline(args: argparse.Namespace, params, road, rerun: RerunOptions) -> int:
     """The closed loop in one process: plant and law, the law at --rate with ZOH."""
-    from mr_hil.offline.closed_loop import run_law
     from mr_hil.controller.config import CalibrationError, load_calibration
     from mr_hil.controller.laws import LawError, calibration_sections
+    from mr_hil.dbc.contract import Contract
+    from mr_hil.node.life import SetupError, interrupt_on_sigterm
+    from mr_hil.offline.closed_loop import run_law
+    from mr_hil.plant.outputs import print_summary, summary_dict, write_outputs
 
     rate = args.rate or DEFAULT_RATE_HZ
     try:
         cal = load_calibration(args.calibration, overrides=dict(args.calibration_overrides or ()),
                                extra=calibration_sections(args.law))
-        contract = None
-        if args.quantize:
-            from mr_hil.dbc.contract import Contract
-
-            contract = Contract(args.dbc)
+        contract = Contract(args.dbc) if args.quantize else None
     except (CalibrationError, LawError, ValueError) as exc:
-        ap.error(str(exc))
+        raise SetupError(str(exc)) from None
     out_dir = Path(args.out or f"results/{road.name}-{Path(args.law.rpartition(':')[2]).stem or 'law'}")
-    signal.signal(signal.SIGTERM, _interrupt)
+    interrupt_on_sigterm()
     started = time.perf_counter()
     try:
         run, law = run_law(params, road, args.law, cal, rate_hz=rate, duration_s=args.duration, dt_s=args.dt,
                            contract=contract)
     except ValueError as exc:  # a rate that does not divide the plant rate
-        ap.error(str(exc))
+        raise SetupError(str(exc)) from None
     extra = {"law": {**law.describe(), "spec": args.law, "rate_hz": rate, "calibration": cal.source,
                      "failed_ticks": getattr(law, "faults", 0) + law.nonfinite_ticks},
              "quantized": contract.path if contract is not None else None,
              "wall_time_s": time.perf_counter() - started}
-    summary = summary_dict(run, args, extra)
-    write_outputs(run, out_dir, summary, args)
+    summary = summary_dict(run, args.seed, args.timeseries, extra)
+    write_outputs(run, out_dir, summary, rerun, RunContext(law=args.law, dt_s=args.dt, duration_s=args.duration))
     if not args.quiet:
         print_summary(summary, out_dir)
     return 0

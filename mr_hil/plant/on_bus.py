@@ -1,121 +1,167 @@
-"""`plant-emulator --bus ...`: the HIL plant process, from options to files and a verdict."""
+"""The HIL plant process on a bus, from typed settings to files and a verdict (mr_hil.node.life opens
+and closes the bench; this module runs the road on it)."""
 
 from __future__ import annotations
 
 import gc
 import secrets
-import signal
 import time
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
-from mr_hil.canbus.codec import ContractError, Parser
-from mr_hil.dbc.contract import Contract, SECURED_DBC
+from mr_hil.canbus.port import BenchInvalid
 from mr_hil.dbc import CORNERS
-from mr_hil.canbus.bus import BusError, describe, open_bus
-from mr_hil.canbus.busload import BUS_LOAD_LIMIT, bus_load, check_bus_load
-from mr_hil.canbus.port import BenchInvalid, BusPort, open_can_log
-from mr_hil.node.loop import CatchUp, Follow, Loop, RingStats, SkipMissed, realtime_tuning
+from mr_hil.node.life import EXIT_NO_PEER, NodeProcess, NodeSettings, SetupError, exit_code, freeze_gc, say_unless, \
+    verdict
+from mr_hil.node.loop import CatchUp, Follow, Loop, RingStats, SkipMissed
+from mr_hil.recording import rerun_log
+from mr_hil.recording.options import RerunOptions, RunContext
 
 from .faults import FaultInjector, parse_faults
+from .outputs import print_summary, summary_dict, write_outputs
 from .runtime import (BODY, ControllerAbsent, Announce, LockstepPlant, PlantFrames, RealTimePlant, announce_end,
                       percentiles)
 from .simulate import Stepper, control_every
 
 # A real-time run is degraded when more than this share of its steps started a whole step late.
 LATE_SHARE_LIMIT = 0.01
-EXIT_DEGRADED, EXIT_INVALID = 3, 4
+DEFAULT_WAIT_S = 60.0
 
 
-def run_on_bus(ap, args, params, road) -> int:
-    from mr_hil.cli.plant_emulator import print_summary, summary_dict, write_outputs
+@dataclass(frozen=True)
+class BusRun:
+    """A plant run on a bus, as the command line asked for it."""
 
+    node: NodeSettings
+    out_dir: Path
+    lockstep: bool = False
+    rate_hz: float | None = None  # the lockstep tick (None: the contract's command cycle)
+    dt_s: float = 1e-3
+    duration_s: float | None = None
+    seed: int | None = None
+    fault: str | None = None
+    failsafe_voltage_v: float | None = None
+    wait_s: float | None = None
+    timeseries: str = "csv"
+    quiet: bool = False
+    rerun: RerunOptions = field(default_factory=RerunOptions)
+
+
+@dataclass
+class Outcome:
+    """What the loop phases left: how long the controller took to come, the loop, how it ended."""
+
+    loop: dict
+    waited_s: float | None = None
+    node: object = None  # LockstepPlant or RealTimePlant once the road started
+    runner: Loop | None = None
+    invalid: str | None = None
+    no_peer: bool = False
+
+
+def run_on_bus(run: BusRun, params, road) -> int:
+    """The whole plant process; SetupError (a usage error) before anything runs."""
+    node = NodeProcess(run.node)
+    load = node.check_bus_load()
+    rate = run.rate_hz or node.command_rate_hz
     try:
-        auth = authenticator(args.key)
-        contract = Contract(args.dbc if args.dbc or auth is None else SECURED_DBC)
-        load = bus_load(contract)
-        check_bus_load(load, (args.bus_load_limit or 100 * BUS_LOAD_LIMIT) / 100)
-        # the lockstep tick: --rate, else the command cycle of the contract (500 Hz; 250 Hz authenticated)
-        rate = args.rate or 1.0 / contract["DamperCmd_FL"].cycle_time_s
-        every = control_every(rate, args.dt) if args.lockstep else 1
-        faults = parse_faults(args.fault)
-    except (ContractError, ValueError) as exc:
-        ap.error(str(exc))
-    if args.lockstep and ({"delay", "jitter"} & set(faults)):
-        ap.error("--fault delay/jitter apply in real time; in --lockstep the plant waits for every tick anyway")
-    injector = FaultInjector(faults, seed=args.seed) if faults else None
-    failsafe = params.passive_equal_voltage_v() if args.failsafe_voltage is None else args.failsafe_voltage
+        every = control_every(rate, run.dt_s) if run.lockstep else 1
+        faults = parse_faults(run.fault)
+    except ValueError as exc:
+        raise SetupError(str(exc)) from None
+    if run.lockstep and ({"delay", "jitter"} & set(faults)):
+        raise SetupError("--fault delay/jitter apply in real time; in --lockstep the plant waits for every tick anyway")
+    injector = FaultInjector(faults, seed=run.seed) if faults else None
+    failsafe = params.passive_equal_voltage_v() if run.failsafe_voltage_v is None else run.failsafe_voltage_v
     if failsafe > params.lugre.voltage_max_v:
-        ap.error(f"--failsafe-voltage {failsafe:g} exceeds the damper's V_max {params.lugre.voltage_max_v:g} V")
-    roads = contract.choices("PlantStatus", "RoadId")
-    road_id = next((v for v, name in roads.items() if name == road.name), 0)
-    duration = args.duration if args.duration is not None else road.default_duration_s
-    stepper = Stepper(params, [road], damper="mr", duration_s=duration, dt_s=args.dt, speed_kmh=params.speed_kmh)
+        raise SetupError(f"--failsafe-voltage {failsafe:g} exceeds the damper's V_max {params.lugre.voltage_max_v:g} V")
+    road_id = next((v for v, name in node.contract.choices("PlantStatus", "RoadId").items() if name == road.name), 0)
+    duration = run.duration_s if run.duration_s is not None else road.default_duration_s
+    stepper = Stepper(params, [road], damper="mr", duration_s=duration, dt_s=run.dt_s, speed_kmh=params.speed_kmh)
     run_id = secrets.randbits(32)
-    try:
-        bus = open_bus(args, contract.bitrate)
-    except BusError as exc:
-        ap.error(str(exc))
-    streamer = RerunStream(args, describe(args), run_id, params, road, stepper)
-    can_log = None
-    if args.can_log:
-        can_log = open_can_log(args.can_log)
-    try:
-        port = BusPort(bus, contract, "PLANT", parser=Parser(contract, accept=contract.receives("PLANT"),
-                                                             authenticator=auth), can_log=can_log)
-    except ContractError as exc:
-        bus.shutdown()
-        ap.error(str(exc))
-    frames = PlantFrames(port, road_id=road_id, lockstep=args.lockstep, run_id=run_id, duration_s=duration,
-                         failsafe_voltage_v=failsafe, faults=injector, authenticator=auth)
-    stepper.set_voltage(failsafe)
-    out_dir = Path(args.out or f"results/{road.name}-hil")
-    say = (lambda *a: None) if args.quiet else (lambda *a: print(*a, flush=True))
+    say = say_unless(run.quiet)
+    with node:
+        port = node.open()
+        context = RunContext(lockstep=run.lockstep, dt_s=run.dt_s, duration_s=run.duration_s,
+                             bus=run.node.bus.interface)
+        streamer = RerunStream(run.rerun, context, node.bench, run_id, params, road, stepper)
+        frames = PlantFrames(port, road_id=road_id, lockstep=run.lockstep, run_id=run_id, duration_s=duration,
+                             failsafe_voltage_v=failsafe, faults=injector, authenticator=node.auth)
+        stepper.set_voltage(failsafe)
+        tuning = node.start()
+        mode = "lockstep" if run.lockstep else "real time"
+        say(f"plant-emulator: {road.name} for {duration:g} s, {mode}, on the {node.bench}; bus load "
+            f"{100 * load.fraction:.1f} %; waiting for the controller (Ctrl-C to stop)")
+        started = time.perf_counter()
+        outcome = drive(run, frames, stepper, streamer, every, node.bench, say)
+    if outcome.node is not None:
+        outcome.loop = {**loop_statistics(outcome.node, outcome.runner, time.perf_counter() - started), **outcome.loop}
+        outcome.node.finish()
+    result = stepper.result(stepper.completed)
+    if outcome.no_peer:
+        streamer.close(result)
+        return EXIT_NO_PEER
+    judged = judge(outcome.loop, frames, outcome.invalid)
+    extra = {
+        "mode": "lockstep" if run.lockstep else "realtime",
+        "bus": node.bench,
+        "dbc": node.contract.path,
+        "bus_load_pct": 100 * load.fraction,
+        "failsafe_voltage_v": failsafe,
+        "controller_wait_s": outcome.waited_s,
+        "wall_time_s": time.perf_counter() - started,
+        "realtime_tuning": tuning,
+        "loop": outcome.loop,
+        "verdict": judged,
+        "bus_statistics": frames.statistics(),
+        "can_log": run.node.can_log,
+        "run_id": run_id,
+        "faults": {**injector.summary(), "controller_status_at_end": frames.controller_status()} if injector else None,
+        "rerun_recording_id": streamer.recording_id,
+    }
+    summary = summary_dict(result, run.seed, run.timeseries, extra)
+    write_outputs(result, run.out_dir, summary)
+    streamer.close(result)  # after the outputs: a viewer that does not answer cannot cost them
+    if not run.quiet:
+        print_summary(summary, run.out_dir)
+    print(f"plant-emulator: {judged['line']}", flush=True)
+    return exit_code(judged, interrupted=bool(outcome.loop.get("interrupted")))
 
-    def on_sigterm(signum, frame):
-        raise KeyboardInterrupt
 
-    signal.signal(signal.SIGTERM, on_sigterm)
-    tuning = realtime_tuning(args.rt_priority, args.cpu)
-    mode = "lockstep" if args.lockstep else "real time"
-    say(f"plant-emulator: {road.name} for {duration:g} s, {mode}, on the {describe(args)}; bus load "
-        f"{100 * load.fraction:.1f} %; waiting for the controller (Ctrl-C to stop)")
-    started = time.perf_counter()
-    loop = {"mode": "lockstep" if args.lockstep else "realtime", "interrupted": True}
-    waited = None
-    code = 0
-    node = runner = None
-    invalid = None
+def drive(run: BusRun, frames: PlantFrames, stepper: Stepper, streamer: RerunStream, every: int, bench: str,
+          say) -> Outcome:
+    """Wait for the controller, run the road, announce the end; Ctrl-C, SIGTERM or a second node end it early."""
+    outcome = Outcome(loop={"mode": "lockstep" if run.lockstep else "realtime", "interrupted": True})
     try:
         t0 = time.perf_counter()
-        announce = Announce(frames, stepper, timeout_s=args.wait or 60.0)
-        Loop(announce, SkipMissed(1.0 / contract[BODY[0]].cycle_time_s)).run()
-        waited = time.perf_counter() - t0
-        say(f"  controller found after {waited:.2f} s; running")
+        Loop(Announce(frames, stepper, timeout_s=run.wait_s or DEFAULT_WAIT_S),
+             SkipMissed(1.0 / frames.contract[BODY[0]].cycle_time_s)).run()
+        outcome.waited_s = time.perf_counter() - t0
+        say(f"  controller found after {outcome.waited_s:.2f} s; running")
         after = (lambda now, loop: streamer.on_step(stepper.completed)) if streamer.log else None
-        gc.collect()
-        gc.freeze()  # start-up objects stay out of collections, and none runs during the run
-        gc.disable()
-        if args.lockstep:
-            node = LockstepPlant(frames, stepper, every)
-            policy = Follow(node.answered, node.timeout)
-            node.begin(time.perf_counter())
+        freeze_gc()
+        gc.disable()  # and no collection runs during the run
+        if run.lockstep:
+            outcome.node = LockstepPlant(frames, stepper, every)
+            policy = Follow(outcome.node.answered, outcome.node.timeout)
+            outcome.node.begin(time.perf_counter())
         else:
-            node = RealTimePlant(frames, stepper)
-            policy = CatchUp(1.0 / args.dt)
-        runner = Loop(node, policy, after=after, timing=RingStats(size=stepper.n_steps + 16))  # every step kept
-        if not args.lockstep:
-            streamer.timing = runner.timing
-            node.drain_backlog(time.perf_counter)  # the commands sent while we set up: not in the first step's time
-        runner.run()
+            outcome.node = RealTimePlant(frames, stepper)
+            policy = CatchUp(1.0 / run.dt_s)
+        outcome.runner = Loop(outcome.node, policy, after=after, timing=RingStats(size=stepper.n_steps + 16))
+        if not run.lockstep:
+            streamer.timing = outcome.runner.timing
+            outcome.node.drain_backlog(time.perf_counter)  # the commands sent while we set up: not in the first step
+        outcome.runner.run()
         gc.enable()
-        loop = {"interrupted": False}
+        outcome.loop = {"interrupted": False}
         announce_end(frames, "finished", stepper.time(stepper.completed),
                      final_rows=stepper.sensor_rows(stepper.completed))
     except ControllerAbsent as exc:
-        print(f"plant-emulator: {exc} on the {describe(args)}; is `controller --bus ...` running on the same bus?")
-        code = 1
+        print(f"plant-emulator: {exc} on the {bench}; is `controller --bus ...` running on the same bus?")
+        outcome.no_peer = True
     except (BenchInvalid, KeyboardInterrupt) as exc:  # the end first, so the ECU sees no stale sensors
         gc.enable()
         try:
@@ -124,55 +170,9 @@ def run_on_bus(ap, args, params, road) -> int:
         except Exception:  # the bus may be gone
             pass
         if isinstance(exc, BenchInvalid):
-            invalid = str(exc)
-            frames.events.append((stepper.time(stepper.completed), f"run invalid: {invalid}"))
-    finally:
-        if can_log is not None:
-            can_log.stop()
-        bus.shutdown()
-    if node is not None:
-        loop = {**loop_statistics(node, runner, time.perf_counter() - started), **loop}
-        node.finish()
-    run = stepper.result(stepper.completed)
-    if code:
-        streamer.close(run)
-        return code
-    verdict = judge(loop, frames, invalid)
-    extra = {
-        "mode": "lockstep" if args.lockstep else "realtime",
-        "bus": describe(args),
-        "dbc": contract.path,
-        "bus_load_pct": 100 * load.fraction,
-        "failsafe_voltage_v": failsafe,
-        "controller_wait_s": waited,
-        "wall_time_s": time.perf_counter() - started,
-        "realtime_tuning": tuning,
-        "loop": loop,
-        "verdict": verdict,
-        "bus_statistics": frames.statistics(),
-        "can_log": args.can_log,
-        "run_id": run_id,
-        "faults": {**injector.summary(), "controller_status_at_end": frames.controller_status()} if injector else None,
-        "rerun_recording_id": streamer.recording_id,
-    }
-    summary = summary_dict(run, args, extra)
-    write_outputs(run, out_dir, summary)
-    streamer.close(run)  # after the outputs: a viewer that does not answer cannot cost them
-    if not args.quiet:
-        print_summary(summary, out_dir)
-    print(f"plant-emulator: {verdict['line']}", flush=True)
-    if invalid is not None:
-        return EXIT_INVALID
-    return 0 if verdict["clean"] or loop.get("interrupted") else EXIT_DEGRADED  # Ctrl-C is a clean stop
-
-
-def authenticator(key_file: str | None):
-    """The SecOC authenticator of --key FILE (None without a key); KeyFileError names the problem."""
-    if key_file is None:
-        return None
-    from mr_hil.canbus.secoc import Authenticator, load_key
-
-    return Authenticator(load_key(key_file))
+            outcome.invalid = str(exc)
+            frames.events.append((stepper.time(stepper.completed), f"run invalid: {outcome.invalid}"))
+    return outcome
 
 
 def loop_statistics(node, runner: Loop, wall_s: float) -> dict:
@@ -200,9 +200,7 @@ def loop_statistics(node, runner: Loop, wall_s: float) -> dict:
 def judge(loop: dict, frames: PlantFrames, invalid: str | None = None) -> dict:
     """Clean, degraded or invalid, with the figures: what a user must see before trusting the numbers."""
     if invalid is not None:
-        return {"clean": False, "invalid": True, "reasons": [invalid],
-                "line": f"run INVALID, stopped: {invalid}; give each bench its own port "
-                        "(python -m mr_hil.canbus.bus --free-port)"}
+        return verdict([], invalid)
     reasons = []
     rejected = {k: v for k, v in frames.parser.rejected.items() if k in ("mac", "replayed", "stale")}
     if rejected:
@@ -219,11 +217,10 @@ def judge(loop: dict, frames: PlantFrames, invalid: str | None = None) -> dict:
         missed = {c: n for c, n in loop["unanswered_ticks"].items() if n}
         if missed:
             reasons.append("ticks without a command (fail-safe) " + ", ".join(f"{c} {n}" for c, n in missed.items()))
-    hint = "; on a loaded machine try --lockstep" if loop.get("mode") == "realtime" and reasons else ""
-    line = "run clean" if not reasons else "run DEGRADED: " + "; ".join(reasons) + hint
+    judged = verdict(reasons, hint="; on a loaded machine try --lockstep" if loop.get("mode") == "realtime" else "")
     if loop.get("interrupted"):
-        line = "run interrupted before the end of the road; " + line
-    return {"clean": not reasons, "invalid": False, "reasons": reasons, "line": line}
+        judged["line"] = "run interrupted before the end of the road; " + judged["line"]
+    return judged
 
 
 class RerunStream:
@@ -231,15 +228,13 @@ class RerunStream:
 
     STREAM_STEPS = 100
 
-    def __init__(self, args, bench: str, run_id: int, params, road, stepper):
-        from mr_hil.recording import rerun_log
-
-        self.args, self.stepper, self.sent = args, stepper, 0
+    def __init__(self, options: RerunOptions, context: RunContext, bench: str, run_id: int, params, road, stepper):
+        self.stepper, self.sent = stepper, 0
         self.log = self.rec = self.recording_id = None
         self.timing = None  # real time: the loop's timing, for the per-step lateness
-        if rerun_log.enabled(args):
-            self.recording_id = args.recording_id or rerun_log.recording_id(bench, run_id)
-            self.rec = rerun_log.start(args, self.recording_id)
+        if options.enabled:
+            self.recording_id = options.recording_id or rerun_log.recording_id(bench, run_id)
+            self.rec = rerun_log.start(options, self.recording_id, context)
             self.log = rerun_log.PlantLog(self.rec, params, road, params.speed_kmh / 3.6)
 
     def on_step(self, completed: int) -> None:
@@ -264,10 +259,7 @@ class RerunStream:
     def close(self, run) -> None:
         if self.log is None:
             return
-        from mr_hil.recording import rerun_log
-
         if len(run.t) > self.sent:  # the rest of the run, final sample included (result() set it)
             self._send(len(run.t))
         self.log.close(hurry=run.interrupted)
-        rerun_log.stop(self.args, self.rec)
-
+        rerun_log.stop(self.rec)

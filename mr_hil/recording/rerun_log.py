@@ -13,18 +13,18 @@ viewer can hold up a run. This module imports neither rerun nor the child's code
 
 from __future__ import annotations
 
-import argparse
 import sys
 import uuid
 from pathlib import Path
 
 import numpy as np
 
-from .flags import add_rerun_arguments, check_arguments, enabled  # noqa: F401 - the processes' entry points
+from mr_hil.dbc import CORNERS
+
+from .options import DEFAULT_URL, RerunOptions, RunContext
 from .recorder import Recorder
 
 APPLICATION_ID = "mr_suspension_hil"
-CORNERS = ("FL", "FR", "RL", "RR")
 _NAMESPACE = uuid.UUID("4d1c3a5e-8f0b-4c1e-9a7d-2b6f0e5c9d31")
 
 # Per-sample series, by entity path: number of values (corners in the order FL, FR, RL, RR).
@@ -48,32 +48,30 @@ def recording_id(bench: str, run_id: int) -> str:
 
 
 class Session:
-    """Where one recording goes (from rerun's flags) and what it is about; no rerun here."""
+    """Where one recording goes (from rerun's options) and what it is about; no rerun here."""
 
-    def __init__(self, args: argparse.Namespace, rec_id: str, save_suffix: str = ""):
-        save = getattr(args, "save", None)
+    def __init__(self, options: RerunOptions, rec_id: str, context: RunContext, save_suffix: str = ""):
+        save = options.save
         if save and save_suffix:
             root, dot, ext = save.rpartition(".")
             save = f"{root}{save_suffix}.{ext}" if dot else save + save_suffix
         if save:
             Path(save).parent.mkdir(parents=True, exist_ok=True)
-        url = getattr(args, "url", None)
-        if getattr(args, "serve", False):
+        url = options.url
+        if options.serve:
+            # lazy: serve takes SIGTERM from the node's life (cantools, python-can: 0.3 s); only --serve needs it
             from .serve import ensure_server
 
             try:
-                url = ensure_server(args.bind, args.serve_port, args.web_viewer_port)
+                url = ensure_server(options.bind, options.serve_port, options.web_viewer_port)
             except (OSError, RuntimeError) as exc:  # one line; the run goes on (and --save, if given)
                 print(f"rerun: --serve: {exc}; no live view for this run", file=sys.stderr, flush=True)
-        elif getattr(args, "connect", False) and url is None:
-            from .flags import DEFAULT_URL
-
+        elif options.connect and url is None:
             url = DEFAULT_URL
-        self.sinks = {"save": save, "url": url, "stdout": bool(getattr(args, "stdout", False))}
-        self.recording_id = args.recording_id or rec_id
-        self.context = {"law": getattr(args, "law", None), "lockstep": bool(getattr(args, "lockstep", False)),
-                        "vertical_scale": getattr(args, "vertical_scale", None), "dt_s": getattr(args, "dt", None),
-                        "duration_s": getattr(args, "duration", None), "bus": getattr(args, "bus", None)}
+        self.sinks = {"save": save, "url": url, "stdout": options.stdout}
+        self.recording_id = options.recording_id or rec_id
+        self.context = {"law": context.law, "lockstep": context.lockstep, "vertical_scale": options.vertical_scale,
+                        "dt_s": context.dt_s, "duration_s": context.duration_s, "bus": context.bus}
         self.logs: list = []
 
     def recorder(self, setup: dict, width: int, wait_when_full: bool, prefault: bool = True):
@@ -100,12 +98,13 @@ class _NoRecorder:
         pass
 
 
-def start(args: argparse.Namespace, rec_id: str, *, save_suffix: str = "") -> Session:
-    """A recording from rerun's flags; the recorder starts when a PlantLog or ControllerLog opens."""
-    return Session(args, rec_id, save_suffix)
+def start(options: RerunOptions, rec_id: str, context: RunContext = RunContext(), *,
+          save_suffix: str = "") -> Session:
+    """A recording from rerun's options; the recorder starts when a PlantLog or ControllerLog opens."""
+    return Session(options, rec_id, context, save_suffix)
 
 
-def stop(args: argparse.Namespace, session: Session | None, *, hurry: bool = False) -> None:
+def stop(session: Session | None, *, hurry: bool = False) -> None:
     """Close every log of the session, bounded (see mr_hil.recording.recorder); hurry after Ctrl-C / SIGTERM."""
     if session is not None:
         for log in session.logs:
@@ -148,10 +147,6 @@ class PlantLog:
                 cols.append(np.asarray(v, dtype=float).reshape(n, width))  # methods: np.reshape() costs more
         block = np.concatenate(cols, axis=1, out=self._block[:n] if n <= len(self._block) else None)
         self.recorder.put(block)
-
-    def add_rows(self, t, rows) -> None:
-        """Samples of PLANT_LAYOUT columns (n, width) at sim times t (n,)."""
-        self.recorder.put(np.column_stack([np.asarray(t, dtype=float), rows]))
 
     def close(self, hurry: bool = False, wait: bool = True) -> None:
         """hurry: after Ctrl-C / SIGTERM; wait=False: return now, the process waits at its exit."""

@@ -16,7 +16,7 @@ import numpy as np
 import rerun as rr
 import rerun.blueprint as rrb
 
-from .rerun_log import CORNERS
+from mr_hil.dbc import CORNERS
 
 CORNER_COLORS = {"FL": (31, 119, 180), "FR": (255, 127, 14), "RL": (44, 160, 44), "RR": (214, 39, 40)}
 

@@ -20,6 +20,8 @@ import urllib.parse
 from importlib.util import find_spec
 from pathlib import Path
 
+from mr_hil.node.life import interrupt_on_sigterm
+
 START_S = 20.0  # the CLI starts in well under a second; a loaded machine gets time
 
 _server: subprocess.Popen | None = None
@@ -94,7 +96,7 @@ def _serve_until_interrupted() -> None:
     if _server is None or _server.poll() is not None:
         return
     print(f"rerun: still serving the web viewer on port {_web_port}; Ctrl-C to stop", file=sys.stderr, flush=True)
-    previous = signal.signal(signal.SIGTERM, _raise_interrupt)
+    previous = interrupt_on_sigterm()
     try:
         while _server.poll() is None:
             time.sleep(0.1)
@@ -103,10 +105,6 @@ def _serve_until_interrupted() -> None:
     finally:
         signal.signal(signal.SIGTERM, previous)
         stop_server()
-
-
-def _raise_interrupt(signum, frame):
-    raise KeyboardInterrupt
 
 
 def stop_server() -> None:
