@@ -18,34 +18,27 @@ from mr_hil.recording.options import DEFAULT_URL, DEFAULT_VERTICAL_SCALE, GRPC_P
 from mr_hil.settings import parse_value
 
 
-def positive_float(text: str) -> float:
+def _number(text: str, convert, kind: str, ok, must: str):
+    """An argparse type's value: text converted, and checked (ArgumentTypeError names what is wrong)."""
     try:
-        value = float(text)
+        value = convert(text)
     except ValueError:
-        raise argparse.ArgumentTypeError(f"{text!r} is not a number") from None
-    if not (math.isfinite(value) and value > 0):
-        raise argparse.ArgumentTypeError(f"{text!r} must be a positive finite number")
+        raise argparse.ArgumentTypeError(f"{text!r} is not {kind}") from None
+    if not ok(value):
+        raise argparse.ArgumentTypeError(f"{text!r} {must}")
     return value
+
+
+def positive_float(text: str) -> float:
+    return _number(text, float, "a number", lambda v: math.isfinite(v) and v > 0, "must be a positive finite number")
 
 
 def nonnegative_float(text: str) -> float:
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"{text!r} is not a number") from None
-    if not (math.isfinite(value) and value >= 0):
-        raise argparse.ArgumentTypeError(f"{text!r} must be a finite number >= 0")
-    return value
+    return _number(text, float, "a number", lambda v: math.isfinite(v) and v >= 0, "must be a finite number >= 0")
 
 
 def positive_int(text: str) -> int:
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"{text!r} is not a whole number") from None
-    if value < 1:
-        raise argparse.ArgumentTypeError(f"{text!r} must be at least 1")
-    return value
+    return _number(text, int, "a whole number", lambda v: v >= 1, "must be at least 1")
 
 
 def override(example: str):
@@ -64,23 +57,11 @@ def override(example: str):
 
 
 def _port(text: str) -> int:
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"{text!r} is not a port number") from None
-    if not 1 <= value <= 65535:
-        raise argparse.ArgumentTypeError(f"{text!r} must be a port number, 1..65535")
-    return value
+    return _number(text, int, "a port number", lambda v: 1 <= v <= 65535, "must be a port number, 1..65535")
 
 
 def _scale(text: str) -> float:
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"{text!r} is not a number") from None
-    if not (math.isfinite(value) and 0.1 <= value <= 50):
-        raise argparse.ArgumentTypeError(f"{text!r} must be between 0.1 and 50")
-    return value
+    return _number(text, float, "a number", lambda v: math.isfinite(v) and 0.1 <= v <= 50, "must be between 0.1 and 50")
 
 
 # -- the bus -------------------------------------------------------------------------------------

@@ -68,15 +68,10 @@ def run_on_bus(run: BusRun, params, road) -> int:
     rate = run.rate_hz or node.command_rate_hz
     try:
         every = control_every(rate, run.dt_s) if run.lockstep else 1
-        faults = parse_faults(run.fault)
     except ValueError as exc:
         raise SetupError(str(exc)) from None
-    if run.lockstep and ({"delay", "jitter"} & set(faults)):
-        raise SetupError("--fault delay/jitter apply in real time; in --lockstep the plant waits for every tick anyway")
-    injector = FaultInjector(faults, seed=run.seed) if faults else None
-    failsafe = params.passive_equal_voltage_v() if run.failsafe_voltage_v is None else run.failsafe_voltage_v
-    if failsafe > params.lugre.voltage_max_v:
-        raise SetupError(f"--failsafe-voltage {failsafe:g} exceeds the damper's V_max {params.lugre.voltage_max_v:g} V")
+    injector = fault_injector(run)
+    failsafe = failsafe_voltage(run, params)
     road_id = next((v for v, name in node.contract.choices("PlantStatus", "RoadId").items() if name == road.name), 0)
     duration = run.duration_s if run.duration_s is not None else road.default_duration_s
     stepper = Stepper(params, [road], damper="mr", duration_s=duration, dt_s=run.dt_s, speed_kmh=params.speed_kmh)
@@ -84,15 +79,12 @@ def run_on_bus(run: BusRun, params, road) -> int:
     say = say_unless(run.quiet)
     with node:
         port = node.open()
-        context = RunContext(lockstep=run.lockstep, dt_s=run.dt_s, duration_s=run.duration_s,
-                             bus=run.node.bus.interface)
-        streamer = RerunStream(run.rerun, context, node.bench, run_id, params, road, stepper)
+        streamer = RerunStream(run, node.bench, run_id, params, road, stepper)
         frames = PlantFrames(port, road_id=road_id, lockstep=run.lockstep, run_id=run_id, duration_s=duration,
                              failsafe_voltage_v=failsafe, faults=injector, authenticator=node.auth)
         stepper.set_voltage(failsafe)
         tuning = node.start()
-        mode = "lockstep" if run.lockstep else "real time"
-        say(f"plant-emulator: {road.name} for {duration:g} s, {mode}, on the {node.bench}; bus load "
+        say(f"plant-emulator: {road.name} for {duration:g} s, {'lockstep' if run.lockstep else 'real time'}, on the {node.bench}; bus load "
             f"{100 * load.fraction:.1f} %; waiting for the controller (Ctrl-C to stop)")
         started = time.perf_counter()
         outcome = drive(run, frames, stepper, streamer, every, node.bench, say)
@@ -128,6 +120,24 @@ def run_on_bus(run: BusRun, params, road) -> int:
         print_summary(summary, run.out_dir)
     print(f"plant-emulator: {judged['line']}", flush=True)
     return exit_code(judged, interrupted=bool(outcome.loop.get("interrupted")))
+
+
+def fault_injector(run: BusRun) -> FaultInjector | None:
+    try:
+        faults = parse_faults(run.fault)
+    except ValueError as exc:
+        raise SetupError(str(exc)) from None
+    if run.lockstep and ({"delay", "jitter"} & set(faults)):
+        raise SetupError("--fault delay/jitter apply in real time; in --lockstep the plant waits for every tick anyway")
+    return FaultInjector(faults, seed=run.seed) if faults else None
+
+
+def failsafe_voltage(run: BusRun, params) -> float:
+    """--failsafe-voltage, or the passive-equal voltage; never above the damper's V_max."""
+    failsafe = params.passive_equal_voltage_v() if run.failsafe_voltage_v is None else run.failsafe_voltage_v
+    if failsafe > params.lugre.voltage_max_v:
+        raise SetupError(f"--failsafe-voltage {failsafe:g} exceeds the damper's V_max {params.lugre.voltage_max_v:g} V")
+    return failsafe
 
 
 def drive(run: BusRun, frames: PlantFrames, stepper: Stepper, streamer: RerunStream, every: int, bench: str,
@@ -228,13 +238,15 @@ class RerunStream:
 
     STREAM_STEPS = 100
 
-    def __init__(self, options: RerunOptions, context: RunContext, bench: str, run_id: int, params, road, stepper):
+    def __init__(self, run: BusRun, bench: str, run_id: int, params, road, stepper):
         self.stepper, self.sent = stepper, 0
         self.log = self.rec = self.recording_id = None
         self.timing = None  # real time: the loop's timing, for the per-step lateness
-        if options.enabled:
-            self.recording_id = options.recording_id or rerun_log.recording_id(bench, run_id)
-            self.rec = rerun_log.start(options, self.recording_id, context)
+        if run.rerun.enabled:
+            self.recording_id = run.rerun.recording_id or rerun_log.recording_id(bench, run_id)
+            context = RunContext(lockstep=run.lockstep, dt_s=run.dt_s, duration_s=run.duration_s,
+                                 bus=run.node.bus.interface)
+            self.rec = rerun_log.start(run.rerun, self.recording_id, context)
             self.log = rerun_log.PlantLog(self.rec, params, road, params.speed_kmh / 3.6)
 
     def on_step(self, completed: int) -> None:
