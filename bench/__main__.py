@@ -37,6 +37,7 @@ from mr_hil.plant.reference import radau_reference, rk3_reference
 from mr_hil.plant.roads import make_road
 from mr_hil.plant.simulate import simulate
 from mr_hil.recording import rerun_log
+from mr_hil.recording.options import RerunOptions
 from mr_hil.recording.rerun_log import ControllerLog
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -365,9 +366,7 @@ def rerun_cost(quick: bool):
     ecu = ECU(contract, make_law("fuzzy", cal), cal, 500.0, port=BusPort(bus, contract, "ECU"))
     packer = Packer(contract)
     body = {"BodyAccel": 0.5, "BodyVelocity": 0.1, "BodyDisplacement": 0.01, "DeflectionRate": 0.05}
-    args = argparse.Namespace(save=f"{tempfile.mkdtemp()}/bench.rrd", connect=False, url=None, serve=False,
-                              stdout=False, recording_id=None, bind="127.0.0.1", headless=True)
-    log = ControllerLog(rerun_log.start(args, "bench"))
+    log = ControllerLog(rerun_log.start(RerunOptions(save=f"{tempfile.mkdtemp()}/bench.rrd"), "bench"))
     n = 2000 if quick else 20000
     t = [0.0]
 

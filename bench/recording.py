@@ -20,6 +20,7 @@ import numpy as np
 from mr_hil.plant.params import load_parameters
 from mr_hil.plant.roads import make_road
 from mr_hil.recording import rerun_log
+from mr_hil.recording.options import RerunOptions, RunContext
 from mr_hil.recording.rerun_log import PLANT_LAYOUT, PLANT_OPTIONAL
 
 
@@ -40,9 +41,8 @@ def run_loop(kind: str, record: bool, seconds: float, out: Path) -> dict:
     dt, n = 1 / rate, int(seconds * rate)
     log = None
     if record:
-        args = argparse.Namespace(save=str(out / f"{kind}.rrd"), connect=False, url=None, serve=False, stdout=False,
-                                  recording_id=None, bind="127.0.0.1", vertical_scale=4.0, dt=dt, duration=seconds)
-        session = rerun_log.start(args, f"cost-{kind}")
+        session = rerun_log.start(RerunOptions(save=str(out / f"{kind}.rrd"), vertical_scale=4.0), f"cost-{kind}",
+                                  RunContext(dt_s=dt, duration_s=seconds))
         if kind == "plant":
             p = load_parameters()
             road = make_road("bump1", speed_kmh=p.speed_kmh, duration_s=seconds, seed=None, sine_amplitude_m=0.01,

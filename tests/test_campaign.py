@@ -323,9 +323,8 @@ def test_the_papers_claims_and_the_verdicts_this_bench_measures(tmp_path, capsys
 def test_values_reach_the_command_line_exactly():
     from mr_hil.cli.options import override
 
-    parse = override("a.b=1")  # the type of plant-emulator's and the controller's --set
     for value in (1300.0, 1e-05, 2.5e6, 0.1 + 0.2, 7, [25.0, 25.0, 30.5, 25.0], "one-sided", 'a "quoted" one'):
-        assert parse(f"a.b={toml_value(value)}") == ("a.b", value)
+        assert override(f"a.b={toml_value(value)}") == ("a.b", value)
 
 
 def test_set_options_override_single_keys_on_both_commands(tmp_path, capsys):

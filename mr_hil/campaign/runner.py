@@ -24,11 +24,12 @@ import sys
 import time
 from collections.abc import Callable
 from contextlib import redirect_stderr, redirect_stdout
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
-from mr_hil.canbus.bus import BusError, bus_config, describe, free_port
+from mr_hil.canbus.bus import BusError, BusOptions, bus_config, describe, free_port
 from mr_hil.controller.config import SCHEMA
+from mr_hil.node.life import interrupt_on_sigterm
 
 from .file import EXTERNAL, PASSIVE, Campaign, CampaignError, Case, Expectation, folder_name, law_label, metric_value
 from .processes import Children, log_tail
@@ -147,28 +148,10 @@ def judge(e: Expectation, metrics: dict, reference: dict | None) -> Check:
 
 
 @dataclass(frozen=True)
-class BusChoice:
-    """The bus options given to hil-test (None: not given); what mr_hil.canbus.bus.bus_config reads."""
-
-    bus: str | None = None
-    channel: str | None = None
-    port: int | None = None
-    hop_limit: int = 0
-
-    @property
-    def given(self) -> bool:
-        return self.bus is not None or self.channel is not None or self.port is not None
-
-    def resolved(self) -> "BusChoice":
-        """The bus the options name (virtual where --bus is not given)."""
-        return BusChoice(self.bus or "virtual", self.channel, self.port, self.hop_limit)
-
-
-@dataclass(frozen=True)
 class RunOptions:
     """How the cases run, from hil-test's command line."""
 
-    bus: BusChoice = BusChoice()
+    bus: BusOptions = BusOptions()  # interface None: not given (a free port of the virtual bus per case)
     wait_s: float | None = None  # how long each plant waits for the ECU (None: plant-emulator's default)
 
 
@@ -188,9 +171,9 @@ class CaseRunner:
         """The bus of one case: the options given, else a free port of the host-local bus."""
         b = self.options.bus
         hop = ["--hop-limit", str(b.hop_limit)] if b.hop_limit else []
-        if not b.given and not self.campaign.external:
+        if not given(b) and not self.campaign.external:
             return ["--bus", "virtual", "--port", str(free_port())] + hop
-        out = ["--bus", b.bus or "virtual"]
+        out = ["--bus", b.interface or "virtual"]
         out += ["--channel", b.channel] if b.channel is not None else []
         out += ["--port", str(b.port)] if b.port is not None else []
         return out + hop
@@ -337,6 +320,16 @@ class CaseRunner:
         return True
 
 
+def given(bus: BusOptions) -> bool:
+    """Whether hil-test was given a bus (--bus, --channel or --port)."""
+    return bus.interface is not None or bus.channel is not None or bus.port is not None
+
+
+def resolved(bus: BusOptions) -> BusOptions:
+    """The bus the options name: virtual where --bus is not given."""
+    return replace(bus, interface=bus.interface or "virtual")
+
+
 def selected(campaign: Campaign, names: list[str] | None) -> list[Case]:
     """The cases named (all without names); an unknown name is refused with the nearest one."""
     if not names:
@@ -353,21 +346,21 @@ def selected(campaign: Campaign, names: list[str] | None) -> list[Case]:
 def check_options(options: RunOptions, campaign: Campaign) -> None:
     """Bus options and --wait only where there is a bus, and a bus that resolves."""
     if campaign.mode == "offline":
-        if options.bus.given or options.bus.hop_limit or options.wait_s is not None:
+        if given(options.bus) or options.bus.hop_limit or options.wait_s is not None:
             raise CampaignError("bus options and --wait do not apply to mode 'offline' (no bus)")
         return
     try:
-        bus_config(options.bus.resolved())
+        bus_config(resolved(options.bus))
     except BusError as exc:
         raise CampaignError(str(exc)) from None
 
 
-def bus_phrase(bus: BusChoice, campaign: Campaign) -> str:
+def bus_phrase(bus: BusOptions, campaign: Campaign) -> str:
     if campaign.mode == "offline":
         return "offline (in this process, DBC quantization)"
-    if not bus.given and not campaign.external:
+    if not given(bus) and not campaign.external:
         return f"{campaign.mode}, on the host-local virtual bus (a free port per case)"
-    return f"{campaign.mode}, on the {describe(bus.resolved())}"
+    return f"{campaign.mode}, on the {describe(resolved(bus))}"
 
 
 def check_folders(out: Path, cases: list[Case]) -> None:
@@ -393,7 +386,7 @@ def run_campaign(campaign: Campaign, cases: list[Case], out: Path, runner: CaseR
     print(f"hil-test: {campaign.name!r} ({campaign.path}): {len(cases)} of {len(campaign.cases)} cases, "
           f"{bus_phrase(runner.options.bus, campaign)}; outputs in {out}", flush=True)
     results = {c.name: CaseResult(c, out / c.folder) for c in campaign.cases}
-    previous = signal.signal(signal.SIGTERM, _interrupt)  # TODO(node.life): its SIGTERM -> KeyboardInterrupt
+    previous = interrupt_on_sigterm()
     interrupted = False
     started = time.perf_counter()
     try:
@@ -430,6 +423,3 @@ def print_result(result: CaseResult) -> None:
     lines += [f"      {name}: {line}" for name, line in result.verdicts.items() if line != "run clean"]
     print("\n".join(lines), flush=True)
 
-
-def _interrupt(signum, frame):
-    raise KeyboardInterrupt

@@ -7,10 +7,9 @@ import sys
 from pathlib import Path
 
 from mr_hil.campaign.file import MODES, CampaignError, load_campaign
-from mr_hil.campaign.runner import (EXIT_INVALID, BusChoice, CaseRunner, RunOptions, check_folders, check_options,
-                                    run_campaign, selected)
-from mr_hil.canbus.bus import add_bus_arguments
-from mr_hil.cli.options import positive_float
+from mr_hil.campaign.runner import EXIT_INVALID, CaseRunner, RunOptions, check_folders, check_options, run_campaign, \
+    selected
+from mr_hil.cli.options import add_bus_arguments, bus_options, positive_float
 from mr_hil.cli.plant_emulator import main as plant_main
 from mr_hil.cli.progress import Progress
 
@@ -68,7 +67,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
-    options = RunOptions(BusChoice(args.bus, args.channel, args.port, args.hop_limit), args.wait)
+    options = RunOptions(bus_options(args), args.wait)
     try:
         campaign = load_campaign(args.campaign, mode=args.mode)
         cases = selected(campaign, args.case)
