@@ -29,7 +29,6 @@ from pathlib import Path
 
 from mr_hil.canbus.bus import BusError, BusOptions, bus_config, describe, free_port
 from mr_hil.controller.config import SCHEMA
-from mr_hil.node.life import interrupt_on_sigterm
 
 from .file import EXTERNAL, PASSIVE, Campaign, CampaignError, Case, Expectation, folder_name, law_label, metric_value
 from .processes import Children, log_tail
@@ -375,9 +374,11 @@ def check_folders(out: Path, cases: list[Case]) -> None:
 def run_campaign(campaign: Campaign, cases: list[Case], out: Path, runner: CaseRunner, progress) -> int:
     """Run `cases` (checked: selected, check_options, check_folders) into `out`; the exit status.
     progress: advance(n, note), message(note), finish(note), e.g. mr_hil.cli.progress.Progress."""
-    # lazy: the kernels load numba (0.3 s); hil-test --help and a refused file must not wait
+    # lazy: the kernels load numba (0.3 s), node.life python-can and cantools; hil-test --help and a refused
+    # file must not wait
     from mr_hil import jit
     from mr_hil.controller import laws
+    from mr_hil.node.life import interrupt_on_sigterm
     from mr_hil.offline import closed_loop
     from mr_hil.plant import simulate
 
