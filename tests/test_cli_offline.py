@@ -71,7 +71,8 @@ def test_help_lists_the_roads():
     assert done.returncode == 0 and "iso8608-A..H" in done.stdout
 
 
-@pytest.mark.parametrize("module", ["mr_hil.cli.plant_emulator", "mr_hil.cli.controller"])
+@pytest.mark.parametrize("module", ["mr_hil.cli.plant_emulator", "mr_hil.cli.controller", "mr_hil.cli.hil_test",
+                                    "mr_hil.cli.hil_sweep", "mr_hil.cli.hil_report"])
 def test_building_the_parser_imports_nothing_heavy(module):
     """--help answers at once: no numba, CAN, cantools, rerun, scipy or numpy just to parse options."""
     code = (f"import sys, {module} as m; m.build_parser().format_help(); "
