@@ -9,8 +9,17 @@ import pytest
 from mr_hil.canbus.bus import BusOptions
 from mr_hil.canbus.secoc import new_key_file
 from mr_hil.dbc.contract import DEFAULT_DBC
-from mr_hil.node.life import EXIT_CLEAN, EXIT_DEGRADED, EXIT_INVALID, NodeProcess, NodeSettings, SetupError, \
-    exit_code, interrupt_on_sigterm, verdict
+from mr_hil.node.life import (
+    EXIT_CLEAN,
+    EXIT_DEGRADED,
+    EXIT_INVALID,
+    NodeSettings,
+    SetupError,
+    exit_code,
+    interrupt_on_sigterm,
+    verdict,
+)
+from mr_hil.node.process import NodeProcess
 
 
 @pytest.mark.parametrize("node", ["ECU", "PLANT"])

@@ -15,7 +15,14 @@ from pathlib import Path
 from mr_hil import __version__
 from mr_hil.recording.options import RerunOptions, RunContext
 
-from .options import add_bus_arguments, add_rerun_arguments, bus_options, calibration_override, positive_float, rerun_options
+from .options import (
+    add_bus_arguments,
+    add_rerun_arguments,
+    bus_options,
+    calibration_override,
+    positive_float,
+    rerun_options,
+)
 
 MAX_RATE_HZ = 1000.0
 LAW_NAMES = ("passive-mr", "pid", "fuzzy", "skyhook", "skyhook-onoff", "groundhook", "sh-add")
@@ -138,7 +145,8 @@ def run_controller(run: ControllerRun) -> int:
     from mr_hil.controller.config import CalibrationError, load_calibration
     from mr_hil.controller.laws import LawError, calibration_sections, make_law, warm
     from mr_hil.controller.runtime import ECU, run_ecu
-    from mr_hil.node.life import NodeProcess, SetupError, exit_code, freeze_gc, say_unless
+    from mr_hil.node.life import SetupError, exit_code, freeze_gc, say_unless
+    from mr_hil.node.process import NodeProcess
 
     process = NodeProcess(run.node)
     rate = run.rate_hz or process.command_rate_hz

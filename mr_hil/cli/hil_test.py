@@ -7,8 +7,15 @@ import sys
 from pathlib import Path
 
 from mr_hil.campaign.file import MODES, CampaignError, load_campaign
-from mr_hil.campaign.runner import EXIT_INVALID, CaseRunner, RunOptions, check_folders, check_options, run_campaign, \
-    selected
+from mr_hil.campaign.runner import (
+    EXIT_INVALID,
+    CaseRunner,
+    RunOptions,
+    check_folders,
+    check_options,
+    run_campaign,
+    selected,
+)
 from mr_hil.cli.options import add_bus_arguments, bus_options, positive_float
 from mr_hil.cli.plant_emulator import main as plant_main
 from mr_hil.cli.progress import Progress

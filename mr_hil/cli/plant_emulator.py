@@ -21,8 +21,16 @@ from mr_hil import __version__
 from mr_hil.plant.faults import HELP as FAULTS_HELP
 from mr_hil.recording.options import RerunOptions, RunContext
 
-from .options import add_bus_arguments, add_rerun_arguments, bus_options, calibration_override, nonnegative_float, \
-    override, positive_float, rerun_options
+from .options import (
+    add_bus_arguments,
+    add_rerun_arguments,
+    bus_options,
+    calibration_override,
+    nonnegative_float,
+    override,
+    positive_float,
+    rerun_options,
+)
 
 DEFAULT_DT_S = 1e-3
 DEFAULT_RATE_HZ = 500.0

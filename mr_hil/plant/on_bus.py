@@ -13,16 +13,32 @@ import numpy as np
 
 from mr_hil.canbus.port import BenchInvalid
 from mr_hil.dbc import CORNERS
-from mr_hil.node.life import EXIT_NO_PEER, NodeProcess, NodeSettings, SetupError, exit_code, freeze_gc, say_unless, \
-    verdict
+from mr_hil.node.life import (
+    EXIT_NO_PEER,
+    NodeSettings,
+    SetupError,
+    exit_code,
+    freeze_gc,
+    say_unless,
+    verdict,
+)
 from mr_hil.node.loop import CatchUp, Follow, Loop, RingStats, SkipMissed
+from mr_hil.node.process import NodeProcess
 from mr_hil.recording import rerun_log
 from mr_hil.recording.options import RerunOptions, RunContext
 
 from .faults import FaultInjector, parse_faults
 from .outputs import print_summary, summary_dict, write_outputs
-from .runtime import (BODY, ControllerAbsent, Announce, LockstepPlant, PlantFrames, RealTimePlant, announce_end,
-                      percentiles)
+from .runtime import (
+    BODY,
+    Announce,
+    ControllerAbsent,
+    LockstepPlant,
+    PlantFrames,
+    RealTimePlant,
+    announce_end,
+    percentiles,
+)
 from .simulate import Stepper, control_every
 
 # A real-time run is degraded when more than this share of its steps started a whole step late.
