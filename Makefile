@@ -23,7 +23,7 @@ DEMO_OUT ?= results/demo
 RT ?= --rt-priority 10
 demo: $(STAMP)
 	@mkdir -p $(DEMO_OUT)
-	@port=$${PORT:-$$($(BIN)/python -m mr_hil.canbus.bus --free-port)} || exit 2; \
+	@port=$${PORT:-$$($(BIN)/python -m mr_hil.cli.bus --free-port)} || exit 2; \
 	$(BIN)/controller --bus virtual --port $$port --law fuzzy --once --out $(DEMO_OUT) --can-log $(DEMO_OUT)/bus.blf \
 	    --save $(DEMO_OUT)/controller.rrd $(RT) & \
 	$(BIN)/plant-emulator --road bump1 --bus virtual --port $$port --out $(DEMO_OUT) --save $(DEMO_OUT)/plant.rrd $(RT); \

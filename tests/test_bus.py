@@ -124,7 +124,7 @@ def test_free_port_is_not_in_use():
     port = free_port()
     with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
         s.bind(("127.0.0.1", port))  # exclusive bind: fails if any socket holds the port
-    out = subprocess.run([sys.executable, "-m", "mr_hil.canbus.bus", "--free-port"], capture_output=True, text=True, timeout=30)
+    out = subprocess.run([sys.executable, "-m", "mr_hil.cli.bus", "--free-port"], capture_output=True, text=True, timeout=30)
     assert out.returncode == 0 and 1024 <= int(out.stdout) <= 65535
 
 

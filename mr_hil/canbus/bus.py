@@ -16,7 +16,7 @@ network), so a configuration file never decides this; reaching other hosts takes
 `--hop-limit N`. The hop limit is read back from the socket after opening and a mismatch is
 refused.
 
-`free_port()` (or `python -m mr_hil.canbus.bus --free-port`) names a UDP port no socket on this host uses,
+`free_port()` (or `python -m mr_hil.cli.bus --free-port`) names a UDP port no socket on this host uses,
 so two benches on one host do not meet by accident.
 """
 
@@ -25,7 +25,6 @@ from __future__ import annotations
 import ipaddress
 import socket
 import struct
-import sys
 from dataclasses import dataclass
 
 VIRTUAL = "virtual"
@@ -198,10 +197,3 @@ def open_bus(options: BusOptions, bitrate: int | None = None):
         except OSError:
             pass
     return bus
-
-
-if __name__ == "__main__":  # pragma: no cover
-    # `python -m mr_hil.canbus.bus` (the name the messages give): its options are the command-line layer's
-    from mr_hil.cli.options import bus_main
-
-    sys.exit(bus_main())

@@ -16,11 +16,7 @@ from mr_hil.canbus.bus import (
     HOST_LOCAL_HOP_LIMIT,
     VIRTUAL_GROUP,
     VIRTUAL_PORT,
-    BusError,
     BusOptions,
-    bus_config,
-    describe,
-    free_port,
 )
 from mr_hil.recording.options import (
     DEFAULT_URL,
@@ -93,7 +89,7 @@ def add_bus_arguments(ap: argparse.ArgumentParser, default_note: str = "") -> No
                    help=f"interface channel; for virtual, the IPv4 multicast group (default {VIRTUAL_GROUP})")
     g.add_argument("--port", type=int, metavar="N", default=None,
                    help=f"UDP port of the virtual bus (default {VIRTUAL_PORT}); give each bench its own: "
-                        "`python -m mr_hil.canbus.bus --free-port` names a free one")
+                        "`python -m mr_hil.cli.bus --free-port` names a free one")
     g.add_argument("--hop-limit", type=int, metavar="N", default=HOST_LOCAL_HOP_LIMIT,
                    help="multicast hop limit of a udp_multicast bus, from whichever source (default 0: frames "
                         "never leave this host); N > 0 sends every frame onto the network, N routers far")
@@ -101,26 +97,6 @@ def add_bus_arguments(ap: argparse.ArgumentParser, default_note: str = "") -> No
 
 def bus_options(args: argparse.Namespace) -> BusOptions:
     return BusOptions(interface=args.bus, channel=args.channel, port=args.port, hop_limit=args.hop_limit)
-
-
-def bus_main(argv: list[str] | None = None) -> int:
-    """`python -m mr_hil.canbus.bus`: a free port, or what a set of bus options opens."""
-    ap = argparse.ArgumentParser(prog="python -m mr_hil.canbus.bus",
-                                 description="Name a free UDP port for a bench, or show the bus that bus options open.")
-    ap.add_argument("--free-port", action="store_true", help="print a UDP port no socket on this host uses, and exit")
-    add_bus_arguments(ap)
-    args = ap.parse_args(argv)
-    if args.free_port:
-        print(free_port())
-        return 0
-    options = bus_options(args)
-    try:
-        cfg = bus_config(options)
-    except BusError as exc:
-        ap.error(str(exc))
-    print(describe(options))
-    print("can.Bus(" + ", ".join(f"{k}={v!r}" for k, v in cfg.items() if k != "source") + ", ignore_config=True)")
-    return 0
 
 
 # -- rerun ---------------------------------------------------------------------------------------

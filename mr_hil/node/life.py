@@ -62,7 +62,7 @@ def verdict(reasons: list[str], invalid: str | None = None, hint: str = "") -> d
     if invalid is not None:
         return {"clean": False, "invalid": True, "reasons": [invalid],
                 "line": f"run INVALID, stopped: {invalid}; give each bench its own port "
-                        "(python -m mr_hil.canbus.bus --free-port)"}
+                        "(python -m mr_hil.cli.bus --free-port)"}
     line = "run clean" if not reasons else "run DEGRADED: " + "; ".join(reasons) + hint
     return {"clean": not reasons, "invalid": False, "reasons": reasons, "line": line}
 
