@@ -6,7 +6,7 @@ from pathlib import Path
 
 import pytest
 
-from mr_hil.canbus.busload import bus_load, frame_bits_worst_case
+from mr_hil.canbus.busload import frame_bits_worst_case
 from mr_hil.canbus.codec import _CRC_TABLE, Packer, Parser
 from mr_hil.dbc.contract import SECURED_DBC, Contract
 from mr_hil.canbus.secoc import Authenticator
@@ -98,10 +98,10 @@ def test_worked_authenticated_command():
 
 
 def test_bus_load_figures():
-    plain, secured = bus_load(PLAIN), bus_load(SECURED)
+    plain, secured = PLAIN.bus_load(), SECURED.bus_load()
     assert f"{plain.bits_per_s / 1e3:.1f} kbit/s, {100 * plain.fraction:.1f} % of 1 Mbit/s" in DOC
     flat = DOC.replace("\n", " ")
-    assert f"**{100 * bus_load(SECURED, controller_rate_hz=500).fraction:.1f} %** of 1 Mbit/s" in flat
+    assert f"**{100 * SECURED.bus_load(controller_rate_hz=500).fraction:.1f} %** of 1 Mbit/s" in flat
     assert SECURED["DamperCmd_FL"].cycle_time_s == 0.004 and "every **4 ms**" in flat
     assert f"for **{100 * secured.fraction:.1f} %**" in flat
     one_more_byte = plain.bits_per_s + 4 * (frame_bits_worst_case(5) - frame_bits_worst_case(4)) / 0.002

@@ -9,6 +9,7 @@ import pytest
 from mr_hil.canbus.codec import ContractError, FrameRejected, Packer, Parser, crc8_sae_j1850
 from mr_hil.dbc.contract import Contract
 from mr_hil.canbus.busload import BUS_LOAD_LIMIT, bus_load, check_bus_load, frame_bits_worst_case
+from mr_hil.dbc import COMMANDS
 from mr_hil.dbc import REQUIRED_SIGNALS
 from mr_hil.dbc.contract import DEFAULT_DBC
 
@@ -140,13 +141,27 @@ def test_contract_names_missing_messages_and_signals(tmp_path):
 
 def test_bus_load_at_default_rates(contract, capsys):
     assert frame_bits_worst_case(8) == 135 and frame_bits_worst_case(4) == 95 and frame_bits_worst_case(0) == 55
-    load = bus_load(contract)
+    load = contract.bus_load()
     print(load.table())
     assert load.fraction < BUS_LOAD_LIMIT
     check_bus_load(load)
-    too_fast = bus_load(contract, controller_rate_hz=1000)
+    too_fast = contract.bus_load(controller_rate_hz=1000)
     with pytest.raises(ContractError, match=r"bus load 67\.\d % of 1000 kbit/s exceeds the 50 % limit"):
         check_bus_load(too_fast)
+    # the generic bus_load knows no damper commands: the contract maps the controller rate onto them
+    assert bus_load(contract) == load
+    assert bus_load(contract, {name: 1e-3 for name in COMMANDS}) == too_fast
+    assert {r.name for r in too_fast.rows if r.cycle_time_s == 1e-3} == set(COMMANDS)
+
+
+def test_bus_load_table_command(capsys):
+    from mr_hil.dbc.contract import main
+
+    assert main([]) == 0
+    out = capsys.readouterr().out
+    assert "DamperCmd_FL" in out and "48.6 %" in out
+    assert main(["--controller-rate", "1000"]) == 1
+    assert "67." in capsys.readouterr().out
 
 
 def test_frames_are_e2e_profile_1_bit_for_bit(contract):

@@ -240,11 +240,11 @@ def test_what_the_mac_costs_on_the_wire(secured):
     """Classic CAN keeps the frames at 8 bytes, but four 8-byte commands every 2 ms do not fit
     the 50 % budget at 1 Mbit/s: authenticated, the controller runs at 250 Hz (or the limit is
     raised on a bus without a wire)."""
-    from mr_hil.canbus.busload import BUS_LOAD_LIMIT, bus_load, check_bus_load
+    from mr_hil.canbus.busload import BUS_LOAD_LIMIT, check_bus_load
 
-    plain = bus_load(Contract())
-    at_500 = bus_load(secured, controller_rate_hz=500)
-    at_250 = bus_load(secured, controller_rate_hz=250)
+    plain = Contract().bus_load()
+    at_500 = secured.bus_load(controller_rate_hz=500)
+    at_250 = secured.bus_load(controller_rate_hz=250)
     assert round(100 * plain.fraction, 1) == 48.6
     assert round(100 * at_500.fraction, 1) == 56.7 and round(100 * at_250.fraction, 1) == 43.2
     with pytest.raises(ContractError, match=r"bus load 56\.7 % of 1000 kbit/s exceeds the 50 % limit"):

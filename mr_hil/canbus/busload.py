@@ -5,19 +5,17 @@ A classic CAN data frame with s payload bytes has at most
 bits on the wire, with g = 34 (11-bit id) or 54 (29-bit id): the stuffable bits plus the
 fixed-form tail (CRC delimiter, ACK, EOF) and the 3-bit interframe space.
 
-Run `python -m mr_hil.canbus.busload [--dbc FILE] [--controller-rate HZ]` for the table.
+Generic: the messages' cycle times come from the DBC or from the caller (this car's table command
+is `python -m mr_hil.dbc.contract`).
 """
 
 from __future__ import annotations
 
-import argparse
-import sys
 from dataclasses import dataclass
 
 from .codec import Contract, ContractError
 
 BUS_LOAD_LIMIT = 0.50  # refuse configurations above half the bitrate (docs/contract.md)
-COMMAND_PREFIX = "DamperCmd_"
 
 
 def frame_bits_worst_case(dlc: int, extended: bool = False) -> int:
@@ -61,15 +59,12 @@ class BusLoad:
         return "\n".join(lines)
 
 
-def bus_load(contract: Contract, controller_rate_hz: float | None = None,
-             cycle_times_s: dict[str, float] | None = None) -> BusLoad:
-    """Load at the DBC cycle times; damper commands at the controller rate when given."""
-    overrides = dict(cycle_times_s or {})
+def bus_load(contract: Contract, cycle_times_s: dict[str, float] | None = None) -> BusLoad:
+    """Load at the DBC cycle times, except the messages whose cycle time `cycle_times_s` gives."""
+    overrides = cycle_times_s or {}
     rows = []
     for c in sorted(contract.codecs.values(), key=lambda c: c.frame_id):
         cycle = overrides.get(c.name, c.cycle_time_s)
-        if controller_rate_hz and c.name.startswith(COMMAND_PREFIX) and c.name not in overrides:
-            cycle = 1.0 / controller_rate_hz
         rows.append(BusLoadRow(c.name, c.frame_id, c.length, cycle, frame_bits_worst_case(c.length, c.is_extended_id)))
     return BusLoad(tuple(rows), contract.bitrate)
 
@@ -83,20 +78,3 @@ def check_bus_load(load: BusLoad, limit: float = BUS_LOAD_LIMIT) -> None:
             f"controller's --rate, or raise --bus-load-limit on a bus without a wire (the virtual bus)"
         )
 
-
-def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(prog="python -m mr_hil.canbus.busload", description=__doc__.split("\n\n")[0])
-    ap.add_argument("--dbc", metavar="FILE", default=None, help="contract file (default: the shipped DBC)")
-    ap.add_argument("--controller-rate", type=float, metavar="HZ", default=None,
-                    help="controller rate: damper commands are sent at this rate (default: DBC cycle time)")
-    args = ap.parse_args(argv)
-    try:
-        load = bus_load(Contract(args.dbc), args.controller_rate)
-    except ContractError as exc:
-        ap.error(str(exc))
-    print(load.table())
-    return 0 if load.fraction <= BUS_LOAD_LIMIT else 1
-
-
-if __name__ == "__main__":  # pragma: no cover
-    sys.exit(main())

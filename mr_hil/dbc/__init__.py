@@ -35,3 +35,11 @@ REQUIRED_SIGNALS: dict[str, tuple[str, ...]] = {
     DEFLECTION_MESSAGE: DEFLECTION_SIGNALS,
 }
 RUN_STATES = ("init", "running", "finished", "fault")  # PlantStatus.RunState's VAL_ table, checked on load
+
+# The quantization table (dbc.contract.Contract.quantization, read by offline.loop_kernel.quantize):
+# q[corner, row, column]; rows 0..3 the corner's SENSOR_SIGNALS, row Q_COMMAND its COMMAND_SIGNAL;
+# columns: minimum, maximum, scale, offset, lowest raw, highest raw. Compiled kernels read these
+# constants, so this module is part of the kernel cache key (mr_hil.jit.KEYED_MODULES).
+Q_COMMAND = len(SENSOR_SIGNALS)
+Q_MIN, Q_MAX, Q_SCALE, Q_OFFSET, Q_RAW_LO, Q_RAW_HI = 0, 1, 2, 3, 4, 5
+Q_COLUMNS = 6

@@ -1,26 +1,28 @@
 """The suspension's contract loaded: a DBC file as canbus.codec.Contract, checked for what this
-car's plant and ECU need, with the facts they read from it (cycle times, enums, quantization).
+car's plant and ECU need, with the facts they read from it (cycle times, enums, quantization,
+bus load).
+
+Run `python -m mr_hil.dbc.contract [--dbc FILE] [--controller-rate HZ]` for the bus load table.
 """
 
 from __future__ import annotations
 
+import argparse
+import sys
 from importlib import resources
 from pathlib import Path
 
 import numpy as np
 
+from mr_hil.canbus.busload import BUS_LOAD_LIMIT, BusLoad, bus_load
 from mr_hil.canbus.codec import Contract as CanContract
 from mr_hil.canbus.codec import ContractError
 
-from . import BODY, COMMAND_SIGNAL, COMMANDS, CORNERS, REQUIRED_SIGNALS, RUN_STATES, SENSOR_SIGNALS, STATUS
+from . import (BODY, COMMAND_SIGNAL, COMMANDS, CORNERS, Q_COLUMNS, Q_COMMAND, REQUIRED_SIGNALS, RUN_STATES,
+               SENSOR_SIGNALS, STATUS)
 
 DEFAULT_DBC = resources.files("mr_hil.dbc") / "suspension.dbc"
 SECURED_DBC = resources.files("mr_hil.dbc") / "suspension_secoc.dbc"  # the same, damper commands authenticated
-
-# quantization table: rows 0..3 the law inputs' BodySensor signals, row 4 the DamperCmd voltage;
-# columns: minimum, maximum, scale, offset, lowest raw, highest raw (offline.loop_kernel.quantize).
-Q_COMMAND = len(SENSOR_SIGNALS)
-Q_MIN, Q_MAX, Q_SCALE, Q_OFFSET, Q_RAW_LO, Q_RAW_HI = 0, 1, 2, 3, 4, 5
 
 
 class Contract(CanContract):
@@ -45,10 +47,14 @@ class Contract(CanContract):
         """The damper commands' cycle time (GenMsgCycleTime of DamperCmd_FL): the ECU's default rate."""
         return self[COMMANDS[0]].cycle_time_s
 
+    def bus_load(self, controller_rate_hz: float | None = None) -> BusLoad:
+        """The load at the DBC cycle times; the damper commands at the controller rate when given."""
+        return bus_load(self, {name: 1.0 / controller_rate_hz for name in COMMANDS} if controller_rate_hz else None)
+
     def quantization(self) -> np.ndarray:
         """The DBC scaling of the law inputs and the damper command per corner, as the table
-        offline.loop_kernel.quantize reads: (corner, row, column), see Q_*."""
-        q = np.zeros((len(CORNERS), Q_COMMAND + 1, 6))
+        offline.loop_kernel.quantize reads: (corner, row, column), see dbc.Q_*."""
+        q = np.zeros((len(CORNERS), Q_COMMAND + 1, Q_COLUMNS))
         for i in range(len(CORNERS)):
             rows = [(BODY[i], s) for s in SENSOR_SIGNALS] + [(COMMANDS[i], COMMAND_SIGNAL)]
             for row, (message, signal) in enumerate(rows):
@@ -58,9 +64,21 @@ class Contract(CanContract):
         return q
 
 
-def no_quantization() -> np.ndarray:
-    """The quantization table that changes nothing (offline runs without the DBC's scaling)."""
-    q = np.zeros((len(CORNERS), Q_COMMAND + 1, 6))
-    q[:, :, Q_MIN], q[:, :, Q_MAX], q[:, :, Q_SCALE] = -np.inf, np.inf, 1.0
-    q[:, :, Q_RAW_LO], q[:, :, Q_RAW_HI] = -np.inf, np.inf
-    return q
+def main(argv: list[str] | None = None) -> int:
+    """The bus load table of this car's contract; exit 1 above the limit."""
+    ap = argparse.ArgumentParser(prog="python -m mr_hil.dbc.contract", description="Bus load of the contract, "
+                                 "with worst-case bit stuffing.")
+    ap.add_argument("--dbc", metavar="FILE", default=None, help="contract file (default: the shipped DBC)")
+    ap.add_argument("--controller-rate", type=float, metavar="HZ", default=None,
+                    help="controller rate: damper commands are sent at this rate (default: DBC cycle time)")
+    args = ap.parse_args(argv)
+    try:
+        load = Contract(args.dbc).bus_load(args.controller_rate)
+    except ContractError as exc:
+        ap.error(str(exc))
+    print(load.table())
+    return 0 if load.fraction <= BUS_LOAD_LIMIT else 1
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())
