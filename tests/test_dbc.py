@@ -223,3 +223,77 @@ def test_damper_voltage_range_is_what_the_dampers_accept(contract, params):
     with pytest.raises(FrameRejected) as err:
         Parser(contract).check(codec.frame_id, bytes(bad))
     assert err.value.reason == "range"
+
+
+def test_one_order_for_kernel_rows_signals_and_law_inputs():
+    """Row j of the plant kernel's sensors is BodySensor signal j is law input j (the signal map)."""
+    from mr_hil.controller import law_kernel as lk
+    from mr_hil.controller.laws import INPUTS
+    from mr_hil.dbc import BODY, LAW_INPUTS, SENSOR_SIGNALS
+    from mr_hil.plant import kernel as pk
+    from mr_hil.plant.simulate import SENSOR_KEYS
+
+    plant_rows = (pk.BODY_DISP, pk.BODY_VEL, pk.BODY_ACCEL, pk.DEFLECTION_RATE)
+    law_rows = (lk.BODY_DISP, lk.BODY_VEL, lk.BODY_ACCEL, lk.DEFLECTION_RATE)
+    assert plant_rows == law_rows == tuple(range(len(SENSOR_SIGNALS)))
+    assert SENSOR_SIGNALS == ("BodyDisplacement", "BodyVelocity", "BodyAccel", "DeflectionRate")
+    assert LAW_INPUTS == ("body_disp_m", "body_vel_m_s", "body_accel_m_s2", "deflection_rate_m_s")
+    assert lk.INPUTS is LAW_INPUTS and INPUTS is LAW_INPUTS and SENSOR_KEYS[: len(LAW_INPUTS)] == LAW_INPUTS
+    assert pk.DEFLECTION not in plant_rows  # the deflection goes out in SuspensionDeflection, not to the law
+    assert all(REQUIRED_SIGNALS[name] == SENSOR_SIGNALS for name in BODY)
+
+
+def test_a_sensor_row_reaches_the_law_input_of_the_same_name(contract):
+    """The plant packs a corner's kernel rows with the map, the ECU reads them back with it:
+    row j of corner i arrives as input j of corner i (within the DBC resolution)."""
+    from harness import FakeBus
+    from mr_hil.canbus.port import BusPort
+    from mr_hil.controller.config import load_calibration
+    from mr_hil.controller.laws import make_law
+    from mr_hil.controller.runtime import ECU
+    from mr_hil.dbc import BODY, SENSOR_SIGNALS
+    from mr_hil.plant.runtime import PlantFrames, PlantRun
+
+    cal = load_calibration()
+    plant_bus, ecu_bus = FakeBus(), FakeBus()
+    frames = PlantFrames(BusPort(plant_bus, contract, "PLANT"), PlantRun(1, True, 7, 2.0),
+                         failsafe_voltage_v=cal.failsafe_voltage_v)
+    rows = np.zeros((5, 4))
+    rows[:4] = 0.01 * np.arange(1, 17).reshape(4, 4)  # distinct per row and corner, all in range
+    frames.send_sensors(rows, faults=False)
+    ecu = ECU(contract, make_law("skyhook", cal), cal, 500.0, port=BusPort(ecu_bus, contract, "ECU"))
+    ecu_bus.inbox = list(plant_bus.sent)
+    ecu.read(0.0)
+    ecu.update(0.0)
+    resolution = np.array([[contract[BODY[0]].signals[s].scale] for s in SENSOR_SIGNALS])
+    assert np.all(np.abs(ecu.inputs - rows[:4]) <= resolution / 2)
+    assert not ecu.failsafe_mask.any()
+
+
+@pytest.mark.parametrize("secured", [False, True])
+def test_the_compiled_quantize_is_the_codecs_encode_and_decode(secured):
+    """offline.loop_kernel.quantize over Contract.quantization() == decode(encode(v)), for every
+    quantized signal (the four sensors and the voltage of each corner), in and out of range."""
+    from hypothesis import given, settings
+    from hypothesis import strategies as st
+
+    from mr_hil.dbc import BODY, COMMAND_SIGNAL, COMMANDS, Q_COMMAND, SENSOR_SIGNALS
+    from mr_hil.offline.loop_kernel import quantize
+
+    contract = Contract(secured=secured)
+    table = contract.quantization()
+    rows = [(i, j, BODY[i], s) for i in range(4) for j, s in enumerate(SENSOR_SIGNALS)]
+    rows += [(i, Q_COMMAND, COMMANDS[i], COMMAND_SIGNAL) for i in range(4)]
+
+    @settings(max_examples=300, deadline=None)
+    @given(st.sampled_from(rows), st.floats(-2.0, 2.0), st.integers(0, 14))
+    def check(row, where, counter):
+        i, j, message, signal = row
+        codec = contract[message]
+        s = codec.signals[signal]
+        value = s.minimum + (s.maximum - s.minimum) * (where + 0.5)  # half a range beyond either end
+        values = {d.name: max(d.minimum or 0.0, 0.0) for d in codec.data_signals} | {signal: value}
+        decoded = codec.decode_unchecked(codec.encode(values, counter))[signal]
+        assert quantize(table[i, j], value) == decoded, (message, signal, value)
+
+    check()

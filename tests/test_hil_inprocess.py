@@ -18,7 +18,7 @@ from harness import FakeBus
 from mr_hil.node.loop import Follow, Loop, SkipMissed
 from mr_hil.plant.on_bus import loop_statistics
 from mr_hil.plant.roads import make_road
-from mr_hil.plant.runtime import Announce, LockstepPlant, PlantFrames, announce_end
+from mr_hil.plant.runtime import Announce, LockstepPlant, PlantFrames, PlantRun, announce_end
 from mr_hil.plant.simulate import Stepper
 
 CAL = load_calibration()
@@ -30,7 +30,7 @@ def contract():
 
 
 def plant_frames(contract, bus, lockstep=True):
-    return PlantFrames(BusPort(bus, contract, "PLANT"), road_id=1, lockstep=lockstep, run_id=7, duration_s=2.0,
+    return PlantFrames(BusPort(bus, contract, "PLANT"), PlantRun(road_id=1, lockstep=lockstep, run_id=7, duration_s=2.0),
                        failsafe_voltage_v=CAL.failsafe_voltage_v)
 
 

@@ -16,7 +16,8 @@ import pytest
 
 from mr_hil.controller.config import load_calibration
 from mr_hil.controller.laws import LAWS, make_law
-from mr_hil.controller.runtime import COMMANDS, ECU
+from mr_hil.controller.runtime import ECU
+from mr_hil.dbc import COMMANDS
 from mr_hil.dbc.contract import Contract
 from mr_hil.canbus.port import BusPort
 from harness import FakeBus

@@ -12,8 +12,10 @@ kernel (mr_hil.controller.law_kernel.fuzzy_surface). A test compares it with sci
 
 from __future__ import annotations
 
+import hashlib
 import os
 from functools import lru_cache
+from pathlib import Path
 
 import numpy as np
 
@@ -46,7 +48,7 @@ def _tri(x, abc):
 
 def build_skfuzzy_system():
     """The controller as scikit-fuzzy objects: (ControlSystem, antecedents, consequent)."""
-    import skfuzzy as fuzz
+    import skfuzzy as fuzz  # lazy: scikit-fuzzy (and its scipy) cost over a second; only the table build needs it
     from skfuzzy import control as ctrl
 
     universe = np.linspace(-1.0, 1.0, UNIVERSE_POINTS)
@@ -86,10 +88,6 @@ def mamdani(e_in, de_in, universe_points: int = 4001) -> np.ndarray:
 
 def _table_cache_path():
     """Where the built table is kept between processes (it takes a few seconds to build)."""
-    import hashlib
-    import os
-    from pathlib import Path
-
     key = hashlib.sha256(repr((E_SETS, DE_SETS, U_SETS, RULES, TABLE_STEP_E, TABLE_STEP_DE,
                                TABLE_UNIVERSE_POINTS)).encode()).hexdigest()[:16]
     root = Path(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache") / "mr-suspension-hil"

@@ -15,12 +15,14 @@ import math
 
 import numpy as np
 
+from mr_hil.dbc import LAW_INPUTS
 from mr_hil.jit import kernel
 
 N_CORNERS = 4
-# Law inputs, rows of the (4, 4) input block: [input, corner].
+# Law inputs, rows of the (4, 4) input block: [input, corner], in dbc.LAW_INPUTS order (the plant
+# kernel's sensor rows and the BodySensor signals share it; tests/test_dbc.py checks).
 BODY_DISP, BODY_VEL, BODY_ACCEL, DEFLECTION_RATE = 0, 1, 2, 3
-INPUTS = ("body_disp_m", "body_vel_m_s", "body_accel_m_s2", "deflection_rate_m_s")
+INPUTS = LAW_INPUTS
 
 PASSIVE_MR, PID, FUZZY, SKYHOOK, SKYHOOK_ONOFF, GROUNDHOOK, SH_ADD = 0, 1, 2, 3, 4, 5, 6
 # Inputs each law reads (bit j = INPUTS[j]); only these are checked for finiteness.

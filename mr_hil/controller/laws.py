@@ -19,13 +19,21 @@ read from the calibration file like the built-in ones (examples/plugin_law.py).
 
 from __future__ import annotations
 
+import importlib
+import importlib.util
+import sys
+from pathlib import Path
+
 import numpy as np
 
+from mr_hil.dbc import LAW_INPUTS
+
 from . import law_kernel as lk
-from .config import Calibration
+from .config import Calibration, load_calibration
+from .fuzzy import surface_table
 
 N_CORNERS = 4
-INPUTS = lk.INPUTS
+INPUTS = LAW_INPUTS  # the keys of m: the signal map's law inputs, in the kernel's row order
 
 
 class Law:
@@ -117,8 +125,6 @@ _NO_TABLE = np.zeros((2, 2))
 
 
 def _fuzzy_table() -> np.ndarray:
-    from .fuzzy import surface_table
-
     return surface_table()[2]
 
 
@@ -218,16 +224,12 @@ class LawError(ValueError):
 
 
 def _registered() -> dict:
-    from importlib.metadata import entry_points
+    from importlib.metadata import entry_points  # lazy: 40 ms at start-up, only for a law named by entry point
 
     return {ep.name: ep for ep in entry_points(group=ENTRY_POINTS)}
 
 
 def _from_file(path: str, cls: str):
-    import importlib.util
-    import sys
-    from pathlib import Path
-
     file = Path(path)
     if not file.is_file():
         raise LawError(f"law file {path!r}: no such file")
@@ -258,8 +260,6 @@ def law_class(spec: str) -> type[Law]:
         if source.endswith(".py"):
             module = _from_file(source, name)
         else:
-            import importlib
-
             try:
                 module = importlib.import_module(source)
             except Exception as exc:
@@ -289,8 +289,6 @@ def make_law(spec: str, cal: Calibration, batch: int = 1) -> Law:
 
 def warm() -> None:
     """Compile (or load from the cache) the law kernel, for jit.warm()."""
-    from .config import load_calibration
-
     law = make_law("pid", load_calibration())
     law.update(0.002, {k: np.zeros((1, N_CORNERS)) for k in INPUTS})
     law.update_corners(0.002, np.zeros((4, N_CORNERS)), np.zeros(N_CORNERS))

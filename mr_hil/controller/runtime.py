@@ -24,24 +24,15 @@ import time
 
 import numpy as np
 
-from mr_hil.dbc.contract import Contract
-from mr_hil.dbc import CORNERS
 from mr_hil.canbus.port import BenchInvalid, BusPort
+from mr_hil.dbc import (BODY, COMMAND_SIGNAL, COMMANDS, CONTROLLER_STATUS, CORNERS, LAW_INPUTS, RUN_INFO, RUN_STATES,
+                        SENSOR_SIGNALS, STATUS)
+from mr_hil.dbc.contract import Contract
 from mr_hil.node.loop import Follow, Loop, SkipMissed
 
 from .config import Calibration
-from .law_kernel import INPUTS
 from .laws import CompiledLaw, Law
 
-BODY = tuple(f"BodySensor_{c}" for c in CORNERS)
-COMMANDS = tuple(f"DamperCmd_{c}" for c in CORNERS)
-SIGNAL_OF_INPUT = {
-    "body_disp_m": "BodyDisplacement",
-    "body_vel_m_s": "BodyVelocity",
-    "body_accel_m_s2": "BodyAccel",
-    "deflection_rate_m_s": "DeflectionRate",
-}
-RUN_STATES = ("init", "running", "finished", "fault")
 RECOVER_AFTER_FRAMES = 3  # valid frames in a row before a faulted corner leaves fail-safe
 LOCKSTEP_IDLE_S = 0.5  # lockstep: how long one wait for a marker lasts before the ECU looks around
 # A second controller seen: go on for this many ticks before stopping, so the plant sees the two
@@ -61,8 +52,8 @@ class ECU:
         self.parser = port.parser
         self.period = 1.0 / rate_hz
         # Stale after `stale_cycles` sensor periods without a new frame, counted in ticks.
-        self.stale_ticks = max(1, math.ceil(stale_cycles * contract[BODY[0]].cycle_time_s * rate_hz - 1e-9))
-        self.status_every = max(1, int(round(contract["ControllerStatus"].cycle_time_s * rate_hz)))
+        self.stale_ticks = max(1, math.ceil(stale_cycles * contract.sensor_cycle_s * rate_hz - 1e-9))
+        self.status_every = max(1, int(round(contract[CONTROLLER_STATUS].cycle_time_s * rate_hz)))
         self.seen = [0] * 4  # parser seq of each corner's BodySensor at the last tick
         self.missed = [0] * 4  # ticks in a row without a new frame
         self.faulted = [False] * 4  # lost its data once; needs RECOVER_AFTER_FRAMES to come back
@@ -78,8 +69,8 @@ class ECU:
         self.stale_episodes = np.zeros(4, dtype=int)
         self.law_faults = 0  # ticks the law raised or returned a non-finite voltage
         self.events: list[tuple[float, str]] = []
-        self.law_id = contract.choice_value("ControllerStatus", "Law", law.name) if law.name in \
-            contract.choices("ControllerStatus", "Law").values() else 15
+        self.law_id = contract.choice_value(CONTROLLER_STATUS, "Law", law.name) if law.name in \
+            contract.choices(CONTROLLER_STATUS, "Law").values() else 15
         self.invalid_since_status = False
         self.internal_fault = False
         self.overruns = 0
@@ -97,7 +88,7 @@ class ECU:
     # -- read --------------------------------------------------------------------------------
     def is_marker(self, name: str, values: dict) -> bool:
         """A lockstep tick marker: a PlantStatus frame announcing lockstep."""
-        return name == "PlantStatus" and bool(values["Lockstep"])
+        return name == STATUS and bool(values["Lockstep"])
 
     def read(self, now: float) -> None:
         """Take what the bus delivered (in lockstep, up to the tick marker)."""
@@ -114,7 +105,7 @@ class ECU:
         """Stop when the bench holds a second controller or a second plant. With authenticated
         commands a second sender of commands cannot drive the dampers (the plant rejects them)."""
         secured = self.port.packer.authenticator is not None
-        why = self.port.intruder(BODY + ("PlantStatus",), impostors_fatal=not secured)
+        why = self.port.intruder(BODY + (STATUS,), impostors_fatal=not secured)
         if why is not None:
             who = "controller" if why.startswith("frames with this node's ids") else "plant"
             if who == "controller":
@@ -125,7 +116,7 @@ class ECU:
                 if self.ticks - self._invalid_since < INVALID_GRACE_TICKS:
                     return
             raise BenchInvalid(f"a second {who} is on this bench ({why})")
-        info = self.parser.values.get("RunInfo")
+        info = self.parser.values.get(RUN_INFO)
         if info is not None and (not self.run_ids or self.run_ids[-1] != int(info["RunId"])):
             run_id = int(info["RunId"])
             if run_id in self.run_ids:  # back to an earlier run: two plants take turns
@@ -135,7 +126,7 @@ class ECU:
 
     def _plant_state(self, now: float) -> None:
         self.check_bench(now)
-        status = self.parser.values.get("PlantStatus")
+        status = self.parser.values.get(STATUS)
         rejected = sum(self.parser.rejected.values())
         if rejected != self._rejected:
             self.invalid_since_status, self._rejected = True, rejected
@@ -153,14 +144,14 @@ class ECU:
 
     @property
     def run_id(self) -> int | None:
-        info = self.parser.values.get("RunInfo")
+        info = self.parser.values.get(RUN_INFO)
         return int(info["RunId"]) if info else None
 
     def sim_time(self, now: float) -> float:
         """The plant's simulated time now: exact in lockstep, extrapolated in real time."""
-        status = self.parser.values.get("PlantStatus", {})
+        status = self.parser.values.get(STATUS, {})
         t = float(status.get("SimTime", 0.0))
-        return t if self.lockstep else t + max(0.0, self.parser.age("PlantStatus", now))
+        return t if self.lockstep else t + max(0.0, self.parser.age(STATUS, now))
 
     # -- update -------------------------------------------------------------------------------
     def _usable(self, i: int, now: float) -> bool:
@@ -185,21 +176,23 @@ class ECU:
             self.events.append((now, f"corner {CORNERS[i]} recovered"))
         return True
 
+    def read_inputs(self, i: int, usable: bool) -> None:
+        """Corner i's law inputs from its BodySensor frame: input j is SENSOR_SIGNALS[j] (NaN when
+        the frame is not usable)."""
+        self.inputs[:, i] = [self.parser.values[BODY[i]][s] for s in SENSOR_SIGNALS] if usable else math.nan
+
     def update(self, now: float) -> None:
         """Voltages for this tick (fail-safe per corner where the inputs are not usable)."""
         usable = np.array([self._usable(i, now) for i in range(4)])
-        values = self.parser.values
-        for j, key in enumerate(INPUTS):
-            signal = SIGNAL_OF_INPUT[key]
-            for i, name in enumerate(BODY):
-                self.inputs[j, i] = values[name][signal] if usable[i] else math.nan
+        for i in range(4):
+            self.read_inputs(i, usable[i])
         v = self.voltages
         try:
             if isinstance(self.law, CompiledLaw):
                 self.law.update_corners(self.period, self.inputs, v)
             else:  # a plug-in law: Law.update puts the fail-safe voltage where it gave NaN, and counts
                 before = self.law.nonfinite_ticks
-                v[:] = self.law.update(self.period, {key: self.inputs[None, j] for j, key in enumerate(INPUTS)})[0]
+                v[:] = self.law.update(self.period, {key: self.inputs[None, j] for j, key in enumerate(LAW_INPUTS)})[0]
                 self.law_faults += self.law.nonfinite_ticks != before
             self.internal_fault = False
         except Exception as exc:  # a law must never take the ECU down: fail-safe, flag, go on
@@ -223,14 +216,14 @@ class ECU:
             return  # authenticated commands need the plant's freshness (SecOcSync) first
         for i, name in enumerate(COMMANDS):
             counter = self.parser.values.get(BODY[i], {}).get("AliveCounter", 0)
-            self.port.send(name, {"Voltage": float(self.voltages[i]), "SensorCounterEcho": int(counter),
+            self.port.send(name, {COMMAND_SIGNAL: float(self.voltages[i]), "SensorCounterEcho": int(counter),
                                   "FailSafe": int(self.failsafe_mask[i])})
         if self.ticks % self.status_every == 0:
             self.send_status()
 
     def send_status(self) -> None:
         mask = sum(1 << i for i in range(4) if self.failsafe_mask[i])
-        self.port.send("ControllerStatus", {
+        self.port.send(CONTROLLER_STATUS, {
             "Law": self.law_id, "FailSafeMask": mask, "FaultStaleSensor": int(any(self.faulted)),
             "FaultInvalidFrame": int(self.invalid_since_status), "FaultOverrun": int(self.overrun_since_status),
             "FaultInternal": int(self.internal_fault), "Overruns": min(self.overruns, 65535)})
@@ -273,7 +266,7 @@ class ECULoops:
                 ecu.done, self.stopped_by = True, "max ticks"
             elif once and ecu.run_state in ("finished", "fault"):
                 ecu.done, self.stopped_by = True, f"plant {ecu.run_state}"
-            elif once and ecu.seen_running and ecu.parser.age("PlantStatus", clock()) > ONCE_GONE_S:
+            elif once and ecu.seen_running and ecu.parser.age(STATUS, clock()) > ONCE_GONE_S:
                 ecu.done, self.stopped_by = True, "plant gone (no status for 10 s)"
             return ecu.done
 
@@ -290,12 +283,12 @@ class ECULoops:
             return finished()
 
         def follow_stop() -> bool:
-            gone = ecu.parser.age("PlantStatus", clock()) > PLANT_GONE_S
+            gone = ecu.parser.age(STATUS, clock()) > PLANT_GONE_S
             return not ecu.lockstep or gone or finished()
 
         self.stopped_by = "interrupted"
         while not finished():
-            if ecu.lockstep and ecu.parser.age("PlantStatus", clock()) <= PLANT_GONE_S:
+            if ecu.lockstep and ecu.parser.age(STATUS, clock()) <= PLANT_GONE_S:
                 self.follow.run(stop=follow_stop)
             else:
                 self.fixed.run(stop=fixed_stop)

@@ -7,7 +7,8 @@ as Python: slow, but the same source, for debugging and coverage.
 The cache. numba's own cache checks only the file a function is defined in, not the files of the
 kernels it calls: an edit to the plant kernel would leave the closed loop's cached machine code
 stale (numba issue 6845). Here the cache folder carries a hash of the source of every kernel
-module (KERNEL_MODULES) and of the numba, numpy and Python versions, so any edit or upgrade
+module (KERNEL_MODULES), of the modules whose constants kernels read (KEYED_MODULES: numba freezes
+a global at compile time) and of the numba, numpy and Python versions, so any edit or upgrade
 starts an empty cache and nothing stale can be loaded. The folder is
 $MR_HIL_CACHE_DIR, else $XDG_CACHE_HOME/mr-suspension-hil, else ~/.cache/mr-suspension-hil.
 
@@ -38,6 +39,10 @@ KERNEL_MODULES = (
     "controller/law_kernel.py",
     "offline/loop_kernel.py",
 )
+# Modules that compile nothing but whose module-level constants kernels read (frozen into the
+# machine code): the signal map's quantization table layout. A test checks that kernel modules
+# import no other mr_hil module.
+KEYED_MODULES = ("dbc/__init__.py",)
 # No reference counting (_nrt=False): with it, every call from one kernel to another costs two
 # atomic operations per array argument, about 50 ns a call here, most of a plant step. So a
 # kernel allocates nothing; its scratch space comes from the caller (numba refuses to compile an
@@ -51,7 +56,7 @@ _STATE = {"compiling_since": None, "depth": 0, "compiled_s": 0.0, "announced": F
 
 def _source_key() -> str:
     h = hashlib.sha256()
-    for name in KERNEL_MODULES:
+    for name in KERNEL_MODULES + KEYED_MODULES:
         h.update(name.encode())
         h.update((ROOT / name).read_bytes())
     h.update(f"{numba.__version__}|{numpy.__version__}|{sys.version}|{platform.machine()}".encode())

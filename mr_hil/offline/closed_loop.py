@@ -10,9 +10,8 @@ from __future__ import annotations
 import numpy as np
 
 from mr_hil.controller.config import Calibration
-from mr_hil.controller.law_kernel import INPUTS
 from mr_hil.controller.laws import CompiledLaw, Law, make_law
-from mr_hil.dbc import CORNERS
+from mr_hil.dbc import CORNERS, LAW_INPUTS, Q_COLUMNS, Q_COMMAND
 from mr_hil.plant.params import CarParameters
 from mr_hil.plant.roads import Road
 from mr_hil.plant.simulate import DEFAULT_DT_S, RunResult, Stepper, control_every, in_threads
@@ -20,8 +19,6 @@ from mr_hil.plant.simulate import DEFAULT_DT_S, RunResult, Stepper, control_ever
 from . import loop_kernel as lk
 
 DEFAULT_RATE_HZ = 500.0
-# DBC signals of the law inputs (mr_hil.controller.law_kernel.INPUTS order), per BodySensor_XX frame.
-SENSOR_SIGNALS = ("BodyDisplacement", "BodyVelocity", "BodyAccel", "DeflectionRate")
 
 
 def run_law(
@@ -33,12 +30,12 @@ def run_law(
     rate_hz: float = DEFAULT_RATE_HZ,
     duration_s: float | None = None,
     dt_s: float = DEFAULT_DT_S,
-    speed_kmh: float | list[float] | None = None,
     contract=None,
 ) -> tuple[RunResult, Law]:
-    """Run MR dampers under a law over one road or a batch (one scenario per road).
+    """Run MR dampers under a law over one road or a batch (one scenario per road), each scenario
+    at its car's speed (CarParameters.speed_kmh).
 
-    With a contract (dbc.Contract), sensors and commands go through the DBC quantization
+    With a contract (dbc.contract.Contract), sensors and commands go through the DBC quantization
     (encode, decode) as they would on the bus, so the run equals a lockstep run over CAN.
     """
     roads = [roads] if isinstance(roads, Road) else list(roads)
@@ -46,11 +43,11 @@ def run_law(
     if isinstance(law, str):
         law = make_law(law, cal, batch=len(roads))
     law.reset()
-    first = params[0] if isinstance(params, (list, tuple)) else params
-    speed_kmh = first.speed_kmh if speed_kmh is None else speed_kmh
+    speed_kmh = [p.speed_kmh for p in params] if isinstance(params, (list, tuple)) else params.speed_kmh
     duration_s = duration_s if duration_s is not None else max(r.default_duration_s for r in roads)
     run = Stepper(params, roads, damper="mr", duration_s=duration_s, dt_s=dt_s, speed_kmh=speed_kmh)
-    quant = quantization_table(contract)
+    # without a contract the kernel reads no table (use_quant False)
+    quant = contract.quantization() if contract is not None else np.zeros((len(CORNERS), Q_COMMAND + 1, Q_COLUMNS))
     if isinstance(law, CompiledLaw):
         v0 = np.full((run.batch, 4), cal.failsafe_voltage_v, dtype=float)
 
@@ -75,14 +72,14 @@ def _python_loop(run: Stepper, law: Law, every: int, quant) -> RunResult:
         for k in range(0, run.n_steps, every):
             m = run.sensors(k)
             if quant is not None:
-                m = {key: _quantize(quant, j, m[key]) for j, key in enumerate(INPUTS)}
+                m = {key: _quantize(quant, j, m[key]) for j, key in enumerate(LAW_INPUTS)}
             try:
                 v = law.update(period, m)
             except Exception:  # a plug-in law must not end the run: fail-safe for this tick
                 law.faults += 1
                 v = np.full((run.batch, 4), law.cal.failsafe_voltage_v)
             if quant is not None:
-                v = _quantize(quant, lk.Q_COMMAND, v)
+                v = _quantize(quant, Q_COMMAND, v)
             run.set_voltage(v)
             run.step(k, every)
         k = run.n_steps
@@ -99,23 +96,6 @@ def _quantize(quant, row: int, values) -> np.ndarray:
         for i in range(values.shape[1]):
             out[b, i] = lk.quantize(quant[i, row], values[b, i])
     return out
-
-
-def quantization_table(contract) -> np.ndarray:
-    """The DBC scaling of the law inputs and the damper command per corner (loop_kernel.quant)."""
-    q = np.zeros((len(CORNERS), 5, 6))
-    q[:, :, lk.Q_MIN], q[:, :, lk.Q_MAX], q[:, :, lk.Q_SCALE] = -np.inf, np.inf, 1.0
-    q[:, :, lk.Q_RAW_LO], q[:, :, lk.Q_RAW_HI] = -np.inf, np.inf
-    if contract is None:
-        return q
-    for i, c in enumerate(CORNERS):
-        rows = [(f"BodySensor_{c}", signal) for signal in SENSOR_SIGNALS] + [(f"DamperCmd_{c}", "Voltage")]
-        for row, (message, signal) in enumerate(rows):
-            s = contract[message].signals[signal]
-            lo, hi = (-(1 << (s.length - 1)), (1 << (s.length - 1)) - 1) if s.signed else (0, s.mask)
-            q[i, row] = (-np.inf if s.minimum is None else s.minimum, np.inf if s.maximum is None else s.maximum,
-                         s.scale, s.offset, lo, hi)
-    return q
 
 
 def warm() -> None:

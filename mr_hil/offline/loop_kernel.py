@@ -13,18 +13,15 @@ from __future__ import annotations
 import numpy as np
 
 from mr_hil.controller import law_kernel as lk
+from mr_hil.dbc import Q_COMMAND, Q_MAX, Q_MIN, Q_OFFSET, Q_RAW_HI, Q_RAW_LO, Q_SCALE
 from mr_hil.jit import kernel
 from mr_hil.plant import kernel as pk
-
-# quant[corner, row]: rows 0..3 the law inputs' BodySensor signals, row 4 the DamperCmd voltage;
-# columns: minimum, maximum, scale, offset, lowest raw, highest raw.
-Q_COMMAND = 4
-Q_MIN, Q_MAX, Q_SCALE, Q_OFFSET, Q_RAW_LO, Q_RAW_HI = 0, 1, 2, 3, 4, 5
 
 
 @kernel(inline="always")
 def quantize(q, value):
-    """What a value becomes after the DBC codec's encode and decode (see mr_hil.canbus.codec)."""
+    """What a value becomes after the DBC codec's encode and decode (mr_hil.canbus.codec), from
+    its row q of dbc.contract.Contract.quantization()."""
     if value < q[Q_MIN]:
         value = q[Q_MIN]
     if value > q[Q_MAX]:

@@ -12,6 +12,7 @@ import numpy as np
 
 from .model import HEAVE, PITCH, ROLL
 from .params import CORNERS
+from .wk_kernel import sos_filter
 
 # ISO 2631-1 / ISO 8041 Wk parameters (Hz, quality factors).
 WK = dict(f1=0.4, f2=100.0, f3=12.5, f4=12.5, q4=0.63, f5=2.37, q5=0.91, f6=3.35, q6=0.91)
@@ -67,8 +68,6 @@ def wk_digital_magnitude(freq_hz, fs_hz: float) -> np.ndarray:
 
 def wk_filter(accel, fs_hz: float, axis: int = 0) -> np.ndarray:
     """Wk-weighted acceleration (time domain, bilinear transform at fs_hz), along `axis`."""
-    from .wk_kernel import sos_filter
-
     if fs_hz < 0.999 * MIN_WK_RATE_HZ:
         raise ValueError(f"Wk weighting needs a sample rate of at least {MIN_WK_RATE_HZ:g} Hz, got {fs_hz:g}")
     x = np.moveaxis(np.asarray(accel, dtype=float), axis, 0)
@@ -97,25 +96,23 @@ def settling_time_s(t, heave_m, t_ref_s: float | None, band_m: float = SETTLING_
     return float(t[last + 1] - t_ref_s)
 
 
-def compute_metrics(
-    t, q, qdd, deflection_m, voltage_v, tyre_dynamic_load_n, static_tyre_load_n, *, settle_ref_s=None, dt_s=None
-) -> dict:
-    """All metrics for one run (arrays have time as axis 0; corners as last axis); dt_s the sample
-    step (default: from t)."""
+def compute_metrics(t, q, qdd, deflection_m, voltage_v, tyre_load_ratio, *, settle_ref_s=None, dt_s=None) -> dict:
+    """All metrics for one run (arrays have time as axis 0; corners as last axis); tyre_load_ratio
+    the dynamic tyre load over the static one (+ = more load than static); dt_s the sample step
+    (default: from t)."""
     t = np.asarray(t)
     fs = 1.0 / (dt_s if dt_s is not None else float(np.median(np.diff(t))))
     heave, pitch, roll = q[:, HEAVE], q[:, PITCH], q[:, ROLL]
     heave_acc = qdd[:, HEAVE]
     weighted = wk_filter(heave_acc, fs)
     dt = 1.0 / fs
-    rel_tyre = tyre_dynamic_load_n / static_tyre_load_n  # + = more load than static
     per_corner = {
         "peak_deflection_m": np.max(np.abs(deflection_m), axis=0),
         "rms_deflection_m": _rms(deflection_m),
-        "rms_dynamic_tyre_load_ratio": _rms(rel_tyre),
-        "peak_dynamic_tyre_load_ratio": np.max(np.abs(rel_tyre), axis=0),
+        "rms_dynamic_tyre_load_ratio": _rms(tyre_load_ratio),
+        "peak_dynamic_tyre_load_ratio": np.max(np.abs(tyre_load_ratio), axis=0),
         # Unloading beyond the static load: the (linear) tyre would leave the road.
-        "wheel_lift_off_s": np.sum(rel_tyre < -1.0, axis=0) * dt,
+        "wheel_lift_off_s": np.sum(tyre_load_ratio < -1.0, axis=0) * dt,
         "mean_voltage_v": np.mean(voltage_v, axis=0),
         "peak_voltage_v": np.max(voltage_v, axis=0),
     }

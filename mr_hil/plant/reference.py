@@ -23,6 +23,7 @@ from .params import CarParameters
 from .roads import Road
 
 MAX_LUGRE_RATE_STEP = 1.0
+ATOL = 1e-12  # radau_reference's absolute tolerance, every state
 
 
 class MatrixCar:
@@ -62,10 +63,11 @@ def _voltage(params: CarParameters, damper: str, voltage_v) -> np.ndarray:
 
 
 def rk3_reference(params: CarParameters, road: Road, *, damper: str = "passive", voltage_v=0.0,
-                  duration_s: float = 5.0, dt_s: float = 1e-3, speed_kmh: float | None = None) -> np.ndarray:
-    """States (n + 1, 18) by Kutta's RK3 on the matrix form, the kernel's scheme and substep rule."""
+                  duration_s: float = 5.0, dt_s: float = 1e-3) -> np.ndarray:
+    """States (n + 1, 18) by Kutta's RK3 on the matrix form, the kernel's scheme and substep rule
+    (at the car's speed, params.speed_kmh)."""
     car = MatrixCar(params, damper)
-    speed = (params.speed_kmh if speed_kmh is None else speed_kmh) / 3.6
+    speed = params.speed_kmh / 3.6
     v = _voltage(params, damper, voltage_v)
     n = int(round(duration_s / dt_s))
     zr = lambda t: road.corner_heights(t, speed, params.wheelbase_m)  # noqa: E731
@@ -88,13 +90,13 @@ def rk3_reference(params: CarParameters, road: Road, *, damper: str = "passive",
 
 
 def radau_reference(params: CarParameters, road: Road, *, damper: str = "passive", voltage_v: float = 0.0,
-                    duration_s: float = 5.0, speed_kmh: float | None = None, method: str = "Radau",
-                    rtol: float = 1e-9, atol: float = 1e-12, t_eval=None):
-    """solve_ivp over the road; returns the scipy result with y = (q, qd, z) stacked."""
-    from scipy.integrate import solve_ivp
+                    duration_s: float = 5.0, method: str = "Radau", rtol: float = 1e-9, t_eval=None):
+    """solve_ivp over the road at the car's speed (params.speed_kmh), absolute tolerance ATOL;
+    returns the scipy result with y = (q, qd, z) stacked."""
+    from scipy.integrate import solve_ivp  # lazy: scipy costs about a second to import; only this yardstick needs it
 
     car = MatrixCar(params, damper)
-    speed = (params.speed_kmh if speed_kmh is None else speed_kmh) / 3.6
+    speed = params.speed_kmh / 3.6
     v = _voltage(params, damper, voltage_v)
 
     def rhs(t, y):
@@ -102,4 +104,4 @@ def radau_reference(params: CarParameters, road: Road, *, damper: str = "passive
 
     y0 = np.zeros(2 * N_DOF + N_CORNERS)
     # max_step keeps the solver from stepping over the bump's start before it has seen it.
-    return solve_ivp(rhs, (0.0, duration_s), y0, method=method, rtol=rtol, atol=atol, t_eval=t_eval, max_step=0.01)
+    return solve_ivp(rhs, (0.0, duration_s), y0, method=method, rtol=rtol, atol=ATOL, t_eval=t_eval, max_step=0.01)

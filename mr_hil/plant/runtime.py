@@ -16,26 +16,21 @@ the loop passes `now`.
 from __future__ import annotations
 
 import math
+import time
+from dataclasses import dataclass
 
 import numpy as np
 
-from mr_hil.dbc import CORNERS
 from mr_hil.canbus.port import BenchInvalid, BusPort
+from mr_hil.dbc import (BODY, COMMAND_INDEX, COMMAND_SIGNAL, COMMANDS, CONTROLLER_STATUS, CORNERS,
+                        DEFLECTION_MESSAGE, DEFLECTION_SIGNALS, RUN_INFO, SENSOR_SIGNALS, STATUS, SYNC)
 
-from .kernel import BODY_ACCEL, BODY_DISP, BODY_VEL, DEFLECTION, DEFLECTION_RATE
+from .kernel import DEFLECTION
 from .simulate import Stepper
 
-BODY = tuple(f"BodySensor_{c}" for c in CORNERS)
-COMMANDS = tuple(f"DamperCmd_{c}" for c in CORNERS)
-COMMAND_INDEX = {name: i for i, name in enumerate(COMMANDS)}
-# BodySensor signals and the kernel's sensor rows they come from.
-SENSOR_SIGNALS = (("BodyAccel", BODY_ACCEL), ("BodyVelocity", BODY_VEL), ("BodyDisplacement", BODY_DISP),
-                  ("DeflectionRate", DEFLECTION_RATE))
-RUN_STATE = {"init": 0, "running": 1, "finished": 2, "fault": 3}
 LOCKSTEP_FIRST_WAIT_S = 2.0  # waiting for a tick's commands before the controller counts as lost
 LOCKSTEP_LOST_WAIT_S = 0.02  # per tick once it is lost (keeps polling so it can come back)
 ANNOUNCE_ROUNDS = 10  # sensor rounds at rest (and RunInfo) before a run may start
-SYNC = "SecOcSync"  # the freshness of authenticated commands (with a key)
 
 
 class ControllerAbsent(RuntimeError):
@@ -52,16 +47,31 @@ class Schedule:
         return k % self.every[name] == 0
 
 
+def sensor_values(rows: np.ndarray, corner: int) -> dict[str, float]:
+    """A corner's BodySensor signals from the kernel's sensor rows: row j is SENSOR_SIGNALS[j]."""
+    return {signal: float(rows[j, corner]) for j, signal in enumerate(SENSOR_SIGNALS)}
+
+
+@dataclass(frozen=True)
+class PlantRun:
+    """What the plant announces of its run (PlantStatus and RunInfo)."""
+
+    road_id: int
+    lockstep: bool
+    run_id: int
+    duration_s: float
+
+
 class PlantFrames:
     """The plant's frames out and the commands in, over one BusPort (shared by the phases)."""
 
-    def __init__(self, port: BusPort, *, road_id: int, lockstep: bool, run_id: int, duration_s: float,
-                 failsafe_voltage_v: float, faults=None, authenticator=None):
-        self.port, self.contract = port, port.contract
+    def __init__(self, port: BusPort, run: PlantRun, *, failsafe_voltage_v: float, faults=None, authenticator=None):
+        self.port, self.contract = port, port.contract  # a dbc.contract.Contract
         self.auth = authenticator  # mr_hil.canbus.secoc.Authenticator with a key: the plant is the freshness master
         if self.auth is not None:
-            self.auth.start_trip(run_id)
-        self.road_id, self.lockstep, self.run_id, self.duration_s = road_id, lockstep, run_id, duration_s
+            self.auth.start_trip(run.run_id)
+        self.run = run
+        self.lockstep = run.lockstep
         self.failsafe_voltage_v = failsafe_voltage_v
         self.faults = faults  # a FaultInjector, or None
         self._delayed: list[tuple[float, int, bytes]] = []  # (release time, id, payload)
@@ -76,13 +86,13 @@ class PlantFrames:
 
     def command_voltage(self) -> np.ndarray:
         values = self.parser.values
-        return np.array([values[n]["Voltage"] if n in values else self.failsafe_voltage_v for n in COMMANDS])
+        return np.array([values[n][COMMAND_SIGNAL] if n in values else self.failsafe_voltage_v for n in COMMANDS])
 
     def send_sensors(self, rows: np.ndarray, sim_time_s: float = 0.0, now: float = 0.0, *, faults: bool = True) -> None:
         """The four BodySensor frames from the kernel's sensor rows (5, 4); faults applied here,
         unless faults=False (the announcements before and after a run stay clean)."""
         for i, name in enumerate(BODY):
-            frame_id, data = self.port.packer.pack(name, {sig: float(rows[row, i]) for sig, row in SENSOR_SIGNALS})
+            frame_id, data = self.port.packer.pack(name, sensor_values(rows, i))
             self.sensor_counters[i], self.sensor_intact[i] = self.port.packer.last_counter(name), True
             if faults and self.faults is not None:
                 packed = data
@@ -110,15 +120,15 @@ class PlantFrames:
                 self.port.send_frame(frame_id, data)
 
     def send_deflection(self, rows: np.ndarray) -> None:
-        self.port.send("SuspensionDeflection", {f"Deflection_{c}": float(rows[DEFLECTION, i]) for i, c in enumerate(CORNERS)})
+        self.port.send(DEFLECTION_MESSAGE, {s: float(rows[DEFLECTION, i]) for i, s in enumerate(DEFLECTION_SIGNALS)})
 
     def send_status(self, run_state: str, sim_time_s: float) -> None:
         mask = sum(1 << i for i in range(4) if self.failsafe[i])
-        self.port.send("PlantStatus", {"RunState": RUN_STATE[run_state], "Lockstep": int(self.lockstep),
-                                       "RoadId": self.road_id, "SimTime": sim_time_s, "FailSafeMask": mask})
+        self.port.send(STATUS, {"RunState": self.contract.run_state_value[run_state], "Lockstep": int(self.lockstep),
+                                "RoadId": self.run.road_id, "SimTime": sim_time_s, "FailSafeMask": mask})
 
     def send_run_info(self) -> None:
-        self.port.send("RunInfo", {"RunId": self.run_id, "Duration": self.duration_s})
+        self.port.send(RUN_INFO, {"RunId": self.run.run_id, "Duration": self.run.duration_s})
 
     def send_sync(self) -> None:
         """SecOcSync (authenticated commands only): the freshness the ECU must use from now."""
@@ -144,7 +154,7 @@ class PlantFrames:
         self.failsafe = failsafe
 
     def controller_status(self) -> dict:
-        return dict(self.parser.values.get("ControllerStatus", {}))
+        return dict(self.parser.values.get(CONTROLLER_STATUS, {}))
 
     def statistics(self) -> dict:
         return {**self.port.statistics(), "events": [{"t_s": round(t, 6), "event": e} for t, e in self.events]}
@@ -156,8 +166,7 @@ class Announce:
     def __init__(self, frames: PlantFrames, stepper: Stepper, *, timeout_s: float, stale_cycles: int = 3):
         self.frames, self.timeout_s, self.stale_cycles = frames, timeout_s, stale_cycles
         self.at_rest = stepper.sensor_rows(0).copy()
-        self.schedule = Schedule(frames.contract, frames.sync_schedule(("PlantStatus", "RunInfo")),
-                                 frames.contract[BODY[0]].cycle_time_s)
+        self.schedule = Schedule(frames.contract, frames.sync_schedule((STATUS, RUN_INFO)), frames.contract.sensor_cycle_s)
         self.rounds = 0
         self.started = None
         self.done = False
@@ -188,9 +197,9 @@ class Announce:
         if f.auth is not None and self.schedule.due(SYNC, self.rounds):
             f.send_sync()  # first, so the ECU can authenticate its answer to this round already
         f.send_sensors(self.at_rest, faults=False)  # the car at rest; faults start with the run
-        if f.lockstep or self.schedule.due("PlantStatus", self.rounds):
+        if f.lockstep or self.schedule.due(STATUS, self.rounds):
             f.send_status("init", 0.0)
-        if f.lockstep or self.schedule.due("RunInfo", self.rounds):
+        if f.lockstep or self.schedule.due(RUN_INFO, self.rounds):
             f.send_run_info()
         self.rounds += 1
 
@@ -204,8 +213,8 @@ class RealTimePlant:
     def __init__(self, frames: PlantFrames, stepper: Stepper, *, stale_cycles: int = 3):
         self.frames, self.stepper, self.stale_cycles = frames, stepper, stale_cycles
         dt = stepper.dt_s
-        self.schedule = Schedule(frames.contract, frames.sync_schedule((BODY[0], "PlantStatus", "SuspensionDeflection",
-                                                                       "RunInfo")), dt)
+        self.schedule = Schedule(frames.contract, frames.sync_schedule((BODY[0], STATUS, DEFLECTION_MESSAGE, RUN_INFO)),
+                                 dt)
         n = stepper.n_steps
         self.age = np.full((n + 1, 4), np.inf)  # command age per step
         self.failsafe = np.ones((n + 1, 4), dtype=bool)
@@ -246,11 +255,11 @@ class RealTimePlant:
         f.flood(st.dt_s)
         if self.rows is not None:
             f.send_sensors(self.rows, st.time(k), now)
-            if self.schedule.due("SuspensionDeflection", k):
+            if self.schedule.due(DEFLECTION_MESSAGE, k):
                 f.send_deflection(self.rows)
-        if self.schedule.due("PlantStatus", k):
+        if self.schedule.due(STATUS, k):
             f.send_status("running", st.time(k))
-        if self.schedule.due("RunInfo", k):
+        if self.schedule.due(RUN_INFO, k):
             f.send_run_info()
         if f.auth is not None and self.schedule.due(SYNC, k):
             f.send_sync()
@@ -277,7 +286,7 @@ class LockstepPlant:
     def __init__(self, frames: PlantFrames, stepper: Stepper, control_every: int):
         self.frames, self.stepper, self.every = frames, stepper, control_every
         tick_s = control_every * stepper.dt_s
-        self.schedule = Schedule(frames.contract, frames.sync_schedule(("SuspensionDeflection", "RunInfo")), tick_s)
+        self.schedule = Schedule(frames.contract, frames.sync_schedule((DEFLECTION_MESSAGE, RUN_INFO)), tick_s)
         self.failsafe = np.zeros((stepper.n_steps + 1, 4), dtype=bool)
         frames.failsafe = np.zeros(4, dtype=bool)
         self.k = self.tick = 0
@@ -362,9 +371,9 @@ class LockstepPlant:
         self._answers[:], self._others[:] = 0, 0
         f.send_sensors(rows, st.time(self.k))
         f.flood(self.every * st.dt_s)
-        if self.schedule.due("SuspensionDeflection", self.tick):
+        if self.schedule.due(DEFLECTION_MESSAGE, self.tick):
             f.send_deflection(rows)
-        if self.tick and self.schedule.due("RunInfo", self.tick):
+        if self.tick and self.schedule.due(RUN_INFO, self.tick):
             f.send_run_info()
         if f.auth is not None and self.schedule.due(SYNC, self.tick):
             f.send_sync()
@@ -382,14 +391,12 @@ def announce_end(frames: PlantFrames, state: str, sim_time_s: float, final_rows=
                  sleep=None) -> None:
     """RunState finished/fault, a few times; first the final sensors, fault-free (so a frame lost
     at the very end still shows as a counter gap at the receiver)."""
-    import time
-
     sleep = sleep or time.sleep
     if final_rows is not None:
         frames.send_sensors(final_rows, faults=False)
     for _ in range(repeats):
         frames.send_status(state, sim_time_s)
-        sleep(frames.contract["PlantStatus"].cycle_time_s)
+        sleep(frames.contract[STATUS].cycle_time_s)
 
 
 def percentiles(values, scale: float = 1.0) -> dict:

@@ -17,6 +17,8 @@ from typing import Callable
 
 import numpy as np
 
+from mr_hil.dbc import LAW_INPUTS
+
 from . import kernel as pk
 from .metrics import compute_metrics
 from .params import CORNERS, CarParameters
@@ -25,7 +27,7 @@ from .roads import Road
 DEFAULT_DT_S = 1e-3
 DAMPERS = ("passive", "mr")
 N_DOF, N_CORNERS, N_STATES = pk.N_DOF, pk.N_CORNERS, pk.N_STATES
-SENSOR_KEYS = ("body_disp_m", "body_vel_m_s", "body_accel_m_s2", "deflection_rate_m_s", "deflection_m")
+SENSOR_KEYS = LAW_INPUTS + ("deflection_m",)  # the kernel's sensor rows by name: the law inputs, then the deflection
 # A batch is split over threads (the kernels release the GIL) when it has at least this many scenarios.
 THREADS_FROM = 8
 
@@ -182,7 +184,7 @@ class RunResult:
         settle = self.roads[b].rear_exit_time_s(self.speed_kmh[b] / 3.6, p.wheelbase_m)
         return compute_metrics(
             self.t, self.q[:, b], self.qdd[:, b], d["s"][:, b], self.voltage_v[:, b],
-            d["tyre_dyn"][:, b], p.static_tyre_load_n(), settle_ref_s=settle, dt_s=self.dt_s,
+            d["tyre_dyn"][:, b] / p.static_tyre_load_n(), settle_ref_s=settle, dt_s=self.dt_s,
         )
 
     def columns(self, b: int = 0) -> dict[str, np.ndarray]:
