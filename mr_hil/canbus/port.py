@@ -28,7 +28,7 @@ BLF_OPTIONS = {"max_container_size": 16 * 1024, "compression_level": 1}
 
 def open_can_log(path):
     """python-can's logger for FILE (format by extension), set up so that logging keeps a loop's time."""
-    import can
+    import can  # lazy: python-can costs 0.09 s to import; --help must not wait
 
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
@@ -42,7 +42,7 @@ class BenchInvalid(RuntimeError):
 class BusPort:
     def __init__(self, bus, contract: Contract, node: str, *, packer: Packer | None = None,
                  parser: Parser | None = None, can_log=None):
-        import can
+        import can  # lazy: python-can costs 0.09 s to import; --help must not wait
 
         self._Message = can.Message
         self.bus, self.contract, self.node, self.can_log = bus, contract, node, can_log

@@ -41,6 +41,8 @@ from pathlib import Path
 from cryptography.hazmat.primitives import cmac
 from cryptography.hazmat.primitives.ciphers import algorithms
 
+from .codec import FrameRejected
+
 KEY_BYTES = 16  # AES-128
 MAC_BYTES = 3  # truncated MAC: 24 bits
 FRESHNESS_SIGNAL, MAC_SIGNAL = "SecOcFreshness", "SecOcMac"
@@ -192,8 +194,6 @@ class Authenticator:
 
         Nothing is remembered here: call accept() when the frame passed every check.
         """
-        from .codec import FrameRejected
-
         if self.trip is None:
             raise FrameRejected("mac", f"{codec.name}: no trip started (start_trip), nothing can be verified")
         n = codec.authentic_length

@@ -48,7 +48,7 @@ def _tri(x, abc):
 
 def build_skfuzzy_system():
     """The controller as scikit-fuzzy objects: (ControlSystem, antecedents, consequent)."""
-    import skfuzzy as fuzz  # lazy: scikit-fuzzy (and its scipy) cost over a second; only the table build needs it
+    import skfuzzy as fuzz  # lazy: scikit-fuzzy costs 0.3 s to import; only building the table needs it
     from skfuzzy import control as ctrl
 
     universe = np.linspace(-1.0, 1.0, UNIVERSE_POINTS)

@@ -9,11 +9,11 @@ from __future__ import annotations
 
 import numpy as np
 
-from mr_hil.controller.config import Calibration
+from mr_hil.controller.config import Calibration, load_calibration
 from mr_hil.controller.laws import CompiledLaw, Law, make_law
 from mr_hil.dbc import CORNERS, LAW_INPUTS, Q_COLUMNS, Q_COMMAND
-from mr_hil.plant.params import CarParameters
-from mr_hil.plant.roads import Road
+from mr_hil.plant.params import CarParameters, load_parameters
+from mr_hil.plant.roads import Road, make_road
 from mr_hil.plant.simulate import DEFAULT_DT_S, RunResult, Stepper, control_every, in_threads
 
 from . import loop_kernel as lk
@@ -100,9 +100,5 @@ def _quantize(quant, row: int, values) -> np.ndarray:
 
 def warm() -> None:
     """Compile (or load from the cache) the closed loop, for jit.warm()."""
-    from mr_hil.controller.config import load_calibration
-    from mr_hil.plant.params import load_parameters
-    from mr_hil.plant.roads import make_road
-
     p, road = load_parameters(), make_road("bump1", duration_s=0.01)
     run_law(p, road, "pid", load_calibration(), duration_s=0.004)

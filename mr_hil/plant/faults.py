@@ -74,7 +74,7 @@ class FaultInjector:
     injected: dict = field(default_factory=dict)
 
     def __post_init__(self):
-        import numpy as np
+        import numpy as np  # lazy: numpy costs 0.09 s to import, and plant-emulator --help reads this module's HELP
 
         self.rng = np.random.default_rng(self.seed)
         self.injected = {k: 0 for k in ("loss", "corrupt", "range", "stall", "freeze", "delayed", "flood")}

@@ -8,6 +8,7 @@ Time is an input: step k goes from t_k = k dt to t_k+1; the caller says which k.
 
 from __future__ import annotations
 
+import hashlib
 import math
 import os
 from concurrent.futures import ThreadPoolExecutor
@@ -21,8 +22,8 @@ from mr_hil.dbc import LAW_INPUTS
 
 from . import kernel as pk
 from .metrics import compute_metrics
-from .params import CORNERS, CarParameters
-from .roads import Road
+from .params import CORNERS, CarParameters, load_parameters
+from .roads import Road, make_road
 
 DEFAULT_DT_S = 1e-3
 DAMPERS = ("passive", "mr")
@@ -216,8 +217,6 @@ class RunResult:
 
     def fingerprint(self, b: int = 0) -> str:
         """SHA-256 of scenario b's states and voltages at full precision (bit-for-bit checks)."""
-        import hashlib
-
         h = hashlib.sha256()
         for arr in (self.t, self.q[:, b], self.qd[:, b], self.z[:, b], self.voltage_v[:, b]):
             h.update(np.ascontiguousarray(arr, dtype=np.float64).tobytes())
@@ -225,7 +224,7 @@ class RunResult:
 
     def write_timeseries(self, path, kind: str = "csv", b: int = 0) -> None:
         """Scenario b's time series as CSV or Parquet (same columns and units), with pyarrow."""
-        import pyarrow as pa
+        import pyarrow as pa  # lazy: pyarrow costs 0.1 s to import; runs that write no file do not need it
 
         table = pa.table({name: np.ascontiguousarray(col, dtype=float) for name, col in self.columns(b).items()})
         if kind == "parquet":
@@ -362,9 +361,6 @@ def simulate(
 
 def warm() -> None:
     """Compile (or load from the cache) the plant kernels, for jit.warm()."""
-    from .params import load_parameters
-    from .roads import make_road
-
     p, road = load_parameters(), make_road("bump1", duration_s=0.01)
     for batch in (1, 2):
         st = Stepper(p, [road] * batch, damper="mr", duration_s=0.002, dt_s=DEFAULT_DT_S, speed_kmh=10.0)
