@@ -45,8 +45,6 @@ from .codec import FrameRejected
 
 KEY_BYTES = 16  # AES-128
 MAC_BYTES = 3  # truncated MAC: 24 bits
-FRESHNESS_SIGNAL, MAC_SIGNAL = "SecOcFreshness", "SecOcMac"
-SYNC_MESSAGE = "SecOcSync"
 RESET_COUNTER_MAX = 0xFFFF
 MESSAGE_COUNTER_MAX = 0xFFFF
 REMEMBERED = 16384  # accepted frames kept per message (33 s at 500 Hz), to name a replay as such
