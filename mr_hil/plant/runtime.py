@@ -71,7 +71,6 @@ class PlantFrames:
         if self.auth is not None:
             self.auth.start_trip(run.run_id)
         self.run = run
-        self.lockstep = run.lockstep
         self.failsafe_voltage_v = failsafe_voltage_v
         self.faults = faults  # a FaultInjector, or None
         self._delayed: list[tuple[float, int, bytes]] = []  # (release time, id, payload)
@@ -124,7 +123,7 @@ class PlantFrames:
 
     def send_status(self, run_state: str, sim_time_s: float) -> None:
         mask = sum(1 << i for i in range(4) if self.failsafe[i])
-        self.port.send(STATUS, {"RunState": self.contract.run_state_value[run_state], "Lockstep": int(self.lockstep),
+        self.port.send(STATUS, {"RunState": self.contract.run_state_value[run_state], "Lockstep": int(self.run.lockstep),
                                 "RoadId": self.run.road_id, "SimTime": sim_time_s, "FailSafeMask": mask})
 
     def send_run_info(self) -> None:
@@ -197,9 +196,9 @@ class Announce:
         if f.auth is not None and self.schedule.due(SYNC, self.rounds):
             f.send_sync()  # first, so the ECU can authenticate its answer to this round already
         f.send_sensors(self.at_rest, faults=False)  # the car at rest; faults start with the run
-        if f.lockstep or self.schedule.due(STATUS, self.rounds):
+        if f.run.lockstep or self.schedule.due(STATUS, self.rounds):
             f.send_status("init", 0.0)
-        if f.lockstep or self.schedule.due(RUN_INFO, self.rounds):
+        if f.run.lockstep or self.schedule.due(RUN_INFO, self.rounds):
             f.send_run_info()
         self.rounds += 1
 
