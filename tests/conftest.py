@@ -40,8 +40,8 @@ def bench(tmp_path):
 def compiled_kernels():
     """Compile (or load) every kernel once before any test starts processes that need them."""
     from mr_hil import jit
-    from mr_hil.offline import closed_loop
     from mr_hil.controller import laws
+    from mr_hil.offline import closed_loop
     from mr_hil.plant import simulate
 
     jit.warm(lambda: (simulate.warm(), laws.warm(), closed_loop.warm()), "tests")

@@ -10,8 +10,17 @@ import sys
 
 import pytest
 
-from mr_hil.canbus.bus import BusError, BusOptions, bus_config, describe, free_port, multicast_socket, open_bus, \
-    python_can_config, socket_hop_limit
+from mr_hil.canbus.bus import (
+    BusError,
+    BusOptions,
+    bus_config,
+    describe,
+    free_port,
+    multicast_socket,
+    open_bus,
+    python_can_config,
+    socket_hop_limit,
+)
 
 
 def options(bus=None, channel=None, port=None, hop_limit=0):

@@ -14,12 +14,12 @@ from pathlib import Path
 import pytest
 
 from mr_hil.campaign.runner import toml_value
+from mr_hil.canbus.bus import free_port
 from mr_hil.cli.hil_test import main
-from mr_hil.offline.closed_loop import run_law
 from mr_hil.controller.config import load_calibration
 from mr_hil.controller.laws import calibration_sections
 from mr_hil.dbc.contract import Contract
-from mr_hil.canbus.bus import free_port
+from mr_hil.offline.closed_loop import run_law
 from mr_hil.plant.params import load_parameters
 from mr_hil.plant.roads import make_road
 from mr_hil.plant.simulate import simulate

@@ -7,10 +7,10 @@ import subprocess
 import sys
 from pathlib import Path
 
-from mr_hil.offline.closed_loop import run_law
+from mr_hil.canbus.bus import free_port
 from mr_hil.controller.config import load_calibration
 from mr_hil.dbc.contract import Contract
-from mr_hil.canbus.bus import free_port
+from mr_hil.offline.closed_loop import run_law
 from mr_hil.plant.roads import make_road
 
 EXAMPLE = Path(__file__).resolve().parents[1] / "examples" / "external_ecu.py"

@@ -10,8 +10,8 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from mr_hil.controller.config import load_calibration
 from mr_hil.canbus.codec import FrameRejected, Packer, Parser
+from mr_hil.controller.config import load_calibration
 from mr_hil.dbc.contract import Contract
 from mr_hil.plant.faults import FaultSpecError, parse_faults
 from mr_hil.plant.roads import RoadError, load_road_csv

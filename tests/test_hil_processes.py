@@ -17,9 +17,9 @@ import can
 import numpy as np
 import pytest
 
-from mr_hil.offline.closed_loop import run_law
 from mr_hil.controller.config import load_calibration
 from mr_hil.dbc.contract import Contract
+from mr_hil.offline.closed_loop import run_law
 from mr_hil.plant.roads import make_road
 
 CAL = load_calibration()

@@ -216,8 +216,8 @@ def test_a_python_law_runs_through_the_same_interface_and_gets_failsafe_for_nan(
 
 def test_python_and_compiled_forms_of_a_law_agree_in_the_closed_loop(params):
     """The offline loop runs a Python law tick by tick and a built-in law compiled: same numbers."""
-    from mr_hil.offline.closed_loop import run_law
     from mr_hil.controller.laws import SkyhookOnOff
+    from mr_hil.offline.closed_loop import run_law
     from mr_hil.plant.roads import make_road
 
     class PythonSkyhookOnOff(Law):

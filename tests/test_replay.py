@@ -13,13 +13,14 @@ from pathlib import Path
 
 import can
 import pytest
+from harness import FakeBus
 
+from mr_hil.canbus.port import BusPort
 from mr_hil.controller.config import load_calibration
 from mr_hil.controller.laws import LAWS, make_law
-from mr_hil.controller.runtime import COMMANDS, ECU
+from mr_hil.controller.runtime import ECU
+from mr_hil.dbc import COMMANDS
 from mr_hil.dbc.contract import Contract
-from mr_hil.canbus.port import BusPort
-from harness import FakeBus
 
 HERE = Path(__file__).parent / "replay"
 RECORDING = HERE / "bump1-lockstep.blf"

@@ -12,8 +12,14 @@ from cryptography.hazmat.primitives import cmac
 from cryptography.hazmat.primitives.ciphers import algorithms
 
 from mr_hil.canbus.codec import ContractError, FrameRejected, Packer, Parser
+from mr_hil.canbus.secoc import (
+    Authenticator,
+    FreshnessUnavailable,
+    KeyFileError,
+    load_key,
+    new_key_file,
+)
 from mr_hil.dbc.contract import SECURED_DBC, Contract
-from mr_hil.canbus.secoc import Authenticator, FreshnessUnavailable, KeyFileError, load_key, new_key_file
 
 KEY = bytes(range(16))
 CMD = {"Voltage": 1.25, "SensorCounterEcho": 3, "FailSafe": 0}
@@ -207,7 +213,7 @@ def test_key_files(tmp_path):
         load_key(path)
     with pytest.raises(KeyFileError, match="no such key file"):
         load_key(tmp_path / "none.key")
-    out = subprocess.run([sys.executable, "-m", "mr_hil.canbus.secoc", "--new-key", tmp_path / "cli.key"], capture_output=True,
+    out = subprocess.run([sys.executable, "-m", "mr_hil.cli.key", "--new-key", tmp_path / "cli.key"], capture_output=True,
                          text=True, timeout=30)
     assert out.returncode == 0 and len(load_key(tmp_path / "cli.key")) == 16
 
@@ -240,11 +246,11 @@ def test_what_the_mac_costs_on_the_wire(secured):
     """Classic CAN keeps the frames at 8 bytes, but four 8-byte commands every 2 ms do not fit
     the 50 % budget at 1 Mbit/s: authenticated, the controller runs at 250 Hz (or the limit is
     raised on a bus without a wire)."""
-    from mr_hil.canbus.busload import BUS_LOAD_LIMIT, bus_load, check_bus_load
+    from mr_hil.canbus.busload import BUS_LOAD_LIMIT, check_bus_load
 
-    plain = bus_load(Contract())
-    at_500 = bus_load(secured, controller_rate_hz=500)
-    at_250 = bus_load(secured, controller_rate_hz=250)
+    plain = Contract().bus_load()
+    at_500 = secured.bus_load(controller_rate_hz=500)
+    at_250 = secured.bus_load(controller_rate_hz=250)
     assert round(100 * plain.fraction, 1) == 48.6
     assert round(100 * at_500.fraction, 1) == 56.7 and round(100 * at_250.fraction, 1) == 43.2
     with pytest.raises(ContractError, match=r"bus load 56\.7 % of 1000 kbit/s exceeds the 50 % limit"):
@@ -276,4 +282,4 @@ def test_a_spoofer_and_a_recording_are_rejected_100_percent(secured, capsys):
     assert genuine_ok == 2000
     assert dict(bench.plant_rx.rejected) == {"mac": 2000, "replayed": 2000}
     with capsys.disabled():
-        print(f"\n2000 forged + 2000 replayed commands: 0 accepted; 2000 genuine: all accepted")
+        print("\n2000 forged + 2000 replayed commands: 0 accepted; 2000 genuine: all accepted")

@@ -15,10 +15,10 @@ import pyarrow.parquet as pq
 import pytest
 
 from mr_hil.cli import hil_sweep, hil_tune
-from mr_hil.sweep.file import PASSIVE, load_sweep
-from mr_hil.sweep.chunks import flat_metrics
 from mr_hil.controller.config import DEFAULT_CALIBRATION, load_calibration
+from mr_hil.plant.metrics import flat_metrics
 from mr_hil.plant.params import DEFAULT_PARAMETERS, load_parameters
+from mr_hil.sweep.file import PASSIVE, load_sweep
 
 HERE = Path(__file__).resolve().parent
 ROOT = HERE.parent
@@ -70,11 +70,11 @@ def rows(out):
 
 def single_run(s, sweep):
     """The scenario alone, as plant-emulator runs it (same road construction, same calls)."""
-    from mr_hil.offline.closed_loop import run_law
-    from mr_hil.sweep.file import calibration_sections
     from mr_hil.controller.laws import make_law
+    from mr_hil.offline.closed_loop import run_law
     from mr_hil.plant.roads import make_road
     from mr_hil.plant.simulate import simulate
+    from mr_hil.sweep.file import calibration_sections
 
     params = load_parameters(overrides=dict(s.params_values)).replace(speed_kmh=s.speed_kmh)
     road = make_road(s.road, speed_kmh=params.speed_kmh, duration_s=sweep.duration_s, seed=s.seed,

@@ -137,7 +137,10 @@ EXPECT = Table({"metric": Key(TEXT), "min": Key(FINITE, None), "max": Key(FINITE
 def _law(spec: str, where: str, base: Path) -> str:
     """The law spec with a FILE.py path made absolute (relative to the campaign file), loaded once
     to check it (LawError names what is wrong)."""
-    from mr_hil.controller.laws import LawError, law_class  # lazy: the laws load numba (about 1 s)
+    from mr_hil.controller.laws import (  # lazy: the laws load numba (about 1 s)
+        LawError,
+        law_class,
+    )
 
     source, sep, name = spec.rpartition(":")
     if sep and source.endswith(".py") and not Path(source).is_absolute():
@@ -154,13 +157,15 @@ def metric_paths() -> tuple[str, ...]:
     # lazy: numpy and the metrics cost about 0.2 s; hil-test --help must not wait
     import numpy as np
 
-    from mr_hil.plant.metrics import compute_metrics
-    from mr_hil.sweep.chunks import flat_metrics  # the sweep's columns are the same paths
+    from mr_hil.plant.metrics import (  # the sweep's columns are the same paths
+        compute_metrics,
+        flat_metrics,
+    )
 
     n = 8
     zeros4 = np.zeros((n, 4))
     metrics = compute_metrics(np.arange(n) * 1e-3, np.zeros((n, 7)), np.zeros((n, 7)), zeros4, zeros4, zeros4,
-                              np.ones(4), dt_s=1e-3)
+                              dt_s=1e-3)
     return tuple(flat_metrics(metrics))
 
 
@@ -225,7 +230,9 @@ def _check_fault(fault: str | None, mode: str, where: str) -> None:
 
 def _check_calibration(overrides: dict, law: str, expect: tuple[Expectation, ...], where: str) -> None:
     """The case's calibration overrides, checked with the sections of every law it runs."""
-    from mr_hil.controller.laws import calibration_sections  # lazy: the laws load numba (about 1 s)
+    from mr_hil.controller.laws import (
+        calibration_sections,  # lazy: the laws load numba (about 1 s)
+    )
 
     if overrides and law == EXTERNAL:
         raise CampaignError(f"{where}: calibration: law 'external' is your own ECU, with its own calibration")
@@ -282,7 +289,7 @@ def _case(table, index: int, campaign: dict, base: Path, metrics: tuple[str, ...
 
 def _rate(rate: float | None, mode: str) -> float | None:
     # lazy: the plant's step and the contract need numpy and cantools; hil-test --help must not wait
-    from mr_hil.canbus.busload import bus_load, check_bus_load
+    from mr_hil.canbus.busload import check_bus_load
     from mr_hil.dbc.contract import Contract
     from mr_hil.plant.simulate import control_every
 
@@ -293,7 +300,7 @@ def _rate(rate: float | None, mode: str) -> float | None:
     try:
         control_every(rate)
         if mode != "offline":  # the controller refuses a rate whose commands overload the bus
-            check_bus_load(bus_load(Contract(), controller_rate_hz=rate))
+            check_bus_load(Contract().bus_load(rate))
     except ValueError as exc:
         raise CampaignError(f"[campaign]: rate_hz = {rate:g}: {exc}") from None
     return rate

@@ -13,10 +13,11 @@ import os
 import xml.etree.ElementTree as ET
 from pathlib import Path
 
+from mr_hil.dbc import CORNERS
+
 from .file import PASSIVE, folder_name, law_label
 
 WORDS = {"passed": "PASS", "failed": "FAIL", "error": "ERROR", "interrupted": "INTERRUPTED", "not run": "not run"}
-CORNERS = ("FL", "FR", "RL", "RR")
 
 
 def _counts(results) -> dict:

@@ -29,11 +29,9 @@ Nothing here reads a clock; the plant decides when to send SecOcSync.
 
 from __future__ import annotations
 
-import argparse
 import os
 import secrets
 import stat
-import sys
 from collections import OrderedDict
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -41,10 +39,10 @@ from pathlib import Path
 from cryptography.hazmat.primitives import cmac
 from cryptography.hazmat.primitives.ciphers import algorithms
 
+from .codec import FrameRejected
+
 KEY_BYTES = 16  # AES-128
 MAC_BYTES = 3  # truncated MAC: 24 bits
-FRESHNESS_SIGNAL, MAC_SIGNAL = "SecOcFreshness", "SecOcMac"
-SYNC_MESSAGE = "SecOcSync"
 RESET_COUNTER_MAX = 0xFFFF
 MESSAGE_COUNTER_MAX = 0xFFFF
 REMEMBERED = 16384  # accepted frames kept per message (33 s at 500 Hz), to name a replay as such
@@ -64,7 +62,7 @@ def load_key(path: str | Path) -> bytes:
     try:
         info = path.stat()
     except FileNotFoundError:
-        raise KeyFileError(f"{path}: no such key file (make one with: python -m mr_hil.canbus.secoc --new-key {path})") from None
+        raise KeyFileError(f"{path}: no such key file (make one with: python -m mr_hil.cli.key --new-key {path})") from None
     if not stat.S_ISREG(info.st_mode):
         raise KeyFileError(f"{path}: not a regular file")
     if os.name == "posix" and info.st_mode & 0o077:
@@ -192,8 +190,6 @@ class Authenticator:
 
         Nothing is remembered here: call accept() when the frame passed every check.
         """
-        from .codec import FrameRejected
-
         if self.trip is None:
             raise FrameRejected("mac", f"{codec.name}: no trip started (start_trip), nothing can be verified")
         n = codec.authentic_length
@@ -217,20 +213,3 @@ class Authenticator:
         state.accepted[bytes(frame)] = freshness
         if len(state.accepted) > REMEMBERED:
             state.accepted.popitem(last=False)
-
-
-def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(prog="python -m mr_hil.canbus.secoc",
-                                 description="Make a key file for authenticated commands (give it to both processes).")
-    ap.add_argument("--new-key", metavar="FILE", required=True, help="write a new random AES-128 key, mode 600")
-    args = ap.parse_args(argv)
-    try:
-        path = new_key_file(args.new_key)
-    except KeyFileError as exc:
-        ap.error(str(exc))
-    print(f"wrote a new key to {path} (mode 600); pass it to both processes")
-    return 0
-
-
-if __name__ == "__main__":  # pragma: no cover
-    sys.exit(main())

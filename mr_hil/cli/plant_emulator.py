@@ -180,7 +180,7 @@ def add_hil_arguments(hil) -> None:
     hil.add_argument("--key", metavar="FILE", default=None,
                      help="accept only authenticated damper commands (AES-CMAC, SecOC; the same key file as the "
                           "controller's; contract: suspension_secoc.dbc unless --dbc). Make one with: "
-                          "python -m mr_hil.canbus.secoc --new-key FILE")
+                          "python -m mr_hil.cli.key --new-key FILE")
     hil.add_argument("--rt-priority", type=int, metavar="N", default=None,
                      help="SCHED_FIFO priority for the physics loop where the OS allows (skipped quietly where not)")
     hil.add_argument("--cpu", type=int, metavar="N", default=None, help="pin to this CPU where the OS allows")

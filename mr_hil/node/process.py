@@ -7,7 +7,7 @@ Every problem before the run is a SetupError with one line.
 from __future__ import annotations
 
 from mr_hil.canbus.bus import BusError, describe, open_bus
-from mr_hil.canbus.busload import BusLoad, bus_load, check_bus_load
+from mr_hil.canbus.busload import BusLoad, check_bus_load
 from mr_hil.canbus.codec import ContractError, Packer, Parser
 from mr_hil.canbus.port import BusPort, open_can_log
 from mr_hil.canbus.secoc import Authenticator, load_key
@@ -41,7 +41,7 @@ class NodeProcess:
 
     def check_bus_load(self, controller_rate_hz: float | None = None) -> BusLoad:
         try:
-            self.load = bus_load(self.contract, controller_rate_hz=controller_rate_hz)
+            self.load = self.contract.bus_load(controller_rate_hz)
             check_bus_load(self.load, self.settings.bus_load_limit_pct / 100)
         except ContractError as exc:
             raise SetupError(str(exc)) from None

@@ -13,11 +13,10 @@ import math
 import numpy as np
 
 from mr_hil.controller.config import Calibration
+from mr_hil.offline.closed_loop import DEFAULT_RATE_HZ, run_law
 from mr_hil.plant.params import CarParameters
 from mr_hil.plant.roads import Road
 from mr_hil.plant.simulate import simulate
-
-from mr_hil.offline.closed_loop import DEFAULT_RATE_HZ, run_law
 
 DEFAULT_AMPLITUDE_M = 0.01
 DEFAULT_FREQUENCIES_HZ = tuple(np.round(np.logspace(np.log10(0.5), np.log10(20), 17), 3))

@@ -89,7 +89,7 @@ def comfort_batch(batch: Batch) -> tuple[np.ndarray, np.ndarray]:
     s = batch.scenarios
     cal = stacked_calibration([x.cal for x in s])
     run, _ = run_law([x.params for x in s], [x.road for x in s], batch.law, cal, rate_hz=batch.rate_hz,
-                     duration_s=s[0].duration_s, dt_s=batch.dt_s, speed_kmh=[x.speed_kmh for x in s])
+                     duration_s=s[0].duration_s, dt_s=batch.dt_s)
     return comfort_terms(run)
 
 

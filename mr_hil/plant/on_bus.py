@@ -30,11 +30,11 @@ from mr_hil.recording.options import RerunOptions, RunContext
 from .faults import FaultInjector, parse_faults
 from .outputs import print_summary, summary_dict, write_outputs
 from .runtime import (
-    BODY,
     Announce,
     ControllerAbsent,
     LockstepPlant,
     PlantFrames,
+    PlantRun,
     RealTimePlant,
     announce_end,
     percentiles,
@@ -96,7 +96,7 @@ def run_on_bus(run: BusRun, params, road) -> int:
     with node:
         port = node.open()
         streamer = RerunStream(run, node.bench, run_id, params, road, stepper)
-        frames = PlantFrames(port, road_id=road_id, lockstep=run.lockstep, run_id=run_id, duration_s=duration,
+        frames = PlantFrames(port, PlantRun(road_id, run.lockstep, run_id, duration),
                              failsafe_voltage_v=failsafe, faults=injector, authenticator=node.auth)
         stepper.set_voltage(failsafe)
         tuning = node.start()
@@ -163,7 +163,7 @@ def drive(run: BusRun, frames: PlantFrames, stepper: Stepper, streamer: RerunStr
     try:
         t0 = time.perf_counter()
         Loop(Announce(frames, stepper, timeout_s=run.wait_s or DEFAULT_WAIT_S),
-             SkipMissed(1.0 / frames.contract[BODY[0]].cycle_time_s)).run()
+             SkipMissed(1.0 / frames.contract.sensor_cycle_s)).run()
         outcome.waited_s = time.perf_counter() - t0
         say(f"  controller found after {outcome.waited_s:.2f} s; running")
         after = (lambda now, loop: streamer.on_step(stepper.completed)) if streamer.log else None

@@ -20,7 +20,6 @@ from mr_hil.settings.kinds import Number, PerCorner
 from mr_hil.settings.schema import Key, Sections
 
 DEFAULT_PARAMETERS = resources.files("mr_hil.plant") / "data" / "parameters.toml"
-CORNERS = ("FL", "FR", "RL", "RR")
 
 
 class ParameterError(ValueError):

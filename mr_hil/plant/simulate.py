@@ -8,6 +8,7 @@ Time is an input: step k goes from t_k = k dt to t_k+1; the caller says which k.
 
 from __future__ import annotations
 
+import hashlib
 import math
 import os
 from concurrent.futures import ThreadPoolExecutor
@@ -17,15 +18,17 @@ from typing import Callable
 
 import numpy as np
 
+from mr_hil.dbc import LAW_INPUTS
+
 from . import kernel as pk
 from .metrics import compute_metrics
-from .params import CORNERS, CarParameters
-from .roads import Road
+from .params import CORNERS, CarParameters, load_parameters
+from .roads import Road, make_road
 
 DEFAULT_DT_S = 1e-3
 DAMPERS = ("passive", "mr")
 N_DOF, N_CORNERS, N_STATES = pk.N_DOF, pk.N_CORNERS, pk.N_STATES
-SENSOR_KEYS = ("body_disp_m", "body_vel_m_s", "body_accel_m_s2", "deflection_rate_m_s", "deflection_m")
+SENSOR_KEYS = LAW_INPUTS + ("deflection_m",)  # the kernel's sensor rows by name: the law inputs, then the deflection
 # A batch is split over threads (the kernels release the GIL) when it has at least this many scenarios.
 THREADS_FROM = 8
 
@@ -182,7 +185,7 @@ class RunResult:
         settle = self.roads[b].rear_exit_time_s(self.speed_kmh[b] / 3.6, p.wheelbase_m)
         return compute_metrics(
             self.t, self.q[:, b], self.qdd[:, b], d["s"][:, b], self.voltage_v[:, b],
-            d["tyre_dyn"][:, b], p.static_tyre_load_n(), settle_ref_s=settle, dt_s=self.dt_s,
+            d["tyre_dyn"][:, b] / p.static_tyre_load_n(), settle_ref_s=settle, dt_s=self.dt_s,
         )
 
     def columns(self, b: int = 0) -> dict[str, np.ndarray]:
@@ -214,8 +217,6 @@ class RunResult:
 
     def fingerprint(self, b: int = 0) -> str:
         """SHA-256 of scenario b's states and voltages at full precision (bit-for-bit checks)."""
-        import hashlib
-
         h = hashlib.sha256()
         for arr in (self.t, self.q[:, b], self.qd[:, b], self.z[:, b], self.voltage_v[:, b]):
             h.update(np.ascontiguousarray(arr, dtype=np.float64).tobytes())
@@ -223,7 +224,7 @@ class RunResult:
 
     def write_timeseries(self, path, kind: str = "csv", b: int = 0) -> None:
         """Scenario b's time series as CSV or Parquet (same columns and units), with pyarrow."""
-        import pyarrow as pa
+        import pyarrow as pa  # lazy: pyarrow costs 0.1 s to import; runs that write no file do not need it
 
         table = pa.table({name: np.ascontiguousarray(col, dtype=float) for name, col in self.columns(b).items()})
         if kind == "parquet":
@@ -360,9 +361,6 @@ def simulate(
 
 def warm() -> None:
     """Compile (or load from the cache) the plant kernels, for jit.warm()."""
-    from .params import load_parameters
-    from .roads import make_road
-
     p, road = load_parameters(), make_road("bump1", duration_s=0.01)
     for batch in (1, 2):
         st = Stepper(p, [road] * batch, damper="mr", duration_s=0.002, dt_s=DEFAULT_DT_S, speed_kmh=10.0)

@@ -115,17 +115,6 @@ def stacked_calibration(cals: list):
     return first.replace(**changes)
 
 
-def flat_metrics(metrics: dict, prefix: str = "") -> dict:
-    """summary.json's metrics as flat columns: corners.FL.peak_deflection_m, ..."""
-    out = {}
-    for key, value in metrics.items():
-        if isinstance(value, dict):
-            out.update(flat_metrics(value, f"{prefix}{key}."))
-        else:
-            out[f"{prefix}{key}"] = None if value is None else float(value)
-    return out
-
-
 def run_batch(chunk: Chunk, roads: list):
     """The chunk's scenarios as one batch run (RunResult), exactly as their single runs."""
     # lazy: the kernels load numba (0.3 s); hil-sweep --help must not wait
@@ -140,8 +129,7 @@ def run_batch(chunk: Chunk, roads: list):
                         speed_kmh=speeds)
     cal = stacked_calibration([s.calibration for s in chunk.scenarios])
     law = make_law(chunk.law, cal, len(roads))
-    run, _ = run_law(params, roads, law, cal, rate_hz=chunk.rate_hz, duration_s=chunk.duration_s, dt_s=chunk.dt_s,
-                     speed_kmh=speeds)
+    run, _ = run_law(params, roads, law, cal, rate_hz=chunk.rate_hz, duration_s=chunk.duration_s, dt_s=chunk.dt_s)
     return run
 
 
@@ -155,6 +143,8 @@ def run_chunk(chunk: Chunk, threads: int = 1) -> ChunkResult:
     run = run_batch(chunk, roads)
     marks.append((time.perf_counter(), time.thread_time()))
     duration = float(run.t[-1])
+    from mr_hil.plant.metrics import flat_metrics  # lazy, as run_batch's imports
+
     rows = [{"duration_s": duration, **flat_metrics(run.metrics(b))} for b in range(len(roads))]
     marks.append((time.perf_counter(), time.thread_time()))
     seconds = {}

@@ -14,9 +14,10 @@ from pathlib import Path
 import numpy as np
 import pyarrow as pa
 
+from mr_hil.dbc import CORNERS
+
 from .file import PASSIVE, Sweep
 
-CORNERS = ("FL", "FR", "RL", "RR")
 # (label, unit, scale to the unit, the metric's columns: the worst corner where there are four)
 MAIN_METRICS = {
     "peak_heave": ("peak heave", "mm", 1e3, ["peak_heave_m"]),
