@@ -35,7 +35,7 @@ demo: $(STAMP)
 # The README's pictures of the rerun viewer (docs/viewer/), from fresh lockstep runs; needs Chromium
 # (Debian: apt-get install chromium libegl-mesa0 libgl1-mesa-dri fonts-dejavu-core).
 screenshots: $(STAMP)
-	$(BIN)/python -m mr_hil.recording.screenshots --out docs/viewer
+	$(BIN)/python -m mr_hil.cli.screenshots --out docs/viewer
 
 test: $(STAMP)
 	$(BIN)/python -m pytest

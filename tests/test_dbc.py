@@ -164,7 +164,7 @@ def test_bus_load_at_default_rates(contract, capsys):
 
 
 def test_bus_load_table_command(capsys):
-    from mr_hil.dbc.contract import main
+    from mr_hil.cli.busload import main
 
     assert main([]) == 0
     out = capsys.readouterr().out

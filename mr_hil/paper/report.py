@@ -21,8 +21,9 @@ import numpy as np
 
 from mr_hil.controller.config import load_calibration
 from mr_hil.controller.laws import calibration_sections
+from mr_hil.dbc import CORNERS
 from mr_hil.offline.closed_loop import DEFAULT_RATE_HZ, run_law
-from mr_hil.plant.params import CORNERS, load_parameters
+from mr_hil.plant.params import load_parameters
 from mr_hil.plant.roads import make_road
 from mr_hil.plant.simulate import simulate
 

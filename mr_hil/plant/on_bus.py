@@ -162,15 +162,15 @@ def drive(run: BusRun, frames: PlantFrames, stepper: Stepper, streamer: RerunStr
     outcome = Outcome(loop={"mode": "lockstep" if run.lockstep else "realtime", "interrupted": True})
     try:
         t0 = time.perf_counter()
-        Loop(Announce(frames, stepper, timeout_s=run.wait_s or DEFAULT_WAIT_S),
-             SkipMissed(1.0 / frames.contract.sensor_cycle_s)).run()
+        announce = Announce(frames, stepper, timeout_s=run.wait_s or DEFAULT_WAIT_S)
+        Loop(announce, SkipMissed(1.0 / frames.contract.sensor_cycle_s)).run()
         outcome.waited_s = time.perf_counter() - t0
         say(f"  controller found after {outcome.waited_s:.2f} s; running")
         after = (lambda now, loop: streamer.on_step(stepper.completed)) if streamer.log else None
         freeze_gc()
         gc.disable()  # and no collection runs during the run
         if run.lockstep:
-            outcome.node = LockstepPlant(frames, stepper, every)
+            outcome.node = LockstepPlant(frames, stepper, every, startup_markers=announce.rounds)
             policy = Follow(outcome.node.answered, outcome.node.timeout)
             outcome.node.begin(time.perf_counter())
         else:

@@ -43,6 +43,10 @@ from .simulate import Stepper
 LOCKSTEP_FIRST_WAIT_S = 2.0  # waiting for a tick's commands before the controller counts as lost
 LOCKSTEP_LOST_WAIT_S = 0.02  # per tick once it is lost (keeps polling so it can come back)
 ANNOUNCE_ROUNDS = 10  # sensor rounds at rest (and RunInfo) before a run may start
+# Lockstep: commands that answer no marker of this run (their echo is not this tick's counter, though
+# this tick's sensor frame went out intact) come from an ECU still working through the start-up's
+# markers, or after a tick it missed; beyond those, and this many more, they come from a second sender.
+UNMATCHED_MARGIN = 8
 
 
 class ControllerAbsent(RuntimeError):
@@ -294,8 +298,10 @@ class RealTimePlant:
 class LockstepPlant:
     """Node: per tick, the commands answering the last marker -> integrate -> next sensors + marker."""
 
-    def __init__(self, frames: PlantFrames, stepper: Stepper, control_every: int):
+    def __init__(self, frames: PlantFrames, stepper: Stepper, control_every: int, startup_markers: int = 0):
         self.frames, self.stepper, self.every = frames, stepper, control_every
+        self.unmatched_allowed = startup_markers + UNMATCHED_MARGIN  # grows by one with every missed tick
+        self.unmatched = np.zeros(4, dtype=int)
         tick_s = control_every * stepper.dt_s
         self.schedule = Schedule(frames.contract, frames.sync_schedule((DEFLECTION_MESSAGE, RUN_INFO)), tick_s)
         self.failsafe = np.zeros((stepper.n_steps + 1, 4), dtype=bool)
@@ -320,6 +326,10 @@ class LockstepPlant:
             raise BenchInvalid(f"a second controller is on this bench ("
                                f"{', '.join(c for c, n in zip(COMMANDS, self._answers) if n > 1)} answered one tick "
                                f"marker more than once)")
+        if np.any(self.unmatched > self.unmatched_allowed):
+            raise BenchInvalid("a second controller is on this bench (" + ", ".join(
+                f"{c} {n} commands" for c, n in zip(COMMANDS, self.unmatched) if n > self.unmatched_allowed)
+                + " that answered no tick marker of this run)")
         return bool(self._answered().all())
 
     def _take_command(self, name: str, values: dict) -> bool:
@@ -331,6 +341,7 @@ class LockstepPlant:
                 self._answers[i] += 1
             else:
                 self._others[i] += 1
+                self.unmatched[i] += self.frames.sensor_intact[i]
         return False  # drain on
 
     def _answered(self) -> np.ndarray:
@@ -350,6 +361,7 @@ class LockstepPlant:
     def on_timeout(self, now: float) -> None:
         """Not all four commands came in time: fail-safe for the missing ones, and go on."""
         answered = self._answered()
+        self.unmatched_allowed += 1  # the ECU may answer this tick's marker late
         if self.wait_s == LOCKSTEP_FIRST_WAIT_S:
             self.frames.events.append((self.stepper.time(self.k), "controller not answering: fail-safe"))
             self.wait_s = LOCKSTEP_LOST_WAIT_S

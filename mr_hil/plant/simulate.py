@@ -18,11 +18,11 @@ from typing import Callable
 
 import numpy as np
 
-from mr_hil.dbc import LAW_INPUTS
+from mr_hil.dbc import CORNERS, LAW_INPUTS
 
 from . import kernel as pk
 from .metrics import compute_metrics
-from .params import CORNERS, CarParameters, load_parameters
+from .params import CarParameters, load_parameters
 from .roads import Road, make_road
 
 DEFAULT_DT_S = 1e-3

@@ -1,4 +1,4 @@
-"""`python -m mr_hil.recording.screenshots`: pictures of the rerun viewer, made from fresh lockstep runs.
+"""Pictures of the rerun viewer, made from fresh lockstep runs (`python -m mr_hil.cli.screenshots`).
 
 For each road: the controller and the plant run in lockstep on a free port of the host-local
 bus, each saving its half of the recording; rerun merges them; `mr_hil/recording/tools/rrd-screenshot`
@@ -8,13 +8,11 @@ cursor at the given simulated time, and saves a PNG. `make screenshots` writes t
 
 from __future__ import annotations
 
-import argparse
 import os
 import shutil
 import socket
 import subprocess
 import sys
-import tempfile
 from pathlib import Path
 
 TOOL = Path(__file__).with_name("tools") / "rrd-screenshot"
@@ -80,33 +78,3 @@ def screenshot(rrd: Path, png: Path, time_s: float, size: str = "1600x1000", wai
     if done.returncode != 0:
         raise ScreenshotError(f"rrd-screenshot exited {done.returncode}:\n{done.stderr}")
     return done.stderr
-
-
-def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(prog="python -m mr_hil.recording.screenshots", description=__doc__.split("\n")[0])
-    ap.add_argument("--out", type=Path, default=Path("docs/viewer"), help="where the PNGs go (default docs/viewer)")
-    ap.add_argument("--size", default="1600x1000", help="page size in CSS pixels (default 1600x1000)")
-    ap.add_argument("--keep", action="store_true", help="keep the recordings (next to the PNGs)")
-    args = ap.parse_args(argv)
-    work = args.out if args.keep else Path(tempfile.mkdtemp(prefix="viewer-shots-"))
-    try:
-        for road, t in SHOTS.items():
-            rrd = record(road, work)
-            png = args.out / f"{road}.png"
-            args.out.mkdir(parents=True, exist_ok=True)
-            report = screenshot(rrd, png, t, args.size)
-            print(f"{png}: {road} at t = {t:g} s")
-            for line in report.splitlines():
-                if "3D eye" in line or "warn" in line.lower() or "error" in line.lower():
-                    print("  " + line)
-    except (ScreenshotError, subprocess.CalledProcessError, subprocess.TimeoutExpired) as exc:
-        print(f"screenshots: {exc}", file=sys.stderr)
-        return 1
-    finally:
-        if not args.keep:
-            shutil.rmtree(work, ignore_errors=True)
-    return 0
-
-
-if __name__ == "__main__":
-    sys.exit(main())
