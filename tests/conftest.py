@@ -52,4 +52,4 @@ def compiled_kernels():
 
 def pytest_addoption(parser):
     parser.addoption("--regen-replay", action="store_true",
-                     help="record a new lockstep run and rewrite the process-replay references (tests/replay/)")
+                     help="record a new lockstep run and rewrite the process-replay references (tests/node/replay/)")

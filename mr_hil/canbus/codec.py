@@ -10,7 +10,7 @@ CRC byte at CRCOffset 0 is CRC-8 with the SAE J1850 polynomial 0x1D, register st
 final XOR, over the DataId low byte, the DataId high byte and payload bytes 1..DLC-1 (what
 E2E_P01Protect computes through Crc_CalculateCRC8); the 4-bit counter (CounterOffset 8, the
 low nibble of byte 1) counts 0..14 and wraps to 0 (15 is never sent, and refused).
-docs/contract.md states every rule; tests/test_contract_doc.py checks its worked example.
+docs/contract.md states every rule; tests/canbus/test_contract_doc.py checks its worked example.
 """
 
 from __future__ import annotations

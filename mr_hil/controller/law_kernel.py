@@ -20,7 +20,7 @@ from mr_hil.jit import kernel
 
 N_CORNERS = 4
 # Law inputs, rows of the (4, 4) input block: [input, corner], in dbc.LAW_INPUTS order (the plant
-# kernel's sensor rows and the BodySensor signals share it; tests/test_dbc.py checks).
+# kernel's sensor rows and the BodySensor signals share it; tests/dbc/test_dbc.py checks).
 BODY_DISP, BODY_VEL, BODY_ACCEL, DEFLECTION_RATE = 0, 1, 2, 3
 INPUTS = LAW_INPUTS
 

@@ -8,7 +8,7 @@ codecs, enums and cycle times read from the DBC, is `dbc.contract.Contract`.
 One name per layer for each sensor of a corner: the plant kernel's sensor row
 (mr_hil.plant.kernel BODY_DISP .. DEFLECTION_RATE), the DBC signal of BodySensor_XX
 (`SENSOR_SIGNALS`), and the law input (`LAW_INPUTS`, mr_hil.controller.law_kernel.INPUTS); the three
-share one order, row j of the kernel is signal j is input j (tests/test_dbc.py checks it).
+share one order, row j of the kernel is signal j is input j (tests/dbc/test_dbc.py checks it).
 """
 
 CORNERS = ("FL", "FR", "RL", "RR")  # docs/design.md §1: 1 FL, 2 FR, 3 RL, 4 RR

@@ -14,7 +14,7 @@ with the deflection s_i = z_b,i - x_i (z_b,i = x5 + p_i x6 + r_i x7) and its rat
 
 and the damper is viscous (f = c_i sd_i) or the LuGre MR model, eqs. (12)-(13):
 f = (sa + s0 v) z + s1 zd + (s2 + sb v) sd, zd = sd - a0 |sd| z. About 120 flops per evaluation,
-690 per 1 ms step. tests/test_kernel.py checks the kernel against the matrix form.
+690 per 1 ms step. tests/plant/test_model.py checks the kernel against the matrix form.
 
 State y (18) = (x1..x7, xd1..xd7, z1..z4). A scenario's constants live in one vector S (layout
 below: car, dampers, speed, road span); roads of a batch are one (3, L) table of distance,

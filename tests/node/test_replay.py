@@ -1,11 +1,11 @@
 """Process replay, as openpilot's: a recorded lockstep run fed through the ECU, with no clock and
 no bus, and the damper commands compared byte for byte with committed references.
 
-The recording (tests/replay/bump1-lockstep.blf) holds the frames the plant sent in a 2 s
-lockstep run of bump1; each law's expected commands are in tests/replay/<law>.commands (one
+The recording (tests/node/replay/bump1-lockstep.blf) holds the frames the plant sent in a 2 s
+lockstep run of bump1; each law's expected commands are in tests/node/replay/<law>.commands (one
 line per tick: the four DamperCmd payloads in hex). A change of any law's numbers, of the
 codec, of the fail-safe policy or of the ECU's tick handling shows here as the first tick
-that differs. `pytest tests/test_replay.py --regen-replay` records a new run and rewrites the
+that differs. `pytest tests/node/test_replay.py --regen-replay` records a new run and rewrites the
 references on purpose.
 """
 

@@ -24,7 +24,7 @@ from mr_hil.plant.params import load_parameters
 from mr_hil.plant.roads import make_road
 from mr_hil.plant.simulate import simulate
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 ENV = dict(os.environ, CI="true", PYTHONUNBUFFERED="1")
 
 

@@ -11,7 +11,7 @@ from mr_hil.canbus.codec import _CRC_TABLE, Packer, Parser
 from mr_hil.canbus.secoc import Authenticator
 from mr_hil.dbc.contract import SECURED_DBC, Contract
 
-DOC = (Path(__file__).resolve().parents[1] / "docs" / "contract.md").read_text()
+DOC = (Path(__file__).resolve().parents[2] / "docs" / "contract.md").read_text()
 PLAIN, SECURED = Contract(), Contract(SECURED_DBC)
 
 

@@ -21,7 +21,7 @@ from mr_hil.plant.params import DEFAULT_PARAMETERS, load_parameters
 from mr_hil.sweep.file import PASSIVE, load_sweep
 
 HERE = Path(__file__).resolve().parent
-ROOT = HERE.parent
+ROOT = HERE.parents[1]
 
 SWEEP = """\
 [sweep]

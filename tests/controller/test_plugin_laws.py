@@ -19,7 +19,7 @@ from mr_hil.controller.laws import (
 from mr_hil.offline.closed_loop import run_law
 from mr_hil.plant.roads import make_road
 
-ROOT = Path(__file__).resolve().parent.parent
+ROOT = Path(__file__).resolve().parents[2]
 EXAMPLE = ROOT / "examples" / "plugin_law.py"
 SPEC = f"{EXAMPLE}:HybridOnOff"
 

@@ -13,7 +13,7 @@ from mr_hil.dbc.contract import Contract
 from mr_hil.offline.closed_loop import run_law
 from mr_hil.plant.roads import make_road
 
-EXAMPLE = Path(__file__).resolve().parents[1] / "examples" / "external_ecu.py"
+EXAMPLE = Path(__file__).resolve().parents[2] / "examples" / "external_ecu.py"
 
 
 def test_the_example_imports_nothing_from_this_project():

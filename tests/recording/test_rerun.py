@@ -21,7 +21,7 @@ from rerun.chunk import RrdReader
 from mr_hil.recording.rerun_log import CONTROLLER_LAYOUT, PLANT_LAYOUT, PLANT_OPTIONAL
 from mr_hil.recording.scene import RIDE_HEIGHT_M, WHEEL_RADIUS_M, body_quaternion
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 ENV = dict(os.environ, CI="true", PYTHONUNBUFFERED="1")  # CI=true: rerun sends no analytics
 
 

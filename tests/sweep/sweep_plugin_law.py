@@ -1,4 +1,4 @@
-"""Plug-in laws for tests/test_sweep.py (a sweep names them as "sweep_plugin_law:Class")."""
+"""Plug-in laws for tests/sweep/test_sweep.py (a sweep names them as "sweep_plugin_law:Class")."""
 
 import numpy as np
 
