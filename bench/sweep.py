@@ -31,14 +31,7 @@ import pyarrow.parquet as pq
 from mr_hil.offline.closed_loop import run_law
 from mr_hil.plant.metrics import flat_metrics
 from mr_hil.plant.simulate import simulate
-from mr_hil.sweep.chunks import (
-    chunk_size,
-    forget_roads,
-    plan_chunks,
-    road_of,
-    run_chunk,
-    warm_kernels,
-)
+from mr_hil.sweep.chunks import chunk_size, forget_roads, plan_chunks, road_of, run_chunk, warm_kernels
 from mr_hil.sweep.file import PASSIVE, load_sweep
 from mr_hil.sweep.store import Store
 

@@ -147,3 +147,18 @@ def test_no_import_circles_between_files():
         if m not in state:
             visit(m)
     assert not circles, "import circles:\n" + "\n".join(circles)
+
+
+def test_imports_stand_at_the_top_unless_a_comment_says_why():
+    """docs/design.md §11: an import inside a function is a measured start-up cost kept lazy, and a
+    comment in that function, on the import or above it, says so (`# lazy: ...`)."""
+    unexplained = []
+    for path in sorted([*PACKAGE.rglob("*.py"), *(ROOT / "bench").rglob("*.py")]):
+        lines = path.read_text(encoding="utf-8").splitlines()
+        for fn in ast.walk(ast.parse("\n".join(lines))):
+            if isinstance(fn, (ast.FunctionDef, ast.AsyncFunctionDef)):
+                for node in ast.walk(fn):
+                    if isinstance(node, (ast.Import, ast.ImportFrom)) and \
+                            not any("# lazy" in line for line in lines[fn.lineno - 1: node.end_lineno]):
+                        unexplained.append(f"{path.relative_to(ROOT)}:{node.lineno} in {fn.name}")
+    assert not unexplained, "imports inside functions without a `# lazy: why` comment:\n" + "\n".join(unexplained)

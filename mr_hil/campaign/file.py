@@ -137,10 +137,7 @@ EXPECT = Table({"metric": Key(TEXT), "min": Key(FINITE, None), "max": Key(FINITE
 def _law(spec: str, where: str, base: Path) -> str:
     """The law spec with a FILE.py path made absolute (relative to the campaign file), loaded once
     to check it (LawError names what is wrong)."""
-    from mr_hil.controller.laws import (  # lazy: the laws load numba (about 1 s)
-        LawError,
-        law_class,
-    )
+    from mr_hil.controller.laws import LawError, law_class  # lazy: the laws load numba (about 1 s)
 
     source, sep, name = spec.rpartition(":")
     if sep and source.endswith(".py") and not Path(source).is_absolute():
@@ -157,10 +154,7 @@ def metric_paths() -> tuple[str, ...]:
     # lazy: numpy and the metrics cost about 0.2 s; hil-test --help must not wait
     import numpy as np
 
-    from mr_hil.plant.metrics import (  # the sweep's columns are the same paths
-        compute_metrics,
-        flat_metrics,
-    )
+    from mr_hil.plant.metrics import compute_metrics, flat_metrics  # the sweep's columns are the same paths
 
     n = 8
     zeros4 = np.zeros((n, 4))
@@ -230,9 +224,7 @@ def _check_fault(fault: str | None, mode: str, where: str) -> None:
 
 def _check_calibration(overrides: dict, law: str, expect: tuple[Expectation, ...], where: str) -> None:
     """The case's calibration overrides, checked with the sections of every law it runs."""
-    from mr_hil.controller.laws import (
-        calibration_sections,  # lazy: the laws load numba (about 1 s)
-    )
+    from mr_hil.controller.laws import calibration_sections  # lazy: the laws load numba (about 1 s)
 
     if overrides and law == EXTERNAL:
         raise CampaignError(f"{where}: calibration: law 'external' is your own ECU, with its own calibration")

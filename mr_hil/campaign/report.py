@@ -132,7 +132,7 @@ def _columns(folder: Path, names: list[str]) -> dict | None:
 
                 table = csv.read_csv(path, convert_options=csv.ConvertOptions(include_columns=names))
             else:
-                import pyarrow.parquet as pq
+                import pyarrow.parquet as pq  # lazy: pyarrow costs 0.1 s; hil-test --help must not wait
 
                 table = pq.read_table(path, columns=names)
             return {name: table.column(name).to_numpy() for name in names}

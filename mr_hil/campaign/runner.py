@@ -30,17 +30,7 @@ from pathlib import Path
 from mr_hil.canbus.bus import BusError, BusOptions, bus_config, describe, free_port
 from mr_hil.controller.config import SCHEMA
 
-from .file import (
-    EXTERNAL,
-    PASSIVE,
-    Campaign,
-    CampaignError,
-    Case,
-    Expectation,
-    folder_name,
-    law_label,
-    metric_value,
-)
+from .file import EXTERNAL, PASSIVE, Campaign, CampaignError, Case, Expectation, folder_name, law_label, metric_value
 from .processes import Children, log_tail
 from .report import plot_case, write_junit, write_report
 
@@ -111,9 +101,7 @@ def toml_value(value) -> str:
 def calibration_for(law: str, overrides: dict) -> dict:
     """The case's calibration keys that a law knows: the built-in sections and its own (a reference
     law runs with the case's calibration, minus the case law's plug-in section)."""
-    from mr_hil.controller.laws import (
-        calibration_sections,  # lazy: it loads numba (0.3 s); --help must not wait
-    )
+    from mr_hil.controller.laws import calibration_sections  # lazy: it loads numba (0.3 s); --help must not wait
 
     known = {*SCHEMA, *calibration_sections(law)}
     return {k: v for k, v in overrides.items() if k.partition(".")[0] in known}

@@ -59,7 +59,7 @@ def free_port() -> int:
 
 def python_can_config() -> dict:
     """python-can's merged configuration (files and CAN_* variables); {} when it names no interface."""
-    import can  # here, not at import: building a parser must stay cheap (--help)
+    import can  # lazy: python-can costs 0.1 s; building a parser must stay cheap (--help)
 
     try:
         return dict(can.util.load_config())
@@ -99,7 +99,7 @@ def bus_config(options: BusOptions, bitrate: int | None = None) -> dict:
     Always complete (`ignore_config` is set): what this returns is exactly what is opened.
     The key "source" says where it came from (virtual, config, option) and is not for can.Bus.
     """
-    import can
+    import can  # lazy: python-can costs 0.1 s (see python_can_config)
 
     hop_limit = options.hop_limit
     if not 0 <= hop_limit <= 255:
@@ -177,7 +177,7 @@ def socket_hop_limit(sock: socket.socket) -> int:
 
 def open_bus(options: BusOptions, bitrate: int | None = None):
     """Open the bus the options name (a can.BusABC)."""
-    import can
+    import can  # lazy: python-can costs 0.1 s (see python_can_config)
 
     cfg = bus_config(options, bitrate)
     source = cfg.pop("source")

@@ -32,12 +32,7 @@ def main(argv=None) -> int:
     # lazy: the report loads numba and numpy (0.35 s); --help must not wait
     from mr_hil.controller.config import CalibrationError
     from mr_hil.controller.laws import LawError
-    from mr_hil.paper.report import (
-        ReportOptions,
-        load_inputs,
-        make_report,
-        print_report,
-    )
+    from mr_hil.paper.report import ReportOptions, load_inputs, make_report, print_report
     from mr_hil.plant.params import ParameterError
 
     rate = {} if args.rate is None else {"rate_hz": args.rate}  # None: the report's default

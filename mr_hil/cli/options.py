@@ -12,19 +12,8 @@ from __future__ import annotations
 import argparse
 import math
 
-from mr_hil.canbus.bus import (
-    HOST_LOCAL_HOP_LIMIT,
-    VIRTUAL_GROUP,
-    VIRTUAL_PORT,
-    BusOptions,
-)
-from mr_hil.recording.options import (
-    DEFAULT_URL,
-    DEFAULT_VERTICAL_SCALE,
-    GRPC_PORT,
-    WEB_PORT,
-    RerunOptions,
-)
+from mr_hil.canbus.bus import HOST_LOCAL_HOP_LIMIT, VIRTUAL_GROUP, VIRTUAL_PORT, BusOptions
+from mr_hil.recording.options import DEFAULT_URL, DEFAULT_VERTICAL_SCALE, GRPC_PORT, WEB_PORT, RerunOptions
 from mr_hil.settings import parse_value
 
 

@@ -256,7 +256,7 @@ def main(argv: list[str] | None = None) -> int:
     warm_kernels(mode)
     try:
         if mode in ("realtime", "lockstep"):
-            from mr_hil.plant.on_bus import run_on_bus
+            from mr_hil.plant.on_bus import run_on_bus  # lazy: cantools and python-can (0.2 s), only on a bus
 
             return run_on_bus(bus_run(args, road.name, rerun), params, road)
         if mode == "law":
@@ -268,6 +268,7 @@ def main(argv: list[str] | None = None) -> int:
 
 def bus_run(args: argparse.Namespace, road_name: str, rerun: RerunOptions):
     """The options of a run on a bus, typed."""
+    # lazy: the bus run's modules load cantools and python-can (0.2 s); --help and offline runs must not wait
     from mr_hil.node.life import NodeSettings
     from mr_hil.plant.on_bus import BusRun
 
@@ -281,6 +282,7 @@ def bus_run(args: argparse.Namespace, road_name: str, rerun: RerunOptions):
 
 def warm_kernels(mode: str) -> None:
     """Compile (first run on a machine) or load the kernels this mode needs, before any timing."""
+    # lazy: numba and the cache load cost about 0.8 s; --help must not wait
     from mr_hil import jit
     from mr_hil.plant import simulate
 
@@ -293,6 +295,7 @@ def warm_kernels(mode: str) -> None:
 
 
 def run_offline(args: argparse.Namespace, params, road, rerun: RerunOptions) -> int:
+    # lazy: numba (through the plant's kernels) costs 0.3 s; --help must not wait
     from mr_hil.node.life import SetupError, interrupt_on_sigterm
     from mr_hil.plant.outputs import print_summary, summary_dict, write_outputs
     from mr_hil.plant.simulate import simulate
@@ -317,6 +320,7 @@ def run_offline(args: argparse.Namespace, params, road, rerun: RerunOptions) -> 
 
 def run_law_offline(args: argparse.Namespace, params, road, rerun: RerunOptions) -> int:
     """The closed loop in one process: plant and law, the law at --rate with ZOH."""
+    # lazy: numba (kernels), cantools (--quantize's contract) and skfuzzy (the fuzzy table) cost about a second
     from mr_hil.controller.config import CalibrationError, load_calibration
     from mr_hil.controller.laws import LawError, calibration_sections
     from mr_hil.dbc.contract import Contract

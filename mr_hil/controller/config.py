@@ -7,7 +7,7 @@ campaigns and sweeps go through the same checks.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field, make_dataclass, replace
 from importlib import resources
 from pathlib import Path
 
@@ -23,14 +23,9 @@ class CalibrationError(ValueError):
     """A calibration file that cannot configure the ECU (message names file and key)."""
 
 
-@dataclass(frozen=True)
-class DamperModel:
-    sigma_a: float
-    sigma_0: float
-    sigma_1: float
-    sigma_2: float
-    sigma_b: float
-    a0: float
+# The ECU's own model of the MR damper (LuGre, paper eqs. 12-13), for the force-demand laws' inverse map.
+DamperModel = make_dataclass("DamperModel", [(name, float) for name in ("sigma_a", "sigma_0", "sigma_1", "sigma_2",
+                                                                         "sigma_b", "a0")], frozen=True)
 
 
 @dataclass(frozen=True)

@@ -224,9 +224,7 @@ class LawError(ValueError):
 
 
 def _registered() -> dict:
-    from importlib.metadata import (
-        entry_points,  # lazy: 40 ms at start-up, only for a law named by entry point
-    )
+    from importlib.metadata import entry_points  # lazy: 40 ms at start-up, only for a law named by entry point
 
     return {ep.name: ep for ep in entry_points(group=ENTRY_POINTS)}
 

@@ -10,14 +10,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from mr_hil import __version__, jit
-from mr_hil.node.life import (
-    NodeSettings,
-    SetupError,
-    exit_code,
-    freeze_gc,
-    say_unless,
-    verdict,
-)
+from mr_hil.node.life import NodeSettings, SetupError, exit_code, freeze_gc, say_unless, verdict
 from mr_hil.node.process import NodeProcess
 from mr_hil.recording import rerun_log
 from mr_hil.recording.options import RerunOptions, RunContext

@@ -14,13 +14,7 @@ from mr_hil.controller.laws import CompiledLaw, Law, make_law
 from mr_hil.dbc import CORNERS, LAW_INPUTS, Q_COLUMNS, Q_COMMAND
 from mr_hil.plant.params import CarParameters, load_parameters
 from mr_hil.plant.roads import Road, make_road
-from mr_hil.plant.simulate import (
-    DEFAULT_DT_S,
-    RunResult,
-    Stepper,
-    control_every,
-    in_threads,
-)
+from mr_hil.plant.simulate import DEFAULT_DT_S, RunResult, Stepper, control_every, in_threads
 
 from . import loop_kernel as lk
 

@@ -125,9 +125,7 @@ def write_metrics(rows, out: Path) -> None:
 def figure(rows: int, cols: int, *, figsize, margins, **subplot_kw):
     """A figure and its axes without pyplot (no GUI backend, nothing global) and with fixed margins
     (left, right, bottom, top): tight_layout measured every text of every figure, half the report's time."""
-    from matplotlib.backends.backend_agg import (
-        FigureCanvasAgg,  # lazy: an optional extra, 0.2 s at start-up
-    )
+    from matplotlib.backends.backend_agg import FigureCanvasAgg  # lazy: an optional extra, 0.2 s at start-up
     from matplotlib.figure import Figure
 
     fig = Figure(figsize=figsize)

@@ -13,15 +13,7 @@ import numpy as np
 
 from mr_hil.canbus.port import BenchInvalid
 from mr_hil.dbc import CORNERS
-from mr_hil.node.life import (
-    EXIT_NO_PEER,
-    NodeSettings,
-    SetupError,
-    exit_code,
-    freeze_gc,
-    say_unless,
-    verdict,
-)
+from mr_hil.node.life import EXIT_NO_PEER, NodeSettings, SetupError, exit_code, freeze_gc, say_unless, verdict
 from mr_hil.node.loop import CatchUp, Follow, Loop, RingStats, SkipMissed
 from mr_hil.node.process import NodeProcess
 from mr_hil.recording import rerun_log

@@ -93,9 +93,7 @@ def radau_reference(params: CarParameters, road: Road, *, damper: str = "passive
                     duration_s: float = 5.0, method: str = "Radau", rtol: float = 1e-9, t_eval=None):
     """solve_ivp over the road at the car's speed (params.speed_kmh), absolute tolerance ATOL;
     returns the scipy result with y = (q, qd, z) stacked."""
-    from scipy.integrate import (
-        solve_ivp,  # lazy: scipy.integrate costs 0.4 s to import; only this yardstick needs it
-    )
+    from scipy.integrate import solve_ivp  # lazy: scipy.integrate costs 0.4 s to import; only this yardstick needs it
 
     car = MatrixCar(params, damper)
     speed = params.speed_kmh / 3.6

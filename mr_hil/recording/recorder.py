@@ -356,7 +356,7 @@ def child_main(fd: int, wake_r: int) -> None:
 
     try:
         try:
-            from mr_hil.recording import sink
+            from mr_hil.recording import sink  # lazy: rerun (0.4 s) loads in the recorder child only
 
             out = sink.open(reader.setup)
             eof = False

@@ -15,6 +15,8 @@ import subprocess
 import sys
 from pathlib import Path
 
+from .serve import rerun_cli
+
 TOOL = Path(__file__).with_name("tools") / "rrd-screenshot"
 # simulated time of each picture: the front wheels on the bump (1 m to 2 m ahead at 10 km/h)
 SHOTS = {"bump1": 0.60, "bump2": 0.60}
@@ -40,8 +42,6 @@ def _free_udp_port() -> int:
 
 def record(road: str, out_dir: Path, duration_s: float | None = None, timeout_s: float = 300) -> Path:
     """A lockstep run of road with the fuzzy law, both halves merged: out_dir/ROAD.rrd."""
-    from .serve import rerun_cli
-
     out_dir.mkdir(parents=True, exist_ok=True)
     port = str(_free_udp_port())
     run = out_dir / f"{road}-run"
@@ -67,8 +67,6 @@ def record(road: str, out_dir: Path, duration_s: float | None = None, timeout_s:
 
 def screenshot(rrd: Path, png: Path, time_s: float, size: str = "1600x1000", wait_s: float = 300) -> str:
     """rrd-screenshot at sim time time_s; returns what the tool reported (views, 3D eye, warnings)."""
-    from .serve import rerun_cli
-
     if chromium() is None:
         raise ScreenshotError("no Chromium (Debian: apt-get install chromium libegl-mesa0 libgl1-mesa-dri "
                               "fonts-dejavu-core)")

@@ -10,6 +10,7 @@ rerun honours: no usage data from the bench's own rerun processes.
 from __future__ import annotations
 
 import atexit
+import ctypes
 import os
 import signal
 import socket
@@ -40,8 +41,6 @@ def rerun_cli() -> str:
 def _end_with_parent() -> None:
     """Linux: the server gets SIGTERM if this process dies without ending it."""
     try:
-        import ctypes
-
         ctypes.CDLL(None, use_errno=True).prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG
     except (OSError, AttributeError):
         pass

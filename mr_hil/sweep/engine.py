@@ -118,10 +118,7 @@ class Engine:
         self.cluster = self.client = None
 
     def __enter__(self) -> "Engine":
-        from distributed import (  # lazy: dask and distributed cost a second at start-up
-            Client,
-            LocalCluster,
-        )
+        from distributed import Client, LocalCluster  # lazy: dask and distributed cost a second at start-up
 
         if self.scheduler:  # the connect timeout is dask's (distributed.comm.timeouts.connect)
             try:
@@ -170,9 +167,7 @@ class Engine:
         """Every worker compiles or loads the kernels before any timed work. Where the kernels may not
         be cached yet (a remote cluster, or no cache here), the first worker warms alone, so that they
         are compiled once and the others load them (on one machine, or a shared home)."""
-        from mr_hil import (
-            jit,  # lazy: numba costs 0.3 s at start-up; --help must not wait
-        )
+        from mr_hil import jit  # lazy: numba costs 0.3 s at start-up; --help must not wait
 
         addresses = self.worker_addresses()
         if not addresses:
@@ -187,9 +182,7 @@ class Engine:
 def run_sweep(job: Job, options: SweepOptions, progress, facts: dict) -> dict:
     """Run the missing scenarios on Dask, writing each finished chunk; `facts` gets how it went
     (also when stopped half-way). progress: advance(n, note), started, clock, done (mr_hil.cli.progress)."""
-    from distributed import (
-        as_completed,  # lazy: distributed costs a second at start-up; --help must not wait
-    )
+    from distributed import as_completed  # lazy: distributed costs a second at start-up; --help must not wait
 
     size = chunk_size(job.sweep, options.chunk)
     chunks = plan_chunks(job.sweep, job.todo, size)
@@ -266,9 +259,7 @@ def _stop_on_sigterm() -> None:
 def plan(sweep: Sweep, options: SweepOptions, started: float, load_s: float) -> Job:
     """The sweep's results folder and what is left to run; SweepError where `out` holds another run's
     results and --resume is not given."""
-    from .store import (
-        Store,  # lazy: pyarrow costs 0.15 s at start-up; --help must not wait
-    )
+    from .store import Store  # lazy: pyarrow costs 0.15 s at start-up; --help must not wait
 
     store = Store(sweep, options.out)
     if store.has_results() and not options.resume:
@@ -321,10 +312,7 @@ def grid_text(sweep: Sweep) -> list[str]:
 
 def write_summary(job: Job, table, figures: bool, say: Say) -> list[Path]:
     """summary.md and (unless figures is False) the box plots; the figures written."""
-    from .report import (  # lazy: numpy and pyarrow; --help must not wait
-        box_plots,
-        summary_markdown,
-    )
+    from .report import box_plots, summary_markdown  # lazy: numpy and pyarrow; --help must not wait
 
     sweep, folder = job.sweep, job.store.dir
     complete = table.num_rows == len(sweep.scenarios)

@@ -144,12 +144,7 @@ def resolve_law(where: str, name, base: Path) -> str:
     """The law spec a sweep runs for a listed name: "passive", a built-in law, or a plug-in law as
     mr_hil.controller.laws finds it (MODULE:CLASS, path/to/file.py:CLASS relative to the sweep file, or
     an entry-point name)."""
-    from mr_hil.controller.laws import (  # lazy: numba, about 1 s
-        LAW_FORMS,
-        LAWS,
-        LawError,
-        law_class,
-    )
+    from mr_hil.controller.laws import LAW_FORMS, LAWS, LawError, law_class  # lazy: numba, about 1 s
 
     if not isinstance(name, str) or not name:
         raise SweepError(f"{where}: {name!r} is not a law name")
@@ -183,9 +178,7 @@ def law_digest(spec: str) -> str | None:
 
 def calibration_sections(specs) -> dict:
     """The calibration sections the sweep's plug-in laws declare (load_calibration's extra)."""
-    from mr_hil.controller.laws import (
-        calibration_sections as sections,  # lazy: the laws load numba
-    )
+    from mr_hil.controller.laws import calibration_sections as sections  # lazy: the laws load numba
 
     out: dict = {}
     for spec in specs:
@@ -237,9 +230,7 @@ def load_sweep(path: str | Path) -> Sweep:
 
 def _sweep(v: dict, path: Path, text: str) -> Sweep:
     """The Sweep of a checked [sweep] table `v` (its laws loaded, rate and plant step checked)."""
-    from mr_hil.plant.simulate import (
-        control_every,  # lazy: the plant's step loads numba (about 1 s)
-    )
+    from mr_hil.plant.simulate import control_every  # lazy: the plant's step loads numba (about 1 s)
 
     where = f"{path}: [sweep]"
     law_specs = {law: resolve_law(f"{where} laws", law, path.parent) for law in v["laws"]}
@@ -267,10 +258,7 @@ def _file_digest(p: Path | None) -> str | None:
 def _combinations(sweep: Sweep, section: str) -> list[tuple[tuple, object]]:
     """Every combination of the values swept in [sweep.params] or [sweep.calibration], loaded and
     checked like a file's own values: [(((key, value), ...), CarParameters or Calibration)]."""
-    from mr_hil.plant.params import (  # lazy: the car needs numpy (about 0.1 s)
-        ParameterError,
-        load_parameters,
-    )
+    from mr_hil.plant.params import ParameterError, load_parameters  # lazy: the car needs numpy (about 0.1 s)
 
     swept, load, base, error = {
         "params": (sweep.params, load_parameters, sweep.params_file, ParameterError),
@@ -289,9 +277,7 @@ def _combinations(sweep: Sweep, section: str) -> list[tuple[tuple, object]]:
 
 def _road_file(sweep: Sweep, name) -> Path | None:
     """None for a built-in road name; the path of a CSV road (relative to the sweep file)."""
-    from mr_hil.plant.roads import (
-        BUILTIN_ROADS,  # lazy: the roads need numpy (about 0.1 s)
-    )
+    from mr_hil.plant.roads import BUILTIN_ROADS  # lazy: the roads need numpy (about 0.1 s)
 
     where = f"{sweep.path}: [sweep] roads"
     if not isinstance(name, str) or not name.strip():
@@ -311,10 +297,7 @@ def _road_file(sweep: Sweep, name) -> Path | None:
 
 def _csv_road(sweep: Sweep, csv_path: Path, car):
     """A CSV road for this car's speed and wheelbase (as plant-emulator loads it)."""
-    from mr_hil.plant.roads import (  # lazy: the roads need numpy
-        RoadError,
-        load_road_csv,
-    )
+    from mr_hil.plant.roads import RoadError, load_road_csv  # lazy: the roads need numpy
 
     try:
         return load_road_csv(csv_path, speed_kmh=car.speed_kmh, wheelbase_m=car.wheelbase_m)
@@ -325,9 +308,7 @@ def _csv_road(sweep: Sweep, csv_path: Path, car):
 def _grid(sweep: Sweep) -> list[Scenario]:
     """The scenarios in results order: road, seed, speed, car, then the passive car and each law
     with each calibration."""
-    from mr_hil.plant.roads import (
-        is_random_road,  # lazy: the roads need numpy (about 0.1 s)
-    )
+    from mr_hil.plant.roads import is_random_road  # lazy: the roads need numpy (about 0.1 s)
 
     cars, cals = _combinations(sweep, "params"), _combinations(sweep, "calibration")
     sweep.calibrations = cals

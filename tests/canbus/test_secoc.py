@@ -12,13 +12,7 @@ from cryptography.hazmat.primitives import cmac
 from cryptography.hazmat.primitives.ciphers import algorithms
 
 from mr_hil.canbus.codec import ContractError, FrameRejected, Packer, Parser
-from mr_hil.canbus.secoc import (
-    Authenticator,
-    FreshnessUnavailable,
-    KeyFileError,
-    load_key,
-    new_key_file,
-)
+from mr_hil.canbus.secoc import Authenticator, FreshnessUnavailable, KeyFileError, load_key, new_key_file
 from mr_hil.dbc.contract import SECURED_DBC, Contract
 
 KEY = bytes(range(16))

@@ -9,13 +9,7 @@ import numpy as np
 import pytest
 
 from mr_hil.controller.config import CalibrationError, load_calibration
-from mr_hil.controller.laws import (
-    INPUTS,
-    LawError,
-    calibration_sections,
-    law_class,
-    make_law,
-)
+from mr_hil.controller.laws import INPUTS, LawError, calibration_sections, law_class, make_law
 from mr_hil.offline.closed_loop import run_law
 from mr_hil.plant.roads import make_road
 

@@ -6,19 +6,8 @@ import cantools
 import numpy as np
 import pytest
 
-from mr_hil.canbus.busload import (
-    BUS_LOAD_LIMIT,
-    bus_load,
-    check_bus_load,
-    frame_bits_worst_case,
-)
-from mr_hil.canbus.codec import (
-    ContractError,
-    FrameRejected,
-    Packer,
-    Parser,
-    crc8_sae_j1850,
-)
+from mr_hil.canbus.busload import BUS_LOAD_LIMIT, bus_load, check_bus_load, frame_bits_worst_case
+from mr_hil.canbus.codec import ContractError, FrameRejected, Packer, Parser, crc8_sae_j1850
 from mr_hil.dbc import COMMANDS, REQUIRED_SIGNALS
 from mr_hil.dbc.contract import DEFAULT_DBC, Contract
 

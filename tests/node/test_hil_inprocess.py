@@ -18,13 +18,7 @@ from mr_hil.node.loop import Follow, Loop, SkipMissed
 from mr_hil.offline.closed_loop import run_law
 from mr_hil.plant.on_bus import loop_statistics
 from mr_hil.plant.roads import make_road
-from mr_hil.plant.runtime import (
-    Announce,
-    LockstepPlant,
-    PlantFrames,
-    PlantRun,
-    announce_end,
-)
+from mr_hil.plant.runtime import Announce, LockstepPlant, PlantFrames, PlantRun, announce_end
 from mr_hil.plant.simulate import Stepper
 
 CAL = load_calibration()

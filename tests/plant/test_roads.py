@@ -4,14 +4,7 @@ import numpy as np
 import pytest
 from scipy import signal
 
-from mr_hil.plant.roads import (
-    ISO_CLASSES,
-    RoadError,
-    iso8608_direct,
-    iso8608_gd0,
-    iso8608_profile,
-    make_road,
-)
+from mr_hil.plant.roads import ISO_CLASSES, RoadError, iso8608_direct, iso8608_gd0, iso8608_profile, make_road
 
 
 def test_bump1_geometry_and_rear_delay(params):

@@ -4,15 +4,7 @@ checks every value by its kind (in the file and in dotted overrides), and fills 
 import pytest
 
 from mr_hil.settings import Invalid
-from mr_hil.settings.kinds import (
-    Choice,
-    DottedTable,
-    ListOf,
-    Number,
-    PerCorner,
-    Text,
-    Whole,
-)
+from mr_hil.settings.kinds import Choice, DottedTable, ListOf, Number, PerCorner, Text, Whole
 from mr_hil.settings.schema import Key, Sections, Table
 
 POSITIVE = Number(0.0, strict=True, what="positive")

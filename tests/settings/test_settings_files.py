@@ -5,11 +5,7 @@ import numpy as np
 import pytest
 
 from mr_hil.cli.plant_emulator import main as plant_main
-from mr_hil.controller.config import (
-    DEFAULT_CALIBRATION,
-    CalibrationError,
-    load_calibration,
-)
+from mr_hil.controller.config import DEFAULT_CALIBRATION, CalibrationError, load_calibration
 from mr_hil.plant.params import DEFAULT_PARAMETERS, ParameterError, load_parameters
 
 PARAMS = DEFAULT_PARAMETERS.read_text()
