@@ -19,15 +19,11 @@ STOP_GRACE_S = 5.0
 class Child:
     """One process: started at once, its stdout and stderr in `log`."""
 
-    def __init__(self, name: str, argv: list[str], log: Path, env: dict | None = None):
-        self.name, self.argv, self.log = name, list(argv), Path(log)
+    def __init__(self, argv: list[str], log: Path, env: dict | None = None):
+        self.log = Path(log)
         with open(self.log, "w", encoding="utf-8") as fh:  # the child keeps its own copy of the descriptor
-            self.popen = subprocess.Popen(self.argv, stdout=fh, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
+            self.popen = subprocess.Popen(argv, stdout=fh, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
                                           env=env, start_new_session=True)
-
-    @property
-    def returncode(self) -> int | None:
-        return self.popen.poll()
 
     def wait(self, timeout_s: float | None = None) -> int | None:
         """The exit status, or None if it is still running after timeout_s."""
@@ -36,11 +32,11 @@ class Child:
         except subprocess.TimeoutExpired:
             return None
 
-    def stop(self, grace_s: float = STOP_GRACE_S) -> None:
-        """SIGTERM to its group, SIGKILL after grace_s; also ends what it left behind in its group."""
+    def stop(self) -> None:
+        """SIGTERM to its group, SIGKILL after STOP_GRACE_S; also ends what it left behind in its group."""
         if self.popen.poll() is None:
             self._signal_group(signal.SIGTERM)
-            if self.wait(grace_s) is None:
+            if self.wait(STOP_GRACE_S) is None:
                 self._signal_group(signal.SIGKILL)
                 self.popen.wait()
         self._signal_group(signal.SIGKILL)  # the leader is gone; anything left in its group goes too
@@ -53,16 +49,15 @@ class Child:
 
 
 class Children:
-    """The processes of a tool; stop_all() (or leaving the `with` block) stops every one."""
+    """The processes of a tool; stop_all() stops every one."""
 
     def __init__(self, env: dict | None = None):
         self.env = env
         self.running: list[Child] = []
 
-    def start(self, name: str, argv: list[str], log: Path) -> Child:
-        child = Child(name, argv, log, self.env)
-        self.running.append(child)
-        return child
+    def start(self, argv: list[str], log: Path) -> Child:
+        self.running.append(Child(argv, log, self.env))
+        return self.running[-1]
 
     def stop_all(self) -> None:
         for child in self.running:  # SIGTERM to all first: they wind down in parallel
@@ -70,12 +65,6 @@ class Children:
                 child._signal_group(signal.SIGTERM)
         while self.running:
             self.running.pop().stop()
-
-    def __enter__(self) -> "Children":
-        return self
-
-    def __exit__(self, *exc) -> None:
-        self.stop_all()
 
 
 def log_tail(log: Path) -> str:

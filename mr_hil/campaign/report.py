@@ -20,12 +20,12 @@ from .file import PASSIVE, folder_name, law_label
 WORDS = {"passed": "PASS", "failed": "FAIL", "error": "ERROR", "interrupted": "INTERRUPTED", "not run": "not run"}
 
 
-def _counts(results) -> dict:
+def status_counts(results) -> dict:
     return {s: sum(r.status == s for r in results) for s in ("passed", "failed", "error", "interrupted", "not run")}
 
 
 def write_junit(campaign, results, path: Path, wall_s: float) -> None:
-    n = _counts(results)
+    n = status_counts(results)
     attrs = {"name": campaign.name, "tests": str(len(results)), "failures": str(n["failed"]),
              "errors": str(n["error"]), "skipped": str(n["interrupted"] + n["not run"]), "time": f"{wall_s:.3f}"}
     suites = ET.Element("testsuites", attrs)
@@ -45,7 +45,7 @@ def write_junit(campaign, results, path: Path, wall_s: float) -> None:
             ET.SubElement(case, "error", message=r.error or "the case could not run", type="run")
         elif r.status in ("interrupted", "not run"):
             ET.SubElement(case, "skipped", message=r.error or "not run (left out with --case)")
-        out = [f"{k.text}" for k in r.checks if k.passed] if r.status == "passed" else []
+        out = [k.text for k in r.checks if k.passed] if r.status == "passed" else []
         out += [f"{name}: {line}" for name, line in r.verdicts.items()]
         out += [f"files: {r.folder}"] if r.status != "not run" else []
         if out:
@@ -76,7 +76,7 @@ def _settings(case) -> str:
 
 
 def write_report(campaign, results, path: Path, wall_s: float) -> None:
-    n = _counts(results)
+    n = status_counts(results)
     ran = len(results) - n["not run"]
     head = [f"# hil-test: {campaign.name}", "",
             f"Campaign file `{campaign.path}`, mode **{campaign.mode}**, {_now()}, {wall_s:.0f} s: "
@@ -124,19 +124,15 @@ def _link(target: Path, base: Path) -> str:
 
 def _columns(folder: Path, names: list[str]) -> dict | None:
     """Columns of a run's time series (csv or parquet), or None when it wrote none."""
-    for kind in ("csv", "parquet"):
-        path = folder / f"timeseries.{kind}"
-        if path.exists():
-            if kind == "csv":  # lazy, as below: pyarrow costs 0.15 s at start-up; hil-test --help must not wait
-                from pyarrow import csv
+    from pyarrow import csv, parquet  # lazy: pyarrow costs 0.15 s at start-up; hil-test --help must not wait
 
-                table = csv.read_csv(path, convert_options=csv.ConvertOptions(include_columns=names))
-            else:
-                import pyarrow.parquet as pq  # lazy: pyarrow costs 0.1 s; hil-test --help must not wait
-
-                table = pq.read_table(path, columns=names)
-            return {name: table.column(name).to_numpy() for name in names}
-    return None
+    if (folder / "timeseries.csv").exists():
+        table = csv.read_csv(folder / "timeseries.csv", convert_options=csv.ConvertOptions(include_columns=names))
+    elif (folder / "timeseries.parquet").exists():
+        table = parquet.read_table(folder / "timeseries.parquet", columns=names)
+    else:
+        return None
+    return {name: table.column(name).to_numpy() for name in names}
 
 
 def plot_case(result) -> Path | None:
@@ -160,16 +156,14 @@ def plot_case(result) -> Path | None:
         if cols is not None:
             style = {"color": "k", "lw": 1.0} if ref == PASSIVE else {"lw": 1.0, "ls": "--"}
             heave.plot(cols["t_s"], 1e3 * cols["x5"], label=f"{law_label(ref)} (reference, offline)", **style)
-    heave.set_ylabel("body heave x5 [mm]")
-    heave.grid(alpha=0.3)
-    heave.legend(loc="upper right", fontsize=8)
     heave.set_title(f"{result.case.name}: {WORDS[result.status]}", fontsize=10)
     for i, corner in enumerate(CORNERS, start=1):
         volts.plot(case_cols["t_s"], case_cols[f"v{i}"], lw=0.8, label=corner)
-    volts.set_ylabel("applied voltage [V]")
     volts.set_xlabel("time [s]")
-    volts.grid(alpha=0.3)
-    volts.legend(loc="upper right", fontsize=8, ncol=4)
+    for axes, label, ncol in ((heave, "body heave x5 [mm]", 1), (volts, "applied voltage [V]", 4)):
+        axes.set_ylabel(label)
+        axes.grid(alpha=0.3)
+        axes.legend(loc="upper right", fontsize=8, ncol=ncol)
     fig.tight_layout()
     path = result.folder / "figure.png"
     fig.savefig(path, dpi=100)

@@ -32,13 +32,14 @@ from mr_hil.controller.config import SCHEMA
 
 from .file import EXTERNAL, PASSIVE, Campaign, CampaignError, Case, Expectation, folder_name, law_label, metric_value
 from .processes import Children, log_tail
-from .report import plot_case, write_junit, write_report
+from .report import WORDS, plot_case, status_counts, write_junit, write_report
 
 EXIT_PASSED, EXIT_FAILED, EXIT_INVALID, EXIT_INTERRUPTED = 0, 1, 2, 130
 PLANT_OK = (0, 3)  # a clean or a degraded run has metrics (a fault case is degraded by design)
 CONTROLLER_OK = (0, 3)
 CONTROLLER_EXIT_S = 30.0  # after the plant's end, the controller (--once) writes its statistics and exits
 OUTPUTS = ("junit.xml", "report.md")
+CASE_KEYS = ("name", "road", "law", "speed_kmh", "duration_s", "seed", "fault", "params", "calibration")  # case.json
 
 @dataclass
 class Check:
@@ -73,12 +74,14 @@ class CaseResult:
     references: dict = field(default_factory=dict)  # relative_to -> (folder, summary)
     figure: Path | None = None
 
+    def fail(self, error: str) -> bool:
+        """The case could not run (False, for the runner to return)."""
+        self.status, self.error = "error", error
+        return False
+
     def to_json(self, campaign: Campaign) -> dict:
-        c = self.case
         return {"campaign": campaign.name, "mode": campaign.mode,
-                "case": {"name": c.name, "road": c.road, "law": c.law, "speed_kmh": c.speed_kmh,
-                         "duration_s": c.duration_s, "seed": c.seed, "fault": c.fault, "params": c.params,
-                         "calibration": c.calibration},
+                "case": {key: getattr(self.case, key) for key in CASE_KEYS},
                 "status": self.status, "error": self.error, "wall_s": round(self.wall_s, 3),
                 "checks": [k.to_json() for k in self.checks], "commands": self.commands,
                 "exit_status": self.exit_status, "verdicts": self.verdicts,
@@ -169,13 +172,12 @@ class CaseRunner:
     def bus_arguments(self) -> list[str]:
         """The bus of one case: the options given, else a free port of the host-local bus."""
         b = self.options.bus
-        hop = ["--hop-limit", str(b.hop_limit)] if b.hop_limit else []
         if not given(b) and not self.campaign.external:
-            return ["--bus", "virtual", "--port", str(free_port())] + hop
+            b = replace(b, port=free_port())
         out = ["--bus", b.interface or "virtual"]
         out += ["--channel", b.channel] if b.channel is not None else []
         out += ["--port", str(b.port)] if b.port is not None else []
-        return out + hop
+        return out + (["--hop-limit", str(b.hop_limit)] if b.hop_limit else [])
 
     def plant_arguments(self, case: Case, out: Path) -> list[str]:
         argv = ["--road", case.road, "--out", str(out)]
@@ -201,9 +203,7 @@ class CaseRunner:
         try:
             ok = self.run_offline(case, result) if self.campaign.mode == "offline" else self.run_on_bus(case, result)
             if ok:
-                result.summary = json.loads((folder / "summary.json").read_text(encoding="utf-8"))
-                if result.summary.get("interrupted"):
-                    raise KeyboardInterrupt
+                result.summary = read_summary(folder)
                 ok = self.run_references(case, result)
             if ok:
                 result.checks = [judge(e, result.summary["metrics"],
@@ -245,8 +245,7 @@ class CaseRunner:
         result.commands["plant-emulator"] = shlex.join(["plant-emulator", *argv])
         code = result.exit_status["plant-emulator"] = self.in_process(argv, result.folder / "plant.log")
         if code != 0:
-            result.status, result.error = "error", f"plant-emulator exited with {code}: {log_tail(result.folder / 'plant.log')}"
-            return False
+            return result.fail(f"plant-emulator exited with {code}: {log_tail(result.folder / 'plant.log')}")
         return True
 
     def run_on_bus(self, case: Case, result: CaseResult) -> bool:
@@ -261,34 +260,26 @@ class CaseRunner:
             argv = ["--law", case.law, "--once", "--out", str(folder)] + bus
             argv += (["--rate", repr(rate)] if rate else []) + _sets("--set", case.calibration)
             result.commands["controller"] = shlex.join(["controller", *argv])
-            controller = self.children.start("controller", self.python + ["mr_hil.cli.controller", *argv],
-                                             folder / "controller.log")
+            controller = self.children.start([*self.python, "mr_hil.cli.controller", *argv], folder / "controller.log")
         result.commands["plant-emulator"] = shlex.join(["plant-emulator", *plant_argv])
-        plant = self.children.start("plant-emulator", self.python + ["mr_hil.cli.plant_emulator", *plant_argv],
-                                    folder / "plant.log")
+        plant = self.children.start([*self.python, "mr_hil.cli.plant_emulator", *plant_argv], folder / "plant.log")
         timeout = 300.0 + 10.0 * case.run_duration_s  # start-up on a loaded machine, then the run
         code = result.exit_status["plant-emulator"] = plant.wait(timeout)
         if code is None:
-            result.status, result.error = "error", f"plant-emulator did not finish within {timeout:g} s"
-            return False
+            return result.fail(f"plant-emulator did not finish within {timeout:g} s")
         if controller is not None:
             if code not in PLANT_OK:
                 controller.stop()  # the plant gave up: --once would wait for the next run
             c_code = result.exit_status["controller"] = controller.wait(CONTROLLER_EXIT_S)
             if c_code is None:
-                result.status, result.error = "error", f"the controller did not exit {CONTROLLER_EXIT_S:g} s after " \
-                                                       "the plant's end"
-                return False
+                return result.fail(f"the controller did not exit {CONTROLLER_EXIT_S:g} s after the plant's end")
         self.read_verdicts(result)
         if code not in PLANT_OK:
             hint = " (is your ECU running on this bus? it must serve one run per case)" \
                 if case.law == EXTERNAL and code == 1 else ""
-            result.status, result.error = "error", f"plant-emulator exited with {code}: {log_tail(plant.log)}{hint}"
-            return False
+            return result.fail(f"plant-emulator exited with {code}: {log_tail(plant.log)}{hint}")
         if controller is not None and result.exit_status["controller"] not in CONTROLLER_OK:
-            result.status = "error"
-            result.error = f"controller exited with {result.exit_status['controller']}: {log_tail(controller.log)}"
-            return False
+            return result.fail(f"controller exited with {result.exit_status['controller']}: {log_tail(controller.log)}")
         return True
 
     def read_verdicts(self, result: CaseResult) -> None:
@@ -302,21 +293,25 @@ class CaseRunner:
 
     def run_references(self, case: Case, result: CaseResult) -> bool:
         for ref in case.references:
-            folder = result.folder / f"reference-{folder_name(law_label(ref))}"
+            label = law_label(ref)
+            folder = result.folder / f"reference-{folder_name(label)}"
             argv = self.plant_arguments(case, folder) + ["--quiet"] if ref == PASSIVE else \
                 self.offline_arguments(case, ref, folder)
             folder.mkdir()
-            result.commands[f"reference {law_label(ref)}"] = shlex.join(["plant-emulator", *argv])
+            result.commands[f"reference {label}"] = shlex.join(["plant-emulator", *argv])
             code = self.in_process(argv, folder / "plant.log")
             if code != 0:
-                result.status = "error"
-                result.error = f"the {law_label(ref)} reference run exited with {code}: {log_tail(folder / 'plant.log')}"
-                return False
-            summary = json.loads((folder / "summary.json").read_text(encoding="utf-8"))
-            if summary.get("interrupted"):
-                raise KeyboardInterrupt
-            result.references[ref] = (folder, summary)
+                return result.fail(f"the {label} reference run exited with {code}: {log_tail(folder / 'plant.log')}")
+            result.references[ref] = (folder, read_summary(folder))
         return True
+
+
+def read_summary(folder: Path) -> dict:
+    """A run's summary.json; KeyboardInterrupt if that run was interrupted (Ctrl-C goes on)."""
+    summary = json.loads((folder / "summary.json").read_text(encoding="utf-8"))
+    if summary.get("interrupted"):
+        raise KeyboardInterrupt
+    return summary
 
 
 def given(bus: BusOptions) -> bool:
@@ -371,8 +366,16 @@ def check_folders(out: Path, cases: list[Case]) -> None:
                                 "choose another --out")
 
 
+def checked_cases(campaign: Campaign, names: list[str] | None, options: RunOptions, out: Path) -> list[Case]:
+    """The cases to run (named, or all), checked with the options and the output folder (CampaignError)."""
+    cases = selected(campaign, names)
+    check_options(options, campaign)
+    check_folders(out, cases)
+    return cases
+
+
 def run_campaign(campaign: Campaign, cases: list[Case], out: Path, runner: CaseRunner, progress) -> int:
-    """Run `cases` (checked: selected, check_options, check_folders) into `out`; the exit status.
+    """Run `cases` (from checked_cases) into `out`; the exit status.
     progress: advance(n, note), message(note), finish(note), e.g. mr_hil.cli.progress.Progress."""
     # lazy: the kernels load numba (0.3 s), node.life python-can and cantools; hil-test --help and a refused
     # file must not wait
@@ -404,21 +407,21 @@ def run_campaign(campaign: Campaign, cases: list[Case], out: Path, runner: CaseR
         signal.signal(signal.SIGTERM, previous)
     wall = time.perf_counter() - started
     progress.finish("interrupted" if interrupted else "done")
-    write_junit(campaign, list(results.values()), out / "junit.xml", wall)
-    write_report(campaign, list(results.values()), out / "report.md", wall)
-    counts = {s: sum(r.status == s for r in results.values()) for s in ("passed", "failed", "error")}
-    ran = [r for r in results.values() if r.status != "not run"]
-    print(f"hil-test: {counts['passed']} passed, {counts['failed']} failed, {counts['error']} could not run"
-          f" of {len(ran)} cases" + (" (INTERRUPTED)" if interrupted else "") + f" in {wall:.1f} s; wrote "
-          + " and ".join(str(out / f) for f in OUTPUTS), flush=True)
+    everything = list(results.values())
+    write_junit(campaign, everything, out / "junit.xml", wall)
+    write_report(campaign, everything, out / "report.md", wall)
+    n = status_counts(everything)
+    print(f"hil-test: {n['passed']} passed, {n['failed']} failed, {n['error']} could not run"
+          f" of {len(everything) - n['not run']} cases" + (" (INTERRUPTED)" if interrupted else "")
+          + f" in {wall:.1f} s; wrote " + " and ".join(str(out / f) for f in OUTPUTS), flush=True)
     if interrupted:
         return EXIT_INTERRUPTED
-    return EXIT_PASSED if counts["failed"] == counts["error"] == 0 else EXIT_FAILED
+    return EXIT_PASSED if n["failed"] == n["error"] == 0 else EXIT_FAILED
 
 
 def print_result(result: CaseResult) -> None:
-    word = {"passed": "PASS", "failed": "FAIL", "error": "ERROR"}.get(result.status, result.status.upper())
-    lines = [f"{word:<5} {result.case.name}  ({result.wall_s:.1f} s)"]
+    """A case's verdict on the terminal (a case that ran: passed, failed or error)."""
+    lines = [f"{WORDS[result.status]:<5} {result.case.name}  ({result.wall_s:.1f} s)"]
     lines += [f"      {'ok  ' if k.passed else 'FAIL'} {k.text}" for k in result.checks]
     lines += [f"      {result.error}"] if result.error else []
     lines += [f"      {name}: {line}" for name, line in result.verdicts.items() if line != "run clean"]

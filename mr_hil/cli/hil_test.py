@@ -7,15 +7,7 @@ import sys
 from pathlib import Path
 
 from mr_hil.campaign.file import MODES, CampaignError, load_campaign
-from mr_hil.campaign.runner import (
-    EXIT_INVALID,
-    CaseRunner,
-    RunOptions,
-    check_folders,
-    check_options,
-    run_campaign,
-    selected,
-)
+from mr_hil.campaign.runner import EXIT_INVALID, CaseRunner, RunOptions, checked_cases, run_campaign
 from mr_hil.cli.options import add_bus_arguments, bus_options, positive_float
 from mr_hil.cli.plant_emulator import main as plant_main
 from mr_hil.cli.progress import Progress
@@ -58,10 +50,8 @@ def build_parser() -> argparse.ArgumentParser:
                                  "its expectations judged; junit.xml, report.md and each case's files in DIR.",
                                  epilog=EPILOG, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("campaign", metavar="CAMPAIGN.toml", help="the campaign file (format: README, 'Test campaigns')")
-    ap.add_argument("--out", metavar="DIR", default=None,
-                    help="output folder (default results/<campaign file name>)")
-    ap.add_argument("--mode", choices=MODES, default=None, help="run every case in this mode instead of the "
-                                                                "campaign's")
+    ap.add_argument("--out", metavar="DIR", help="output folder (default results/<campaign file name>)")
+    ap.add_argument("--mode", choices=MODES, help="run every case in this mode instead of the campaign's")
     ap.add_argument("--case", metavar="NAME", action="append", default=None,
                     help="run only this case (repeatable); the others are reported as not run")
     ap.add_argument("--wait", type=positive_float, metavar="S", default=None,
@@ -77,10 +67,8 @@ def main(argv: list[str] | None = None) -> int:
     options = RunOptions(bus_options(args), args.wait)
     try:
         campaign = load_campaign(args.campaign, mode=args.mode)
-        cases = selected(campaign, args.case)
-        check_options(options, campaign)
         out = Path(args.out or Path("results") / Path(args.campaign).stem)
-        check_folders(out, cases)
+        cases = checked_cases(campaign, args.case, options, out)
     except CampaignError as exc:
         print(f"hil-test: {exc}", file=sys.stderr)
         return EXIT_INVALID
