@@ -228,10 +228,8 @@ def _check_calibration(overrides: dict, law: str, expect: tuple[Expectation, ...
 
     if overrides and law == EXTERNAL:
         raise CampaignError(f"{where}: calibration: law 'external' is your own ECU, with its own calibration")
-    sections: dict = {}
-    for spec in (law, *(e.relative_to for e in expect)):
-        if spec not in (None, PASSIVE, EXTERNAL):
-            sections.update(calibration_sections(spec))
+    sections = {key: value for spec in (law, *(e.relative_to for e in expect)) if spec not in (None, PASSIVE, EXTERNAL)
+                for key, value in calibration_sections(spec).items()}
     try:
         load_calibration(overrides=overrides, extra=sections)
     except CalibrationError as exc:
@@ -314,9 +312,7 @@ def _campaign(data: dict, path: Path, mode_override: str | None) -> Campaign:
         raise CampaignError("missing [campaign] table (with at least name = \"...\")")
     head = HEAD.read(top["campaign"], "[campaign]", CampaignError)
     mode = Choice(MODES).check(mode_override or head["mode"] or MODES[0], "[campaign]: mode")
-    law = head["law"]
-    if law not in (None, EXTERNAL):
-        law = _law(law, "[campaign]: law", path.parent)
+    law = head["law"] if head["law"] in (None, EXTERNAL) else _law(head["law"], "[campaign]: law", path.parent)
     rate = _rate(head["rate_hz"], mode)
     raw = top["case"]
     if isinstance(raw, dict):

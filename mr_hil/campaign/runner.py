@@ -35,8 +35,7 @@ from .processes import Children, log_tail
 from .report import WORDS, plot_case, status_counts, write_junit, write_report
 
 EXIT_PASSED, EXIT_FAILED, EXIT_INVALID, EXIT_INTERRUPTED = 0, 1, 2, 130
-PLANT_OK = (0, 3)  # a clean or a degraded run has metrics (a fault case is degraded by design)
-CONTROLLER_OK = (0, 3)
+RAN_OK = (0, 3)  # the exit status of a clean or a degraded run (a fault case is degraded by design)
 CONTROLLER_EXIT_S = 30.0  # after the plant's end, the controller (--once) writes its statistics and exits
 OUTPUTS = ("junit.xml", "report.md")
 CASE_KEYS = ("name", "road", "law", "speed_kmh", "duration_s", "seed", "fault", "params", "calibration")  # case.json
@@ -127,26 +126,21 @@ def judge(e: Expectation, metrics: dict, reference: dict | None) -> Check:
     """The expectation's verdict on a run's metrics (and its reference's)."""
     value = metric_value(metrics, e.metric)
     ref = metric_value(reference, e.metric) if e.relative_to is not None else None
-    quantity = value
     if value is None or (e.relative_to is not None and ref is None):
         who = e.metric if value is None else f"{e.metric} of the {law_label(e.relative_to)} reference"
         return Check(e, None, value, ref, False, f"{e.quantity}: not measured ({who} is undefined for this run, "
                                                   "e.g. the body never settled); limit " + e.limits)
-    if e.relative_to is not None:
-        if ref == 0:
-            return Check(e, None, value, ref, False, f"{e.quantity}: the {law_label(e.relative_to)} reference "
-                                                     f"measures 0, so the ratio is undefined; limit {e.limits}")
-        quantity = value / ref
+    if e.relative_to is not None and ref == 0:
+        return Check(e, None, value, ref, False, f"{e.quantity}: the {law_label(e.relative_to)} reference "
+                                                 f"measures 0, so the ratio is undefined; limit {e.limits}")
+    quantity = value if e.relative_to is None else value / ref
     low = e.min is not None and quantity < e.min
     high = e.max is not None and quantity > e.max
     limit = e.min if low else e.max if high else None
     shown = _format(quantity, limit)
     ratio = f" ({_format(value)} / {_format(ref)})" if e.relative_to is not None else ""
-    if low or high:
-        text = f"{e.quantity} = {shown}{ratio}, {'below min' if low else 'above max'} {limit:g}"
-    else:
-        text = f"{e.quantity} = {shown}{ratio}, within {e.limits}"
-    return Check(e, quantity, value, ref, not (low or high), text)
+    verdict = f"{'below min' if low else 'above max'} {limit:g}" if low or high else f"within {e.limits}"
+    return Check(e, quantity, value, ref, not (low or high), f"{e.quantity} = {shown}{ratio}, {verdict}")
 
 
 @dataclass(frozen=True)
@@ -229,21 +223,22 @@ class CaseRunner:
         (result.folder / "case.json").write_text(json.dumps(result.to_json(self.campaign), indent=2) + "\n",
                                                  encoding="utf-8")
 
-    def in_process(self, argv: list[str], log: Path) -> int:
-        """plant-emulator's own main() in this process (its output to `log`); its exit status."""
+    def in_process(self, result: CaseResult, command: str, argv: list[str], folder: Path) -> int:
+        """plant-emulator's own main() in this process (its output to folder/plant.log, its command line
+        to result.commands[command]); its exit status."""
+        result.commands[command] = shlex.join(["plant-emulator", *argv])
         text = io.StringIO()
         with redirect_stdout(text), redirect_stderr(text):
             try:
                 code = self.plant_main(argv)
             except SystemExit as exc:
                 code = exc.code if isinstance(exc.code, int) else 2
-        log.write_text(text.getvalue(), encoding="utf-8")
+        (folder / "plant.log").write_text(text.getvalue(), encoding="utf-8")
         return code
 
     def run_offline(self, case: Case, result: CaseResult) -> bool:
         argv = self.offline_arguments(case, case.law, result.folder)
-        result.commands["plant-emulator"] = shlex.join(["plant-emulator", *argv])
-        code = result.exit_status["plant-emulator"] = self.in_process(argv, result.folder / "plant.log")
+        code = result.exit_status["plant-emulator"] = self.in_process(result, "plant-emulator", argv, result.folder)
         if code != 0:
             return result.fail(f"plant-emulator exited with {code}: {log_tail(result.folder / 'plant.log')}")
         return True
@@ -268,17 +263,17 @@ class CaseRunner:
         if code is None:
             return result.fail(f"plant-emulator did not finish within {timeout:g} s")
         if controller is not None:
-            if code not in PLANT_OK:
+            if code not in RAN_OK:
                 controller.stop()  # the plant gave up: --once would wait for the next run
             c_code = result.exit_status["controller"] = controller.wait(CONTROLLER_EXIT_S)
             if c_code is None:
                 return result.fail(f"the controller did not exit {CONTROLLER_EXIT_S:g} s after the plant's end")
         self.read_verdicts(result)
-        if code not in PLANT_OK:
+        if code not in RAN_OK:
             hint = " (is your ECU running on this bus? it must serve one run per case)" \
                 if case.law == EXTERNAL and code == 1 else ""
             return result.fail(f"plant-emulator exited with {code}: {log_tail(plant.log)}{hint}")
-        if controller is not None and result.exit_status["controller"] not in CONTROLLER_OK:
+        if controller is not None and result.exit_status["controller"] not in RAN_OK:
             return result.fail(f"controller exited with {result.exit_status['controller']}: {log_tail(controller.log)}")
         return True
 
@@ -298,8 +293,7 @@ class CaseRunner:
             argv = self.plant_arguments(case, folder) + ["--quiet"] if ref == PASSIVE else \
                 self.offline_arguments(case, ref, folder)
             folder.mkdir()
-            result.commands[f"reference {label}"] = shlex.join(["plant-emulator", *argv])
-            code = self.in_process(argv, folder / "plant.log")
+            code = self.in_process(result, f"reference {label}", argv, folder)
             if code != 0:
                 return result.fail(f"the {label} reference run exited with {code}: {log_tail(folder / 'plant.log')}")
             result.references[ref] = (folder, read_summary(folder))
@@ -326,15 +320,13 @@ def resolved(bus: BusOptions) -> BusOptions:
 
 def selected(campaign: Campaign, names: list[str] | None) -> list[Case]:
     """The cases named (all without names); an unknown name is refused with the nearest one."""
-    if not names:
-        return list(campaign.cases)
     known = [c.name for c in campaign.cases]
-    for name in names:
+    for name in names or []:
         if name not in known:
             near = difflib.get_close_matches(name, known, n=1, cutoff=0.5)
             raise CampaignError(f"--case {name!r}: no such case in {campaign.path}"
                                 + (f"; did you mean {near[0]!r}?" if near else f"; cases: {', '.join(known)}"))
-    return [c for c in campaign.cases if c.name in names]
+    return [c for c in campaign.cases if not names or c.name in names]
 
 
 def check_options(options: RunOptions, campaign: Campaign) -> None:
