@@ -163,14 +163,6 @@ def metric_paths() -> tuple[str, ...]:
     return tuple(flat_metrics(metrics))
 
 
-def metric_value(metrics: dict, path: str):
-    """The value at a dotted path of a summary's "metrics" (KeyError if absent)."""
-    value = metrics
-    for part in path.split("."):
-        value = value[part]
-    return value
-
-
 def _expectations(raw, where: str, base: Path, metrics: tuple[str, ...]) -> tuple[Expectation, ...]:
     if isinstance(raw, dict):  # a single [case.expect] table
         raw = [raw]
@@ -326,8 +318,7 @@ def _campaign(data: dict, path: Path, mode_override: str | None) -> Campaign:
 
 
 def _check_names_unique(cases: list[Case]) -> None:
-    names: dict = {}
-    folders: dict = {}
+    names, folders = {}, {}
     for c in cases:
         where = f"[[case]] {c.index} {c.name!r}: name"
         if c.name in names:

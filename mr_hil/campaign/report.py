@@ -50,9 +50,8 @@ def write_junit(campaign, results, path: Path, wall_s: float) -> None:
         out += [f"files: {r.folder}"] if r.status != "not run" else []
         if out:
             ET.SubElement(case, "system-out").text = "\n".join(out)
-    tree = ET.ElementTree(suites)
-    ET.indent(tree)
-    tree.write(path, encoding="utf-8", xml_declaration=True)
+    ET.indent(suites)
+    ET.ElementTree(suites).write(path, encoding="utf-8", xml_declaration=True)
 
 
 def _now() -> str:
@@ -77,10 +76,9 @@ def _settings(case) -> str:
 
 def write_report(campaign, results, path: Path, wall_s: float) -> None:
     n = status_counts(results)
-    ran = len(results) - n["not run"]
     head = [f"# hil-test: {campaign.name}", "",
             f"Campaign file `{campaign.path}`, mode **{campaign.mode}**, {_now()}, {wall_s:.0f} s: "
-            f"**{n['passed']} of {ran} cases passed**"
+            f"**{n['passed']} of {len(results) - n['not run']} cases passed**"
             + "".join(f", {n[s]} {s if s != 'error' else 'could not run'}" for s in ("failed", "error", "interrupted")
                       if n[s]) + (f" ({n['not run']} not run)" if n["not run"] else "") + ".", "",
             "| case | law | road | verdict | checks |", "|---|---|---|---|---|"]

@@ -29,8 +29,9 @@ from pathlib import Path
 
 from mr_hil.canbus.bus import BusError, BusOptions, bus_config, describe, free_port
 from mr_hil.controller.config import SCHEMA
+from mr_hil.settings import flatten
 
-from .file import EXTERNAL, PASSIVE, Campaign, CampaignError, Case, Expectation, folder_name, law_label, metric_value
+from .file import EXTERNAL, PASSIVE, Campaign, CampaignError, Case, Expectation, folder_name, law_label
 from .processes import Children, log_tail
 from .report import WORDS, plot_case, status_counts, write_junit, write_report
 
@@ -109,6 +110,12 @@ def calibration_for(law: str, overrides: dict) -> dict:
     return {k: v for k, v in overrides.items() if k.partition(".")[0] in known}
 
 
+def _options(*pairs: tuple[str, object]) -> list[str]:
+    """(flag, value) pairs as command-line options, None left out; numbers exactly (repr)."""
+    return [arg for flag, value in pairs if value is not None
+            for arg in (flag, value if isinstance(value, str) else repr(value))]
+
+
 def _sets(flag: str, overrides: dict) -> list[str]:
     return [arg for key, value in overrides.items() for arg in (flag, f"{key}={toml_value(value)}")]
 
@@ -124,8 +131,8 @@ def _format(x: float, limit: float | None = None) -> str:
 
 def judge(e: Expectation, metrics: dict, reference: dict | None) -> Check:
     """The expectation's verdict on a run's metrics (and its reference's)."""
-    value = metric_value(metrics, e.metric)
-    ref = metric_value(reference, e.metric) if e.relative_to is not None else None
+    value = flatten(metrics)[e.metric]
+    ref = flatten(reference)[e.metric] if e.relative_to is not None else None
     if value is None or (e.relative_to is not None and ref is None):
         who = e.metric if value is None else f"{e.metric} of the {law_label(e.relative_to)} reference"
         return Check(e, None, value, ref, False, f"{e.quantity}: not measured ({who} is undefined for this run, "
@@ -168,16 +175,12 @@ class CaseRunner:
         b = self.options.bus
         if not given(b) and not self.campaign.external:
             b = replace(b, port=free_port())
-        out = ["--bus", b.interface or "virtual"]
-        out += ["--channel", b.channel] if b.channel is not None else []
-        out += ["--port", str(b.port)] if b.port is not None else []
-        return out + (["--hop-limit", str(b.hop_limit)] if b.hop_limit else [])
+        return ["--bus", b.interface or "virtual"] + _options(("--channel", b.channel), ("--port", b.port),
+                                                             ("--hop-limit", b.hop_limit or None))
 
     def plant_arguments(self, case: Case, out: Path) -> list[str]:
         argv = ["--road", case.road, "--out", str(out)]
-        for flag, value in (("--speed", case.speed_kmh), ("--duration", case.duration_s), ("--seed", case.seed)):
-            if value is not None:
-                argv += [flag, repr(value)]
+        argv += _options(("--speed", case.speed_kmh), ("--duration", case.duration_s), ("--seed", case.seed))
         return argv + _sets("--set", case.params)
 
     def offline_arguments(self, case: Case, law: str, out: Path) -> list[str]:
@@ -247,9 +250,8 @@ class CaseRunner:
         folder, bus, rate = result.folder, self.bus_arguments(), self.campaign.rate_hz
         lockstep = self.campaign.mode == "lockstep"
         plant_argv = self.plant_arguments(case, folder) + bus + (["--lockstep"] if lockstep else [])
-        plant_argv += ["--rate", repr(rate)] if rate and lockstep else []
-        plant_argv += ["--fault", case.fault] if case.fault else []
-        plant_argv += ["--wait", repr(self.options.wait_s)] if self.options.wait_s else []
+        plant_argv += _options(("--rate", rate if lockstep else None), ("--fault", case.fault),
+                               ("--wait", self.options.wait_s))
         controller = None
         if case.law != EXTERNAL:
             argv = ["--law", case.law, "--once", "--out", str(folder)] + bus
