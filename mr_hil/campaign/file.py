@@ -168,27 +168,27 @@ def _expectations(raw, where: str, base: Path, metrics: tuple[str, ...]) -> tupl
         raw = [raw]
     if not isinstance(raw, list) or not all(isinstance(e, dict) for e in raw):
         raise CampaignError(f"{where}: expect must be an array of tables ([[case.expect]] with metric, min/max)")
-    out = []
-    for j, table in enumerate(raw, start=1):
-        here = f"{where}: expect {j}"
-        e = EXPECT.read(table, here, CampaignError)
-        metric, low, high, ref = e["metric"], e["min"], e["max"], e["relative_to"]
-        if metric not in metrics:
-            near = closest(metric, metrics)
-            hint = f"did you mean {near!r}?" if near else "a dotted path in summary.json's metrics, e.g. " \
-                                                          "peak_heave_m or corners.FL.peak_deflection_m"
-            raise CampaignError(f"{here}: metric = {metric!r}: unknown metric; {hint}")
-        if low is None and high is None:
-            raise CampaignError(f"{here}: metric {metric!r} needs min or max (or both)")
-        if low is not None and high is not None and low > high:
-            raise CampaignError(f"{here}: min = {low:g} is above max = {high:g}")
-        if ref == EXTERNAL:
-            raise CampaignError(f"{here}: relative_to = 'external': a reference runs offline; allowed: "
-                                f"'{PASSIVE}' or a law")
-        if ref is not None and ref != PASSIVE:
-            ref = _law(ref, f"{here}: relative_to", base)
-        out.append(Expectation(metric, low, high, ref))
-    return tuple(out)
+    return tuple(_expectation(table, f"{where}: expect {j}", base, metrics) for j, table in enumerate(raw, start=1))
+
+
+def _expectation(table: dict, here: str, base: Path, metrics: tuple[str, ...]) -> Expectation:
+    e = EXPECT.read(table, here, CampaignError)
+    metric, low, high, ref = e["metric"], e["min"], e["max"], e["relative_to"]
+    if metric not in metrics:
+        near = closest(metric, metrics)
+        hint = f"did you mean {near!r}?" if near else "a dotted path in summary.json's metrics, e.g. " \
+                                                      "peak_heave_m or corners.FL.peak_deflection_m"
+        raise CampaignError(f"{here}: metric = {metric!r}: unknown metric; {hint}")
+    if low is None and high is None:
+        raise CampaignError(f"{here}: metric {metric!r} needs min or max (or both)")
+    if low is not None and high is not None and low > high:
+        raise CampaignError(f"{here}: min = {low:g} is above max = {high:g}")
+    if ref == EXTERNAL:
+        raise CampaignError(f"{here}: relative_to = 'external': a reference runs offline; allowed: "
+                            f"'{PASSIVE}' or a law")
+    if ref is not None and ref != PASSIVE:
+        ref = _law(ref, f"{here}: relative_to", base)
+    return Expectation(metric, low, high, ref)
 
 
 def _case_law(law: str | None, mode: str, where: str, base: Path) -> str:

@@ -92,9 +92,8 @@ def write_report(campaign, results, path: Path, wall_s: float) -> None:
         if r.status == "not run":
             continue
         body += ["", f"## {i}. {r.case.name}: {WORDS[r.status]}", "", _settings(r.case) + f"; {campaign.mode}.", ""]
-        verdicts = [f"{name}: {line}" for name, line in r.verdicts.items()]
-        if verdicts:
-            body += ["Runs: " + "; ".join(verdicts) + ".", ""]
+        if r.verdicts:
+            body += ["Runs: " + "; ".join(f"{name}: {line}" for name, line in r.verdicts.items()) + ".", ""]
         if r.error:
             body += [f"**{r.error}**", ""]
         if r.checks:
