@@ -30,6 +30,7 @@ from mr_hil.controller.config import load_calibration
 from mr_hil.controller.fuzzy import build_skfuzzy_system, surface_table
 from mr_hil.controller.laws import make_law
 from mr_hil.controller.runtime import ECU
+from mr_hil.dbc import BODY, COMMANDS
 from mr_hil.dbc.contract import Contract
 from mr_hil.offline.closed_loop import run_law
 from mr_hil.plant.params import load_parameters
@@ -43,12 +44,6 @@ from mr_hil.recording.rerun_log import ControllerLog
 ROOT = Path(__file__).resolve().parent.parent
 
 
-def _free_ports():
-    while True:
-        yield free_port()
-
-
-PORTS = _free_ports()  # a free port for each bench run
 ENV = dict(os.environ, CI="true", PYTHONUNBUFFERED="1")
 
 
@@ -217,7 +212,7 @@ def start(*args):
 
 
 def pair(out: Path, rate: float, plant_args, controller_args=()):
-    port = next(PORTS)
+    port = free_port()  # a free port for each bench run
     ctrl = start("mr_hil.cli.controller", "--bus", "virtual", "--port", port, "--rate", rate, "--once", "--out", out,
                  "--bus-load-limit", 75, "--quiet", *controller_args)
     plant = start("mr_hil.cli.plant_emulator", "--bus", "virtual", "--port", port, "--out", out, "--quiet",
@@ -272,7 +267,7 @@ def controller_1khz(quick: bool, tmp: Path):
 
 def echo_round_trip(n: int) -> np.ndarray:
     """The baseline: a bare python-can echo (one frame out, one back) on the same virtual bus."""
-    port = next(PORTS)
+    port = free_port()
     code = ("import can\nb=can.Bus(interface='udp_multicast',channel='239.74.163.2',port=%d,hop_limit=0,fd=False)\n"
             "while True:\n m=b.recv()\n if m.arbitration_id==0x7F0: b.send(can.Message(arbitration_id=0x7F1,data=m.data,"
             "is_extended_id=False))\n elif m.arbitration_id==0x7FF: break\nb.shutdown()\n" % port)
@@ -315,18 +310,17 @@ def lockstep(quick: bool, tmp: Path):
 
 
 # 7 -----------------------------------------------------------------------------------------
+def _inside(s) -> float:
+    """A value inside the signal's range, whole where its scale is 1."""
+    v = (s.minimum + s.maximum) / 3 if s.minimum is not None else 0.0
+    return round(v) if s.scale == 1 else v
+
+
 def codec(quick: bool):
     contract = Contract()
     db = contract.db
-    per_tick = [f"BodySensor_{c}" for c in ("FL", "FR", "RL", "RR")] + [f"DamperCmd_{c}" for c in ("FL", "FR", "RL", "RR")]
-    per_tick += ["PlantStatus", "ControllerStatus", "SuspensionDeflection", "RunInfo"]
-    values = {}
-    for name in per_tick:
-        codec_ = contract[name]
-        values[name] = {s.name: (s.minimum + s.maximum) / 3 if s.minimum is not None else 0.0
-                        for s in codec_.data_signals}
-        values[name].update({k: round(v) for k, v in values[name].items()
-                             if codec_.signals[k].scale == 1})
+    per_tick = [*BODY, *COMMANDS, "PlantStatus", "ControllerStatus", "SuspensionDeflection", "RunInfo"]
+    values = {name: {s.name: _inside(s) for s in contract[name].data_signals} for name in per_tick}
     packer, parser = Packer(contract), Parser(contract)
 
     def ours():
@@ -371,8 +365,8 @@ def rerun_cost(quick: bool):
     t = [0.0]
 
     def tick(with_log: bool):
-        for c in ("FL", "FR", "RL", "RR"):
-            frame_id, data = packer.pack(f"BodySensor_{c}", body)
+        for name in BODY:
+            frame_id, data = packer.pack(name, body)
             bus.frames.append(can.Message(arbitration_id=frame_id, data=data, is_extended_id=False))
         ecu.read(t[0])
         ecu.update(t[0])
@@ -394,9 +388,7 @@ CASES = [("fuzzy", fuzzy), ("integrator", integrator), ("offline", offline_loop)
 
 
 def fmt(v):
-    if v is None:
-        return "-"
-    return f"{v:.3g}" if abs(v) < 1000 else f"{v:,.0f}"
+    return "-" if v is None else f"{v:.3g}" if abs(v) < 1000 else f"{v:,.0f}"
 
 
 def main(argv=None) -> int:

@@ -24,6 +24,7 @@ import subprocess
 import sys
 import tempfile
 import time
+from collections import Counter
 from pathlib import Path
 
 import pyarrow.parquet as pq
@@ -83,13 +84,12 @@ def direct(path: Path, out: Path, threads: int = 1) -> dict:
     chunks = plan_chunks(sweep, sweep.scenarios, chunk_size(sweep))
     t0, cpu0 = time.perf_counter(), time.process_time()
     simulated = 0.0
-    profile: dict[str, float] = {}
+    profile: Counter = Counter()  # seconds by phase, summed over the chunks
     for c in chunks:
         result = run_chunk(c, threads=threads)
         store.write_part(result.ids, result.rows)
         simulated += sum(r["duration_s"] for r in result.rows)
-        for k, v in result.seconds.items():
-            profile[k] = profile.get(k, 0.0) + v
+        profile.update(result.seconds)
     seconds, cpu = time.perf_counter() - t0, time.process_time() - cpu0
     store.merge()
     return {"compute_s": seconds, "cpu_s": cpu, "simulated_s": simulated, "profile": profile}

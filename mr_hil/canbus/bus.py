@@ -75,15 +75,17 @@ def python_can_config() -> dict:
         raise BusError(f"python-can's configuration (~/.canrc or CAN_* variables) is invalid: {exc}") from None
 
 
-def _multicast_group(group: str, option: str) -> str:
+def _multicast_group(group: str, option: str, ipv4_only: bool = False) -> str:
+    """`group`, checked to be a multicast group (of IPv4 only: the virtual bus)."""
+    needs, kind = (("the virtual bus needs an IPv4", "an IPv4 multicast group (224.0.0.0/4)") if ipv4_only else
+                   ("a udp_multicast bus needs a", "a multicast group (IPv4 224.0.0.0/4 or IPv6 ff00::/8)"))
     try:
         address = ipaddress.ip_address(group)
     except ValueError:
-        raise BusError(f"{option} {group!r} is not an IP address; a udp_multicast bus needs a multicast group "
-                       f"such as {VIRTUAL_GROUP}") from None
-    if not address.is_multicast:
-        raise BusError(f"{option} {group} is not a multicast group (IPv4 224.0.0.0/4 or IPv6 ff00::/8), "
-                       f"e.g. {VIRTUAL_GROUP}")
+        raise BusError(f"{option} {group!r} is not an IP address; {needs} multicast group such as {VIRTUAL_GROUP}") \
+            from None
+    if not address.is_multicast or (ipv4_only and address.version != 4):
+        raise BusError(f"{option} {group} is not {kind}, e.g. {VIRTUAL_GROUP}")
     return group
 
 
@@ -120,14 +122,7 @@ def bus_config(options: BusOptions, bitrate: int | None = None) -> dict:
                            "CAN_INTERFACE, or use --bus virtual)")
         interface = VIRTUAL
     if interface == VIRTUAL:
-        group = options.channel or VIRTUAL_GROUP
-        try:
-            ipv4_multicast = ipaddress.ip_address(group).version == 4 and ipaddress.ip_address(group).is_multicast
-        except ValueError:
-            raise BusError(f"--channel {group!r} is not an IP address; the virtual bus needs an IPv4 multicast "
-                           f"group such as {VIRTUAL_GROUP}") from None
-        if not ipv4_multicast:
-            raise BusError(f"--channel {group} is not an IPv4 multicast group (224.0.0.0/4), e.g. {VIRTUAL_GROUP}")
+        group = _multicast_group(options.channel or VIRTUAL_GROUP, "--channel", ipv4_only=True)
         return {"interface": MULTICAST, "channel": group, "port": _check_port(options.port or VIRTUAL_PORT),
                 "hop_limit": hop_limit, "fd": False, "source": VIRTUAL}
     if interface not in can.VALID_INTERFACES:

@@ -51,9 +51,8 @@ class BusLoad:
 
     def table(self) -> str:
         lines = [f"{'message':<22}{'id':>7}{'dlc':>5}{'cycle ms':>10}{'bits':>6}{'kbit/s':>9}"]
-        for r in self.rows:
-            lines.append(f"{r.name:<22}{r.frame_id:>#7x}{r.dlc:>5}{r.cycle_time_s * 1e3:>10.3g}{r.bits:>6}"
-                         f"{r.bits_per_s / 1e3:>9.1f}")
+        lines += [f"{r.name:<22}{r.frame_id:>#7x}{r.dlc:>5}{r.cycle_time_s * 1e3:>10.3g}{r.bits:>6}"
+                  f"{r.bits_per_s / 1e3:>9.1f}" for r in self.rows]
         lines.append(f"total {self.bits_per_s / 1e3:.1f} kbit/s of {self.bitrate / 1e3:g} kbit/s = "
                      f"{100 * self.fraction:.1f} % (worst-case stuffing; limit {100 * BUS_LOAD_LIMIT:g} %)")
         return "\n".join(lines)
@@ -62,11 +61,9 @@ class BusLoad:
 def bus_load(contract: Contract, cycle_times_s: dict[str, float] | None = None) -> BusLoad:
     """Load at the DBC cycle times, except the messages whose cycle time `cycle_times_s` gives."""
     overrides = cycle_times_s or {}
-    rows = []
-    for c in sorted(contract.codecs.values(), key=lambda c: c.frame_id):
-        cycle = overrides.get(c.name, c.cycle_time_s)
-        rows.append(BusLoadRow(c.name, c.frame_id, c.length, cycle, frame_bits_worst_case(c.length, c.is_extended_id)))
-    return BusLoad(tuple(rows), contract.bitrate)
+    return BusLoad(tuple(BusLoadRow(c.name, c.frame_id, c.length, overrides.get(c.name, c.cycle_time_s),
+                                    frame_bits_worst_case(c.length, c.is_extended_id))
+                         for c in sorted(contract.codecs.values(), key=lambda c: c.frame_id)), contract.bitrate)
 
 
 def check_bus_load(load: BusLoad, limit: float = BUS_LOAD_LIMIT) -> None:

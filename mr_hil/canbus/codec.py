@@ -16,8 +16,9 @@ docs/contract.md states every rule; tests/canbus/test_contract_doc.py checks its
 from __future__ import annotations
 
 import math
-from collections import Counter, deque
+from collections import Counter, defaultdict, deque
 from dataclasses import dataclass
+from functools import partial
 from pathlib import Path
 
 import cantools
@@ -43,17 +44,13 @@ class FrameRejected(ValueError):
         self.reason = reason
 
 
-def _crc_table() -> list[int]:
-    table = []
-    for byte in range(256):
-        crc = byte
-        for _ in range(8):
-            crc = ((crc << 1) ^ 0x1D) & 0xFF if crc & 0x80 else (crc << 1) & 0xFF
-        table.append(crc)
-    return table
+def _crc_of_byte(crc: int) -> int:
+    for _ in range(8):
+        crc = ((crc << 1) ^ 0x1D) & 0xFF if crc & 0x80 else (crc << 1) & 0xFF
+    return crc
 
 
-_CRC_TABLE = _crc_table()
+_CRC_TABLE = [_crc_of_byte(byte) for byte in range(256)]
 COUNTER_MODULO = 15  # E2E Profile 1: the alive counter runs 0..14
 
 
@@ -93,6 +90,11 @@ class SignalCodec:
     @property
     def raw_range(self) -> tuple[int, int]:
         return (-(1 << (self.length - 1)), (1 << (self.length - 1)) - 1) if self.signed else (0, self.mask)
+
+    @property
+    def bounds(self) -> tuple[float, float]:
+        """The DBC range, an open side infinite."""
+        return (-math.inf if self.minimum is None else self.minimum, math.inf if self.maximum is None else self.maximum)
 
 
 class MessageCodec:
@@ -142,14 +144,11 @@ class MessageCodec:
         self.data_signals = tuple(s for n, s in signals.items() if n not in overhead)
         # The same layout as flat tuples for the per-frame paths (a loop over attributes of
         # dataclasses costs as much as the bit work): encode, decode and the range check.
-        inf = math.inf
-        self._encode_plan = tuple((s.name, s.start, s.mask, s.scale, s.offset,
-                                   -inf if s.minimum is None else s.minimum, inf if s.maximum is None else s.maximum,
-                                   *s.raw_range) for s in self.data_signals)
+        self._encode_plan = tuple((s.name, s.start, s.mask, s.scale, s.offset, *s.bounds, *s.raw_range)
+                                  for s in self.data_signals)
         self._decode_plan = tuple((n, s.start, s.mask, (1 << (s.length - 1)) if s.signed else 0, 1 << s.length,
                                    s.scale, s.offset) for n, s in signals.items())
-        self._range_plan = tuple((s.name, (-inf if s.minimum is None else s.minimum - 1e-9 * abs(s.scale)),
-                                  (inf if s.maximum is None else s.maximum + 1e-9 * abs(s.scale)))
+        self._range_plan = tuple((s.name, s.bounds[0] - 1e-9 * abs(s.scale), s.bounds[1] + 1e-9 * abs(s.scale))
                                  for s in self.data_signals)
         self._counter_shift = self.counter.start
 
@@ -270,16 +269,13 @@ class Packer:
         self._counters: dict[str, int] = {}
         self.sent: Counter = Counter()
 
-    def next_counter(self, name: str) -> int:
-        return (self._counters.get(name, -1) + 1) % self.contract[name].counter_modulo
-
     def last_counter(self, name: str) -> int | None:
         return self._counters.get(name)
 
     def pack(self, name: str, values: dict) -> tuple[int, bytes]:
         """(frame id, payload) of the next frame of `name`; the counter advances."""
         codec = self.contract[name]
-        counter = self.next_counter(name)
+        counter = (self._counters.get(name, -1) + 1) % codec.counter_modulo
         data = codec.encode(values, counter)
         if codec.secured:
             if self.authenticator is None:
@@ -321,7 +317,8 @@ class Parser:
         self.lost: Counter = Counter()  # by message: counter gaps not explained by rejected frames
         self._rejected_since: Counter = Counter()  # rejected frames of a message since its last good one
         self.ignored = 0  # contract frames not addressed to this receiver
-        self._steps: dict[str, deque] = {}  # per message: recent counter steps, weighted (see interleaved)
+        # per message: recent counter steps, weighted (see interleaved)
+        self._steps: dict[str, deque] = defaultdict(partial(deque, maxlen=INTERLEAVE_WINDOW))
         self._last_data: dict[str, bytes] = {}  # the latest accepted frame per message
         self.values: dict[str, dict] = {}  # latest accepted values per message
         self.received_at: dict[str, float] = {}  # when the latest accepted frame came (caller's clock)
@@ -342,12 +339,6 @@ class Parser:
         n = sum(steps)
         return n if n >= INTERLEAVE_LIMIT else 0
 
-    def _step(self, name: str, weight: int) -> None:
-        steps = self._steps.get(name)
-        if steps is None:
-            steps = self._steps[name] = deque(maxlen=INTERLEAVE_WINDOW)
-        steps.append(weight)
-
     def age(self, name: str, now: float) -> float:
         """Seconds since the latest accepted frame of `name` (infinite if none came)."""
         return now - self.received_at.get(name, -math.inf)
@@ -356,11 +347,9 @@ class Parser:
         """A frame of `name` came within `cycles` of its cycle times (the DBC's GenMsgCycleTime)."""
         return self.age(name, now) <= cycles * self.contract[name].cycle_time_s + 1e-9
 
-    def reset(self, name: str | None = None) -> None:
-        if name is None:
-            self._last_counter.clear()
-        else:
-            self._last_counter.pop(name, None)
+    def reset(self, name: str) -> None:
+        """The next frame of `name` syncs its counter."""
+        self._last_counter.pop(name, None)
 
     def check(self, frame_id: int, data: bytes | bytearray) -> tuple[str, dict]:
         """(message name, physical values) or FrameRejected; updates the counters."""
@@ -386,10 +375,10 @@ class Parser:
         if last is not None:
             step = (counter - last) % codec.counter_modulo
             if step:
-                self._step(codec.name, int(step != 1))
-            elif bytes(data) != self._last_data.get(codec.name):  # the same counter, other contents
-                self._step(codec.name, 2)
-            if step == 0:
+                self._steps[codec.name].append(int(step != 1))
+            else:
+                if bytes(data) != self._last_data.get(codec.name):  # the same counter, other contents
+                    self._steps[codec.name].append(2)
                 raise FrameRejected("counter", f"{codec.name}: alive counter {counter} repeated")
             # frames rejected in between used counter values too: they were received, not lost
             self.lost[codec.name] += max(0, step - 1 - self._rejected_since[codec.name])

@@ -18,8 +18,6 @@ from .codec import INTERLEAVE_WINDOW, Contract, Packer, Parser
 
 ECHO_WINDOW = 64  # own frames per id awaiting their echo (a multicast bus returns them in order)
 
-
-
 # A BLF log compresses its frames a container at a time, on the thread that logs: python-can's
 # default (128 KiB at zlib level 6) took 3 ms at a time in the ECU's loop, longer than a tick
 # (overruns every 650 ms). 16 KiB at level 1: about 0.2 ms every 80 ms, files about 20 % larger.
@@ -54,7 +52,6 @@ class BusPort:
         self.echoes = 0  # own frames that came back
         self.foreign = 0  # ids outside the contract (other nodes' traffic, a flood)
         self.impostors: Counter = Counter()  # frames with this node's ids that it did not send, by message
-        self.received = 0
 
     # -- out --------------------------------------------------------------------------------
     def send(self, name: str, values: dict) -> int:
@@ -95,15 +92,14 @@ class BusPort:
         if frame_id not in self.known_ids:
             self.foreign += 1
             return False
-        if frame_id in self.own_ids:
-            if not self._is_echo(frame_id, bytes(msg.data)):
-                self.impostors[self.own_ids[frame_id]] += 1
-                if self.can_log is not None:
-                    self.can_log(msg)
+        own = frame_id in self.own_ids
+        if own and self._is_echo(frame_id, bytes(msg.data)):
             return False
-        self.received += 1
         if self.can_log is not None:
             self.can_log(msg)
+        if own:
+            self.impostors[self.own_ids[frame_id]] += 1
+            return False
         parsed = self.parser.parse(frame_id, bytes(msg.data), now)
         return parsed is not None and until is not None and until(*parsed)
 

@@ -67,6 +67,5 @@ class Contract(CanContract):
             rows = [(BODY[i], s) for s in SENSOR_SIGNALS] + [(COMMANDS[i], COMMAND_SIGNAL)]
             for row, (message, signal) in enumerate(rows):
                 s = self[message].signals[signal]
-                q[i, row] = (-np.inf if s.minimum is None else s.minimum, np.inf if s.maximum is None else s.maximum,
-                             s.scale, s.offset, *s.raw_range)
+                q[i, row] = (*s.bounds, s.scale, s.offset, *s.raw_range)
         return q

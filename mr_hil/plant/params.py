@@ -9,7 +9,8 @@ campaigns and sweeps go through the same checks.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field, fields
+import dataclasses
+from dataclasses import dataclass, field
 from importlib import resources
 from pathlib import Path
 
@@ -45,10 +46,6 @@ class LuGre:
     def viscous_n_s_per_m(self, voltage_v):
         """Steady-sliding viscous slope sigma_2 + sigma_b v."""
         return self.sigma_2 + self.sigma_b * np.asarray(voltage_v)
-
-    def voltage_for_viscous(self, c_n_s_per_m: float) -> float:
-        """Voltage whose viscous slope equals c (the passive-equal voltage)."""
-        return (c_n_s_per_m - self.sigma_2) / self.sigma_b
 
 
 @dataclass(frozen=True)
@@ -92,12 +89,10 @@ class CarParameters:
 
     def passive_equal_voltage_v(self) -> float:
         """Voltage whose LuGre viscous slope equals the mean passive damping (about 0.76 V)."""
-        return self.lugre.voltage_for_viscous(float(np.mean(self.passive_damping_n_s_per_m)))
+        return (float(np.mean(self.passive_damping_n_s_per_m)) - self.lugre.sigma_2) / self.lugre.sigma_b
 
     def replace(self, **changes) -> "CarParameters":
-        values = {f.name: getattr(self, f.name) for f in fields(self)}
-        values.update(changes)
-        return CarParameters(**values)
+        return dataclasses.replace(self, **changes)
 
 
 POSITIVE = Number(0.0, strict=True, what="positive")

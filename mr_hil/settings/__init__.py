@@ -21,8 +21,6 @@ if sys.version_info >= (3, 11):
 else:  # pragma: no cover - Python 3.10
     import tomli as tomllib
 
-TOMLDecodeError = tomllib.TOMLDecodeError
-
 
 class Invalid(ValueError):
     """A value or name a schema refuses; the message names where and what is allowed."""
@@ -31,8 +29,7 @@ class Invalid(ValueError):
 def read_text(path, where: str, error: type[Exception], what: str = "settings file") -> str:
     """The text of the file at `path`; `error(message)` naming `where` when it is missing or not text."""
     try:
-        return Path(str(path)).read_text(encoding="utf-8") if not hasattr(path, "read_text") else \
-            path.read_text(encoding="utf-8")
+        return (path if hasattr(path, "read_text") else Path(str(path))).read_text(encoding="utf-8")
     except FileNotFoundError:
         raise error(f"{where}: no such {what}") from None
     except IsADirectoryError:
