@@ -150,9 +150,8 @@ def describe(options: BusOptions) -> str:
     if cfg["interface"] == MULTICAST:
         reach = "host-local" if cfg["hop_limit"] == 0 else "LEAVES THIS HOST"
         group = cfg.get("channel") or "python-can's default group"
-        name = "virtual bus (udp_multicast" if cfg["source"] == VIRTUAL else "udp_multicast bus ("
-        sep = " " if cfg["source"] == VIRTUAL else ""
-        return f"{name}{sep}{group}:{cfg.get('port', VIRTUAL_PORT)}, hop limit {cfg['hop_limit']}, {reach}){where}"
+        name = "virtual bus (udp_multicast " if cfg["source"] == VIRTUAL else "udp_multicast bus ("
+        return f"{name}{group}:{cfg.get('port', VIRTUAL_PORT)}, hop limit {cfg['hop_limit']}, {reach}){where}"
     return f"{cfg['interface']} {cfg.get('channel') or ''}".strip() + where
 
 

@@ -125,15 +125,13 @@ def load_parameters(path: str | Path | None = None, overrides: dict | None = Non
     v = SCHEMA.read(data, where, overrides, ParameterError)
     body, geometry, corners, lugre, vehicle = (v[s] for s in ("body", "geometry", "corners", "lugre", "vehicle"))
     return CarParameters(
-        body_mass_kg=body["mass_kg"],
-        pitch_inertia_kg_m2=body["pitch_inertia_kg_m2"],
+        body_mass_kg=body["mass_kg"], pitch_inertia_kg_m2=body["pitch_inertia_kg_m2"],
         roll_inertia_kg_m2=body["roll_inertia_kg_m2"],
-        **{k: geometry[k] for k in ("a_m", "b_m", "c_m", "d_m")},
+        **geometry,  # the [geometry] and [vehicle] keys are the field names
         **{k: np.array(corners[k]) for k in corners},
         lugre=LuGre(sigma_a=lugre["sigma_a_n_per_m"], sigma_0=lugre["sigma_0_n_per_m_v"],
                     sigma_1=lugre["sigma_1_n_s_per_m"], sigma_2=lugre["sigma_2_n_s_per_m"],
                     sigma_b=lugre["sigma_b_n_s_per_m_v"], a0=lugre["a0_per_m"], voltage_max_v=lugre["voltage_max_v"]),
-        speed_kmh=vehicle["speed_kmh"],
-        gravity_m_per_s2=vehicle["gravity_m_per_s2"],
+        **vehicle,
         source=where + (f" with overrides {dict(overrides)}" if overrides else ""),
     )

@@ -43,7 +43,9 @@ class Sections:
         try:
             self._check_names(data, where)
             over = self._override_tables(overrides)
-            self._check_sections_present(data, over, where)
+            for section, keys in self.sections.items():  # a section with a required key: in the file or the overrides
+                if section not in data and section not in over and any(k.default is REQUIRED for k in keys.values()):
+                    raise Invalid(f"{where}: missing section [{section}]")
             return {section: {key: self._value(data, over, where, section, key) for key in keys}
                     for section, keys in self.sections.items()}
         except Invalid as exc:
@@ -83,13 +85,6 @@ class Sections:
                 raise Invalid(f"{self.overrides_of} override '{name}': unknown key; {hint}")
             tables.setdefault(section, {})[key] = value
         return tables
-
-    def _check_sections_present(self, data: dict, over: dict, where: str) -> None:
-        """A section with a required key is in the file or the overrides."""
-        for section, keys in self.sections.items():
-            required = any(k.default is REQUIRED for k in keys.values())
-            if required and section not in data and section not in over:
-                raise Invalid(f"{where}: missing section [{section}]")
 
     def _value(self, data: dict, over: dict, where: str, section: str, key: str):
         spec = self.sections[section][key]
