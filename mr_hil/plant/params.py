@@ -9,7 +9,8 @@ campaigns and sweeps go through the same checks.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field, fields
+import dataclasses
+from dataclasses import dataclass, field
 from importlib import resources
 from pathlib import Path
 
@@ -45,10 +46,6 @@ class LuGre:
     def viscous_n_s_per_m(self, voltage_v):
         """Steady-sliding viscous slope sigma_2 + sigma_b v."""
         return self.sigma_2 + self.sigma_b * np.asarray(voltage_v)
-
-    def voltage_for_viscous(self, c_n_s_per_m: float) -> float:
-        """Voltage whose viscous slope equals c (the passive-equal voltage)."""
-        return (c_n_s_per_m - self.sigma_2) / self.sigma_b
 
 
 @dataclass(frozen=True)
@@ -92,12 +89,10 @@ class CarParameters:
 
     def passive_equal_voltage_v(self) -> float:
         """Voltage whose LuGre viscous slope equals the mean passive damping (about 0.76 V)."""
-        return self.lugre.voltage_for_viscous(float(np.mean(self.passive_damping_n_s_per_m)))
+        return (float(np.mean(self.passive_damping_n_s_per_m)) - self.lugre.sigma_2) / self.lugre.sigma_b
 
     def replace(self, **changes) -> "CarParameters":
-        values = {f.name: getattr(self, f.name) for f in fields(self)}
-        values.update(changes)
-        return CarParameters(**values)
+        return dataclasses.replace(self, **changes)
 
 
 POSITIVE = Number(0.0, strict=True, what="positive")
@@ -130,15 +125,13 @@ def load_parameters(path: str | Path | None = None, overrides: dict | None = Non
     v = SCHEMA.read(data, where, overrides, ParameterError)
     body, geometry, corners, lugre, vehicle = (v[s] for s in ("body", "geometry", "corners", "lugre", "vehicle"))
     return CarParameters(
-        body_mass_kg=body["mass_kg"],
-        pitch_inertia_kg_m2=body["pitch_inertia_kg_m2"],
+        body_mass_kg=body["mass_kg"], pitch_inertia_kg_m2=body["pitch_inertia_kg_m2"],
         roll_inertia_kg_m2=body["roll_inertia_kg_m2"],
-        **{k: geometry[k] for k in ("a_m", "b_m", "c_m", "d_m")},
+        **geometry,  # the [geometry] and [vehicle] keys are the field names
         **{k: np.array(corners[k]) for k in corners},
         lugre=LuGre(sigma_a=lugre["sigma_a_n_per_m"], sigma_0=lugre["sigma_0_n_per_m_v"],
                     sigma_1=lugre["sigma_1_n_s_per_m"], sigma_2=lugre["sigma_2_n_s_per_m"],
                     sigma_b=lugre["sigma_b_n_s_per_m_v"], a0=lugre["a0_per_m"], voltage_max_v=lugre["voltage_max_v"]),
-        speed_kmh=vehicle["speed_kmh"],
-        gravity_m_per_s2=vehicle["gravity_m_per_s2"],
+        **vehicle,
         source=where + (f" with overrides {dict(overrides)}" if overrides else ""),
     )
