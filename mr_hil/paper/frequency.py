@@ -22,6 +22,7 @@ DEFAULT_AMPLITUDE_M = 0.01
 DEFAULT_FREQUENCIES_HZ = tuple(np.round(np.logspace(np.log10(0.5), np.log10(20), 17), 3))
 SETTLE_S = 3.0  # transient dropped (body modes decay well within it)
 MIN_WINDOW_S, MIN_CYCLES = 2.0, 5
+OUTPUTS = {"heave_m_per_m": 4, "pitch_rad_per_m": 5, "roll_rad_per_m": 6}  # gain -> its row of the kernel's q
 
 
 def dwell_road(frequency_hz: float, amplitude_m: float, duration_s: float, speed_mps: float) -> Road:
@@ -34,8 +35,7 @@ def dwell_road(frequency_hz: float, amplitude_m: float, duration_s: float, speed
 
 def window(frequency_hz: float) -> float:
     """Whole periods, at least MIN_CYCLES and MIN_WINDOW_S."""
-    cycles = max(MIN_CYCLES, math.ceil(MIN_WINDOW_S * frequency_hz))
-    return cycles / frequency_hz
+    return max(MIN_CYCLES, math.ceil(MIN_WINDOW_S * frequency_hz)) / frequency_hz
 
 
 def sine_dwell(params: CarParameters, law: str | None, cal: Calibration | None = None, *,
@@ -50,10 +50,7 @@ def sine_dwell(params: CarParameters, law: str | None, cal: Calibration | None =
         run = simulate(params, roads, damper="passive", duration_s=duration)
     else:
         run, _ = run_law(params, roads, law, cal, rate_hz=rate_hz, duration_s=duration)
-    out = {"frequency_hz": freqs, "heave_m_per_m": [], "pitch_rad_per_m": [], "roll_rad_per_m": []}
-    for b, f in enumerate(freqs):
-        sel = run.t >= run.t[-1] - window(f) - 1e-9
-        rms_in = np.sqrt(np.mean(run.zr[sel, b, 0] ** 2))
-        for key, dof in (("heave_m_per_m", 4), ("pitch_rad_per_m", 5), ("roll_rad_per_m", 6)):
-            out[key].append(np.sqrt(np.mean(run.q[sel, b, dof] ** 2)) / rms_in)
-    return {k: np.asarray(v) for k, v in out.items()}
+    sel = [run.t >= run.t[-1] - window(f) - 1e-9 for f in freqs]  # whole periods at the end, per frequency
+    rms_in = [np.sqrt(np.mean(run.zr[s, b, 0] ** 2)) for b, s in enumerate(sel)]
+    return {"frequency_hz": freqs, **{key: np.asarray([np.sqrt(np.mean(run.q[s, b, dof] ** 2)) / rms_in[b]
+                                                       for b, s in enumerate(sel)]) for key, dof in OUTPUTS.items()}}

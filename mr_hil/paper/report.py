@@ -27,11 +27,12 @@ from mr_hil.plant.params import load_parameters
 from mr_hil.plant.roads import make_road
 from mr_hil.plant.simulate import simulate
 
-from .frequency import DEFAULT_AMPLITUDE_M, sine_dwell
+from .frequency import DEFAULT_AMPLITUDE_M, OUTPUTS, sine_dwell
 from .tuning import SearchHooks, Tuner, calibration_with
 
 ROADS = ("bump1", "bump2")
 REFERENCE_LAWS = ("passive-mr", "skyhook", "skyhook-onoff", "groundhook", "sh-add")
+FREQUENCY_LAWS = ("skyhook", "groundhook", "sh-add")  # the reference laws in the frequency response
 TABLE_METRICS = [
     ("peak_heave_m", "peak heave [mm]", 1e3),
     ("rms_heave_m", "RMS heave [mm]", 1e3),
@@ -69,16 +70,19 @@ def pct(value, base):
     return 100.0 * (value - base) / base
 
 
+def variants(cal, tuned_cal, references, extra_laws) -> list[tuple]:
+    """(label, law, calibration): PID and fuzzy with the paper's and the tuned gains, then `references` and
+    the plug-in laws `extra_laws`."""
+    return [("pid", "pid", cal), ("fuzzy", "fuzzy", cal), ("pid (tuned)", "pid", tuned_cal),
+            ("fuzzy (tuned)", "fuzzy", tuned_cal)] + [(law, law, cal) for law in (*references, *extra_laws)]
+
+
 def run_variants(params, cal, tuned_cal, rate_hz, progress, extra_laws=()):
     """Runs per variant label: (RunResult over ROADS, description); extra_laws: plug-in law specs."""
     roads = [make_road(r, speed_kmh=params.speed_kmh, wheelbase_m=params.wheelbase_m) for r in ROADS]
-    runs = {}
     progress("passive car on " + ", ".join(ROADS))
-    runs["passive"] = (simulate(params, roads, damper="passive"), {"name": "passive", "damping_n_s_per_m": 1250})
-    plan = [("pid", "pid", cal), ("fuzzy", "fuzzy", cal), ("pid (tuned)", "pid", tuned_cal),
-            ("fuzzy (tuned)", "fuzzy", tuned_cal)] + [(name, name, cal) for name in REFERENCE_LAWS]
-    plan += [(spec, spec, cal) for spec in extra_laws]
-    for label, law, c in plan:
+    runs = {"passive": (simulate(params, roads, damper="passive"), {"name": "passive", "damping_n_s_per_m": 1250})}
+    for label, law, c in variants(cal, tuned_cal, REFERENCE_LAWS, extra_laws):
         progress(f"{label} on " + ", ".join(ROADS))
         run, law_obj = run_law(params, roads, law, c, rate_hz=rate_hz)
         runs[label] = (run, law_obj.describe())
@@ -144,8 +148,8 @@ def plot_time(runs, out: Path) -> list[str]:
         for label in shown:
             run = runs[label][0]
             color, ls = STYLE[label]
-            for ax, dof, scale in zip(axes, (4, 5, 6), (1e3, 1e3, 1e3)):
-                ax.plot(run.t, run.q[:, b, dof] * scale, color=color, ls=ls, lw=1.2, label=label)
+            for ax, dof in zip(axes, OUTPUTS.values()):
+                ax.plot(run.t, run.q[:, b, dof] * 1e3, color=color, ls=ls, lw=1.2, label=label)
         for ax, name in zip(axes, ("heave x5 [mm]", "pitch x6 [mrad]", "roll x7 [mrad]")):
             ax.set_ylabel(name)
             ax.grid(alpha=0.3)
@@ -177,11 +181,8 @@ def plot_time(runs, out: Path) -> list[str]:
 
 
 def frequency_response(params, cal, tuned_cal, rate_hz, progress, extra_laws=()):
-    variants = [("passive", None, None), ("pid", "pid", cal), ("fuzzy", "fuzzy", cal), ("pid (tuned)", "pid", tuned_cal),
-                ("fuzzy (tuned)", "fuzzy", tuned_cal), ("skyhook", "skyhook", cal), ("groundhook", "groundhook", cal),
-                ("sh-add", "sh-add", cal)] + [(spec, spec, cal) for spec in extra_laws]
     results = {}
-    for label, law, c in variants:
+    for label, law, c in [("passive", None, None), *variants(cal, tuned_cal, FREQUENCY_LAWS, extra_laws)]:
         progress(f"sine dwell, {label}")
         results[label] = sine_dwell(params, law, c, rate_hz=rate_hz)
     return results
@@ -194,12 +195,12 @@ def write_frequency(results, out: Path) -> str:
     freqs = results[labels[0]]["frequency_hz"]
     with open(out / "frequency_response.csv", "w", newline="") as fh:
         w = csv.writer(fh)
-        w.writerow(["frequency_hz"] + [f"{lab} {k}" for lab in labels for k in ("heave_m_per_m", "pitch_rad_per_m", "roll_rad_per_m")])
+        w.writerow(["frequency_hz"] + [f"{lab} {k}" for lab in labels for k in OUTPUTS])
         for i, f in enumerate(freqs):
-            w.writerow([f] + [f"{results[lab][k][i]:.5g}" for lab in labels for k in ("heave_m_per_m", "pitch_rad_per_m", "roll_rad_per_m")])
+            w.writerow([f] + [f"{results[lab][k][i]:.5g}" for lab in labels for k in OUTPUTS])
     md = ["| f [Hz] | " + " | ".join(labels) + " |", "|---|" + "---|" * len(labels)]
-    for i, f in enumerate(freqs):
-        md.append(f"| {f:g} | " + " | ".join(f"{results[lab]['heave_m_per_m'][i]:.3f}" for lab in labels) + " |")
+    md += [f"| {f:g} | " + " | ".join(f"{results[lab]['heave_m_per_m'][i]:.3f}" for lab in labels) + " |"
+           for i, f in enumerate(freqs)]
     (out / "frequency_response.md").write_text(
         f"Heave gain RMS(x5)/RMS(z_r) [m/m], all four wheels in phase, amplitude {DEFAULT_AMPLITUDE_M} m.\n\n"
         + "\n".join(md) + "\n", encoding="utf-8")
@@ -207,7 +208,7 @@ def write_frequency(results, out: Path) -> str:
     colors = matplotlib.rcParams["axes.prop_cycle"].by_key()["color"]
     for j, lab in enumerate(labels):
         color, ls = STYLE.get(lab, (colors[j % len(colors)], ":"))
-        for ax, key in zip(axes, ("heave_m_per_m", "pitch_rad_per_m", "roll_rad_per_m")):
+        for ax, key in zip(axes, OUTPUTS):
             ax.loglog(freqs, results[lab][key], color=color, ls=ls, marker=".", label=lab)
     for ax, name in zip(axes, ("heave [m/m]", "pitch [rad/m]", "roll [rad/m]")):
         ax.set_ylabel(name)
@@ -224,24 +225,18 @@ def headline(rows) -> dict:
     out = {}
     for road in ROADS:
         peak = {r["variant"]: r["peak_heave_m"] for r in rows if r["road"] == road}
-        out[road] = {
-            "peak_heave_mm": {k: round(v * 1e3, 3) for k, v in peak.items()},
-            "paper_gains": {"pid_vs_passive_pct": pct(peak["pid"], peak["passive"]),
-                            "fuzzy_vs_passive_pct": pct(peak["fuzzy"], peak["passive"]),
-                            "fuzzy_vs_pid_pct": pct(peak["fuzzy"], peak["pid"])},
-            "tuned_gains": {"pid_vs_passive_pct": pct(peak["pid (tuned)"], peak["passive"]),
-                            "fuzzy_vs_passive_pct": pct(peak["fuzzy (tuned)"], peak["passive"]),
-                            "fuzzy_vs_pid_pct": pct(peak["fuzzy (tuned)"], peak["pid (tuned)"])},
-        }
+        out[road] = {"peak_heave_mm": {k: round(v * 1e3, 3) for k, v in peak.items()}}
+        for which, pid, fuzzy in (("paper_gains", "pid", "fuzzy"), ("tuned_gains", "pid (tuned)", "fuzzy (tuned)")):
+            out[road][which] = {"pid_vs_passive_pct": pct(peak[pid], peak["passive"]),
+                                "fuzzy_vs_passive_pct": pct(peak[fuzzy], peak["passive"]),
+                                "fuzzy_vs_pid_pct": pct(peak[fuzzy], peak[pid])}
     return out
 
 
 def load_inputs(options: ReportOptions):
     """The car and the calibration (with the plug-in laws' sections); ParameterError, CalibrationError
     or LawError where a file or a law is wrong."""
-    sections = {}
-    for spec in options.laws:
-        sections.update(calibration_sections(spec))
+    sections = {k: v for spec in options.laws for k, v in calibration_sections(spec).items()}
     return load_parameters(options.params_file), load_calibration(options.calibration_file, extra=sections)
 
 

@@ -25,7 +25,7 @@ import itertools
 import re
 import time
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
@@ -58,6 +58,8 @@ SEARCH = {
     },
 }
 GAIN_LABELS = {"pid_p": "P", "pid_i": "I", "pid_d": "D", "fuzzy_ke": "Ke", "fuzzy_kde": "Kde", "fuzzy_kf": "Kf"}
+# a gain's key in its section of controller.toml
+TOML_KEYS = {"P": "p_v_per_m", "I": "i_v_per_m_s", "D": "d_v_s_per_m", "Ke": "ke_per_m", "Kde": "kde_s_per_m", "Kf": "kf_v"}
 REFINE_FACTORS = (0.6, 0.8, 1.0, 1.25, 1.6)
 BATCH = 64  # scenarios (candidate x road) per batch run: bounds the memory of the recorded histories
 
@@ -114,10 +116,6 @@ class TuneResult:
                 "paper_gains_cost": self.paper_cost, "evaluations": self.evaluations, "seconds": self.seconds}
 
 
-def one_after_the_other(fn: Callable, batches: list) -> list:
-    return [fn(b) for b in batches]
-
-
 @dataclass(frozen=True)
 class SearchHooks:
     """Where the search says what it does, and how it runs a list of batches: map_batches(fn, batches)
@@ -125,7 +123,7 @@ class SearchHooks:
     client's map-and-gather distributes them)."""
 
     say: Callable[[str], None] = lambda message: None
-    map_batches: Callable[[Callable, list], list] = one_after_the_other
+    map_batches: Callable[[Callable, list], list] = lambda fn, batches: [fn(b) for b in batches]
 
 
 class Tuner:
@@ -142,7 +140,6 @@ class Tuner:
         if quantile is not None and not 0.0 < quantile <= 1.0:
             raise ValueError(f"quantile must be in (0, 1], got {quantile!r}")
         self.scenarios, self.quantile = scenarios, quantile
-        self.roads = [s.road for s in scenarios]
         self.progress, self.map_batches = hooks.say, hooks.map_batches
         self.ref_peak, self.ref_wk = self._passive()
         self.evaluations = 0
@@ -154,19 +151,23 @@ class Tuner:
     def _groups(self) -> dict:
         """Scenario indices by duration (a batch shares one duration)."""
         out: dict = {}
-        for i, s in enumerate(self.scenarios):
-            key = s.duration_s if s.duration_s is not None else s.road.default_duration_s
-            out.setdefault(key, []).append(i)
+        for i in range(len(self.scenarios)):
+            out.setdefault(self._duration(i), []).append(i)
         return out
+
+    def _duration(self, i: int):
+        s = self.scenarios[i]
+        return s.duration_s if s.duration_s is not None else s.road.default_duration_s
 
     def _passive(self) -> tuple[np.ndarray, np.ndarray]:
         peak, wk = np.empty(len(self.scenarios)), np.empty(len(self.scenarios))
         for idx in self._groups().values():
             for lo in range(0, len(idx), BATCH):
-                part = [self.scenarios[i] for i in idx[lo : lo + BATCH]]
+                rows = idx[lo : lo + BATCH]
+                part = [self.scenarios[i] for i in rows]
                 run = simulate([s.params for s in part], [s.road for s in part], damper="passive",
                                duration_s=part[0].duration_s, dt_s=self.dt_s, speed_kmh=[s.speed_kmh for s in part])
-                peak[idx[lo : lo + BATCH]], wk[idx[lo : lo + BATCH]] = comfort_terms(run)
+                peak[rows], wk[rows] = comfort_terms(run)
         return peak, wk
 
     def scenario_costs(self, law: str, candidates: list[dict[str, float]]) -> np.ndarray:
@@ -174,16 +175,11 @@ class Tuner:
         pairs = [(c, i) for c in range(len(candidates)) for idx in self._groups().values() for i in idx]
         batches, slots = [], []
         for lo in range(0, len(pairs), BATCH):
-            part = pairs[lo : lo + BATCH]
             # a batch never mixes durations: split where the group changes
-            cut = [0] + [k for k in range(1, len(part)) if self._duration(part[k][1]) != self._duration(part[k - 1][1])]
-            for a, b in zip(cut, cut[1:] + [len(part)]):
-                chunk = part[a:b]
-                batches.append(Batch(law, [TuneScenario(self.scenarios[i].params, self.scenarios[i].road,
-                                                        self.scenarios[i].speed_kmh,
-                                                        self.scenarios[i].cal.replace(**candidates[c]),
-                                                        self.scenarios[i].duration_s) for c, i in chunk],
-                                     self.rate_hz, self.dt_s))
+            for _, same in itertools.groupby(pairs[lo : lo + BATCH], key=lambda pair: self._duration(pair[1])):
+                chunk = list(same)
+                batches.append(Batch(law, [replace(self.scenarios[i], cal=self.scenarios[i].cal.replace(**candidates[c]))
+                                           for c, i in chunk], self.rate_hz, self.dt_s))
                 slots.append(chunk)
         J = np.empty((len(candidates), len(self.scenarios)))
         for chunk, (peak, wk) in zip(slots, self.map_batches(comfort_batch, batches)):
@@ -192,17 +188,11 @@ class Tuner:
         self.evaluations += len(candidates)
         return J
 
-    def _duration(self, i: int):
-        s = self.scenarios[i]
-        return s.duration_s if s.duration_s is not None else s.road.default_duration_s
-
-    def aggregate(self, J: np.ndarray) -> np.ndarray:
-        """The criterion over scenarios: the mean, or the chosen quantile."""
-        return J.mean(axis=1) if self.quantile is None else np.quantile(J, self.quantile, axis=1)
-
     def costs(self, law: str, candidates: list[dict[str, float]]) -> np.ndarray:
-        """J for each candidate (dict of calibration field -> value)."""
-        return self.aggregate(self.scenario_costs(law, candidates))
+        """J for each candidate (dict of calibration field -> value): the criterion over scenarios, the mean
+        or the chosen quantile."""
+        J = self.scenario_costs(law, candidates)
+        return J.mean(axis=1) if self.quantile is None else np.quantile(J, self.quantile, axis=1)
 
     def tune(self, law: str) -> TuneResult:
         if law not in SEARCH:
@@ -219,9 +209,8 @@ class Tuner:
         for round_no in (1, 2):
             axes = []
             for f, start in best_gains.items():
-                coarse = sorted(set(grid[f]))
                 if start == 0:  # refine a zero gain between 0 and the smallest nonzero grid value
-                    nonzero = [v for v in coarse if v > 0]
+                    nonzero = sorted(v for v in set(grid[f]) if v > 0)
                     axes.append([0.0] + ([nonzero[0] * k / 4 for k in (1, 2)] if nonzero else []))
                 else:
                     axes.append([start * k ** (1 / round_no) for k in REFINE_FACTORS])
@@ -243,7 +232,7 @@ def fields_of(gains: dict[str, float]) -> dict[str, float]:
 
 def sweep_scenarios(sweep, law: str) -> list[TuneScenario]:
     """Every road, seed, speed and car of a sweep under each of its calibrations (its laws unused)."""
-    tuned = {f"{law}.{key}" for key in ("p_v_per_m", "i_v_per_m_s", "d_v_s_per_m", "ke_per_m", "kde_s_per_m", "kf_v")}
+    tuned = {f"{law}.{key}" for key in TOML_KEYS.values()}
     clash = sorted(k for k in sweep.calibration if k in tuned)
     if clash:
         raise SweepError(f"{sweep.path}: [sweep.calibration] {', '.join(clash)}: the tuner chooses these gains; "
@@ -259,7 +248,6 @@ def calibration_with(cal: Calibration, result: TuneResult) -> Calibration:
 
 def write_calibration(source: Path, result: TuneResult, out: Path) -> None:
     """Copy a calibration file with the tuned gains written in (comments kept)."""
-    keys = {"P": "p_v_per_m", "I": "i_v_per_m_s", "D": "d_v_s_per_m", "Ke": "ke_per_m", "Kde": "kde_s_per_m", "Kf": "kf_v"}
     text = Path(source).read_text(encoding="utf-8")
     section = f"[{result.law}]"
     head, sep, rest = text.partition(section)
@@ -267,14 +255,11 @@ def write_calibration(source: Path, result: TuneResult, out: Path) -> None:
         raise ValueError(f"{source}: no {section} section")
     body, nxt, tail = rest.partition("\n[")
     for label, value in result.gains.items():
-        body, n = re.subn(rf"^{keys[label]}\s*=\s*[^#\n]*", f"{keys[label]} = {value:<14g}", body, flags=re.M)
+        key = TOML_KEYS[label]
+        body, n = re.subn(rf"^{key}\s*=\s*[^#\n]*", f"{key} = {value:<14g}", body, flags=re.M)
         if n != 1:
-            raise ValueError(f"{source}: {section} has no {keys[label]}")
+            raise ValueError(f"{source}: {section} has no {key}")
     out.write_text(head + sep + body + nxt + tail, encoding="utf-8")
-
-
-def gains_text(gains: dict[str, float]) -> str:
-    return " ".join(f"{k} {v:g}" for k, v in gains.items())
 
 
 def robust_comparison(law: str, paper: dict, bumps: Tuner, robust: Tuner, bump_result: TuneResult,
@@ -284,14 +269,13 @@ def robust_comparison(law: str, paper: dict, bumps: Tuner, robust: Tuner, bump_r
             f"tuned on the sweep ({robust.criterion})": fields_of(robust_result.gains)}
     on_bumps = bumps.costs(law, list(sets.values()))
     on_sweep = robust.costs(law, list(sets.values()))
-    labels = {f: GAIN_LABELS[f] for f in SEARCH[law]}
     width = max(len(k) for k in sets) + 2
     lines = [f"{law}: J (1 = passive, lower is better) of each gain set under both criteria",
              f"  {'':{width}}{'gains':<28}{'two bumps (mean)':>18}{f'sweep ({robust.criterion})':>18}"]
     for (name, gains), jb, js in zip(sets.items(), on_bumps, on_sweep):
-        text = " ".join(f"{labels[f]} {gains[f]:g}" for f in SEARCH[law])
+        text = " ".join(f"{GAIN_LABELS[f]} {gains[f]:g}" for f in SEARCH[law])
         lines.append(f"  {name:{width}}{text:<28}{jb:>18.4f}{js:>18.4f}")
-    change = ", ".join(f"{labels[f]} {sets['tuned on the two bumps'][f]:g} -> {v:g}"
+    change = ", ".join(f"{GAIN_LABELS[f]} {sets['tuned on the two bumps'][f]:g} -> {v:g}"
                        for f, v in fields_of(robust_result.gains).items())
     lines.append(f"  robust against two-bump gains: {change}; on the sweep J {on_sweep[1]:.4f} -> {on_sweep[2]:.4f} "
                  f"({100 * (on_sweep[2] / on_sweep[1] - 1):+.1f} %), on the two bumps J {on_bumps[1]:.4f} -> "
@@ -333,7 +317,7 @@ def tune_on_sweep(job: RobustTuning, engine: Engine, say: Callable[[str], None])
     robust_result = robust.tune(job.law)
     bumps = Tuner(job.params, job.cal, rate, hooks=spread)
     bump_result = bumps.tune(job.law)
-    print(f"{job.law}: robust gains {gains_text(robust_result.gains)}, J ({robust.criterion} over "
+    print(f"{job.law}: robust gains {' '.join(f'{k} {v:g}' for k, v in robust_result.gains.items())}, J ({robust.criterion} over "
           f"{len(scenarios)} scenarios) = {robust_result.cost:.4f} (paper gains {robust_result.paper_cost:.4f}; "
           f"{robust_result.evaluations} candidates in {robust_result.seconds:.1f} s)")
     print(robust_comparison(job.law, paper_gains(job.cal, job.law), bumps, robust, bump_result, robust_result))
