@@ -36,7 +36,6 @@ class ChunkResult:
     ids: list[str]
     rows: list[dict]  # per scenario: duration_s and the flattened metrics
     seconds: dict  # {roads,kernel,metrics}_s and _cpu_s: where the worker's time went, wall and CPU
-    worker_pid: int
 
 
 def chunk_size(sweep: Sweep, requested: int | None = None) -> int:
@@ -65,8 +64,8 @@ def plan_chunks(sweep: Sweep, scenarios: list[Scenario], size: int) -> list[Chun
     groups: dict[tuple, list[Scenario]] = {}
     for s in scenarios:
         groups.setdefault(_batch_key(sweep, s), []).append(s)
-    return [Chunk(sweep.law_specs.get(members[0].law, members[0].law), sweep.rate_hz, sweep.duration_s, sweep.dt_s, sweep.road_settings,
-                  members[i : i + size])
+    return [Chunk(sweep.law_specs.get(members[0].law, members[0].law), sweep.rate_hz, sweep.duration_s, sweep.dt_s,
+                  sweep.road_settings, members[i : i + size])
             for members in groups.values() for i in range(0, len(members), size)]
 
 
@@ -128,30 +127,29 @@ def run_batch(chunk: Chunk, roads: list):
         return simulate(params, roads, damper="passive", duration_s=chunk.duration_s, dt_s=chunk.dt_s,
                         speed_kmh=speeds)
     cal = stacked_calibration([s.calibration for s in chunk.scenarios])
-    law = make_law(chunk.law, cal, len(roads))
-    run, _ = run_law(params, roads, law, cal, rate_hz=chunk.rate_hz, duration_s=chunk.duration_s, dt_s=chunk.dt_s)
-    return run
+    return run_law(params, roads, make_law(chunk.law, cal, len(roads)), cal, rate_hz=chunk.rate_hz,
+                   duration_s=chunk.duration_s, dt_s=chunk.dt_s)[0]
 
 
 def run_chunk(chunk: Chunk, threads: int = 1) -> ChunkResult:
     """Rows of a chunk. threads: how many threads the batch kernels may use here (1 on a Dask
     worker: the workers are the parallelism)."""
     os.environ["MR_HIL_THREADS"] = str(threads)  # read by mr_hil.plant.simulate.worker_threads at each run
-    marks = [(time.perf_counter(), time.thread_time())]
-    roads = [road_of(s, chunk.road_settings) for s in chunk.scenarios]
-    marks.append((time.perf_counter(), time.thread_time()))
-    run = run_batch(chunk, roads)
-    marks.append((time.perf_counter(), time.thread_time()))
-    duration = float(run.t[-1])
     from mr_hil.plant.metrics import flat_metrics  # lazy, as run_batch's imports
 
-    rows = [{"duration_s": duration, **flat_metrics(run.metrics(b))} for b in range(len(roads))]
-    marks.append((time.perf_counter(), time.thread_time()))
+    mark = lambda: (time.perf_counter(), time.thread_time())  # wall time, this thread's CPU time
+    marks = [mark()]
+    roads = [road_of(s, chunk.road_settings) for s in chunk.scenarios]
+    marks.append(mark())
+    run = run_batch(chunk, roads)
+    marks.append(mark())
+    rows = [{"duration_s": float(run.t[-1]), **flat_metrics(run.metrics(b))} for b in range(len(roads))]
+    marks.append(mark())
     seconds = {}
     for phase, (start, end) in zip(("roads", "kernel", "metrics"), zip(marks, marks[1:])):
-        seconds[f"{phase}_s"] = end[0] - start[0]  # wall time
-        seconds[f"{phase}_cpu_s"] = end[1] - start[1]  # this thread's CPU time (what a busy machine leaves)
-    return ChunkResult([s.id for s in chunk.scenarios], rows, seconds, os.getpid())
+        seconds[f"{phase}_s"] = end[0] - start[0]
+        seconds[f"{phase}_cpu_s"] = end[1] - start[1]  # what a busy machine leaves to this thread
+    return ChunkResult([s.id for s in chunk.scenarios], rows, seconds)
 
 
 def warm_kernels() -> dict:

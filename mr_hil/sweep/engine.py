@@ -20,6 +20,7 @@ import signal
 import sys
 import threading
 import time
+from collections import Counter
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
@@ -147,10 +148,8 @@ class Engine:
             self.quiet()
         for closing in (self.client, self.cluster):
             if closing is not None:
-                try:
+                with contextlib.suppress(Exception):  # closing what is already half gone (a stop) is no error here
                     closing.close()
-                except Exception:  # noqa: BLE001 - closing what is already half gone (a stop) is no error here
-                    pass
 
     def quiet(self) -> None:
         """Before stopping a local cluster early (Ctrl-C, a failed chunk): no log of the shutdown."""
@@ -190,17 +189,14 @@ def run_sweep(job: Job, options: SweepOptions, progress, facts: dict) -> dict:
     t0 = time.perf_counter()
     with Engine(options.workers, options.scheduler, options.dashboard) as engine:
         facts["engine_start_s"] = time.perf_counter() - t0
-        facts["workers"] = len(engine.worker_addresses())
-        facts["scheduler"] = options.scheduler or "local cluster (127.0.0.1)"
+        facts.update(workers=len(engine.worker_addresses()), scheduler=options.scheduler or "local cluster (127.0.0.1)")
         t1 = time.perf_counter()
-        facts["warm"] = engine.warm()
-        facts["warm_s"] = time.perf_counter() - t1
+        facts.update(warm=engine.warm(), warm_s=time.perf_counter() - t1)  # in this order: warm_s after the warming
         progress.started = progress.clock()  # the rate and time left of the work itself
         t2 = time.perf_counter()
         futures = [engine.client.submit(run_chunk, c, pure=False) for c in chunks]
-        busy: dict[str, float] = {}
-        simulated = 0.0
-        store_s = 0.0
+        busy: Counter[str] = Counter()  # the chunks' seconds by phase, summed
+        simulated = store_s = 0.0
         cpu0 = cpu_seconds()
         try:
             chunk_of = {f.key: c for f, c in zip(futures, chunks)}
@@ -214,8 +210,7 @@ def run_sweep(job: Job, options: SweepOptions, progress, facts: dict) -> dict:
                 t = time.perf_counter()
                 job.store.write_part(result.ids, result.rows)
                 store_s += time.perf_counter() - t
-                for k, v in result.seconds.items():
-                    busy[k] = busy.get(k, 0.0) + v
+                busy.update(result.seconds)
                 simulated += sum(r["duration_s"] for r in result.rows)
                 elapsed = max(1e-9, progress.clock() - progress.started)
                 progress.advance(len(result.ids), f"{simulated / elapsed:,.0f}x real time")
@@ -241,19 +236,14 @@ def cpu_seconds() -> float:
     me = psutil.Process()
     total = sum(me.cpu_times()[:2])
     for child in me.children(recursive=True):
-        try:
+        with contextlib.suppress(psutil.Error):  # gone meanwhile
             total += sum(child.cpu_times()[:2])
-        except psutil.Error:  # gone meanwhile
-            pass
     return total
 
 
-def _stop_on_sigterm() -> None:
+def _raise_stopped(signum, frame):
     # Not node.life's SIGTERM -> KeyboardInterrupt: hil-sweep documents its own exit status for SIGTERM (143).
-    def handler(signum, frame):
-        raise Stopped(signum)
-
-    signal.signal(signal.SIGTERM, handler)
+    raise Stopped(signum)
 
 
 def plan(sweep: Sweep, options: SweepOptions, started: float, load_s: float) -> Job:
@@ -280,7 +270,7 @@ def run(job: Job, options: SweepOptions, progress, say: Say) -> int:
     shutil.copyfile(sweep.path, out / "sweep.toml")  # what produced these results
     facts: dict = {"load_s": job.load_s, "computed_now": 0}
     code, error = 0, None
-    _stop_on_sigterm()
+    signal.signal(signal.SIGTERM, _raise_stopped)
     try:
         if job.todo:
             facts.update(run_sweep(job, options, progress, facts))
@@ -299,15 +289,13 @@ def run(job: Job, options: SweepOptions, progress, say: Say) -> int:
 
 def grid_text(sweep: Sweep) -> list[str]:
     """The grid in words, for summary.md."""
-    grid = [f"{len(sweep.scenarios)} scenarios: laws {', '.join([PASSIVE] + [x for x in sweep.laws if x != PASSIVE])}; "
+    return [f"{len(sweep.scenarios)} scenarios: laws {', '.join([PASSIVE] + [x for x in sweep.laws if x != PASSIVE])}; "
             f"roads {', '.join(sweep.roads)}; seeds {sweep.seeds} (random roads); speeds "
             f"{sweep.speeds_kmh or 'of the parameter file'} km/h; duration "
             f"{f'{sweep.duration_s:g} s' if sweep.duration_s else 'the default of each road'}; "
-            f"controller at {sweep.rate_hz:g} Hz."]
-    grid += [f"Swept parameters: {', '.join(f'`{k}` {v}' for k, v in sweep.params.items())}."] if sweep.params else []
-    grid += [f"Swept calibration: {', '.join(f'`{k}` {v}' for k, v in sweep.calibration.items())}."] \
-        if sweep.calibration else []
-    return grid
+            f"controller at {sweep.rate_hz:g} Hz."] + \
+        [f"Swept {what}: {', '.join(f'`{k}` {v}' for k, v in swept.items())}."
+         for what, swept in (("parameters", sweep.params), ("calibration", sweep.calibration)) if swept]
 
 
 def write_summary(job: Job, table, figures: bool, say: Say) -> list[Path]:

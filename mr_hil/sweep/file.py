@@ -33,6 +33,7 @@ import hashlib
 import itertools
 import json
 import sys
+from collections import Counter
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 
@@ -100,7 +101,6 @@ class Scenario:
 class Sweep:
     name: str
     path: Path
-    text: str
     laws: list[str]
     roads: list[str]
     seeds: list[int]
@@ -125,10 +125,7 @@ class Sweep:
                 "sine_frequency_hz": self.sine_frequency_hz}
 
     def counts(self) -> dict[str, int]:
-        out: dict[str, int] = {}
-        for s in self.scenarios:
-            out[s.law] = out.get(s.law, 0) + 1
-        return out
+        return dict(Counter(s.law for s in self.scenarios))
 
 
 def _as_float(value):
@@ -180,11 +177,7 @@ def calibration_sections(specs) -> dict:
     """The calibration sections the sweep's plug-in laws declare (load_calibration's extra)."""
     from mr_hil.controller.laws import calibration_sections as sections  # lazy: the laws load numba
 
-    out: dict = {}
-    for spec in specs:
-        if spec != PASSIVE:
-            out.update(sections(spec))
-    return out
+    return {k: v for spec in specs if spec != PASSIVE for k, v in sections(spec).items()}
 
 
 def code_version() -> str:
@@ -221,14 +214,14 @@ def load_sweep(path: str | Path) -> Sweep:
     if not isinstance(data.get("sweep"), dict):
         raise SweepError(f"{path}: no [sweep] table")
     try:
-        sweep = _sweep(SWEEP.read(data["sweep"], f"{path}: [sweep]", SweepError), path, text)
+        sweep = _sweep(SWEEP.read(data["sweep"], f"{path}: [sweep]", SweepError), path)
     except Invalid as exc:
         raise SweepError(str(exc)) from None
     sweep.scenarios = _grid(sweep)
     return sweep
 
 
-def _sweep(v: dict, path: Path, text: str) -> Sweep:
+def _sweep(v: dict, path: Path) -> Sweep:
     """The Sweep of a checked [sweep] table `v` (its laws loaded, rate and plant step checked)."""
     from mr_hil.plant.simulate import control_every  # lazy: the plant's step loads numba (about 1 s)
 
@@ -244,11 +237,9 @@ def _sweep(v: dict, path: Path, text: str) -> Sweep:
         raise SweepError(f"{where} speeds_kmh: give the speed in speeds_kmh or in [sweep.params] "
                          f"'vehicle.speed_kmh', not both")
     files = {key: None if v[key] is None else path.parent / v[key] for key in ("params_file", "calibration_file")}
-    return Sweep(name=v["name"], path=path, text=text, laws=list(law_specs), roads=list(v["roads"]),
-                 seeds=list(v["seeds"]), speeds_kmh=v["speeds_kmh"], duration_s=v["duration_s"], rate_hz=v["rate_hz"],
-                 dt_s=v["dt_s"], sine_amplitude_m=v["sine_amplitude_m"], sine_frequency_hz=v["sine_frequency_hz"],
-                 params_file=files["params_file"], calibration_file=files["calibration_file"],
-                 params=swept["params"], calibration=swept["calibration"], scenarios=[], law_specs=law_specs)
+    same = ("name", "speeds_kmh", "duration_s", "rate_hz", "dt_s", "sine_amplitude_m", "sine_frequency_hz")
+    return Sweep(path=path, laws=list(law_specs), roads=list(v["roads"]), seeds=list(v["seeds"]), scenarios=[],
+                 law_specs=law_specs, **{k: v[k] for k in same}, **files, **swept)
 
 
 def _file_digest(p: Path | None) -> str | None:

@@ -33,9 +33,8 @@ SPREAD = (10, 90)  # percentiles shown as the spread
 
 def metric_values(table: pa.Table, key: str) -> np.ndarray:
     """One main metric per row (the worst of the four corners where it is per corner)."""
-    _, _, _, columns = MAIN_METRICS[key]
     values = np.column_stack([np.asarray(table.column(c).to_numpy(zero_copy_only=False), dtype=float)
-                              for c in columns])
+                              for c in MAIN_METRICS[key][3]])
     return np.max(values, axis=1)
 
 
@@ -80,17 +79,13 @@ def summary_markdown(sweep: Sweep, table: pa.Table, complete: bool, facts: list[
     keys = list(MAIN_METRICS)
     ratios = {k: against_passive(table, k) for k in keys}
     values = {k: metric_values(table, k) for k in keys}
+    header = "| law | n | " + " | ".join(f"{label}{f' ({unit})' if unit else ''} | vs passive"
+                                       for label, unit, _, _ in MAIN_METRICS.values()) + " |"
     for road in sweep.roads:
-        header = "| law | n | " + " | ".join(
-            f"{MAIN_METRICS[k][0]}{f' ({MAIN_METRICS[k][1]})' if MAIN_METRICS[k][1] else ''} | vs passive"
-            for k in keys) + " |"
         body = []
-        for r, law, mask in groups(table, [road], sweep.laws):
-            cells = []
-            for k in keys:
-                scale = MAIN_METRICS[k][2]
-                cells.append(_spread(values[k][mask] * scale, ".3g"))
-                cells.append("1" if law == PASSIVE else _spread(ratios[k][mask], ".3f"))
+        for _, law, mask in groups(table, [road], sweep.laws):
+            cells = [cell for k in keys for cell in (_spread(values[k][mask] * MAIN_METRICS[k][2], ".3g"),
+                                                     "1" if law == PASSIVE else _spread(ratios[k][mask], ".3f"))]
             body.append(f"| {law} | {int(mask.sum())} | " + " | ".join(cells) + " |")
         if body:
             lines += [f"## {road}", "", header, "|" + "---|" * (2 + 2 * len(keys)), *body, ""]

@@ -50,11 +50,11 @@ class Store:
         self.parts = self.dir / PARTS
         self.results = self.dir / RESULTS
         self.by_id = {s.id: s for s in sweep.scenarios}
-        self.swept = {**{f"params.{k}": _value_type(v) for k, v in sweep.params.items()},
-                      **{f"calibration.{k}": _value_type(v) for k, v in sweep.calibration.items()}}
+        self.swept = {f"{group}.{k}": _value_type(v) for group in ("params", "calibration")
+                      for k, v in getattr(sweep, group).items()}
 
     def has_results(self) -> bool:
-        return self.results.exists() or (self.parts.is_dir() and any(self.parts.glob("*.parquet")))
+        return bool(self._files())
 
     def _files(self) -> list[Path]:
         files = sorted(self.parts.glob("*.parquet")) if self.parts.is_dir() else []
@@ -62,37 +62,29 @@ class Store:
 
     def done_ids(self) -> set[str]:
         """Ids of the rows already on disk (of this sweep or not)."""
-        done: set[str] = set()
-        for path in self._files():
-            done.update(pq.read_table(path, columns=["scenario_id"]).column("scenario_id").to_pylist())
-        return done
+        return {sid for path in self._files()
+                for sid in pq.read_table(path, columns=["scenario_id"]).column("scenario_id").to_pylist()}
 
     def table(self, ids: list[str], rows: list[dict]) -> pa.Table:
         """Rows as a table: the scenario's inputs, then its duration and metrics."""
         scenarios = [self.by_id[i] for i in ids]
-        columns: dict[str, pa.Array] = {}
         inputs = {"scenario_id": ids, "plant_id": [s.plant_id for s in scenarios],
                   "law": [s.law for s in scenarios], "road": [s.road for s in scenarios],
                   "seed": [s.seed for s in scenarios], "speed_kmh": [s.speed_kmh for s in scenarios],
                   "duration_s": [r["duration_s"] for r in rows],
                   "rate_hz": [None if s.calibration is None else self.sweep.rate_hz for s in scenarios]}
-        for name, values in inputs.items():
-            columns[name] = pa.array(values, type=INPUT_TYPES[name])
+        columns = {name: pa.array(values, type=INPUT_TYPES[name]) for name, values in inputs.items()}
         for name, kind in self.swept.items():
-            group, _, key = name.partition(".")
-            values = [dict(s.params_values if group == "params" else s.calibration_values).get(key) for s in scenarios]
-            columns[name] = pa.array([_cast(v, kind) for v in values], type=kind)
-        for name in rows[0]:
-            if name != "duration_s":
-                columns[name] = pa.array([r[name] for r in rows], type=pa.float64())
-        return pa.table(columns)
+            group, _, key = name.partition(".")  # params_values or calibration_values of each scenario
+            columns[name] = pa.array([_cast(dict(getattr(s, f"{group}_values")).get(key), kind) for s in scenarios],
+                                     type=kind)
+        metrics = [name for name in rows[0] if name != "duration_s"]
+        return pa.table({**columns, **{name: pa.array([r[name] for r in rows], type=pa.float64()) for name in metrics}})
 
-    def write_part(self, ids: list[str], rows: list[dict]) -> Path:
+    def write_part(self, ids: list[str], rows: list[dict]) -> None:
         """One finished chunk, atomically (a temporary name, renamed when whole)."""
         self.parts.mkdir(parents=True, exist_ok=True)
-        final = self.parts / f"part-{ids[0]}.parquet"
-        _write_atomic(self.table(ids, rows), final)
-        return final
+        _write_atomic(self.table(ids, rows), self.parts / f"part-{ids[0]}.parquet")
 
     def merge(self) -> tuple[pa.Table, int]:
         """results.parquet from every row on disk that belongs to this sweep, in grid order; the
@@ -107,11 +99,9 @@ class Store:
                 tables.append(t.take(keep))
         if tables:
             merged = pa.concat_tables(tables, promote_options="permissive")
-            order, seen = {}, set()
+            order: dict[int, int] = {}  # grid index -> the first row of that scenario
             for i, sid in enumerate(merged.column("scenario_id").to_pylist()):
-                if sid not in seen:
-                    seen.add(sid)
-                    order[self.by_id[sid].index] = i
+                order.setdefault(self.by_id[sid].index, i)
             merged = merged.take([order[k] for k in sorted(order)])
             _write_atomic(merged, self.results)
         else:
