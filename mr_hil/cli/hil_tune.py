@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import argparse
-import contextlib
 import sys
 from pathlib import Path
 
@@ -52,8 +51,7 @@ def main(argv=None) -> int:
         ap.error(str(exc))
     say = lambda m: print(m, file=sys.stderr)  # noqa: E731
     if args.sweep is None:
-        tuner = tuning.Tuner(params, cal, args.rate or DEFAULT_RATE_HZ, hooks=tuning.SearchHooks(say))
-        result = tuner.tune(args.law)
+        result = tuning.Tuner(params, cal, args.rate or DEFAULT_RATE_HZ, hooks=tuning.SearchHooks(say)).tune(args.law)
         print(f"{args.law}: tuned {result.gains}, J = {result.cost:.4f} (paper gains: {result.paper_cost:.4f}; "
               f"{result.evaluations} candidates in {result.seconds:.1f} s)")
     else:
@@ -72,12 +70,11 @@ def tune_on_sweep(ap: argparse.ArgumentParser, args: argparse.Namespace, params,
                                   args.quantile)
     except SweepError as exc:
         ap.error(str(exc))
-    with contextlib.ExitStack() as stack:
-        try:
-            engine = stack.enter_context(Engine(args.workers, args.scheduler))
-        except ClusterUnavailable as exc:
-            ap.error(str(exc))
-        return tuning.tune_on_sweep(job, engine, say)
+    try:
+        with Engine(args.workers, args.scheduler) as engine:  # only entering raises ClusterUnavailable
+            return tuning.tune_on_sweep(job, engine, say)
+    except ClusterUnavailable as exc:
+        ap.error(str(exc))
 
 
 if __name__ == "__main__":  # pragma: no cover

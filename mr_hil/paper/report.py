@@ -65,9 +65,7 @@ class ReportOptions:
 
 
 def pct(value, base):
-    if value is None or base in (None, 0):
-        return None
-    return 100.0 * (value - base) / base
+    return None if value is None or base in (None, 0) else 100.0 * (value - base) / base
 
 
 def variants(cal, tuned_cal, references, extra_laws) -> list[tuple]:
@@ -97,8 +95,7 @@ def metrics_rows(runs):
             m = run.metrics(b)
             row = {"road": road, "variant": label}
             for key, _, _ in TABLE_METRICS:
-                row[key] = m[key]
-                row[key + "_vs_passive_pct"] = pct(m[key], base[key])
+                row.update({key: m[key], key + "_vs_passive_pct": pct(m[key], base[key])})
             row["mean_voltage_v"] = float(np.mean([m["corners"][c]["mean_voltage_v"] for c in CORNERS]))
             rows.append(row)
     return rows
@@ -113,17 +110,17 @@ def write_metrics(rows, out: Path) -> None:
     for road in ROADS:
         lines += [f"### {road}", "", "| variant | " + " | ".join(t for _, t, _ in TABLE_METRICS) + " | mean V |",
                   "|---|" + "---|" * (len(TABLE_METRICS) + 1)]
-        for r in (r for r in rows if r["road"] == road):
-            cells = []
-            for key, _, scale in TABLE_METRICS:
-                v, p = r[key], r[key + "_vs_passive_pct"]
-                text = "n/a" if v is None else f"{v * scale:.3g}"
-                if p is not None and r["variant"] != "passive":
-                    text += f" ({p:+.0f} %)"
-                cells.append(text)
-            lines.append(f"| {r['variant']} | " + " | ".join(cells) + f" | {r['mean_voltage_v']:.2f} |")
+        lines += [f"| {r['variant']} | " + " | ".join(_cell(r, key, scale) for key, _, scale in TABLE_METRICS)
+                  + f" | {r['mean_voltage_v']:.2f} |" for r in rows if r["road"] == road]
         lines.append("")
     (out / "metrics.md").write_text("\n".join(lines), encoding="utf-8")
+
+
+def _cell(row: dict, key: str, scale: float) -> str:
+    """A metric of the table in its unit, with its change against the passive car."""
+    value, change = row[key], row[key + "_vs_passive_pct"]
+    text = "n/a" if value is None else f"{value * scale:.3g}"
+    return text if change is None or row["variant"] == "passive" else f"{text} ({change:+.0f} %)"
 
 
 def figure(rows: int, cols: int, *, figsize, margins, **subplot_kw):
@@ -135,8 +132,7 @@ def figure(rows: int, cols: int, *, figsize, margins, **subplot_kw):
     fig = Figure(figsize=figsize)
     FigureCanvasAgg(fig)
     axes = fig.subplots(rows, cols, **subplot_kw)
-    left, right, bottom, top = margins
-    fig.subplots_adjust(left=left, right=right, bottom=bottom, top=top, hspace=0.25, wspace=0.12)
+    fig.subplots_adjust(**dict(zip(("left", "right", "bottom", "top"), margins)), hspace=0.25, wspace=0.12)
     return fig, axes
 
 

@@ -28,7 +28,6 @@ from pathlib import Path
 from .chunks import chunk_size, plan_chunks, run_chunk, warm_kernels
 from .file import PASSIVE, Scenario, Sweep, SweepError
 
-EXIT_INTERRUPTED = {signal.SIGINT: 130, signal.SIGTERM: 143}
 # A local cluster without a dashboard needs no statistical profile of its tasks and no fine-grained
 # system monitor: what they cost is CPU taken from the sweep (idle 2-worker cluster, measured:
 # 0.074 CPU-s per s with dask's defaults, 0.041 with these).
@@ -77,7 +76,7 @@ class Stopped(BaseException):
 
     def __init__(self, signum: int):
         super().__init__(signal.Signals(signum).name)
-        self.code = EXIT_INTERRUPTED.get(signum, 130)
+        self.code = 128 + signum  # as a shell reports a death by that signal: 130 for SIGINT, 143 for SIGTERM
 
 
 def default_workers() -> int:
@@ -178,7 +177,7 @@ class Engine:
         return first + self.client.gather([submit(a) for a in addresses[len(first):]])
 
 
-def run_sweep(job: Job, options: SweepOptions, progress, facts: dict) -> dict:
+def run_sweep(job: Job, options: SweepOptions, progress, facts: dict) -> None:
     """Run the missing scenarios on Dask, writing each finished chunk; `facts` gets how it went
     (also when stopped half-way). progress: advance(n, note), started, clock, done (mr_hil.cli.progress)."""
     from distributed import as_completed  # lazy: distributed costs a second at start-up; --help must not wait
@@ -215,18 +214,15 @@ def run_sweep(job: Job, options: SweepOptions, progress, facts: dict) -> dict:
                 elapsed = max(1e-9, progress.clock() - progress.started)
                 progress.advance(len(result.ids), f"{simulated / elapsed:,.0f}x real time")
         finally:
-            facts["compute_s"] = time.perf_counter() - t2
-            facts["computed_now"] = int(progress.done)
-            facts["simulated_s"] = simulated
-            facts["profile"] = {**busy, "store_s": store_s}
-            facts["cpu_s"] = cpu_seconds() - cpu0  # this process and its children: the scheduler, nannies, workers
+            # cpu_s: this process and its children (the scheduler, nannies, workers)
+            facts.update(compute_s=time.perf_counter() - t2, computed_now=int(progress.done), simulated_s=simulated,
+                         profile={**busy, "store_s": store_s}, cpu_s=cpu_seconds() - cpu0)
             pending = [f for f in futures if not f.done()]
             if pending:
                 engine.quiet()
                 engine.client.cancel(pending)
             t3 = time.perf_counter()
     facts["close_s"] = time.perf_counter() - t3
-    return facts
 
 
 def cpu_seconds() -> float:
@@ -273,7 +269,7 @@ def run(job: Job, options: SweepOptions, progress, say: Say) -> int:
     signal.signal(signal.SIGTERM, _raise_stopped)
     try:
         if job.todo:
-            facts.update(run_sweep(job, options, progress, facts))
+            run_sweep(job, options, progress, facts)
     except (KeyboardInterrupt, Stopped) as exc:
         code = exc.code if isinstance(exc, Stopped) else 130
     except ClusterUnavailable as exc:

@@ -303,8 +303,7 @@ def _grid(sweep: Sweep) -> list[Scenario]:
 
     cars, cals = _combinations(sweep, "params"), _combinations(sweep, "calibration")
     sweep.calibrations = cals
-    version = code_version()
-    shared = {"code": version, "dt_s": sweep.dt_s, "duration_s": sweep.duration_s,
+    shared = {"code": code_version(), "dt_s": sweep.dt_s, "duration_s": sweep.duration_s,
               "params_file": _file_digest(sweep.params_file), "calibration_file": _file_digest(sweep.calibration_file)}
     files = {road: _road_file(sweep, road) for road in sweep.roads}  # every name checked before any run
     digests = {road: _file_digest(f) for road, f in files.items()}
@@ -313,10 +312,9 @@ def _grid(sweep: Sweep) -> list[Scenario]:
     out: list[Scenario] = []
     for road in sweep.roads:
         seeds = sweep.seeds if is_random_road(road) else [None]
-        for seed, speed_index, (car_values, car) in itertools.product(seeds, range(len(sweep.speeds_kmh or [0])),
-                                                                     cars):
-            if sweep.speeds_kmh is not None:
-                car = replace(car, speed_kmh=sweep.speeds_kmh[speed_index])
+        for seed, speed, (car_values, car) in itertools.product(seeds, sweep.speeds_kmh or [None], cars):
+            if speed is not None:
+                car = replace(car, speed_kmh=speed)
             csv_road = None if files[road] is None else _csv_road(sweep, files[road], car)
             road_input = {"name": road, "file": digests[road]}
             if road.strip().lower() == "sine":
