@@ -75,32 +75,19 @@ class _Child:
             self.pid = os.posix_spawn(sys.executable, argv, env, file_actions=actions)
         self.returncode: int | None = None
 
-    def foreground(self) -> None:
-        """Normal scheduling from now on (a SCHED_IDLE process gets next to no CPU while other
-        processes keep the cores busy: it would not finish its file in time)."""
-        to_normal_scheduling(self.pid)
-
-    def poll(self) -> int | None:
+    def poll(self, options: int = os.WNOHANG) -> int | None:
         if self.returncode is None:
-            pid, status = os.waitpid(self.pid, os.WNOHANG)
+            pid, status = os.waitpid(self.pid, options)
             if pid:
                 self.returncode = os.waitstatus_to_exitcode(status)
         return self.returncode
 
     def wait(self) -> int:
-        if self.returncode is None:
-            self.returncode = os.waitstatus_to_exitcode(os.waitpid(self.pid, 0)[1])
-        return self.returncode
+        return self.poll(0)
 
-    def _signal(self, sig: int) -> None:
+    def kill(self, sig: int = signal.SIGKILL) -> None:
         if self.poll() is None:
             os.kill(self.pid, sig)
-
-    def terminate(self) -> None:
-        self._signal(signal.SIGTERM)
-
-    def kill(self) -> None:
-        self._signal(signal.SIGKILL)
 
 
 class Recorder:
@@ -138,7 +125,7 @@ class Recorder:
         """The child at normal priority from now on: asked in the ring (a child that has not yet made
         itself idle reads it after doing so) and set on each of its threads."""
         self.header[FOREGROUND] = 1
-        self.proc.foreground()
+        to_normal_scheduling(self.proc.pid)
 
     # -- the loop's side: cheap, never blocks (unless asked to wait when full) -------------------
     def put_row(self, *values: float) -> None:
@@ -173,10 +160,7 @@ class Recorder:
                 time.sleep(0.005)
                 continue
             n = min(free, len(rows) - start)
-            at = self.written % self.capacity
-            first = min(n, self.capacity - at)
-            self.rows[at : at + first] = rows[start : start + first]
-            self.rows[: n - first] = rows[start + first : start + n]
+            self.rows[np.arange(self.written, self.written + n) % self.capacity] = rows[start : start + n]
             start += n
             self.commit(n)
 
@@ -184,10 +168,8 @@ class Recorder:
         self.woken = self.written
         try:
             os.write(self.wake_w, b"\0")
-        except BlockingIOError:
-            pass  # the child has wake-ups pending already
-        except OSError:
-            pass  # the child is gone
+        except OSError:  # BlockingIOError: the child has wake-ups pending already; else it is gone
+            pass
 
     @property
     def dropped(self) -> int:
@@ -205,7 +187,7 @@ class Recorder:
         os.close(self.wake_w)  # end of data
         if not wait:
             if not _finishing:
-                atexit.register(_finish_all)
+                atexit.register(_reap, everyone=True)
             _finishing.append(self)
             return
         self._finish(hurry)
@@ -216,7 +198,7 @@ class Recorder:
         try:
             self._wait(limit)
             if self.proc.poll() is None and not hurry:  # late: it sends what it has, closes its file, briefly
-                self.proc.terminate()
+                self.proc.kill(signal.SIGTERM)
                 self._wait(TERM_S)
         except KeyboardInterrupt:  # Ctrl-C or SIGTERM while closing: stop waiting now
             hurry = True
@@ -254,16 +236,11 @@ class Recorder:
 _finishing: list[Recorder] = []  # closed without waiting, not yet known to have ended
 
 
-def _finish_all() -> None:
-    for rec in _finishing:
-        rec._finish(hurry=False)
-    _finishing.clear()
-
-
-def _reap() -> None:
-    """Release the recorders closed without waiting whose children have ended."""
-    for rec in [r for r in _finishing if r.proc.poll() is not None]:
-        rec._finish(hurry=False)  # returns at once: the child has ended
+def _reap(everyone: bool = False) -> None:
+    """Release the recorders closed without waiting whose children have ended (at the process's exit:
+    every one, each bounded as in close)."""
+    for rec in [r for r in _finishing if everyone or r.proc.poll() is not None]:
+        rec._finish(hurry=False)  # returns at once where the child has ended
         _finishing.remove(rec)
 
 
@@ -278,7 +255,7 @@ _hurried = False
 def _on_sigterm(signum, frame):
     global _hurried
     _last_call()
-    _foreground()
+    to_normal_scheduling(0)  # the loops are done: normal scheduling for the end
     if not _hurried:  # once: a second SIGTERM must not interrupt the short delivery
         _hurried = True
         raise _Hurry
@@ -294,7 +271,7 @@ def _chunks(rows: np.ndarray, span_s: float):
     """Rows in pieces of span_s simulated seconds (a whole offline run arrives at once)."""
     t = rows[:, 0]
     edges = np.flatnonzero(np.diff(np.floor((t - t[0]) / span_s)) != 0) + 1
-    return np.split(rows, edges) if len(edges) else [rows]
+    return np.split(rows, edges)
 
 
 class _Reader:
@@ -309,17 +286,15 @@ class _Reader:
                                offset=8 * HEADER + -(-n_setup // 8) * 8)
         self.consumed = 0
 
-    def take(self) -> np.ndarray | None:
-        """Rows written since the last take (a copy), or None."""
+    def take(self) -> list[np.ndarray]:
+        """[the rows written since the last take (a copy)], or [] if none."""
         written = int(self.header[WRITTEN])
         if written <= self.consumed:
-            return None
-        at, n = self.consumed % self.capacity, written - self.consumed
-        first = min(n, self.capacity - at)
-        rows = np.concatenate([self.ring[at : at + first], self.ring[: n - first]])
+            return []
+        rows = self.ring.take(np.arange(self.consumed, written), axis=0, mode="wrap")
         self.consumed = written
         self.header[CONSUMED] = written
-        return rows
+        return [rows]
 
 
 def to_normal_scheduling(pid: int) -> None:
@@ -335,11 +310,6 @@ def to_normal_scheduling(pid: int) -> None:
             os.sched_setscheduler(tid, os.SCHED_OTHER, os.sched_param(0))
         except (AttributeError, OSError):
             pass
-
-
-def _foreground() -> None:
-    """Back to normal scheduling for the end (the loops are done)."""
-    to_normal_scheduling(0)
 
 
 def child_main(fd: int, wake_r: int) -> None:
@@ -358,25 +328,22 @@ def child_main(fd: int, wake_r: int) -> None:
         try:
             from mr_hil.recording import sink  # lazy: rerun (0.4 s) loads in the recorder child only
 
-            out = sink.open(reader.setup)
+            out = sink.Out(reader.setup)
             eof = False
             while not eof:
                 ready, _, _ = select.select([wake_r], [], [], POLL_S)
                 if ready and not os.read(wake_r, 4096):
                     eof = True  # the parent closed its end (or is gone): the rest is in the ring
                     _last_call()
-                    _foreground()
-                rows = reader.take()
-                if rows is not None:
-                    pending.append(rows)
+                    to_normal_scheduling(0)
+                pending += reader.take()
                 if pending and (eof or pending[-1][-1, 0] - pending[0][0, 0] >= FLUSH_S):
                     send(pending)
                     pending = []
             delivered = out.finish(DELIVER_S)
         except _Hurry:
             if out is not None:
-                rows = reader.take()
-                send(pending + ([rows] if rows is not None else []))
+                send(pending + reader.take())
                 delivered = out.finish(0.1, warn=False)  # late: the parent says so, once
     except Exception as exc:  # noqa: BLE001 - one clear line; the run itself goes on without its recording
         print(f"rerun: recording failed: {type(exc).__name__}: {exc}", file=sys.stderr, flush=True)

@@ -48,9 +48,11 @@ def recording_id(bench: str, run_id: int) -> str:
 
 
 class Session:
-    """Where one recording goes (from rerun's options) and what it is about; no rerun here."""
+    """Where one recording goes (from rerun's options) and what it is about; no rerun here. The recorders
+    start when a PlantLog or ControllerLog opens."""
 
-    def __init__(self, options: RerunOptions, rec_id: str, context: RunContext, save_suffix: str = ""):
+    def __init__(self, options: RerunOptions, rec_id: str, context: RunContext = RunContext(), *,
+                 save_suffix: str = ""):
         save = options.save
         if save and save_suffix:
             root, dot, ext = save.rpartition(".")
@@ -72,13 +74,14 @@ class Session:
         self.recording_id = options.recording_id or rec_id
         self.context = {"law": context.law, "lockstep": context.lockstep, "vertical_scale": options.vertical_scale,
                         "dt_s": context.dt_s, "duration_s": context.duration_s, "bus": context.bus}
-        self.logs: list = []
+        self.recorders: list = []
 
     def recorder(self, setup: dict, width: int, wait_when_full: bool, prefault: bool = True):
         """The recorder child for one log, or a stand-in that records nothing when no sink is left."""
         if not any(self.sinks.values()):
             return _NoRecorder()
-        return Recorder(setup, width, wait_when_full=wait_when_full, prefault=prefault)
+        self.recorders.append(Recorder(setup, width, wait_when_full=wait_when_full, prefault=prefault))
+        return self.recorders[-1]
 
     def setup(self, kind: str, layout: dict, **extra) -> dict:
         return {"kind": kind, "application_id": APPLICATION_ID, "recording_id": self.recording_id,
@@ -98,39 +101,42 @@ class _NoRecorder:
         pass
 
 
-def start(options: RerunOptions, rec_id: str, context: RunContext = RunContext(), *,
-          save_suffix: str = "") -> Session:
-    """A recording from rerun's options; the recorder starts when a PlantLog or ControllerLog opens."""
-    return Session(options, rec_id, context, save_suffix)
+start = Session  # a recording from rerun's options
 
 
 def stop(session: Session | None, *, hurry: bool = False) -> None:
     """Close every log of the session, bounded (see mr_hil.recording.recorder); hurry after Ctrl-C / SIGTERM."""
-    if session is not None:
-        for log in session.logs:
-            log.close(hurry=hurry)
+    for rec in session.recorders if session is not None else ():
+        rec.close(hurry=hurry)
 
 
-class PlantLog:
+class _Log:
+    recorder: Recorder | _NoRecorder
+
+    def close(self, hurry: bool = False, wait: bool = True) -> None:
+        """hurry: after Ctrl-C / SIGTERM; wait=False: return now, the process waits at its exit."""
+        self.recorder.close(hurry, wait)
+
+
+class PlantLog(_Log):
     """What the plant streams: road, body motion, per-corner signals, applied voltage, 3D car."""
 
     def __init__(self, session: Session, params, road, speed_mps: float, *, wait_when_full: bool = False):
         x = road.distance_m[:: max(1, len(road.distance_m) // 4000)]
         left, right = road.tracks(x)
+        context = session.context
         setup = session.setup(
             "plant", PLANT_LAYOUT, speed_mps=speed_mps, road_name=road.name, quantities=PLANT_QUANTITIES,
             voltage_max_v=params.lugre.voltage_max_v,
             geometry={"a_m": params.a_m, "b_m": params.b_m, "c_m": params.c_m, "d_m": params.d_m},
             road={"x_m": np.asarray(x, float), "left_m": np.asarray(left, float), "right_m": np.asarray(right, float)},
-            mode="lockstep" if session.context["lockstep"] else "real time" if session.context["bus"] else "offline",
+            mode="lockstep" if context["lockstep"] else "real time" if context["bus"] else "offline",
+            vertical_scale=context["vertical_scale"] or 1.0, dt_s=context["dt_s"] or 0.001,
+            duration_s=context["duration_s"] or road.default_duration_s,
         )
-        setup["vertical_scale"] = setup["vertical_scale"] or 1.0
-        setup["duration_s"] = setup["duration_s"] or road.default_duration_s
-        setup["dt_s"] = setup["dt_s"] or 0.001
-        self.width = 1 + sum(PLANT_LAYOUT.values())
-        self.recorder = session.recorder(setup, self.width, wait_when_full)
-        self._block = np.empty((256, self.width))  # reused: no allocation per window
-        session.logs.append(self)
+        width = 1 + sum(PLANT_LAYOUT.values())
+        self.recorder = session.recorder(setup, width, wait_when_full)
+        self._block = np.empty((256, width))  # reused: no allocation per window
 
     def add(self, t, signals: dict) -> None:
         """Samples at sim times t (n,): signals maps each PLANT_LAYOUT path to an (n,) or (n, 4) array
@@ -148,26 +154,17 @@ class PlantLog:
         block = np.concatenate(cols, axis=1, out=self._block[:n] if n <= len(self._block) else None)
         self.recorder.put(block)
 
-    def close(self, hurry: bool = False, wait: bool = True) -> None:
-        """hurry: after Ctrl-C / SIGTERM; wait=False: return now, the process waits at its exit."""
-        self.recorder.close(hurry, wait)
 
-
-class ControllerLog:
+class ControllerLog(_Log):
     """What the ECU streams: commanded voltages, fail-safe flags, loop timing (sim and wall time)."""
 
     def __init__(self, session: Session, *, wait_when_full: bool = False):
         setup = session.setup("controller", CONTROLLER_LAYOUT)
         # Opened inside the ECU's loop (when the plant's run id arrives): no 2 ms of page touching in one tick
         self.recorder = session.recorder(setup, 2 + sum(CONTROLLER_LAYOUT.values()), wait_when_full, prefault=False)
-        session.logs.append(self)
 
     def add(self, sim_time_s: float, wall_time_s: float, voltages, failsafe, period_s, lateness_s, compute_s) -> None:
         if hasattr(voltages, "tolist"):  # numpy arrays: a list unpacks into the struct twice as fast
             voltages, failsafe = voltages.tolist(), np.asarray(failsafe, dtype=float).tolist()
         self.recorder.put_row(sim_time_s, wall_time_s, *voltages, *failsafe, period_s * 1e6, lateness_s * 1e6,
                               compute_s * 1e6)
-
-    def close(self, hurry: bool = False, wait: bool = True) -> None:
-        """hurry: after Ctrl-C / SIGTERM; wait=False: return now, the process waits at its exit."""
-        self.recorder.close(hurry, wait)

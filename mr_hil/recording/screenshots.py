@@ -28,10 +28,8 @@ class ScreenshotError(RuntimeError):
 
 
 def chromium() -> str | None:
-    for name in ("chromium", "chromium-browser", "google-chrome-stable", "google-chrome"):
-        if path := shutil.which(name):
-            return path
-    return None
+    return next(filter(None, map(shutil.which, ("chromium", "chromium-browser", "google-chrome-stable",
+                                                "google-chrome"))), None)
 
 
 def _free_udp_port() -> int:

@@ -27,7 +27,6 @@ START_S = 20.0  # the CLI starts in well under a second; a loaded machine gets t
 
 _server: subprocess.Popen | None = None
 _url: str | None = None
-_web_port: int | None = None
 
 
 def rerun_cli() -> str:
@@ -56,16 +55,15 @@ def _listening(host: str, port: int) -> bool:
 
 def ensure_server(bind: str, grpc_port: int, web_port: int) -> str:
     """Start rerun's web viewer and gRPC server on bind (once); the gRPC URL to stream to."""
-    global _server, _url, _web_port
+    global _server, _url
     if _url is not None:
         return _url
     local = "127.0.0.1" if bind in ("0.0.0.0", "::", "") else bind
     url = f"rerun+http://{local}:{grpc_port}/proxy"
     if not _listening(local, grpc_port):
-        env = dict(os.environ, CI="true")
         _server = subprocess.Popen([rerun_cli(), "--serve-web", "--bind", bind, "--port", str(grpc_port),
-                                    "--web-viewer-port", str(web_port)], stdin=subprocess.DEVNULL,
-                                   stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env=env,
+                                    "--web-viewer-port", str(web_port)], env=dict(os.environ, CI="true"),
+                                   stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
                                    start_new_session=True,  # Ctrl-C is ours to pass on, after the run
                                    preexec_fn=_end_with_parent)
         end = time.monotonic() + START_S
@@ -81,8 +79,7 @@ def ensure_server(bind: str, grpc_port: int, web_port: int) -> str:
                 raise RuntimeError(f"rerun --serve-web did not listen on {bind}:{grpc_port} within {START_S:g} s")
             time.sleep(0.05)
         if _server is not None:
-            _web_port = web_port
-            atexit.register(_serve_until_interrupted)
+            atexit.register(_serve_until_interrupted, web_port)
             web = f"http://{local}:{web_port}/?url={urllib.parse.quote(url, safe='')}"
             print(f"rerun: web viewer at {web} (from another machine: ssh -L {web_port}:127.0.0.1:{web_port} "
                   f"-L {grpc_port}:127.0.0.1:{grpc_port} THIS_HOST, then open the same address)",
@@ -91,10 +88,10 @@ def ensure_server(bind: str, grpc_port: int, web_port: int) -> str:
     return url
 
 
-def _serve_until_interrupted() -> None:
+def _serve_until_interrupted(web_port: int) -> None:
     if _server is None or _server.poll() is not None:
         return
-    print(f"rerun: still serving the web viewer on port {_web_port}; Ctrl-C to stop", file=sys.stderr, flush=True)
+    print(f"rerun: still serving the web viewer on port {web_port}; Ctrl-C to stop", file=sys.stderr, flush=True)
     previous = interrupt_on_sigterm()
     try:
         while _server.poll() is None:
@@ -103,16 +100,9 @@ def _serve_until_interrupted() -> None:
         pass
     finally:
         signal.signal(signal.SIGTERM, previous)
-        stop_server()
-
-
-def stop_server() -> None:
-    global _server, _url
-    if _server is not None and _server.poll() is None:
-        _server.terminate()
+        _server.terminate()  # (nothing to do if it has ended)
         try:
             _server.wait(1.0)
         except subprocess.TimeoutExpired:
             _server.kill()
             _server.wait()
-    _server = _url = None

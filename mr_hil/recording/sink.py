@@ -19,30 +19,22 @@ class Out:
         self.setup = setup
         sinks = setup["sinks"]
         blueprint = scene.blueprint()
-        self.files, self.viewers = [], []
-
-        def stream():
-            return rr.RecordingStream(setup["application_id"], recording_id=setup["recording_id"])
-
-        if sinks.get("save"):
-            rec = stream()
-            rec.save(sinks["save"], default_blueprint=blueprint)
-            self.files.append(rec)
-        if sinks.get("stdout"):
-            rec = stream()
-            rec.stdout(default_blueprint=blueprint)
-            self.files.append(rec)
-        self.connecting = []
-        if sinks.get("url"):
+        stream = {k: rr.RecordingStream(setup["application_id"], recording_id=setup["recording_id"])
+                  for k in ("save", "stdout", "url") if sinks.get(k)}
+        if "save" in stream:
+            stream["save"].save(sinks["save"], default_blueprint=blueprint)
+        if "stdout" in stream:
+            stream["stdout"].stdout(default_blueprint=blueprint)
+        self.files = [rec for k, rec in stream.items() if k != "url"]
+        self.viewer = self.connecting = None
+        if "url" in stream:
             # rerun's connect returns only after up to 5 s when nobody answers: connect aside, meanwhile
             # the stream keeps what is logged and hands it over once connected
-            rec = stream()
-            thread = threading.Thread(target=rec.connect_grpc, args=(sinks["url"],),
-                                      kwargs={"default_blueprint": blueprint}, daemon=True)
-            thread.start()
-            self.connecting.append(thread)
-            self.viewers.append(rec)
-        self.rec = scene.Streams(self.files + self.viewers)
+            self.viewer = stream["url"]
+            self.connecting = threading.Thread(target=self.viewer.connect_grpc, args=(sinks["url"],),
+                                               kwargs={"default_blueprint": blueprint}, daemon=True)
+            self.connecting.start()
+        self.rec = scene.Streams(list(stream.values()))
         kind = scene.PlantScene if setup["kind"] == "plant" else scene.ControllerScene
         self.scene = kind(self.rec, setup)
         self.scene.static()
@@ -57,11 +49,11 @@ class Out:
             rec.flush()
             rec.disconnect()  # writes the footer
         ok = True
-        for rec, thread in zip(self.viewers, self.connecting):
-            thread.join(deliver_s)
+        if self.viewer is not None:
+            self.connecting.join(deliver_s)
             try:
-                ok = ok and not thread.is_alive()
-                rec.flush(timeout_sec=deliver_s if ok else 0.0)
+                ok = not self.connecting.is_alive()
+                self.viewer.flush(timeout_sec=deliver_s if ok else 0.0)
             except RuntimeError:
                 ok = False
         if not ok and warn:
@@ -69,7 +61,3 @@ class Out:
                   "with `rerun`, or record with --save FILE); the run itself is not affected",
                   file=sys.stderr, flush=True)
         return ok
-
-
-def open(setup: dict) -> Out:  # noqa: A001 - the child calls sink.open(setup)
-    return Out(setup)
