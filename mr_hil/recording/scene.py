@@ -90,8 +90,7 @@ class Streams:
 def _series(rec, path: str, names, colors, widths=1.5) -> None:
     names = [names] if isinstance(names, str) else list(names)
     colors = [colors] if isinstance(colors[0], int) else list(colors)
-    widths = [widths] * len(names) if isinstance(widths, (int, float)) else list(widths)
-    rec.log(path, rr.SeriesLines(names=names, colors=colors, widths=widths), static=True)
+    rec.log(path, rr.SeriesLines(names=names, colors=colors, widths=[widths] * len(names)), static=True)
 
 
 class _Columns:
@@ -99,16 +98,18 @@ class _Columns:
 
     def __init__(self, layout: list[tuple[str, int]], wall: bool):
         self.layout, self.wall = layout, wall
-        self.first = 2 if wall else 1
-        self.slices, col = {}, self.first
+        self.slices, col = {}, 2 if wall else 1
         for path, width in layout:
             self.slices[path] = slice(col, col + width)
             col += width
-        self.width = col
 
     def get(self, rows: np.ndarray, path: str) -> np.ndarray:
         s = self.slices[path]
         return rows[:, s.start] if s.stop - s.start == 1 else rows[:, s]
+
+    def voltages(self, rows: np.ndarray, which: str) -> np.ndarray:
+        """(n, 4): the corners' voltages, "applied" or "commanded"."""
+        return np.column_stack([self.get(rows, f"/corners/{c}/voltage/{which}") for c in CORNERS])
 
     def indexes(self, rows: np.ndarray):
         idx = [rr.TimeColumn("sim_time", duration=rows[:, 0])]
@@ -125,18 +126,21 @@ class _Columns:
             rec.send_columns(path, indexes=indexes, columns=rr.Scalars.columns(scalars=values))
 
 
-def _send_overlay(rec, path: str, index, values: np.ndarray, flags: np.ndarray) -> None:
-    """The voltage where a fail-safe flag is set, NaN elsewhere (a gap in the plot); nothing for a
-    chunk without fail-safe (so a clean run's legends do not list it)."""
-    if not np.any(flags > 0.5):
-        return
-    rec.send_columns(path, indexes=index, columns=rr.Scalars.columns(scalars=np.where(flags > 0.5, values, np.nan)))
+def _send_overlays(rec, name: str, index, voltages: np.ndarray, flags: np.ndarray) -> None:
+    """Per corner, the voltage where its fail-safe flag is set, NaN elsewhere (a gap in the plot); nothing
+    for a corner without fail-safe in the chunk (so a clean run's legends do not list it)."""
+    for c, v, f in zip(CORNERS, voltages.T, flags.T > 0.5):
+        if f.any():
+            rec.send_columns(f"/corners/{c}/voltage/{name}", indexes=index,
+                             columns=rr.Scalars.columns(scalars=np.where(f, v, np.nan)))
 
 
-def _episodes(flags: np.ndarray, before: np.ndarray) -> np.ndarray:
-    """Rising edges per column of 0/1 flags, given the previous row."""
-    f = np.vstack([before[None, :], flags]) > 0.5
-    return np.sum(f[1:] & ~f[:-1], axis=0)
+def _count_failsafe(st: dict, flags: np.ndarray) -> None:
+    """Fail-safe episodes (rising edges) and samples per corner so far, from 0/1 flags (n, 4)."""
+    f = np.vstack([st["fs_last"][None, :], flags]) > 0.5
+    st["fs_episodes"] += np.sum(f[1:] & ~f[:-1], axis=0)
+    st["fs_samples"] += np.sum(f[1:], axis=0)
+    st["fs_last"] = flags[-1].copy()
 
 
 class PlantScene:
@@ -155,7 +159,7 @@ class PlantScene:
         strut_y = self.wheel_xy[:, 1] - np.sign(self.wheel_xy[:, 1]) * STRUT_INBOARD_M
         self.strut_top = np.column_stack([self.wheel_xy[:, 0], strut_y, np.full(4, -BODY_HEIGHT_M / 2)])
         self.stats = {"rows": 0, "t": 0.0, "peak_heave": 0.0, "peak_pitch": 0.0, "peak_roll": 0.0,
-                      "fs_time": np.zeros(4), "fs_episodes": np.zeros(4, int),
+                      "fs_samples": np.zeros(4, int), "fs_episodes": np.zeros(4, int),
                       "fs_last": np.zeros(4), "late": 0, "late_max": 0.0}
 
     # -- once -------------------------------------------------------------------------------------
@@ -219,18 +223,14 @@ class PlantScene:
     def send(self, rows: np.ndarray) -> None:
         rec, cols = self.rec, self.cols
         cols.send_scalars(rec, rows)
-        index = cols.indexes(rows)
-        applied = np.column_stack([cols.get(rows, f"/corners/{c}/voltage/applied") for c in CORNERS])
-        failsafe = cols.get(rows, "/failsafe/plant")
-        for i, c in enumerate(CORNERS):
-            _send_overlay(rec, f"/corners/{c}/voltage/plant_failsafe", index, applied[:, i], failsafe[:, i])
+        applied, failsafe = cols.voltages(rows, "applied"), cols.get(rows, "/failsafe/plant")
+        _send_overlays(rec, "plant_failsafe", cols.indexes(rows), applied, failsafe)
         # the 3D scene at SCENE_DT_S (and at every fail-safe change): smooth to the eye, a tenth of the work
         t = rows[:, 0]
         cell = np.floor(t / SCENE_DT_S + 1e-6)
         pick = np.flatnonzero((np.diff(cell, prepend=-1) != 0) | np.any(np.diff(failsafe, axis=0, prepend=-1) != 0, 1))
         self._scene_3d(rows[pick], applied[pick], failsafe[pick])
-        heave, pitch, roll = (cols.get(rows, f"/body/{q}") for q in ("heave", "pitch", "roll"))
-        self._summarize(rows, t, heave, pitch, roll, failsafe)
+        self._summarize(rows, failsafe)
 
     def _scene_3d(self, rows, applied, failsafe) -> None:
         rec, cols, k = self.rec, self.cols, self.k
@@ -262,27 +262,24 @@ class PlantScene:
                 centers=centers, half_sizes=half, colors=voltage_colors(applied[:, j], self.vmax, fs), show_labels=fs))
 
 
-    def _summarize(self, rows, t, heave, pitch, roll, failsafe) -> None:
+    def _summarize(self, rows, failsafe) -> None:
         """The run so far, in a few lines, on the timeline (what the cursor's time has seen)."""
         st, s = self.stats, self.s
         dt = s["dt_s"]
-        st["peak_heave"] = max(st["peak_heave"], float(np.max(np.abs(heave))))
-        st["peak_pitch"] = max(st["peak_pitch"], float(np.max(np.abs(pitch))))
-        st["peak_roll"] = max(st["peak_roll"], float(np.max(np.abs(roll))))
-        st["fs_time"] += np.sum(failsafe > 0.5, axis=0) * dt
-        st["fs_episodes"] += _episodes(failsafe, st["fs_last"])
-        st["fs_last"] = failsafe[-1].copy()
+        for q in ("heave", "pitch", "roll"):
+            st[f"peak_{q}"] = max(st[f"peak_{q}"], float(np.max(np.abs(self.cols.get(rows, f"/body/{q}")))))
+        _count_failsafe(st, failsafe)
         late = self.cols.get(rows, "/plant/loop")
         if not np.isnan(late).all():
             st["late"] += int(np.sum(late > dt * 1e6))
             st["late_max"] = max(st["late_max"], float(np.nanmax(late)))
-        st["rows"] += len(t)
-        st["t"] = float(t[-1])
+        st["rows"] += len(rows)
+        st["t"] = float(rows[-1, 0])
         lines = [f"**{s['road_name']}** · {3.6 * self.speed:g} km/h · {s['mode']} · up to t = {st['t']:.2f} s "
                  f"of {s['duration_s']:g} s",
                  f"peak heave **{1e3 * st['peak_heave']:.1f} mm** · pitch **{np.degrees(st['peak_pitch']):.2f}°** · "
                  f"roll **{np.degrees(st['peak_roll']):.2f}°**",
-                 "plant fail-safe: " + _failsafe_text(st["fs_episodes"], [f"{1e3 * x:.0f} ms" for x in st["fs_time"]])]
+                 "plant fail-safe: " + _failsafe_text(st["fs_episodes"], [f"{1e3 * n * dt:.0f} ms" for n in st["fs_samples"]])]
         if st["late_max"]:
             lines.append(f"late steps: {st['late']} of {st['rows']} (max {st['late_max'] / 1e3:.2f} ms)")
         if s.get("dropped"):
@@ -332,8 +329,8 @@ class ControllerScene:
     def __init__(self, rec, setup: dict):
         self.rec, self.s = rec, setup
         self.cols = _Columns(setup["layout"], wall=True)
-        self.stats = {"ticks": 0, "t": 0.0, "fs_episodes": np.zeros(4, int), "fs_ticks": np.zeros(4, int),
-                      "fs_last": np.zeros(4), "lockstep": False, "first": None}
+        self.stats = {"ticks": 0, "t": 0.0, "fs_episodes": np.zeros(4, int), "fs_samples": np.zeros(4, int),
+                      "fs_last": np.zeros(4), "first": None}
         self.timing = {k: _Histogram() for k in ("period", "lateness", "compute")}
 
     def static(self) -> None:
@@ -367,15 +364,10 @@ class ControllerScene:
         cols.send_scalars(rec, rows)
         index = cols.indexes(rows)
         failsafe = cols.get(rows, "/failsafe/controller")
-        for i, c in enumerate(CORNERS):
-            v = cols.get(rows, f"/corners/{c}/voltage/commanded")
-            _send_overlay(rec, f"/corners/{c}/voltage/ecu_failsafe", index, v, failsafe[:, i])
+        _send_overlays(rec, "ecu_failsafe", index, cols.voltages(rows, "commanded"), failsafe)
         self._marker(rows[:, 0], index, failsafe)
         st = self.stats
-        st["fs_episodes"] += _episodes(failsafe, st["fs_last"])
-        st["fs_ticks"] += np.sum(failsafe > 0.5, axis=0)
-        st["fs_last"] = failsafe[-1].copy()
-        st["lockstep"] = bool(lockstep.all())
+        _count_failsafe(st, failsafe)
         for i, k in enumerate(("period", "lateness", "compute")):
             self.timing[k].add(loop[:, i])
         st["ticks"] += len(rows)
@@ -383,7 +375,7 @@ class ControllerScene:
         if st["first"] is None:
             st["first"] = rows[0, :2].copy()
         h = self.timing
-        if st["lockstep"]:
+        if lockstep.all():
             wall = rows[-1, 1] - st["first"][1]
             pace = f", {(rows[-1, 0] - st['first'][0]) / wall:.1f}× real time" if wall > 0 else ""
             timing = f"lockstep: one update per plant tick{pace}"
@@ -392,7 +384,7 @@ class ControllerScene:
                       f"(max {h['lateness'].max:.0f}) · compute p99 {h['compute'].p(99):.0f} µs")
         _text(rec, "/summary/controller", st["t"], [
             f"**ECU {self.s.get('law') or ''}** · {st['ticks']} ticks up to t = {st['t']:.2f} s",
-            "ECU fail-safe: " + _failsafe_text(st["fs_episodes"], [f"{n} ticks" for n in st["fs_ticks"]]),
+            "ECU fail-safe: " + _failsafe_text(st["fs_episodes"], [f"{n} ticks" for n in st["fs_samples"]]),
             timing])
 
 
