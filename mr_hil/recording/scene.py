@@ -305,10 +305,8 @@ def _text(rec, path: str, t: float, lines: list[str]) -> None:
 def _track_mesh(x: np.ndarray, y0: float, z: np.ndarray) -> rr.Mesh3D:
     """One wheel track as a ribbon following the road profile, tinted where it rises."""
     n = len(x)
-    half = TRACK_WIDTH_M / 2
-    verts = np.empty((2 * n, 3))
-    verts[0::2] = np.column_stack([x, np.full(n, y0 - half), z])
-    verts[1::2] = np.column_stack([x, np.full(n, y0 + half), z])
+    verts = np.repeat(np.column_stack([x, np.full(n, y0), z]), 2, axis=0)  # each point twice: one per edge
+    verts[:, 1] += np.tile([-TRACK_WIDTH_M / 2, TRACK_WIDTH_M / 2], n)
     slope = np.gradient(z, x)
     normal = np.column_stack([-slope, np.zeros(n), np.ones(n)])
     normal /= np.linalg.norm(normal, axis=1, keepdims=True)
