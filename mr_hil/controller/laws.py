@@ -102,7 +102,7 @@ class CompiledLaw(Law):
 
     def __init__(self, cal: Calibration, batch: int = 1):
         self.cal_vector = calibration_vector(cal, batch)
-        self.table = _fuzzy_table() if self.kernel_id == lk.FUZZY else _NO_TABLE
+        self.table = surface_table()[2] if self.kernel_id == lk.FUZZY else _NO_TABLE
         self._inputs = np.zeros((batch, 4, N_CORNERS))
         self._out = np.zeros((batch, N_CORNERS))
         super().__init__(cal, batch)
@@ -122,10 +122,6 @@ class CompiledLaw(Law):
 
 
 _NO_TABLE = np.zeros((2, 2))
-
-
-def _fuzzy_table() -> np.ndarray:
-    return surface_table()[2]
 
 
 def calibration_vector(cal: Calibration, batch: int = 1) -> np.ndarray:

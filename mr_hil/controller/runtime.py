@@ -86,7 +86,6 @@ class ECU:
         self.overruns = 0
         self.overrun_since_status = False
         self.running_ticks = self.running_overruns = 0  # fixed-rate ticks while the plant runs (the verdict)
-        self.last_update_at = 0.0
         self._rejected = 0
         self.run_ids: list[int] = []  # RunIds in the order they came (a second plant alternates them)
         self.seen_running = False
@@ -167,7 +166,7 @@ class ECU:
     def _usable(self, i: int, now: float) -> bool:
         seq = self.parser.seq[BODY[i]]
         fresh = seq != self.seen[i]
-        self.good_in_row[i] = self.good_in_row[i] + (seq - self.seen[i]) if fresh else self.good_in_row[i]
+        self.good_in_row[i] += seq - self.seen[i]  # (0 when nothing new came)
         self.seen[i] = seq
         self.ever[i] = self.ever[i] or fresh
         self.missed[i] = 0 if fresh else self.missed[i] + 1
@@ -179,23 +178,18 @@ class ECU:
             self.faulted[i] = self.faulted[i] or self.ever[i]
             self.good_in_row[i] = 0
             return False
-        if self.faulted[i] and self.good_in_row[i] < RECOVER_AFTER_FRAMES:
-            return False
         if self.faulted[i]:
+            if self.good_in_row[i] < RECOVER_AFTER_FRAMES:
+                return False
             self.faulted[i] = False
             self.events.append((now, f"corner {CORNERS[i]} recovered"))
         return True
 
-    def read_inputs(self, i: int, usable: bool) -> None:
-        """Corner i's law inputs from its BodySensor frame: input j is SENSOR_SIGNALS[j] (NaN when
-        the frame is not usable)."""
-        self.inputs[:, i] = [self.parser.values[BODY[i]][s] for s in SENSOR_SIGNALS] if usable else math.nan
-
     def update(self, now: float) -> None:
         """Voltages for this tick (fail-safe per corner where the inputs are not usable)."""
         usable = np.array([self._usable(i, now) for i in range(4)])
-        for i in range(4):
-            self.read_inputs(i, usable[i])
+        for i in range(4):  # corner i's law inputs from its BodySensor frame (NaN where not usable)
+            self.inputs[:, i] = [self.parser.values[BODY[i]][s] for s in SENSOR_SIGNALS] if usable[i] else math.nan
         v = self.voltages
         try:
             if isinstance(self.law, CompiledLaw):
@@ -216,7 +210,6 @@ class ECU:
         self.failsafe_mask = ~usable
         if self.run_state == "running":  # before the plant runs (and after) fail-safe is the rule, not a fault
             self.failsafe_ticks += self.failsafe_mask
-        self.last_update_at = now
         self.ticks += 1
 
     # -- write --------------------------------------------------------------------------------

@@ -66,6 +66,7 @@ class Policy:
 
     period = 0.0
     skipped = 0  # ticks given up (SkipMissed) or steps run late to catch up (CatchUp)
+    _late = 0.0
 
     def start(self, now: float) -> None:
         pass
@@ -76,7 +77,7 @@ class Policy:
     def lateness(self) -> float:
         """How late the step that wait() just released started (clock policies) or how long it waited
         for its tick (Follow)."""
-        return 0.0
+        return self._late
 
 
 class _Clocked(Policy):
@@ -84,7 +85,6 @@ class _Clocked(Policy):
         self.period = 1.0 / rate_hz
         self.clock, self.sleep, self.spin_s = clock, sleep, spin_s
         self.next = math.nan
-        self._late = 0.0
 
     def start(self, now: float) -> None:
         self.next = now
@@ -97,9 +97,6 @@ class _Clocked(Policy):
         while now < deadline:
             now = self.clock()
         return now
-
-    def lateness(self) -> float:
-        return self._late
 
 
 class SkipMissed(_Clocked):
@@ -139,8 +136,6 @@ class Follow(Policy):
 
     def __init__(self, ready, timeout, clock=time.perf_counter, spin_s: float = 0.002):
         self.ready, self.timeout, self.clock, self.spin_s = ready, timeout, clock, spin_s
-        self._waited = 0.0
-        self.timed_out = 0
 
     def wait(self) -> float | None:
         started = self.clock()
@@ -150,15 +145,11 @@ class Follow(Policy):
                              min(self.POLL_S, max(0.0, limit - (now - started)))):
             now = self.clock()
             if now - started >= limit:
-                self._waited = now - started
-                self.timed_out += 1
+                self._late = now - started
                 return None
         now = self.clock()
-        self._waited = now - started
+        self._late = now - started
         return now
-
-    def lateness(self) -> float:
-        return self._waited
 
 
 @dataclass

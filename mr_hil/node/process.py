@@ -30,9 +30,7 @@ class NodeProcess:
             self.contract = Contract(settings.dbc, secured=self.auth is not None)
         except (ContractError, ValueError) as exc:
             raise SetupError(str(exc)) from None
-        self.load: BusLoad | None = None
         self.bus = self.can_log = self.port = None
-        self.realtime: dict | None = None
 
     @property
     def command_rate_hz(self) -> float:
@@ -41,11 +39,11 @@ class NodeProcess:
 
     def check_bus_load(self, controller_rate_hz: float | None = None) -> BusLoad:
         try:
-            self.load = self.contract.bus_load(controller_rate_hz)
-            check_bus_load(self.load, self.settings.bus_load_limit_pct / 100)
+            load = self.contract.bus_load(controller_rate_hz)
+            check_bus_load(load, self.settings.bus_load_limit_pct / 100)
         except ContractError as exc:
             raise SetupError(str(exc)) from None
-        return self.load
+        return load
 
     def codecs(self) -> tuple[Packer, Parser]:
         """This node's packer and parser, with the key; a key on a contract that authenticates
@@ -75,8 +73,7 @@ class NodeProcess:
     def start(self) -> dict:
         """Just before the loop: SIGTERM as Ctrl-C, then real-time tuning where the OS allows (what was applied)."""
         interrupt_on_sigterm()
-        self.realtime = realtime_tuning(self.settings.rt_priority, self.settings.cpu)
-        return self.realtime
+        return realtime_tuning(self.settings.rt_priority, self.settings.cpu)
 
     def close(self) -> None:
         if self.can_log is not None:

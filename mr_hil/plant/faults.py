@@ -82,10 +82,6 @@ class FaultInjector:
         self._frozen: dict[int, bytes] = {}
         self._flood_credit = 0.0
 
-    @property
-    def active(self) -> bool:
-        return bool(self.faults)
-
     def _in(self, kind: str, t: float) -> bool:
         window = self.faults.get(kind)
         return window is not None and window[0] <= t < window[1]

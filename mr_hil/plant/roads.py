@@ -114,8 +114,7 @@ def iso8608_profile(x0: float, dx: float, count: int, road_class: str, seed: int
     size = 1 << int(np.ceil(np.log2(BLOCK + n_components - 1)))
     lag = np.concatenate([np.arange(BLOCK), np.arange(-(n_components - 1), 0)])  # v's indices j - i
     v = np.zeros(size, dtype=complex)
-    v[:BLOCK], v[size - n_components + 1 :] = np.exp(-1j * np.pi * alpha * lag[:BLOCK] ** 2), \
-        np.exp(-1j * np.pi * alpha * lag[BLOCK:] ** 2)
+    v[lag] = np.exp(-1j * np.pi * alpha * lag**2)  # the negative lags wrap to v's end
     v_hat = np.fft.fft(v)
     j = np.arange(BLOCK)
     for start in range(0, count, BLOCK):

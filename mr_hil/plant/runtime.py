@@ -63,11 +63,6 @@ class Schedule:
         return k % self.every[name] == 0
 
 
-def sensor_values(rows: np.ndarray, corner: int) -> dict[str, float]:
-    """A corner's BodySensor signals from the kernel's sensor rows: row j is SENSOR_SIGNALS[j]."""
-    return {signal: float(rows[j, corner]) for j, signal in enumerate(SENSOR_SIGNALS)}
-
-
 @dataclass(frozen=True)
 class PlantRun:
     """What the plant announces of its run (PlantStatus and RunInfo)."""
@@ -106,8 +101,8 @@ class PlantFrames:
     def send_sensors(self, rows: np.ndarray, sim_time_s: float = 0.0, now: float = 0.0, *, faults: bool = True) -> None:
         """The four BodySensor frames from the kernel's sensor rows (5, 4); faults applied here,
         unless faults=False (the announcements before and after a run stay clean)."""
-        for i, name in enumerate(BODY):
-            frame_id, data = self.port.packer.pack(name, sensor_values(rows, i))
+        for i, name in enumerate(BODY):  # row j of the kernel's sensor rows is SENSOR_SIGNALS[j]
+            frame_id, data = self.port.packer.pack(name, {s: float(rows[j, i]) for j, s in enumerate(SENSOR_SIGNALS)})
             self.sensor_counters[i], self.sensor_intact[i] = self.port.packer.last_counter(name), True
             if faults and self.faults is not None:
                 packed = data
@@ -122,12 +117,11 @@ class PlantFrames:
 
     def release_delayed(self, now: float) -> None:
         """Send the delayed frames that are due (real time)."""
-        if self._delayed:
-            due = [d for d in self._delayed if d[0] <= now]
-            if due:
-                self._delayed = [d for d in self._delayed if d[0] > now]
-                for _, frame_id, data in sorted(due):
-                    self.port.send_frame(frame_id, data)
+        due = sorted(d for d in self._delayed if d[0] <= now)
+        if due:
+            self._delayed = [d for d in self._delayed if d[0] > now]
+        for _, frame_id, data in due:
+            self.port.send_frame(frame_id, data)
 
     def flood(self, dt_s: float) -> None:
         if self.faults is not None:
@@ -218,9 +212,6 @@ class Announce:
             f.send_run_info()
         self.rounds += 1
 
-    def on_timeout(self, now: float) -> None:  # pragma: no cover - clock policies never time out
-        pass
-
 
 class RealTimePlant:
     """Node: one 1 ms physics step per loop step, frames at their cycle times."""
@@ -280,9 +271,6 @@ class RealTimePlant:
             f.send_sync()
         self.k = k + 1
         self.done = self.k >= st.n_steps
-
-    def on_timeout(self, now: float) -> None:  # pragma: no cover - clock policies never time out
-        pass
 
     def finish(self) -> None:
         """Per-step columns for the outputs (command ages, fail-safe flags), as long as the states:
@@ -410,16 +398,14 @@ class LockstepPlant:
         st.failsafe = self.failsafe
 
 
-def announce_end(frames: PlantFrames, state: str, sim_time_s: float, final_rows=None, repeats: int = 3,
-                 sleep=None) -> None:
+def announce_end(frames: PlantFrames, state: str, sim_time_s: float, final_rows=None, repeats: int = 3) -> None:
     """RunState finished/fault, a few times; first the final sensors, fault-free (so a frame lost
     at the very end still shows as a counter gap at the receiver)."""
-    sleep = sleep or time.sleep
     if final_rows is not None:
         frames.send_sensors(final_rows, faults=False)
     for _ in range(repeats):
         frames.send_status(state, sim_time_s)
-        sleep(frames.contract[STATUS].cycle_time_s)
+        time.sleep(frames.contract[STATUS].cycle_time_s)
 
 
 def percentiles(values, scale: float = 1.0) -> dict:

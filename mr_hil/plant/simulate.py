@@ -330,9 +330,8 @@ class Stepper:
     def result(self, done: int) -> RunResult:
         """The run up to t_done (done == n_steps for a complete run)."""
         self.volts[:, done] = self.v
-        result = self.window(0, done + 1, interrupted=done < self.n_steps, substeps=int(self.substeps.sum()),
-                             extra_columns={k: v[: done + 1] for k, v in self.extra_columns.items()})
-        return result
+        return self.window(0, done + 1, interrupted=done < self.n_steps, substeps=int(self.substeps.sum()),
+                           extra_columns={k: v[: done + 1] for k, v in self.extra_columns.items()})
 
 
 def simulate(
