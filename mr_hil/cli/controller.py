@@ -14,8 +14,8 @@ from mr_hil import __version__
 from .options import (
     add_bus_arguments,
     add_rerun_arguments,
-    bus_options,
     calibration_override,
+    node_settings,
     positive_float,
     rerun_options,
 )
@@ -107,11 +107,9 @@ def main(argv: list[str] | None = None) -> int:
         ap.error(f"--rate {args.rate:g} Hz is above the supported {MAX_RATE_HZ:g} Hz")
     # lazy: cantools, python-can and numba cost about a second; --help must not wait
     from mr_hil.controller.on_bus import ControllerRun, run_controller
-    from mr_hil.node.life import NodeSettings, SetupError
+    from mr_hil.node.life import SetupError
 
-    node = NodeSettings("ECU", bus_options(args), dbc=args.dbc, key_file=args.key, can_log=args.can_log,
-                        bus_load_limit_pct=args.bus_load_limit, rt_priority=args.rt_priority, cpu=args.cpu)
-    run = ControllerRun(node, law=args.law, rate_hz=args.rate, calibration=args.calibration,
+    run = ControllerRun(node_settings("ECU", args), law=args.law, rate_hz=args.rate, calibration=args.calibration,
                         overrides=dict(args.overrides or ()), once=args.once, out_dir=Path(args.out),
                         quiet=args.quiet, rerun=rerun)
     try:

@@ -13,6 +13,7 @@ import argparse
 import math
 
 from mr_hil.canbus.bus import HOST_LOCAL_HOP_LIMIT, VIRTUAL_GROUP, VIRTUAL_PORT, BusOptions
+from mr_hil.node.life import NodeSettings
 from mr_hil.recording.options import DEFAULT_URL, DEFAULT_VERTICAL_SCALE, GRPC_PORT, WEB_PORT, RerunOptions
 from mr_hil.settings import parse_value
 
@@ -86,6 +87,12 @@ def add_bus_arguments(ap: argparse.ArgumentParser, default_note: str = "") -> No
 
 def bus_options(args: argparse.Namespace) -> BusOptions:
     return BusOptions(interface=args.bus, channel=args.channel, port=args.port, hop_limit=args.hop_limit)
+
+
+def node_settings(node: str, args: argparse.Namespace) -> NodeSettings:
+    """A bus process's settings from the options the plant and the controller share."""
+    return NodeSettings(node, bus_options(args), dbc=args.dbc, key_file=args.key, can_log=args.can_log,
+                        bus_load_limit_pct=args.bus_load_limit or 50.0, rt_priority=args.rt_priority, cpu=args.cpu)
 
 
 # -- rerun ---------------------------------------------------------------------------------------

@@ -24,8 +24,8 @@ from mr_hil.recording.options import RerunOptions, RunContext
 from .options import (
     add_bus_arguments,
     add_rerun_arguments,
-    bus_options,
     calibration_override,
+    node_settings,
     nonnegative_float,
     override,
     positive_float,
@@ -268,14 +268,10 @@ def main(argv: list[str] | None = None) -> int:
 
 def bus_run(args: argparse.Namespace, road_name: str, rerun: RerunOptions):
     """The options of a run on a bus, typed."""
-    # lazy: the bus run's modules load cantools and python-can (0.2 s); --help and offline runs must not wait
-    from mr_hil.node.life import NodeSettings
-    from mr_hil.plant.on_bus import BusRun
+    from mr_hil.plant.on_bus import BusRun  # lazy: cantools and python-can (0.2 s); --help, offline runs must not wait
 
-    node = NodeSettings("PLANT", bus_options(args), dbc=args.dbc, key_file=args.key, can_log=args.can_log,
-                        bus_load_limit_pct=args.bus_load_limit or 50.0, rt_priority=args.rt_priority, cpu=args.cpu)
-    return BusRun(node, Path(args.out or f"results/{road_name}-hil"), lockstep=args.lockstep, rate_hz=args.rate,
-                  dt_s=args.dt, duration_s=args.duration, seed=args.seed, fault=args.fault,
+    return BusRun(node_settings("PLANT", args), Path(args.out or f"results/{road_name}-hil"), lockstep=args.lockstep,
+                  rate_hz=args.rate, dt_s=args.dt, duration_s=args.duration, seed=args.seed, fault=args.fault,
                   failsafe_voltage_v=args.failsafe_voltage, wait_s=args.wait, timeseries=args.timeseries,
                   quiet=args.quiet, rerun=rerun)
 
@@ -297,7 +293,6 @@ def warm_kernels(mode: str) -> None:
 def run_offline(args: argparse.Namespace, params, road, rerun: RerunOptions) -> int:
     # lazy: numba (through the plant's kernels) costs 0.3 s; --help must not wait
     from mr_hil.node.life import SetupError, interrupt_on_sigterm
-    from mr_hil.plant.outputs import print_summary, summary_dict, write_outputs
     from mr_hil.plant.simulate import simulate
 
     damper = args.damper or "passive"
@@ -311,11 +306,7 @@ def run_offline(args: argparse.Namespace, params, road, rerun: RerunOptions) -> 
                    duration_s=args.duration, dt_s=args.dt)
     extra = {"voltage_v": voltage} if damper == "mr" else {}
     extra["wall_time_s"] = time.perf_counter() - started
-    summary = summary_dict(run, args.seed, args.timeseries, extra)
-    write_outputs(run, out_dir, summary, rerun, RunContext(dt_s=args.dt, duration_s=args.duration))
-    if not args.quiet:
-        print_summary(summary, out_dir)
-    return 0  # Ctrl-C is a clean stop: what was computed is written
+    return write_offline(args, run, out_dir, extra, rerun, RunContext(dt_s=args.dt, duration_s=args.duration))
 
 
 def run_law_offline(args: argparse.Namespace, params, road, rerun: RerunOptions) -> int:
@@ -326,7 +317,6 @@ def run_law_offline(args: argparse.Namespace, params, road, rerun: RerunOptions)
     from mr_hil.dbc.contract import Contract
     from mr_hil.node.life import SetupError, interrupt_on_sigterm
     from mr_hil.offline.closed_loop import run_law
-    from mr_hil.plant.outputs import print_summary, summary_dict, write_outputs
 
     rate = args.rate or DEFAULT_RATE_HZ
     try:
@@ -347,11 +337,21 @@ def run_law_offline(args: argparse.Namespace, params, road, rerun: RerunOptions)
                      "failed_ticks": getattr(law, "faults", 0) + law.nonfinite_ticks},
              "quantized": contract.path if contract is not None else None,
              "wall_time_s": time.perf_counter() - started}
+    context = RunContext(law=args.law, dt_s=args.dt, duration_s=args.duration)
+    return write_offline(args, run, out_dir, extra, rerun, context)
+
+
+def write_offline(args: argparse.Namespace, run, out_dir: Path, extra: dict, rerun: RerunOptions,
+                  context: RunContext) -> int:
+    """An offline run's files (and rerun, when asked), then its summary on the terminal."""
+    # lazy: numpy (0.2 s); --help must not wait
+    from mr_hil.plant.outputs import print_summary, summary_dict, write_outputs
+
     summary = summary_dict(run, args.seed, args.timeseries, extra)
-    write_outputs(run, out_dir, summary, rerun, RunContext(law=args.law, dt_s=args.dt, duration_s=args.duration))
+    write_outputs(run, out_dir, summary, rerun, context)
     if not args.quiet:
         print_summary(summary, out_dir)
-    return 0
+    return 0  # Ctrl-C is a clean stop: what was computed is written
 
 
 if __name__ == "__main__":  # pragma: no cover

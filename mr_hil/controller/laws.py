@@ -29,7 +29,7 @@ import numpy as np
 from mr_hil.dbc import LAW_INPUTS
 
 from . import law_kernel as lk
-from .config import Calibration, load_calibration
+from .config import CALIBRATION_KEYS, Calibration, load_calibration
 from .fuzzy import surface_table
 
 N_CORNERS = 4
@@ -100,6 +100,8 @@ class Law:
 class CompiledLaw(Law):
     """A built-in law: its calibration and state as the vectors mr_hil.controller.law_kernel works on."""
 
+    gains_section: str | None = None  # the calibration file's section of its gains
+
     def __init__(self, cal: Calibration, batch: int = 1):
         self.cal_vector = calibration_vector(cal, batch)
         self.table = surface_table()[2] if self.kernel_id == lk.FUZZY else _NO_TABLE
@@ -119,6 +121,12 @@ class CompiledLaw(Law):
     def update_corners(self, dt_s: float, inputs: np.ndarray, out: np.ndarray) -> None:
         """The ECU's per-tick path: inputs (4, 4) [input, corner] -> out (4,), no allocation."""
         lk.update(self.kernel_id, self.cal_vector[0], self.state[0], inputs, dt_s, self.table, out)
+
+    def gains(self):
+        """Its section's keys of the calibration file and their values."""
+        section = f"{self.gains_section}."
+        return {dotted.removeprefix(section): getattr(self.cal, name) for name, dotted in CALIBRATION_KEYS.items()
+                if dotted.startswith(section)}
 
 
 _NO_TABLE = np.zeros((2, 2))
@@ -147,33 +155,25 @@ class PassiveMR(CompiledLaw):
     """Constant voltage (default: the passive-equal 0.76 V)."""
 
     name, kernel_id, uses = "passive-mr", lk.PASSIVE_MR, ()
-
-    def gains(self):
-        return {"voltage_v": self.cal.passive_mr_voltage_v}
+    gains_section = "passive_mr"
 
 
 class PID(CompiledLaw):
     """u = P·e + I·∫e + D·ė with e = -z_b, ė = -ż_b (measured); anti-windup by conditional integration."""
 
     name, kernel_id, uses = "pid", lk.PID, ("body_disp_m", "body_vel_m_s")
+    gains_section = "pid"
 
     @property
     def integral(self) -> np.ndarray:
         return self.state[:, lk.ST_INTEGRAL : lk.ST_INTEGRAL + N_CORNERS]
-
-    def gains(self):
-        c = self.cal
-        return {"p_v_per_m": c.pid_p, "i_v_per_m_s": c.pid_i, "d_v_s_per_m": c.pid_d, "voltage_map": c.pid_voltage_map}
 
 
 class Fuzzy(CompiledLaw):
     """The paper's PID-type Mamdani controller (mr_hil.controller.fuzzy), as its compiled table."""
 
     name, kernel_id, uses = "fuzzy", lk.FUZZY, ("body_disp_m", "body_vel_m_s")
-
-    def gains(self):
-        c = self.cal
-        return {"ke_per_m": c.fuzzy_ke, "kde_s_per_m": c.fuzzy_kde, "kf_v": c.fuzzy_kf, "voltage_map": c.fuzzy_voltage_map}
+    gains_section = "fuzzy"
 
 
 class SkyhookOnOff(CompiledLaw):
@@ -186,27 +186,21 @@ class SHADD(CompiledLaw):
     """Mixed skyhook / acceleration-driven damper (Savaresi & Spelta 2007), on-off."""
 
     name, kernel_id, uses = "sh-add", lk.SH_ADD, ("body_vel_m_s", "body_accel_m_s2", "deflection_rate_m_s")
-
-    def gains(self):
-        return {"alpha_rad_s": self.cal.sh_add_alpha_rad_s}
+    gains_section = "sh_add"
 
 
 class Skyhook(CompiledLaw):
     """Continuous (clipped) skyhook through the inverse LuGre map: f* = c_sky·ż_b where ż_b·ṡ > 0."""
 
     name, kernel_id, uses = "skyhook", lk.SKYHOOK, ("body_vel_m_s", "deflection_rate_m_s")
-
-    def gains(self):
-        return {"c_sky_n_s_per_m": self.cal.c_sky}
+    gains_section = "skyhook"
 
 
 class Groundhook(CompiledLaw):
     """Groundhook through the inverse LuGre map: f* = -c_ground·ẋ_w, ẋ_w = ż_b - ṡ, where dissipative."""
 
     name, kernel_id, uses = "groundhook", lk.GROUNDHOOK, ("body_vel_m_s", "deflection_rate_m_s")
-
-    def gains(self):
-        return {"c_ground_n_s_per_m": self.cal.c_ground}
+    gains_section = "groundhook"
 
 
 LAWS = {cls.name: cls for cls in (PassiveMR, PID, Fuzzy, Skyhook, SkyhookOnOff, Groundhook, SHADD)}

@@ -104,23 +104,12 @@ def run_on_bus(run: BusRun, params, road) -> int:
         streamer.close(result)
         return EXIT_NO_PEER
     judged = judge(outcome.loop, frames, outcome.invalid)
-    extra = {
-        "mode": "lockstep" if run.lockstep else "realtime",
-        "bus": node.bench,
-        "dbc": node.contract.path,
-        "bus_load_pct": 100 * load.fraction,
-        "failsafe_voltage_v": failsafe,
-        "controller_wait_s": outcome.waited_s,
-        "wall_time_s": time.perf_counter() - started,
-        "realtime_tuning": tuning,
-        "loop": outcome.loop,
-        "verdict": judged,
-        "bus_statistics": frames.statistics(),
-        "can_log": run.node.can_log,
-        "run_id": run_id,
-        "faults": {**injector.summary(), "controller_status_at_end": frames.controller_status()} if injector else None,
-        "rerun_recording_id": streamer.recording_id,
-    }
+    extra = {"mode": "lockstep" if run.lockstep else "realtime", "bus": node.bench, "dbc": node.contract.path,
+             "bus_load_pct": 100 * load.fraction, "failsafe_voltage_v": failsafe, "controller_wait_s": outcome.waited_s,
+             "wall_time_s": time.perf_counter() - started, "realtime_tuning": tuning, "loop": outcome.loop,
+             "verdict": judged, "bus_statistics": frames.statistics(), "can_log": run.node.can_log, "run_id": run_id,
+             "faults": {**injector.summary(), "controller_status_at_end": frames.controller_status()}
+             if injector else None, "rerun_recording_id": streamer.recording_id}
     summary = summary_dict(result, run.seed, run.timeseries, extra)
     write_outputs(result, run.out_dir, summary)
     streamer.close(result)  # after the outputs: a viewer that does not answer cannot cost them

@@ -134,25 +134,12 @@ class RunResult:
     def _view(self, a, lo, hi):
         return a[:, :, lo:hi].transpose(1, 0, 2)
 
-    @property
-    def q(self):
-        return self._view(self.states, 0, N_DOF)
-
-    @property
-    def qd(self):
-        return self._view(self.states, N_DOF, 2 * N_DOF)
-
-    @property
-    def z(self):
-        return self._view(self.states, 2 * N_DOF, N_STATES)
-
-    @property
-    def zr(self):
-        return self.road_z.transpose(1, 0, 2)
-
-    @property
-    def voltage_v(self):
-        return self.volts.transpose(1, 0, 2)
+    # (time, scenario, ...) views: displacements, rates, LuGre states, road heights, voltages
+    q = property(lambda self: self._view(self.states, 0, N_DOF))
+    qd = property(lambda self: self._view(self.states, N_DOF, 2 * N_DOF))
+    z = property(lambda self: self._view(self.states, 2 * N_DOF, N_STATES))
+    zr = property(lambda self: self.road_z.transpose(1, 0, 2))
+    voltage_v = property(lambda self: self.volts.transpose(1, 0, 2))
 
     @cached_property
     def _derived(self) -> np.ndarray:
