@@ -52,9 +52,7 @@ class RingStats:
     def summary(self, scale: float = 1e6, unit: str = "us") -> dict:
         rows = self.data[: min(self.n, len(self.data))]
         out = {"samples": int(self.n)}
-        for i, name in enumerate(self.names):
-            if len(rows) == 0:
-                break
+        for i, name in enumerate(self.names if len(rows) else ()):
             col = rows[:, i] * scale
             out[name] = {f"mean_{unit}": float(col.mean()), f"p50_{unit}": float(np.percentile(col, 50)),
                          f"p99_{unit}": float(np.percentile(col, 99)), f"max_{unit}": float(col.max())}
