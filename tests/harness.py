@@ -17,7 +17,10 @@ import threading
 import time
 from pathlib import Path
 
+import can
+
 from mr_hil.canbus.bus import free_port
+from mr_hil.dbc.contract import Contract
 
 ENV = dict(os.environ, CI="true", PYTHONUNBUFFERED="1")  # CI=true: rerun sends no analytics
 START_S = 180.0  # a cold start on a loaded machine (imports, kernels from the cache) can take long
@@ -140,3 +143,36 @@ class Bench:
     def kill_all(self) -> None:
         for proc in self.procs:
             proc.kill()
+
+
+class Listener:
+    """A third node on the bus: records every frame with its arrival time."""
+
+    def __init__(self, port):
+        self.bus = can.Bus(interface="udp_multicast", channel="239.74.163.2", port=port, hop_limit=0, fd=False)
+        self.frames = []
+
+    def poll(self, seconds):
+        end = time.monotonic() + seconds
+        while time.monotonic() < end:
+            m = self.bus.recv(timeout=0.01)
+            if m is not None:
+                self.frames.append((time.monotonic(), m.arbitration_id, bytes(m.data)))
+
+    def poll_until_sim_time(self, seconds, timeout=180):
+        """Record until the plant announces RunState running at SimTime >= seconds."""
+        status = Contract()["PlantStatus"]
+        end = time.monotonic() + timeout
+        while time.monotonic() < end:
+            m = self.bus.recv(timeout=0.01)
+            if m is None:
+                continue
+            self.frames.append((time.monotonic(), m.arbitration_id, bytes(m.data)))
+            if m.arbitration_id == status.frame_id:
+                v = status.decode_unchecked(bytes(m.data))
+                if v["RunState"] == 1 and v["SimTime"] >= seconds:
+                    return
+        raise AssertionError(f"the plant never announced running at {seconds} s")
+
+    def close(self):
+        self.bus.shutdown()

@@ -11,11 +11,11 @@ import json
 import signal
 import subprocess
 import sys
-import time
 
 import can
 import numpy as np
 import pytest
+from harness import Listener
 
 from mr_hil.controller.config import load_calibration
 from mr_hil.dbc.contract import Contract
@@ -80,39 +80,6 @@ def test_realtime_bump1_fuzzy_matches_offline_or_says_it_was_degraded(bench, par
     assert ctrl["frames_rejected"] == {} and summary["bus_statistics"]["frames_rejected"] == {}
     # absolute deadlines: every period of the fixed-rate loop is a tick done or a tick skipped, no drift
     assert (fixed["ticks"] + fixed["skipped_ticks"]) / 500.0 == pytest.approx(ctrl["wall_time_s"], abs=0.05)
-
-
-class Listener:
-    """A third node on the bus: records every frame with its arrival time."""
-
-    def __init__(self, port):
-        self.bus = can.Bus(interface="udp_multicast", channel="239.74.163.2", port=port, hop_limit=0, fd=False)
-        self.frames = []
-
-    def poll(self, seconds):
-        end = time.monotonic() + seconds
-        while time.monotonic() < end:
-            m = self.bus.recv(timeout=0.01)
-            if m is not None:
-                self.frames.append((time.monotonic(), m.arbitration_id, bytes(m.data)))
-
-    def poll_until_sim_time(self, seconds, timeout=180):
-        """Record until the plant announces RunState running at SimTime >= seconds."""
-        status = CONTRACT["PlantStatus"]
-        end = time.monotonic() + timeout
-        while time.monotonic() < end:
-            m = self.bus.recv(timeout=0.01)
-            if m is None:
-                continue
-            self.frames.append((time.monotonic(), m.arbitration_id, bytes(m.data)))
-            if m.arbitration_id == status.frame_id:
-                v = status.decode_unchecked(bytes(m.data))
-                if v["RunState"] == 1 and v["SimTime"] >= seconds:
-                    return
-        raise AssertionError(f"the plant never announced running at {seconds} s")
-
-    def close(self):
-        self.bus.shutdown()
 
 
 @pytest.mark.realtime

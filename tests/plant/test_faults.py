@@ -85,7 +85,7 @@ def test_a_flood_of_foreign_frames_is_skipped_and_costs_the_lockstep_run_nothing
 
 @pytest.mark.realtime
 def test_controller_killed_and_restarted_mid_run(bench, tmp_path):
-    from test_hil_processes import Listener
+    from harness import Listener
 
     listener = Listener(bench.port)
     plant = bench.plant("--duration", 8, "--quiet")
