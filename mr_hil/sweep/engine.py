@@ -71,6 +71,13 @@ class ChunkFailed(RuntimeError):
     """A task raised: the sweep stops, what finished is kept."""
 
 
+class ClusterLost(RuntimeError):
+    """The scheduler went away mid-sweep (its tasks are gone with it): what finished is kept."""
+
+
+LOST = 3  # hil-sweep's exit status when the scheduler went away
+
+
 class Stopped(BaseException):
     """Ctrl-C or SIGTERM: stop cleanly, keep what finished (a BaseException, as KeyboardInterrupt)."""
 
@@ -84,6 +91,11 @@ def default_workers() -> int:
         return len(os.sched_getaffinity(0))
     except AttributeError:  # pragma: no cover - not Linux
         return os.cpu_count() or 1
+
+
+def _lost(exc: BaseException) -> bool:
+    """A task's error that says the client lost its scheduler (distributed cancels every future then)."""
+    return getattr(exc, "reason", None) == "scheduler-connection-lost"
 
 
 def _silence_distributed_logs() -> None:
@@ -203,6 +215,11 @@ def run_sweep(job: Job, options: SweepOptions, progress, facts: dict) -> None:
                 try:
                     result = future.result()
                 except Exception as exc:  # noqa: BLE001 - the task's own error, raised here
+                    if _lost(exc):
+                        _silence_distributed_logs()  # the client's own attempts to reconnect: not the user's news
+                        where = f"at {options.scheduler}" if options.scheduler else "of the local cluster"
+                        raise ClusterLost(f"the Dask scheduler {where} went away: the finished rows are kept; "
+                                          "--resume finishes the sweep") from None
                     c = chunk_of[future.key]
                     raise ChunkFailed(f"a chunk failed (law {c.law}, {len(c.scenarios)} scenarios from "
                                       f"{c.scenarios[0].road}): {type(exc).__name__}: {exc}") from exc
@@ -213,12 +230,13 @@ def run_sweep(job: Job, options: SweepOptions, progress, facts: dict) -> None:
                 simulated += sum(r["duration_s"] for r in result.rows)
                 elapsed = max(1e-9, progress.clock() - progress.started)
                 progress.advance(len(result.ids), f"{simulated / elapsed:,.0f}x real time")
+            _defer_stops()  # every row is written: a stop while the cluster closes changes nothing
         finally:
             # cpu_s: this process and its children (the scheduler, nannies, workers)
             facts.update(compute_s=time.perf_counter() - t2, computed_now=int(progress.done), simulated_s=simulated,
                          profile={**busy, "store_s": store_s}, cpu_s=cpu_seconds() - cpu0)
             pending = [f for f in futures if not f.done()]
-            if pending:
+            if pending and engine.client.status == "running":  # a lost scheduler took its tasks with it
                 engine.quiet()
                 engine.client.cancel(pending)
             t3 = time.perf_counter()
@@ -242,6 +260,18 @@ def _raise_stopped(signum, frame):
     raise Stopped(signum)
 
 
+def _stop_deferred(signum, frame):
+    print(f"hil-sweep: {signal.Signals(signum).name} while the results are written: they are written first",
+          file=sys.stderr, flush=True)
+
+
+def _defer_stops() -> None:
+    """From here on Ctrl-C and SIGTERM wait for the results to be written (seconds): they can only
+    lose work now, not save any."""
+    for signum in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(signum, _stop_deferred)
+
+
 def plan(sweep: Sweep, options: SweepOptions, started: float, load_s: float) -> Job:
     """The sweep's results folder and what is left to run; SweepError where `out` holds another run's
     results and --resume is not given."""
@@ -257,8 +287,8 @@ def plan(sweep: Sweep, options: SweepOptions, started: float, load_s: float) -> 
 
 
 def run(job: Job, options: SweepOptions, progress, say: Say) -> int:
-    """Run what is left of the job and write the results; the exit status (0, 1 a chunk failed,
-    2 no cluster, 130/143 stopped)."""
+    """Run what is left of the job and write the results; the exit status (0 complete, 1 a chunk failed,
+    2 no cluster, 3 the scheduler went away, 130/143 stopped)."""
     sweep, out = job.sweep, options.out
     say(f"{sweep.name}: {len(sweep.scenarios)} scenarios ({', '.join(f'{n} {law}' for law, n in sweep.counts().items())})"
         + (f"; {job.kept} already in {out}" if options.resume else ""))
@@ -266,21 +296,29 @@ def run(job: Job, options: SweepOptions, progress, say: Say) -> int:
     shutil.copyfile(sweep.path, out / "sweep.toml")  # what produced these results
     facts: dict = {"load_s": job.load_s, "computed_now": 0}
     code, error = 0, None
+    previous = {s: signal.getsignal(s) for s in (signal.SIGINT, signal.SIGTERM)}
     signal.signal(signal.SIGTERM, _raise_stopped)
     try:
         if job.todo:
             run_sweep(job, options, progress, facts)
     except (KeyboardInterrupt, Stopped) as exc:
-        code = exc.code if isinstance(exc, Stopped) else 130
+        if progress.done < len(job.todo):  # a stop after the last row was written stops nothing
+            code = exc.code if isinstance(exc, Stopped) else 130
     except ClusterUnavailable as exc:
         code, error = 2, str(exc)
     except ChunkFailed as exc:
         code, error = 1, str(exc)
+    except ClusterLost as exc:
+        code, error = LOST, str(exc)
     finally:
+        _defer_stops()
         if job.todo:
             progress.finish("" if code == 0 else "stopped")
-        signal.signal(signal.SIGTERM, signal.SIG_DFL)
-    return finish(job, options, facts, code, error, say)
+    try:
+        return finish(job, options, facts, code, error, say)
+    finally:
+        for signum, handler in previous.items():
+            signal.signal(signum, handler)
 
 
 def grid_text(sweep: Sweep) -> list[str]:
@@ -317,6 +355,8 @@ def finish(job: Job, options: SweepOptions, facts: dict, code: int, error: str |
     t_finish = time.perf_counter()
     table, dropped = store.merge()
     rows = 0 if table is None else table.num_rows
+    if code in (130, 143) and rows == len(sweep.scenarios):
+        code = 0  # stopped once every row was written: a completed sweep
     if dropped:
         say(f"{dropped} rows in {store.dir} were computed for other inputs or by other code: left out")
     figures = [] if table is None else write_summary(job, table, options.figures, say)
