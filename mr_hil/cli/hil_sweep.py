@@ -41,8 +41,10 @@ results.parquet columns: scenario_id, plant_id (shared with the row's passive re
 road, seed, speed_kmh, duration_s, rate_hz, params.KEY and calibration.KEY for every swept key,
 then the metrics: peak_heave_m, ..., corners.FL.peak_deflection_m, ... (as in summary.json).
 
-exit status: 0 done; 2 a bad sweep file or option (the message names the key); 1 a run failed;
-130 (Ctrl-C) or 143 (SIGTERM): stopped, the finished rows are kept, --resume finishes the sweep.
+exit status: 0 done (also when stopped after the last row); 2 a bad sweep file or option (the
+message names the key); 1 a run failed; 3 the Dask scheduler went away; 130 (Ctrl-C) or 143
+(SIGTERM): stopped. After 1, 3, 130 or 143 the finished rows are kept: --resume finishes the sweep.
+A worker lost mid-sweep costs nothing: Dask runs its tasks again elsewhere, each row is written once.
 
 examples:
   hil-sweep sweeps/robustness.toml --out results/robustness
