@@ -20,10 +20,14 @@
     [sweep.calibration]                      # optional: controller.toml keys, each a list
     "pid.p_v_per_m" = [50.0, 75.0, 100.0]
 
-The grid is the product of every list. Three rules keep it free of repeated work: a road that is
+The grid is the product of every list. Four rules keep it free of repeated work: a road that is
 not random is the same road whatever the seed, so it runs once (seed empty); the passive car
 (law "passive", viscous dampers) runs once per car, road, seed and speed, whatever the
-calibration, because every law is compared with it; and a listed "passive" adds nothing more.
+calibration, because every law is compared with it; a listed "passive" adds nothing more; and a
+[sweep.calibration] key multiplies only the laws that read it (reads(): every law its [limits], a
+built-in law its own section, skyhook and groundhook the [damper_model]; a plug-in law may read
+its whole calibration, so every key multiplies it). A law's row leaves the keys it does not read
+empty.
 A bad file is refused with one line that names the key (SweepError).
 """
 
@@ -180,6 +184,23 @@ def calibration_sections(specs) -> dict:
     return {k: v for spec in specs if spec != PASSIVE for k, v in sections(spec).items()}
 
 
+FORCE_DEMAND_LAWS = ("skyhook", "groundhook")  # the laws that invert the ECU's damper model
+
+
+def reads(spec: str, key: str) -> bool:
+    """Whether the law `spec` reads the calibration key "section.key" (mr_hil.controller.law_kernel:
+    the clamp and fail-safe of every law are [limits]; a built-in law's gains are its own section; only
+    the force-demand laws run the damper observer). A plug-in law is handed the whole Calibration, so
+    it may read any key (tests/sweep/sweep_plugin_law.py reads pid_p)."""
+    from mr_hil.controller.laws import LAWS  # lazy: the laws load numba
+
+    law, section = LAWS.get(spec), key.partition(".")[0]
+    if law is None:
+        return spec != PASSIVE
+    return section == "limits" or section == law.gains_section or \
+        (section == "damper_model" and spec in FORCE_DEMAND_LAWS)
+
+
 def code_version() -> str:
     """Hash of the source that computes a row (plant, laws, closed loop, kernels) and of the
     numerical libraries: a row computed by other code is never taken for this code's."""
@@ -246,15 +267,17 @@ def _file_digest(p: Path | None) -> str | None:
     return None if p is None else hashlib.sha256(p.read_bytes()).hexdigest()
 
 
-def _combinations(sweep: Sweep, section: str) -> list[tuple[tuple, object]]:
-    """Every combination of the values swept in [sweep.params] or [sweep.calibration], loaded and
-    checked like a file's own values: [(((key, value), ...), CarParameters or Calibration)]."""
+def _combinations(sweep: Sweep, section: str, keys=None) -> list[tuple[tuple, object]]:
+    """Every combination of the values swept in [sweep.params] or [sweep.calibration] (only `keys`
+    where given), loaded and checked like a file's own values: [(((key, value), ...), CarParameters
+    or Calibration)]."""
     from mr_hil.plant.params import ParameterError, load_parameters  # lazy: the car needs numpy (about 0.1 s)
 
     swept, load, base, error = {
         "params": (sweep.params, load_parameters, sweep.params_file, ParameterError),
         "calibration": (sweep.calibration, load_calibration, sweep.calibration_file, CalibrationError),
     }[section]
+    swept = {k: v for k, v in swept.items() if keys is None or k in keys}
     extra = {} if section == "params" else {"extra": calibration_sections(sweep.law_specs.values())}
     out = []
     for combo in itertools.product(*swept.values()):
@@ -301,8 +324,9 @@ def _grid(sweep: Sweep) -> list[Scenario]:
     with each calibration."""
     from mr_hil.plant.roads import is_random_road  # lazy: the roads need numpy (about 0.1 s)
 
-    cars, cals = _combinations(sweep, "params"), _combinations(sweep, "calibration")
-    sweep.calibrations = cals
+    cars, sweep.calibrations = _combinations(sweep, "params"), _combinations(sweep, "calibration")
+    read = {law: tuple(k for k in sweep.calibration if reads(sweep.law_specs.get(law, law), k)) for law in sweep.laws}
+    cals = {keys: _combinations(sweep, "calibration", keys) for keys in set(read.values())}
     shared = {"code": code_version(), "dt_s": sweep.dt_s, "duration_s": sweep.duration_s,
               "params_file": _file_digest(sweep.params_file), "calibration_file": _file_digest(sweep.calibration_file)}
     files = {road: _road_file(sweep, road) for road in sweep.roads}  # every name checked before any run
@@ -322,7 +346,7 @@ def _grid(sweep: Sweep) -> list[Scenario]:
             plant = {**shared, "road": road_input, "seed": seed, "speed_kmh": car.speed_kmh, "params": car_values}
             plant_id = _digest(plant)
             for law in laws:
-                for cal_values, cal in ([((), None)] if law == PASSIVE else cals):
+                for cal_values, cal in ([((), None)] if law == PASSIVE else cals[read[law]]):
                     rid = _digest({**plant, "law": law, "law_source": law_sources[law],
                                    "rate_hz": None if law == PASSIVE else sweep.rate_hz, "calibration": cal_values})
                     out.append(Scenario(len(out), rid, plant_id, law, road, seed, car.speed_kmh, car_values,

@@ -107,8 +107,9 @@ def full_run(cluster, tmp_path_factory):
 def test_every_row_equals_its_single_run(full_run):
     out, sweep = full_run
     table = rows(out)
-    # bump2 once (not random), iso8608-B for 2 seeds; x 2 cars; passive + 3 laws x 2 calibrations
-    assert len(table) == len(sweep.scenarios) == 3 * 2 * (1 + 3 * 2)
+    # bump2 once (not random), iso8608-B for 2 seeds; x 2 cars; passive + pid and the plug-in x 2 calibrations
+    # + skyhook once (it does not read pid.p_v_per_m)
+    assert len(table) == len(sweep.scenarios) == 3 * 2 * (1 + 2 * 2 + 1)
     assert [r["scenario_id"] for r in table] == [s.id for s in sweep.scenarios]
     for row, s in zip(table, sweep.scenarios):
         assert (row["law"], row["road"], row["seed"], row["speed_kmh"]) == (s.law, s.road, s.seed, 20.0)
@@ -342,7 +343,9 @@ def test_an_unreachable_scheduler_exits_2(tmp_path, capsys):
 
 def test_the_shipped_example_sweep_is_valid():
     sweep = load_sweep(ROOT / "sweeps" / "robustness.toml")
-    assert sweep.counts()[PASSIVE] * 4 * 3 == sum(n for law, n in sweep.counts().items() if law != PASSIVE)
+    plants = sweep.counts()[PASSIVE]  # only skyhook reads the damper model's sigma_b (3 values)
+    assert sweep.counts() == {PASSIVE: plants, "passive-mr": plants, "pid": plants, "fuzzy": plants,
+                              "skyhook": 3 * plants}
     assert math.isclose(sum(1 for s in sweep.scenarios if s.road == "bump1") * 3,
                         sum(1 for s in sweep.scenarios if s.road == "iso8608-C"))
 
@@ -417,6 +420,40 @@ def test_robust_tuning_on_dask_compares_both_gain_sets(small_search, cluster, tm
     for label in ("paper gains", "tuned on the two bumps", "tuned on the sweep (q0.9)"):
         assert label in table
     assert "robust against two-bump gains: P" in out
+
+
+def test_a_calibration_key_multiplies_only_the_laws_that_read_it(tmp_path):
+    laws = ["passive-mr", "pid", "fuzzy", "skyhook", "groundhook", "skyhook-onoff", "sh-add",
+            "sweep_plugin_law:StrokeDamping"]
+    sys.path.insert(0, str(HERE))
+    try:
+        path = write_sweep(tmp_path, text=f"""[sweep]
+name = "reads"
+laws = {json.dumps(laws)}
+roads = ["bump1"]
+[sweep.calibration]
+"damper_model.sigma_b_n_s_per_m_v" = [1000.0, 1500.0]
+"pid.p_v_per_m" = [50.0, 100.0, 150.0]
+"limits.voltage_max_v" = [4.0, 5.0]
+""".replace("{", "{{").replace("}", "}}"))
+        sweep = load_sweep(path)
+    finally:
+        sys.path.remove(str(HERE))
+    # limits multiply every law; pid the PID; the damper model the force-demand laws; a plug-in every key
+    assert sweep.counts() == {PASSIVE: 1, "passive-mr": 2, "pid": 2 * 3, "fuzzy": 2, "skyhook": 2 * 2,
+                              "groundhook": 2 * 2, "skyhook-onoff": 2, "sh-add": 2,
+                              "sweep_plugin_law:StrokeDamping": 2 * 3 * 2}
+    assert len({s.id for s in sweep.scenarios}) == len(sweep.scenarios)
+    for s in sweep.scenarios:  # each row names the keys it ran with, and its calibration has them
+        values = dict(s.calibration_values)
+        if s.law == "skyhook":
+            assert set(values) == {"damper_model.sigma_b_n_s_per_m_v", "limits.voltage_max_v"}
+            assert s.calibration.damper.sigma_b == values["damper_model.sigma_b_n_s_per_m_v"]
+            assert s.calibration.pid_p == load_calibration().pid_p
+        if s.law == "fuzzy":
+            assert set(values) == {"limits.voltage_max_v"} and s.calibration.voltage_max_v == values[
+                "limits.voltage_max_v"]
+    assert len(sweep.calibrations) == 2 * 3 * 2  # the whole grid of calibrations (the tuner's)
 
 
 def test_whole_numbers_and_floats_are_one_scenario(tmp_path):
