@@ -2,7 +2,7 @@
 
     [campaign]
     name = "ride comfort"          # required
-    mode = "lockstep"              # lockstep (default) | realtime | offline
+    mode = "lockstep"              # lockstep (default) | realtime | offline: the cases' mode
     law = "pid"                    # the cases' ECU: a built-in name, MODULE:CLASS, FILE.py:CLASS, or
                                    # "external" (an ECU already on the bus; hil-test starts only the plant)
     rate_hz = 500                  # optional: the ECU's rate (and the lockstep tick)
@@ -14,7 +14,10 @@
     duration_s = 5                 # optional
     seed = 1                       # optional
     law = "fuzzy"                  # optional: overrides the campaign's law
+    mode = "offline"               # optional: overrides the campaign's mode
     fault = "loss=0.05"            # optional, as --fault (lockstep and realtime only)
+    verdict = "clean"              # optional: the worst run verdict the case accepts: "clean" (default)
+                                   # or "degraded" (what a fault case tolerates); "invalid" always fails
     params = { "body.mass_kg" = 1300.0 }        # optional: overrides of parameters.toml keys
     calibration = { "pid.p_v_per_m" = 50.0 }    # optional: overrides of controller.toml keys
 
@@ -23,6 +26,12 @@
     max = 0.040                    # max and/or min
     relative_to = "passive"        # optional: metric / the same case with passive dampers, or with a
                                    # law ("pid", a plug-in): metric / the same case under that law
+
+A case passes when its runs' verdicts (the plant's summary.json and the ECU's controller_stats.json
+"verdict": law faults, fail-safe ticks, rejected frames, late steps, overruns) are no worse than
+its `verdict` and every expectation holds. hil-test --mode M runs every case in M instead of its own
+mode, except those that cannot run in M (a fault offline, law "external" offline, delay or jitter
+in lockstep): they are left out as not run (refused only when --case names them).
 
 A FILE.py:CLASS law and a CSV road are relative to the campaign file. Every key is checked
 (unknown keys with the closest valid one, values by type and range, laws loaded, roads built,
@@ -33,7 +42,7 @@ metrics a run reports); a bad file is refused with one line naming the key (Camp
 from __future__ import annotations
 
 import re
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 from mr_hil.controller.config import CalibrationError, load_calibration
@@ -43,6 +52,7 @@ from mr_hil.settings.kinds import Choice, DottedTable, Number, Text, Whole
 from mr_hil.settings.schema import Key, Table
 
 MODES = ("lockstep", "realtime", "offline")
+VERDICTS = ("clean", "degraded")  # what a case accepts: a clean run only, or a degraded one too (never invalid)
 EXTERNAL = "external"  # an ECU already on the bus, not started by hil-test
 PASSIVE = "passive"  # the passive car (viscous dampers), the usual reference
 MAX_RATE_HZ = 1000.0  # the controller's own limit
@@ -77,6 +87,8 @@ class Case:
     folder: str  # the case's folder under --out (from its name)
     road: str  # a built-in road name or an absolute CSV path
     law: str  # a law spec (paths resolved) or EXTERNAL
+    mode: str  # how it runs: its own mode, the campaign's, or hil-test --mode
+    verdict: str  # the worst verdict it accepts (VERDICTS)
     speed_kmh: float | None
     duration_s: float | None
     seed: int | None
@@ -85,6 +97,7 @@ class Case:
     calibration: dict  # dotted controller.toml keys -> values
     expect: tuple[Expectation, ...]
     run_duration_s: float  # duration_s, or the road's default
+    unfit: str | None = None  # why it is not run in hil-test --mode (it cannot run in that mode)
 
     @property
     def references(self) -> tuple[str, ...]:
@@ -101,9 +114,6 @@ class Campaign:
     rate_hz: float | None
     cases: tuple[Case, ...]
 
-    @property
-    def external(self) -> bool:
-        return any(c.law == EXTERNAL for c in self.cases)
 
 
 def law_label(spec: str) -> str:
@@ -122,10 +132,12 @@ POSITIVE = Number(0.0, strict=True, what="a positive number", out_of_range="{lab
                   not_number=_FINITE, not_finite=_FINITE)
 TEXT = Text()
 TOP = Table({"campaign": Key(None, None), "case": Key(None, None)}, unknown="unknown top-level key {key!r}; {hint}")
-HEAD = Table({"name": Key(TEXT), "mode": Key(TEXT, None), "law": Key(TEXT, None), "rate_hz": Key(POSITIVE, None)})
+HEAD = Table({"name": Key(TEXT), "mode": Key(Choice(MODES), MODES[0]), "law": Key(TEXT, None),
+              "rate_hz": Key(POSITIVE, None)})
 CASE = Table({
     "name": Key(TEXT), "road": Key(TEXT), "speed_kmh": Key(POSITIVE, None), "duration_s": Key(POSITIVE, None),
-    "seed": Key(Whole(), None), "law": Key(TEXT, None), "fault": Key(TEXT, None),
+    "seed": Key(Whole(), None), "law": Key(TEXT, None), "mode": Key(Choice(MODES), None),
+    "verdict": Key(Choice(VERDICTS), VERDICTS[0]), "fault": Key(TEXT, None),
     "params": Key(DottedTable('a table of dotted keys, e.g. { "body.mass_kg" = 1300.0 }'), {}),
     "calibration": Key(DottedTable('a table of dotted keys, e.g. { "pid.p_v_per_m" = 50.0 }'), {}),
     "expect": Key(None, []),
@@ -191,27 +203,30 @@ def _expectation(table: dict, here: str, base: Path, metrics: tuple[str, ...]) -
     return Expectation(metric, low, high, ref)
 
 
-def _case_law(law: str | None, mode: str, where: str, base: Path) -> str:
-    """The case's law spec (its own or the campaign's), or EXTERNAL where a bus has one."""
+def _case_law(law: str | None, where: str, base: Path) -> str:
+    """The case's law spec (its own or the campaign's), or EXTERNAL."""
     if law is None:
         raise CampaignError(f"{where}: missing key 'law' (and [campaign] names no law for its cases)")
-    if law == EXTERNAL and mode == "offline":
-        raise CampaignError(f"{where}: law = 'external' needs a bus; mode 'offline' runs the law in this process")
     return law if law == EXTERNAL else _law(law, f"{where}: law", base)
 
 
-def _check_fault(fault: str | None, mode: str, where: str) -> None:
-    if fault is None:
-        return
-    if mode == "offline":
-        raise CampaignError(f"{where}: fault: faults are injected on the bus; mode 'offline' has none")
+def _check_fault(fault: str | None, where: str) -> None:
     try:
-        kinds = parse_faults(fault)
+        parse_faults(fault) if fault is not None else None
     except ValueError as exc:
         raise CampaignError(f"{where}: fault = {fault!r}: {exc}") from None
-    if mode == "lockstep" and {"delay", "jitter"} & set(kinds):
-        raise CampaignError(f"{where}: fault = {fault!r}: delay and jitter apply in real time (mode "
-                            "'realtime'); in lockstep the plant waits for every tick anyway")
+
+
+def mode_conflict(law: str, fault: str | None, mode: str) -> str | None:
+    """Why a case with this law and fault (checked) cannot run in `mode`; None where it can."""
+    if law == EXTERNAL and mode == "offline":
+        return "law = 'external' needs a bus; mode 'offline' runs the law in this process"
+    if fault is not None and mode == "offline":
+        return "fault: faults are injected on the bus; mode 'offline' has none"
+    if fault is not None and mode == "lockstep" and {"delay", "jitter"} & set(parse_faults(fault)):
+        return (f"fault = {fault!r}: delay and jitter apply in real time (mode 'realtime'); in lockstep the "
+                "plant waits for every tick anyway")
+    return None
 
 
 def _check_calibration(overrides: dict, law: str, expect: tuple[Expectation, ...], where: str) -> None:
@@ -252,7 +267,7 @@ def _road(case: dict, where: str, base: Path, params: dict) -> tuple[str, float]
 
 
 def _case(table, index: int, campaign: dict, base: Path, metrics: tuple[str, ...]) -> Case:
-    """One [[case]], checked whole; `campaign` has the [campaign] mode and law."""
+    """One [[case]], checked whole (in its own mode); `campaign` has the [campaign] mode and law."""
     if not isinstance(table, dict):
         raise CampaignError(f"[[case]] {index}: must be a table (name, road, law, expect, ...)")
     if "name" not in table:
@@ -260,16 +275,19 @@ def _case(table, index: int, campaign: dict, base: Path, metrics: tuple[str, ...
     name = TEXT.check(table["name"], f"[[case]] {index}: name")
     where = f"[[case]] {index} {name!r}"
     v = CASE.read(table, where, CampaignError)
-    law = _case_law(v["law"] or campaign["law"], campaign["mode"], where, base)
-    _check_fault(v["fault"], campaign["mode"], where)
+    law, mode = _case_law(v["law"] or campaign["law"], where, base), v["mode"] or campaign["mode"]
+    _check_fault(v["fault"], where)
+    conflict = mode_conflict(law, v["fault"], mode)
+    if conflict:
+        raise CampaignError(f"{where}: {conflict}")
     road, run_duration_s = _road(v, where, base, v["params"])
     expect = _expectations(v["expect"], where, base, metrics)
     _check_calibration(v["calibration"], law, expect, where)
-    return Case(index, name, folder_name(name), road, law, v["speed_kmh"], v["duration_s"], v["seed"], v["fault"],
-                v["params"], v["calibration"], expect, run_duration_s)
+    return Case(index, name, folder_name(name), road, law, mode, v["verdict"], v["speed_kmh"], v["duration_s"],
+                v["seed"], v["fault"], v["params"], v["calibration"], expect, run_duration_s)
 
 
-def _rate(rate: float | None, mode: str) -> float | None:
+def _rate(rate: float | None, on_bus: bool) -> float | None:
     # lazy: the plant's step and the contract need numpy and cantools; hil-test --help must not wait
     from mr_hil.canbus.busload import check_bus_load
     from mr_hil.dbc.contract import Contract
@@ -281,7 +299,7 @@ def _rate(rate: float | None, mode: str) -> float | None:
         raise CampaignError(f"[campaign]: rate_hz = {rate:g}: above the controller's {MAX_RATE_HZ:g} Hz")
     try:
         control_every(rate)
-        if mode != "offline":  # the controller refuses a rate whose commands overload the bus
+        if on_bus:  # the controller refuses a rate whose commands overload the bus
             check_bus_load(Contract().bus_load(rate))
     except ValueError as exc:
         raise CampaignError(f"[campaign]: rate_hz = {rate:g}: {exc}") from None
@@ -289,7 +307,8 @@ def _rate(rate: float | None, mode: str) -> float | None:
 
 
 def load_campaign(path: str | Path, mode: str | None = None) -> Campaign:
-    """Read and check a campaign file whole; `mode` overrides its [campaign] mode."""
+    """Read and check a campaign file whole; `mode` (hil-test --mode) overrides every case's mode where
+    the case can run in it (else the case is unfit: not run, with the reason)."""
     path = Path(path)
     data = read_toml(path, str(path), CampaignError, "campaign file")
     try:
@@ -303,18 +322,25 @@ def _campaign(data: dict, path: Path, mode_override: str | None) -> Campaign:
     if not isinstance(top["campaign"], dict):
         raise CampaignError("missing [campaign] table (with at least name = \"...\")")
     head = HEAD.read(top["campaign"], "[campaign]", CampaignError)
-    mode = Choice(MODES).check(mode_override or head["mode"] or MODES[0], "[campaign]: mode")
     law = head["law"] if head["law"] in (None, EXTERNAL) else _law(head["law"], "[campaign]: law", path.parent)
-    rate = _rate(head["rate_hz"], mode)
     raw = top["case"]
     if isinstance(raw, dict):
         raise CampaignError("case must be an array of tables: write [[case]], not [case]")
     if not raw:
         raise CampaignError("no cases: add at least one [[case]] with name, road and expectations")
     metrics = metric_paths()
-    cases = [_case(t, i, {"mode": mode, "law": law}, path.parent, metrics) for i, t in enumerate(raw, start=1)]
+    cases = [_case(t, i, {"mode": head["mode"], "law": law}, path.parent, metrics) for i, t in enumerate(raw, start=1)]
     _check_names_unique(cases)
-    return Campaign(head["name"], path, mode, rate, tuple(cases))
+    if mode_override is not None:
+        cases = [in_mode(c, mode_override) for c in cases]
+    rate = _rate(head["rate_hz"], any(c.mode != "offline" for c in cases if c.unfit is None))
+    return Campaign(head["name"], path, mode_override or head["mode"], rate, tuple(cases))
+
+
+def in_mode(case: Case, mode: str) -> Case:
+    """The case run in `mode` (hil-test --mode), or left out with the reason it cannot be."""
+    conflict = mode_conflict(case.law, case.fault, mode)
+    return replace(case, unfit=f"not run in --mode {mode}: {conflict}") if conflict else replace(case, mode=mode)
 
 
 def _check_names_unique(cases: list[Case]) -> None:

@@ -3,7 +3,9 @@
 junit.xml follows the common JUnit XML schema (Jenkins, GitLab, GitHub test reporters): one
 <testsuite> for the campaign, one <testcase> per case; a failed expectation is a <failure> whose
 message names the metric, the limit and the measured value; a case that could not run is an
-<error>; a case not run (interrupted, or left out with --case) is <skipped>.
+<error>; a case not run (interrupted, left out with --case, or unable to run in --mode) is
+<skipped>. A case's first check is its run verdict (clean, degraded, invalid) against the one it
+accepts; report.md shows it in the table.
 """
 
 from __future__ import annotations
@@ -45,7 +47,7 @@ def write_junit(campaign, results, path: Path, wall_s: float) -> None:
             ET.SubElement(case, "error", message=r.error or "the case could not run", type="run")
         elif r.status in ("interrupted", "not run"):
             ET.SubElement(case, "skipped", message=r.error or "not run (left out with --case)")
-        out = [k.text for k in r.checks if k.passed] if r.status == "passed" else []
+        out = [f"mode: {r.case.mode}"] + ([k.text for k in r.checks if k.passed] if r.status == "passed" else [])
         out += [f"{name}: {line}" for name, line in r.verdicts.items()]
         out += [f"files: {r.folder}"] if r.status != "not run" else []
         if out:
@@ -63,12 +65,13 @@ def _cell(text) -> str:
 
 
 def _settings(case) -> str:
-    parts = [Path(case.road).name]
+    parts = [case.mode, Path(case.road).name]
     parts += [f"{case.speed_kmh:g} km/h"] if case.speed_kmh is not None else []
     parts += [f"{case.run_duration_s:g} s"]
     parts += [f"seed {case.seed}"] if case.seed is not None else []
     parts += [f"law `{law_label(case.law)}`"]
     parts += [f"fault `{case.fault}`"] if case.fault else []
+    parts += [f"accepts a {case.verdict} run"] if case.verdict != "clean" else []
     parts += [f"params `{k} = {v}`" for k, v in case.params.items()]
     parts += [f"calibration `{k} = {v}`" for k, v in case.calibration.items()]
     return ", ".join(parts)
@@ -77,21 +80,21 @@ def _settings(case) -> str:
 def write_report(campaign, results, path: Path, wall_s: float) -> None:
     n = status_counts(results)
     head = [f"# hil-test: {campaign.name}", "",
-            f"Campaign file `{campaign.path}`, mode **{campaign.mode}**, {_now()}, {wall_s:.0f} s: "
+            f"Campaign file `{campaign.path}`, {_modes(results)}, {_now()}, {wall_s:.0f} s: "
             f"**{n['passed']} of {len(results) - n['not run']} cases passed**"
             + "".join(f", {n[s]} {s if s != 'error' else 'could not run'}" for s in ("failed", "error", "interrupted")
                       if n[s]) + (f" ({n['not run']} not run)" if n["not run"] else "") + ".", "",
-            "| case | law | road | verdict | checks |", "|---|---|---|---|---|"]
+            "| case | mode | law | road | run verdict | verdict | checks |", "|---|---|---|---|---|---|---|"]
     for r in results:
         checks = "<br>".join(("✔ " if k.passed else "✘ ") + _cell(k.text) for k in r.checks) or _cell(r.error or "")
-        head.append(f"| {_cell(r.case.name)} | `{_cell(law_label(r.case.law))}` | {_cell(Path(r.case.road).name)} | "
-                    f"**{WORDS[r.status]}** | {checks} |")
+        head.append(f"| {_cell(r.case.name)} | {r.case.mode} | `{_cell(law_label(r.case.law))}` | "
+                    f"{_cell(Path(r.case.road).name)} | {_run_verdict(r)} | **{WORDS[r.status]}** | {checks} |")
     body = []
     base = path.parent
     for i, r in enumerate(results, start=1):
         if r.status == "not run":
             continue
-        body += ["", f"## {i}. {r.case.name}: {WORDS[r.status]}", "", _settings(r.case) + f"; {campaign.mode}.", ""]
+        body += ["", f"## {i}. {r.case.name}: {WORDS[r.status]}", "", _settings(r.case) + ".", ""]
         if r.verdicts:
             body += ["Runs: " + "; ".join(f"{name}: {line}" for name, line in r.verdicts.items()) + ".", ""]
         if r.error:
@@ -100,7 +103,8 @@ def write_report(campaign, results, path: Path, wall_s: float) -> None:
             body += ["| check | measured | limit | verdict |", "|---|---|---|---|"]
             for k in r.checks:
                 e = k.expectation
-                measured = "not measured" if k.quantity is None else f"{k.quantity:.6g}"
+                measured = "not measured" if k.quantity is None else k.quantity if isinstance(k.quantity, str) \
+                    else f"{k.quantity:.6g}"
                 if e.relative_to is not None and k.value is not None and k.reference is not None:
                     measured += f" ({k.value:.6g} vs {k.reference:.6g} {law_label(e.relative_to)})"
                 body.append(f"| `{_cell(e.quantity)}` | {measured} | {e.limits} | {'pass' if k.passed else '**FAIL**'} |")
@@ -113,6 +117,22 @@ def write_report(campaign, results, path: Path, wall_s: float) -> None:
         if r.commands:
             body += ["Run by hand:", "", "```sh", *r.commands.values(), "```"]
     path.write_text("\n".join(head + body) + "\n", encoding="utf-8")
+
+
+def _modes(results) -> str:
+    """"mode **lockstep**", or "modes **lockstep** 2, **offline** 1" for the cases run in several."""
+    counts = {}
+    for r in results:
+        counts[r.case.mode] = counts.get(r.case.mode, 0) + 1
+    if len(counts) == 1:
+        return f"mode **{next(iter(counts))}**"
+    return "modes " + ", ".join(f"**{mode}** {n}" for mode, n in counts.items())
+
+
+def _run_verdict(r) -> str:
+    """The worst verdict of the case's processes ("" before they ran)."""
+    health = [k.quantity for k in r.checks if k.expectation.metric == "verdict"]
+    return health[0] if health else ""
 
 
 def _link(target: Path, base: Path) -> str:

@@ -1,14 +1,18 @@
 """Running a test campaign on the bench and judging it: verdicts, junit.xml, report.md (`hil-test`,
 whose command line is mr_hil.cli.hil_test).
 
-A campaign (mr_hil.campaign.file) is a list of cases: a road, a law, settings, and
-expectations on the metrics the run reports. Each case runs as the user would run it by hand:
+A campaign (mr_hil.campaign.file) is a list of cases: a road, a law, a mode, settings, the verdict
+it accepts and expectations on the metrics the run reports. Each case runs as the user would run it by hand:
 in lockstep or real time, `controller --once` and `plant-emulator` as two processes on the bus
 (only the plant when law = "external": the user's ECU is already on the bus); offline, the
 closed loop in this process (`plant-emulator --law ... --quantize`). A reference an expectation
 compares with (relative_to = "passive", or a law) runs offline: the same road, speed, duration,
 seed and parameters (with the DBC quantization, so a law reference equals its lockstep run bit
 for bit). Each case's files go to DIR/<case>/, the references' to DIR/<case>/reference-*/.
+
+A case's first check is its runs' health: the worst of the plant's and the ECU's own verdicts
+(summary.json and controller_stats.json "verdict"; a run without one counts as clean) against the
+verdict the case accepts ("clean" unless it says "degraded").
 """
 
 from __future__ import annotations
@@ -31,7 +35,8 @@ from mr_hil.canbus.bus import BusError, BusOptions, bus_config, describe, free_p
 from mr_hil.controller.config import SCHEMA
 from mr_hil.settings import flatten
 
-from .file import EXTERNAL, PASSIVE, Campaign, CampaignError, Case, Expectation, folder_name, law_label
+from .file import EXTERNAL, MODES, PASSIVE, VERDICTS, Campaign, CampaignError, Case, Expectation, folder_name, \
+    law_label
 from .processes import Children, log_tail
 from .report import WORDS, plot_case, status_counts, write_junit, write_report
 
@@ -39,14 +44,30 @@ EXIT_PASSED, EXIT_FAILED, EXIT_INVALID, EXIT_INTERRUPTED = 0, 1, 2, 130
 RAN_OK = (0, 3)  # the exit status of a clean or a degraded run (a fault case is degraded by design)
 CONTROLLER_EXIT_S = 30.0  # after the plant's end, the controller (--once) writes its statistics and exits
 OUTPUTS = ("junit.xml", "report.md")
-CASE_KEYS = ("name", "road", "law", "speed_kmh", "duration_s", "seed", "fault", "params", "calibration")  # case.json
+CASE_KEYS = ("name", "road", "law", "mode", "verdict", "speed_kmh", "duration_s", "seed", "fault", "params",
+             "calibration")  # case.json
+VERDICT_FILES = (("plant-emulator", "summary.json"), ("controller", "controller_stats.json"))
+
+@dataclass(frozen=True)
+class HealthExpectation:
+    """The verdict a case accepts, as a check beside its metric expectations."""
+
+    accepts: str  # one of VERDICTS
+    metric = "verdict"
+    relative_to = min = max = None
+    quantity = "run verdict"
+
+    @property
+    def limits(self) -> str:
+        return "clean" if self.accepts == "clean" else "clean or degraded"
+
 
 @dataclass
 class Check:
     """One expectation against what was measured."""
 
-    expectation: Expectation
-    quantity: float | None  # the compared number: the metric, or metric / reference
+    expectation: Expectation | HealthExpectation
+    quantity: float | str | None  # the compared number: the metric, or metric / reference; a verdict word
     value: float | None  # the metric of the case
     reference: float | None  # the metric of the reference run (relative_to)
     passed: bool
@@ -70,6 +91,7 @@ class CaseResult:
     commands: dict = field(default_factory=dict)  # what a user would type to run it again
     exit_status: dict = field(default_factory=dict)
     verdicts: dict = field(default_factory=dict)  # the processes' own verdict lines
+    health: dict = field(default_factory=dict)  # the processes' verdict words: clean, degraded, invalid
     summary: dict | None = None  # the case's summary.json
     references: dict = field(default_factory=dict)  # relative_to -> (folder, summary)
     figure: Path | None = None
@@ -80,11 +102,11 @@ class CaseResult:
         return False
 
     def to_json(self, campaign: Campaign) -> dict:
-        return {"campaign": campaign.name, "mode": campaign.mode,
+        return {"campaign": campaign.name, "mode": self.case.mode,
                 "case": {key: getattr(self.case, key) for key in CASE_KEYS},
                 "status": self.status, "error": self.error, "wall_s": round(self.wall_s, 3),
                 "checks": [k.to_json() for k in self.checks], "commands": self.commands,
-                "exit_status": self.exit_status, "verdicts": self.verdicts,
+                "exit_status": self.exit_status, "verdicts": self.verdicts, "health": self.health,
                 "references": {ref: str(folder) for ref, (folder, _) in self.references.items()}}
 
 
@@ -150,6 +172,24 @@ def judge(e: Expectation, metrics: dict, reference: dict | None) -> Check:
     return Check(e, quantity, value, ref, not (low or high), f"{e.quantity} = {shown}{ratio}, {verdict}")
 
 
+def verdict_word(verdict: dict | None) -> str:
+    """A process's verdict (node.life.verdict) as one word; a run without one (offline) is clean."""
+    if not verdict:
+        return "clean"
+    return "invalid" if verdict.get("invalid") else "clean" if verdict.get("clean", True) else "degraded"
+
+
+def judge_health(accepts: str, health: dict, lines: dict) -> Check:
+    """The worst of the processes' verdicts against the verdict the case accepts."""
+    e = HealthExpectation(accepts)
+    ranks = (*VERDICTS, "invalid")
+    worst = max(health.values(), key=ranks.index, default="clean")
+    passed = ranks.index(worst) <= ranks.index(accepts)
+    bad = [f"{name}: {lines.get(name, word)}" for name, word in health.items() if ranks.index(word) > ranks.index(accepts)]
+    text = f"run verdict {worst}, accepted: {e.limits}" + ("" if passed else " (" + "; ".join(bad) + ")")
+    return Check(e, worst, None, None, passed, text)
+
+
 @dataclass(frozen=True)
 class RunOptions:
     """How the cases run, from hil-test's command line."""
@@ -171,9 +211,9 @@ class CaseRunner:
 
     # -- what to run -----------------------------------------------------------------------------
     def bus_arguments(self) -> list[str]:
-        """The bus of one case: the options given, else a free port of the host-local bus."""
+        """The bus of the cases: the options given, else a free port of the host-local bus per case."""
         b = self.options.bus
-        if not given(b) and not self.campaign.external:
+        if not given(b) and not external(self.campaign.cases):
             b = replace(b, port=free_port())
         return ["--bus", b.interface or "virtual"] + _options(("--channel", b.channel), ("--port", b.port),
                                                              ("--hop-limit", b.hop_limit or None))
@@ -198,14 +238,16 @@ class CaseRunner:
         folder.mkdir(parents=True)
         started = time.perf_counter()
         try:
-            ok = self.run_offline(case, result) if self.campaign.mode == "offline" else self.run_on_bus(case, result)
+            ok = self.run_offline(case, result) if case.mode == "offline" else self.run_on_bus(case, result)
             if ok:
                 result.summary = read_summary(folder)
                 ok = self.run_references(case, result)
             if ok:
-                result.checks = [judge(e, result.summary["metrics"],
-                                       result.references[e.relative_to][1]["metrics"] if e.relative_to else None)
-                                 for e in case.expect]
+                self.read_verdicts(result)
+                result.checks = [judge_health(case.verdict, result.health, result.verdicts)]
+                result.checks += [judge(e, result.summary["metrics"],
+                                        result.references[e.relative_to][1]["metrics"] if e.relative_to else None)
+                                  for e in case.expect]
                 result.status = "passed" if all(k.passed for k in result.checks) else "failed"
         except KeyboardInterrupt:
             result.status, result.error = "interrupted", "interrupted (Ctrl-C or SIGTERM); the partial run's files " \
@@ -248,7 +290,7 @@ class CaseRunner:
 
     def run_on_bus(self, case: Case, result: CaseResult) -> bool:
         folder, bus, rate = result.folder, self.bus_arguments(), self.campaign.rate_hz
-        lockstep = self.campaign.mode == "lockstep"
+        lockstep = case.mode == "lockstep"
         plant_argv = self.plant_arguments(case, folder) + bus + (["--lockstep"] if lockstep else [])
         plant_argv += _options(("--rate", rate if lockstep else None), ("--fault", case.fault),
                                ("--wait", self.options.wait_s))
@@ -280,12 +322,14 @@ class CaseRunner:
         return True
 
     def read_verdicts(self, result: CaseResult) -> None:
-        for name, file in (("plant-emulator", "summary.json"), ("controller", "controller_stats.json")):
+        """The processes' verdicts (lines and words) from the files they wrote."""
+        for name, file in VERDICT_FILES:
             try:
-                verdict = json.loads((result.folder / file).read_text(encoding="utf-8")).get("verdict") or {}
+                verdict = json.loads((result.folder / file).read_text(encoding="utf-8")).get("verdict")
             except (OSError, ValueError):
                 continue
-            if verdict.get("line"):
+            result.health[name] = verdict_word(verdict)
+            if verdict and verdict.get("line"):
                 result.verdicts[name] = verdict["line"]
 
     def run_references(self, case: Case, result: CaseResult) -> bool:
@@ -321,21 +365,29 @@ def resolved(bus: BusOptions) -> BusOptions:
 
 
 def selected(campaign: Campaign, names: list[str] | None) -> list[Case]:
-    """The cases named (all without names); an unknown name is refused with the nearest one."""
-    known = [c.name for c in campaign.cases]
+    """The cases named (all without names) that can run in their mode; an unknown name is refused with
+    the nearest one, and so is a named case that cannot run in --mode."""
+    known = {c.name: c for c in campaign.cases}
     for name in names or []:
         if name not in known:
             near = difflib.get_close_matches(name, known, n=1, cutoff=0.5)
             raise CampaignError(f"--case {name!r}: no such case in {campaign.path}"
                                 + (f"; did you mean {near[0]!r}?" if near else f"; cases: {', '.join(known)}"))
-    return [c for c in campaign.cases if not names or c.name in names]
+        if known[name].unfit:
+            raise CampaignError(f"--case {name!r}: {known[name].unfit}")
+    return [c for c in campaign.cases if (not names or c.name in names) and c.unfit is None]
 
 
-def check_options(options: RunOptions, campaign: Campaign) -> None:
+def external(cases) -> bool:
+    return any(c.law == EXTERNAL for c in cases)
+
+
+def check_options(options: RunOptions, cases: list[Case]) -> None:
     """Bus options and --wait only where there is a bus, and a bus that resolves."""
-    if campaign.mode == "offline":
+    if all(c.mode == "offline" for c in cases):
         if given(options.bus) or options.bus.hop_limit or options.wait_s is not None:
-            raise CampaignError("bus options and --wait do not apply to mode 'offline' (no bus)")
+            raise CampaignError("bus options and --wait do not apply to mode 'offline' (no bus: every case to run "
+                                "is offline)")
         return
     try:
         bus_config(resolved(options.bus))
@@ -343,12 +395,14 @@ def check_options(options: RunOptions, campaign: Campaign) -> None:
         raise CampaignError(str(exc)) from None
 
 
-def bus_phrase(bus: BusOptions, campaign: Campaign) -> str:
-    if campaign.mode == "offline":
-        return "offline (in this process, DBC quantization)"
-    if not given(bus) and not campaign.external:
-        return f"{campaign.mode}, on the host-local virtual bus (a free port per case)"
-    return f"{campaign.mode}, on the {describe(resolved(bus))}"
+def bus_phrase(bus: BusOptions, cases: list[Case]) -> str:
+    """How the cases run: "lockstep, on the host-local virtual bus (...)", "offline (...)" or both."""
+    modes = [m for m in MODES if any(c.mode == m for c in cases)]
+    on_bus = [m for m in modes if m != "offline"]
+    where = "host-local virtual bus (a free port per case)" if not given(bus) and not external(cases) \
+        else describe(resolved(bus))
+    phrases = [f"{' and '.join(on_bus)}, on the {where}"] if on_bus else []
+    return "; ".join(phrases + (["offline (in this process, DBC quantization)"] if "offline" in modes else []))
 
 
 def check_folders(out: Path, cases: list[Case]) -> None:
@@ -363,7 +417,7 @@ def check_folders(out: Path, cases: list[Case]) -> None:
 def checked_cases(campaign: Campaign, names: list[str] | None, options: RunOptions, out: Path) -> list[Case]:
     """The cases to run (named, or all), checked with the options and the output folder (CampaignError)."""
     cases = selected(campaign, names)
-    check_options(options, campaign)
+    check_options(options, cases)
     check_folders(out, cases)
     return cases
 
@@ -381,9 +435,11 @@ def run_campaign(campaign: Campaign, cases: list[Case], out: Path, runner: CaseR
 
     jit.warm(lambda: (simulate.warm(), laws.warm(), closed_loop.warm()), "hil-test")  # once, for every process
     out.mkdir(parents=True, exist_ok=True)
-    print(f"hil-test: {campaign.name!r} ({campaign.path}): {len(cases)} of {len(campaign.cases)} cases, "
-          f"{bus_phrase(runner.options.bus, campaign)}; outputs in {out}", flush=True)
-    results = {c.name: CaseResult(c, out / c.folder) for c in campaign.cases}
+    unfit = sum(c.unfit is not None for c in campaign.cases)
+    print(f"hil-test: {campaign.name!r} ({campaign.path}): {len(cases)} of {len(campaign.cases)} cases"
+          + (f" ({unfit} cannot run in --mode {campaign.mode})" if unfit else "")
+          + f", {bus_phrase(runner.options.bus, cases)}; outputs in {out}", flush=True)
+    results = {c.name: CaseResult(c, out / c.folder, error=c.unfit) for c in campaign.cases}
     previous = interrupt_on_sigterm()
     interrupted = False
     started = time.perf_counter()

@@ -13,11 +13,18 @@ from mr_hil.cli.plant_emulator import main as plant_main
 from mr_hil.cli.progress import Progress
 
 EPILOG = """\
-modes (the campaign's mode, or --mode):
+modes (a case's own mode, else the campaign's; --mode runs every case that can in that mode):
   lockstep  controller and plant-emulator on the bus, the plant waiting for each tick's commands:
             deterministic, repeatable bit for bit (default)
   realtime  the same on the wall clock (the ECU's fixed-rate loop, the plant in real time)
   offline   plant and law in this process, no bus (with the DBC quantization: the lockstep numbers)
+  A case that cannot run in --mode (a fault offline, law "external" offline, delay or jitter in
+  lockstep) is reported as not run; naming it with --case is refused.
+
+verdicts: a case passes when its runs are healthy and its expectations hold. Its first check is the
+worst of the plant's and the ECU's own verdicts (law faults, fail-safe ticks, rejected frames, late
+steps, overruns: summary.json and controller_stats.json "verdict") against the case's `verdict`:
+"clean" (the default) or "degraded" (what a fault case tolerates); an invalid run always fails.
 
 laws: a built-in name (pid, fuzzy, skyhook, ...), MODULE:CLASS, FILE.py:CLASS (relative to the
 campaign file), or "external": an ECU of your own already on the bus; hil-test then starts only
@@ -51,7 +58,8 @@ def build_parser() -> argparse.ArgumentParser:
                                  epilog=EPILOG, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("campaign", metavar="CAMPAIGN.toml", help="the campaign file (format: README, 'Test campaigns')")
     ap.add_argument("--out", metavar="DIR", help="output folder (default results/<campaign file name>)")
-    ap.add_argument("--mode", choices=MODES, help="run every case in this mode instead of the campaign's")
+    ap.add_argument("--mode", choices=MODES, help="run every case in this mode instead of its own (those that "
+                    "cannot, e.g. a fault case offline, are not run)")
     ap.add_argument("--case", metavar="NAME", action="append", default=None,
                     help="run only this case (repeatable); the others are reported as not run")
     ap.add_argument("--wait", type=positive_float, metavar="S", default=None,

@@ -97,11 +97,13 @@ def test_passing_lockstep_campaign_runs_controller_and_plant_with_the_cases_sett
     passive = simulate(car, road, damper="passive", duration_s=1.5).metrics()["peak_heave_m"]
     reference = summary(folder / "reference-passive")
     assert reference["metrics"]["peak_heave_m"] == passive
-    check = json.loads((folder / "case.json").read_text())["checks"][0]
+    health, check = json.loads((folder / "case.json").read_text())["checks"]
+    assert health["measured"] == "clean" and health["passed"]  # both processes said "run clean"
     assert check["measured"] == run["metrics"]["peak_heave_m"] / passive and check["passed"]
 
     report = (out / "report.md").read_text()
-    assert "**2 of 2 cases passed**" in report and "| pid, heavier car, softer gain | `pid` | bump1 | **PASS** |" in report
+    assert "**2 of 2 cases passed**" in report
+    assert "| pid, heavier car, softer gain | lockstep | `pid` | bump1 | clean | **PASS** |" in report
     assert "![pid, heavier car, softer gain](pid-heavier-car-softer-gain/figure.png)" in report
     assert (folder / "figure.png").stat().st_size > 10_000
     assert {"timeseries.csv", "plant.log", "controller.log", "case.json"} <= {p.name for p in folder.iterdir()}
@@ -201,6 +203,9 @@ BASE = """
     ('road = "bump1"\n', '', "missing key 'road' (required)"),
     ('name = "one"', 'name = ""', "name = '': must be a non-empty string"),
     ('[[case]]', '[case]', "write [[case]], not [case]"),
+    ('duration_s = 1', 'duration_s = 1\nmode = "fast"', "[[case]] 1 'one': mode = 'fast'; allowed: lockstep, realtime"),
+    ('duration_s = 1', 'duration_s = 1\nverdict = "dirty"', "verdict = 'dirty'; allowed: clean, degraded"),
+    ('duration_s = 1', 'duration_s = 1\nmode = "lockstep"\nfault = "delay=5"', "delay and jitter apply in real time"),
     ('max = 1.0', 'max = 1.0 = 2', "not valid TOML"),
 ])
 def test_invalid_campaign_exits_2_with_one_line_naming_the_key(tmp_path, capsys, old, new, message):
@@ -211,6 +216,130 @@ def test_invalid_campaign_exits_2_with_one_line_naming_the_key(tmp_path, capsys,
     assert message in err and err.count("\n") == 0, err
     assert err.startswith(f"hil-test: {path}")
     assert not (tmp_path / "out").exists()  # nothing ran
+
+
+MIXED = """
+    [campaign]
+    name = "mixed"
+    mode = "offline"
+    law = "pid"
+
+    [[case]]
+    name = "offline pid"
+    road = "bump1"
+    duration_s = 1
+
+    [[case.expect]]
+    metric = "peak_heave_m"
+    max = 1.0
+    relative_to = "passive"
+
+    [[case]]
+    name = "lossy bus"
+    road = "bump1"
+    mode = "lockstep"
+    fault = "loss=0.05"
+    verdict = "degraded"
+
+    [[case]]
+    name = "jittery bus"
+    road = "bump1"
+    mode = "realtime"
+    fault = "jitter=2"
+    verdict = "degraded"
+    """
+
+
+def test_mode_filters_the_cases_that_can_run_in_it_without_refusing_the_others(tmp_path, capsys):
+    path, out = campaign(tmp_path, MIXED), tmp_path / "out"
+    assert main([str(path), "--mode", "offline", "--out", str(out), "--quiet"]) == 0
+    printed = capsys.readouterr().out
+    assert "1 of 3 cases (2 cannot run in --mode offline)" in printed and "1 passed, 0 failed" in printed
+    cases = {c.get("name"): c for c in junit_cases(out)}
+    assert cases["offline pid"].find("skipped") is None and cases["offline pid"].find("failure") is None
+    assert "not run in --mode offline: fault: faults are injected on the bus" in \
+        cases["lossy bus"].find("skipped").get("message")
+    assert json.loads((out / "offline-pid" / "case.json").read_text())["mode"] == "offline"
+    assert not (out / "lossy-bus").exists()
+    # --case filters without --mode: the fault cases are not refused, they are just not selected
+    assert main([str(path), "--case", "offline pid", "--out", str(tmp_path / "one"), "--quiet"]) == 0
+    # a case named with --case that cannot run in --mode is refused, naming why
+    assert main([str(path), "--mode", "offline", "--case", "lossy bus", "--out", str(tmp_path / "no")]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err == "hil-test: --case 'lossy bus': not run in --mode offline: fault: faults are injected on the bus; " \
+                  "mode 'offline' has none"
+    assert main([str(path), "--mode", "lockstep", "--case", "jittery bus", "--out", str(tmp_path / "no")]) == 2
+    assert "delay and jitter apply in real time" in capsys.readouterr().err
+    assert not (tmp_path / "no").exists()
+
+
+BROKEN_LAW = """
+import numpy as np
+from mr_hil.controller.laws import Law
+
+class SometimesRaises(Law):  # on-off skyhook that raises on every 100th call (fail-safe for those ticks)
+    name = "sometimes-raises"
+    calls = 0
+    def voltage(self, dt_s, m, ok):
+        self.calls += 1
+        if self.calls % 100 == 0:
+            raise RuntimeError("boom")
+        return np.where(m["body_vel_m_s"] * m["deflection_rate_m_s"] > 0, self.cal.voltage_max_v, 0.0)
+"""
+
+
+def test_a_case_expects_a_clean_run_unless_it_says_what_it_tolerates(tmp_path, capsys):
+    """A law that fails now and then: the ECU says DEGRADED, the plant "run clean"; the case fails on the
+    ECU's verdict unless it accepts a degraded run. Cases of two modes in one campaign."""
+    (tmp_path / "broken.py").write_text(BROKEN_LAW)
+    path = campaign(tmp_path, """
+        [campaign]
+        name = "health"
+        mode = "offline"
+        law = "broken.py:SometimesRaises"
+
+        [[case]]
+        name = "pid offline"
+        road = "bump1"
+        duration_s = 1
+        law = "pid"
+
+        [[case]]
+        name = "broken law"
+        road = "bump1"
+        duration_s = 1
+        mode = "lockstep"
+
+        [[case.expect]]
+        metric = "peak_heave_m"
+        max = 1.0
+
+        [[case]]
+        name = "broken law, degraded accepted"
+        road = "bump1"
+        duration_s = 1
+        mode = "lockstep"
+        verdict = "degraded"
+        """)
+    out = tmp_path / "out"
+    assert main([str(path), "--out", str(out), "--quiet"]) == 1
+    printed = capsys.readouterr().out
+    assert "2 passed, 1 failed" in printed
+    assert summary(out / "pid-offline")["mode"] != "lockstep" and summary(out / "broken-law")["mode"] == "lockstep"
+    stats = json.loads((out / "broken-law" / "controller_stats.json").read_text())
+    assert not stats["verdict"]["clean"] and stats["law_faults"] > 0
+    cases = {c.get("name"): c for c in junit_cases(out)}
+    message = cases["broken law"].find("failure").get("message")
+    assert message.startswith("run verdict degraded, accepted: clean (controller: run DEGRADED: the law failed on")
+    assert "peak_heave_m" not in message  # the metric held: only the health failed
+    assert cases["broken law, degraded accepted"].find("failure") is None
+    assert cases["pid offline"].find("failure") is None
+    record = json.loads((out / "broken-law" / "case.json").read_text())
+    assert record["mode"] == "lockstep" and record["health"]["controller"] == "degraded"
+    assert record["checks"][0]["measured"] == "degraded" and not record["checks"][0]["passed"]
+    report = (out / "report.md").read_text()
+    assert "modes **offline** 1, **lockstep** 2" in report
+    assert "| broken law | lockstep | `broken.py:SometimesRaises` | bump1 | degraded | **FAIL** |" in report
 
 
 def test_duplicate_case_names_and_folders_are_refused(tmp_path, capsys):
@@ -413,6 +542,7 @@ def test_realtime_campaign(tmp_path):
         name = "pid on bump1 in real time"
         road = "bump1"
         duration_s = 2
+        verdict = "degraded"   # a loaded machine makes real-time steps late; the verdict rule is tested in lockstep
 
         [[case.expect]]
         metric = "peak_heave_m"
