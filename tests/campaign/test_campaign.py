@@ -218,22 +218,7 @@ def test_invalid_campaign_exits_2_with_one_line_naming_the_key(tmp_path, capsys,
     assert not (tmp_path / "out").exists()  # nothing ran
 
 
-MIXED = """
-    [campaign]
-    name = "mixed"
-    mode = "offline"
-    law = "pid"
-
-    [[case]]
-    name = "offline pid"
-    road = "bump1"
-    duration_s = 1
-
-    [[case.expect]]
-    metric = "peak_heave_m"
-    max = 1.0
-    relative_to = "passive"
-
+MIXED = BASE + """
     [[case]]
     name = "lossy bus"
     road = "bump1"
@@ -252,17 +237,17 @@ MIXED = """
 
 def test_mode_filters_the_cases_that_can_run_in_it_without_refusing_the_others(tmp_path, capsys):
     path, out = campaign(tmp_path, MIXED), tmp_path / "out"
-    assert main([str(path), "--mode", "offline", "--out", str(out), "--quiet"]) == 0
+    assert main([str(path), "--mode", "offline", "--out", str(out), "--quiet"]) == 0  # BASE's offline case "one"
     printed = capsys.readouterr().out
     assert "1 of 3 cases (2 cannot run in --mode offline)" in printed and "1 passed, 0 failed" in printed
     cases = {c.get("name"): c for c in junit_cases(out)}
-    assert cases["offline pid"].find("skipped") is None and cases["offline pid"].find("failure") is None
+    assert cases["one"].find("skipped") is None and cases["one"].find("failure") is None
     assert "not run in --mode offline: fault: faults are injected on the bus" in \
         cases["lossy bus"].find("skipped").get("message")
-    assert json.loads((out / "offline-pid" / "case.json").read_text())["mode"] == "offline"
+    assert json.loads((out / "one" / "case.json").read_text())["mode"] == "offline"
     assert not (out / "lossy-bus").exists()
     # --case filters without --mode: the fault cases are not refused, they are just not selected
-    assert main([str(path), "--case", "offline pid", "--out", str(tmp_path / "one"), "--quiet"]) == 0
+    assert main([str(path), "--case", "one", "--out", str(tmp_path / "one"), "--quiet"]) == 0
     # a case named with --case that cannot run in --mode is refused, naming why
     assert main([str(path), "--mode", "offline", "--case", "lossy bus", "--out", str(tmp_path / "no")]) == 2
     err = capsys.readouterr().err.strip()
