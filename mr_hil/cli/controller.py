@@ -21,6 +21,7 @@ from .options import (
 )
 
 MAX_RATE_HZ = 1000.0
+ONCE_WAIT_S = 60.0  # mr_hil.controller.runtime.ONCE_WAIT_S (not imported: --help must not wait)
 LAW_NAMES = ("passive-mr", "pid", "fuzzy", "skyhook", "skyhook-onoff", "groundhook", "sh-add")
 EPILOG = f"""\
 laws: {", ".join(LAW_NAMES)} (gains from the calibration file; see plant-emulator --help),
@@ -29,7 +30,8 @@ own [section] in the calibration file; a law that raises or returns NaN gets the
 voltage for that tick, counted, and the ECU goes on).
 
 The controller runs like an ECU until Ctrl-C or SIGTERM; with --once it exits when the plant
-announces the end of its run. Either way it writes DIR/controller_stats.json: loop period,
+announces the end of its run, when a plant it saw goes silent for 10 s, or when no plant appears
+within --wait seconds (default {ONCE_WAIT_S:g}). Either way it writes DIR/controller_stats.json: loop period,
 wake-up lateness and read/update/write time (mean, p50, p99, max), overruns, frames sent,
 received, rejected by reason and lost, fail-safe time per corner, stale episodes, events.
 
@@ -40,8 +42,10 @@ lateness and overruns only mean something in the fixed-rate loop).
 
 The last line says whether the run was clean. Exit status: 0 clean (or stopped by Ctrl-C or
 SIGTERM without --once), 3 the run was degraded (stale or invalid sensor frames put corners in
-fail-safe, or more than 1 % of the fixed-rate ticks of the run overran), 4 the run was stopped as
-invalid (a second controller or a second plant on the bench), 2 a usage error.
+fail-safe, more than 1 % of the fixed-rate ticks of the run overran, or a plant ended before its
+run started because it accepted none of our commands: with --key, the keys differ), 4 the run was
+stopped as invalid (a second controller or a second plant on the bench), 1 no plant appeared within
+--wait seconds (--once), 2 a usage error.
 
 examples:
   controller --bus virtual --law fuzzy --rate 500
@@ -90,6 +94,8 @@ def add_law_arguments(ap: argparse.ArgumentParser) -> None:
 def add_process_arguments(ap: argparse.ArgumentParser) -> None:
     """How the process runs and what it leaves."""
     ap.add_argument("--once", action="store_true", help="exit after the plant announces the end of its run")
+    ap.add_argument("--wait", type=positive_float, default=None, metavar="S",
+                    help=f"with --once: give up (exit 1) when no plant appears within S seconds (default {ONCE_WAIT_S:g})")
     ap.add_argument("--out", metavar="DIR", default="results/controller", help="where controller_stats.json goes")
     ap.add_argument("--can-log", metavar="FILE", default=None,
                     help="log all frames with python-can (.blf, .asc, .log, ...; by extension)")
@@ -105,12 +111,15 @@ def main(argv: list[str] | None = None) -> int:
     rerun = rerun_options(ap, args)
     if args.rate is not None and args.rate > MAX_RATE_HZ:
         ap.error(f"--rate {args.rate:g} Hz is above the supported {MAX_RATE_HZ:g} Hz")
+    if args.wait is not None and not args.once:
+        ap.error("--wait applies with --once (without it the controller serves plants until Ctrl-C or SIGTERM)")
     # lazy: cantools, python-can and numba cost about a second; --help must not wait
     from mr_hil.controller.on_bus import ControllerRun, run_controller
     from mr_hil.node.life import SetupError
 
     run = ControllerRun(node_settings("ECU", args), law=args.law, rate_hz=args.rate, calibration=args.calibration,
-                        overrides=dict(args.overrides or ()), once=args.once, out_dir=Path(args.out),
+                        overrides=dict(args.overrides or ()), once=args.once,
+                        wait_s=ONCE_WAIT_S if args.wait is None else args.wait, out_dir=Path(args.out),
                         quiet=args.quiet, rerun=rerun)
     try:
         return run_controller(run)

@@ -10,14 +10,14 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from mr_hil import __version__, jit
-from mr_hil.node.life import NodeSettings, SetupError, exit_code, freeze_gc, say_unless, verdict
+from mr_hil.node.life import EXIT_NO_PEER, NodeSettings, SetupError, exit_code, freeze_gc, say_unless, verdict
 from mr_hil.node.process import NodeProcess
 from mr_hil.recording import rerun_log
 from mr_hil.recording.options import RerunOptions, RunContext
 
 from .config import CalibrationError, load_calibration
 from .laws import LawError, calibration_sections, make_law, warm
-from .runtime import ECU, run_ecu
+from .runtime import ECU, NO_PLANT, ONCE_WAIT_S, run_ecu
 
 OVERRUN_SHARE_LIMIT = 0.01  # a run is degraded when more of its fixed-rate ticks overran
 
@@ -32,6 +32,7 @@ class ControllerRun:
     calibration: str | None = None
     overrides: dict = field(default_factory=dict)
     once: bool = False
+    wait_s: float = ONCE_WAIT_S  # with once: how long to wait for a plant to appear
     out_dir: Path = Path("results/controller")
     quiet: bool = False
     rerun: RerunOptions = field(default_factory=RerunOptions)
@@ -58,8 +59,10 @@ def run_controller(run: ControllerRun) -> int:
         say(f"controller: {run.law} at {rate:g} Hz on the {process.bench}; bus load {100 * load.fraction:.1f} % "
             f"of {process.contract.bitrate / 1e3:g} kbit/s; waiting for the plant (Ctrl-C to stop)")
         stream = ControllerStream(run.rerun, process.bench, RunContext(law=run.law, bus=run.node.bus.interface))
-        stats = run_ecu(ecu, rate_hz=rate, once=run.once, after=EventLines(ecu, say, stream.after(ecu)))
-    judged = judge(stats)
+        stats = run_ecu(ecu, rate_hz=rate, once=run.once, after=EventLines(ecu, say, stream.after(ecu)),
+                        wait_s=run.wait_s)
+    stats["authenticated"] = run.node.key_file is not None
+    judged = judge(stats, process.bench)
     stats.update({"tool": "controller", "version": __version__, "law": law.describe(), "bus": process.bench,
                   "dbc": process.contract.path, "calibration": cal.source, "realtime": rt, "verdict": judged,
                   "bus_load_pct": 100 * load.fraction, "can_log": run.node.can_log,
@@ -69,6 +72,8 @@ def run_controller(run: ControllerRun) -> int:
     stream.close(hurry=stats["stopped_by"] == "interrupted")  # after the outputs: a viewer cannot cost them
     say(f"controller: {summary_line(stats)}; stopped ({stats['stopped_by']}); wrote {path}")
     print(f"controller: {judged['line']}", flush=True)
+    if judged.get("no_peer"):
+        return EXIT_NO_PEER
     return exit_code(judged, interrupted=stats["stopped_by"] == "interrupted")
 
 
@@ -108,11 +113,20 @@ def summary_line(stats: dict) -> str:
     return "; ".join(parts) or "no ticks"
 
 
-def judge(stats: dict) -> dict:
-    """Clean, degraded with the figures (stale or invalid sensors, overruns), or invalid."""
+def judge(stats: dict, bench: str = "bench") -> dict:
+    """Clean, degraded with the figures (stale or invalid sensors, overruns, plant runs that never
+    started on our commands), invalid, or no plant at all (with once)."""
     if stats["invalid"]:
         return verdict([], stats["invalid"])
+    if stats["stopped_by"].startswith(NO_PLANT):
+        why = f"{stats['stopped_by'].replace('within', 'came within')} on the {bench}"
+        return {**verdict([why]), "no_peer": True,
+                "line": f"{why}; is `plant-emulator --bus ...` running on the same bus? (--wait S waits longer)"}
     reasons = []
+    if stats["plant_runs_not_started"]:
+        n = stats["plant_runs_not_started"]
+        key = "; the keys differ? give both the same --key file" if stats.get("authenticated") else ""
+        reasons.append(f"no plant accepted our commands ({n} plant run{'s' * (n > 1)} ended before starting{key})")
     episodes = {c: n for c, n in stats["stale_episodes"].items() if n}
     if episodes:
         ticks = stats["failsafe_ticks"]

@@ -50,7 +50,9 @@ LOCKSTEP_IDLE_S = 0.5  # lockstep: how long one wait for a marker lasts before t
 # controller). Counted in ticks, not seconds: a loaded machine delays both processes alike.
 INVALID_GRACE_TICKS = 100
 PLANT_GONE_S = 2.0  # lockstep: no plant status for this long and the ECU stops following it
-ONCE_GONE_S = 10.0  # with once: a plant that ran and then went silent this long is gone (its end lost)
+ONCE_GONE_S = 10.0  # with once: a plant that was seen and then went silent this long is gone (its end lost)
+NO_PLANT = "no plant within"  # stopped_by when no plant came (once)
+ONCE_WAIT_S = 60.0  # with once: how long to wait for a plant to appear (its PlantStatus) before giving up
 
 
 class ECU:
@@ -89,6 +91,7 @@ class ECU:
         self._rejected = 0
         self.run_ids: list[int] = []  # RunIds in the order they came (a second plant alternates them)
         self.seen_running = False
+        self.runs_not_started = 0  # plant runs that ended (finished/fault) before running: it took none of our commands
         self.invalid: str | None = None
         self._invalid_since: int | None = None  # the tick a second controller was first seen
         self._invalid_why: str | None = None
@@ -149,7 +152,9 @@ class ECU:
             self.law.reset()  # a new run starts: forget the last one
             self.events.append((now, f"plant running (lockstep={bool(status['Lockstep'])})"))
         if self.run_state != previous and self.run_state in ("finished", "fault"):
-            self.events.append((now, f"plant {self.run_state}"))
+            before = previous == "init"  # never ran: it took none of our commands
+            self.runs_not_started += before
+            self.events.append((now, f"plant {self.run_state}" + " before its run started" * before))
 
     @property
     def run_id(self) -> int | None:
@@ -244,6 +249,7 @@ class ECU:
             "failsafe_ticks": dict(zip(CORNERS, map(int, self.failsafe_ticks))),
             "stale_episodes": dict(zip(CORNERS, map(int, self.stale_episodes))),
             "law_faults": self.law_faults,
+            "plant_runs_not_started": self.runs_not_started,
             "invalid": self.invalid,
             "events": [{"t_s": round(t - origin, 6), "event": e} for t, e in self.events],
         }
@@ -259,18 +265,23 @@ class ECULoops:
         self.follow = Loop(ecu, Follow(ecu.tick_arrived, lambda: LOCKSTEP_IDLE_S, clock=clock), clock=clock,
                            after=after)
 
-    def run(self, once: bool = False, max_ticks: int | None = None) -> str:
-        """Run until Ctrl-C (KeyboardInterrupt), the plant's end with once, or max_ticks."""
+    def run(self, once: bool = False, max_ticks: int | None = None, wait_s: float = ONCE_WAIT_S) -> str:
+        """Run until Ctrl-C (KeyboardInterrupt), max_ticks, or with once the plant's end or no plant
+        within wait_s (stopped_by then starts with NO_PLANT)."""
         ecu, clock = self.ecu, self.clock
         period = self.fixed.policy.period
+        started = clock()
 
         def finished() -> bool:
+            now = clock()
             if max_ticks is not None and ecu.ticks >= max_ticks:
                 ecu.done, self.stopped_by = True, "max ticks"
             elif once and ecu.run_state in ("finished", "fault"):
                 ecu.done, self.stopped_by = True, f"plant {ecu.run_state}"
-            elif once and ecu.seen_running and ecu.parser.age(STATUS, clock()) > ONCE_GONE_S:
-                ecu.done, self.stopped_by = True, "plant gone (no status for 10 s)"
+            elif once and ecu.parser.seq[STATUS] and ecu.parser.age(STATUS, now) > ONCE_GONE_S:
+                ecu.done, self.stopped_by = True, f"plant gone (no status for {ONCE_GONE_S:g} s)"
+            elif once and not ecu.parser.seq[STATUS] and now - started > wait_s:
+                ecu.done, self.stopped_by = True, f"{NO_PLANT} {wait_s:g} s"
             return ecu.done
 
         def fixed_stop() -> bool:
@@ -312,12 +323,13 @@ class ECULoops:
 
 
 def run_ecu(ecu: ECU, *, rate_hz: float, once: bool = False, max_ticks: int | None = None, after=None,
-            clock=time.perf_counter) -> dict:
-    """The ECU's loops until Ctrl-C/SIGTERM (KeyboardInterrupt), the plant's end (once) or max_ticks."""
+            clock=time.perf_counter, wait_s: float = ONCE_WAIT_S) -> dict:
+    """The ECU's loops until Ctrl-C/SIGTERM (KeyboardInterrupt), max_ticks, or with once the plant's
+    end or no plant within wait_s."""
     loops = ECULoops(ecu, rate_hz, clock, after)
     started, cpu_started = clock(), time.process_time()
     try:
-        stopped_by = loops.run(once, max_ticks)
+        stopped_by = loops.run(once, max_ticks, wait_s)
     except KeyboardInterrupt:
         stopped_by = "interrupted"
     except BenchInvalid as exc:

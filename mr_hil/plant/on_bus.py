@@ -23,6 +23,7 @@ from .faults import FaultInjector, parse_faults
 from .outputs import print_summary, summary_dict, write_outputs
 from .runtime import (
     Announce,
+    CommandsNotAuthentic,
     ControllerAbsent,
     LockstepPlant,
     PlantFrames,
@@ -169,6 +170,10 @@ def drive(run: BusRun, frames: PlantFrames, stepper: Stepper, streamer: RerunStr
     except ControllerAbsent as exc:
         print(f"plant-emulator: {exc} on the {bench}; is `controller --bus ...` running on the same bus?")
         outcome.no_peer = True
+    except CommandsNotAuthentic as exc:  # a peer is there, but it cannot drive the dampers: say so, files written
+        announce_end(frames, "fault", 0.0)
+        outcome.loop, outcome.invalid = {"mode": outcome.loop["mode"], "interrupted": False}, str(exc)
+        frames.events.append((0.0, f"run invalid: {exc}"))
     except (BenchInvalid, KeyboardInterrupt) as exc:  # the end first, so the ECU sees no stale sensors
         gc.enable()
         try:

@@ -47,10 +47,19 @@ ANNOUNCE_ROUNDS = 10  # sensor rounds at rest (and RunInfo) before a run may sta
 # this tick's sensor frame went out intact) come from an ECU still working through the start-up's
 # markers, or after a tick it missed; beyond those, and this many more, they come from a second sender.
 UNMATCHED_MARGIN = 8
+# Announce: commands rejected as not authentic, none accepted, for this long and this many: an ECU
+# with another key (one that has only just adopted this run's freshness is accepted within a round).
+NOT_AUTHENTIC_S = 1.0
+NOT_AUTHENTIC_FRAMES = 4 * ANNOUNCE_ROUNDS
+AUTH_REJECTS = ("mac", "replayed", "stale")  # the parser's reasons for a frame that is not authentic
 
 
 class ControllerAbsent(RuntimeError):
     """No controller answered within the wait time."""
+
+
+class CommandsNotAuthentic(RuntimeError):
+    """Commands came while the plant waited, but none was authentic: the run cannot start."""
 
 
 class Schedule:
@@ -196,8 +205,24 @@ class Announce:
         commanded = all(parser.valid(n, now, self.stale_cycles) for n in COMMANDS)
         if self.rounds >= ANNOUNCE_ROUNDS and commanded:
             self.done = True
-        elif now - self.started > self.timeout_s:
+            return
+        self.check_authentic(now)
+        if now - self.started > self.timeout_s:
             raise ControllerAbsent(f"no controller answered within {self.timeout_s:g} s")
+
+    def check_authentic(self, now: float) -> None:
+        """Stop with CommandsNotAuthentic when a sender's commands are all rejected as not authentic."""
+        parser = self.frames.parser
+        if any(parser.accepted[n] for n in COMMANDS) or now - self.started < NOT_AUTHENTIC_S:
+            return
+        rejected = {k: parser.rejected[k] for k in AUTH_REJECTS if parser.rejected[k]}
+        if sum(rejected.values()) >= NOT_AUTHENTIC_FRAMES:
+            secured = [self.frames.contract[n] for n in COMMANDS if self.frames.contract[n].secured]
+            raise CommandsNotAuthentic(
+                f"{sum(rejected.values())} damper commands rejected as not authentic "
+                f"({', '.join(f'{k} {v}' for k, v in rejected.items())}) on "
+                f"{'/'.join(f'0x{c.frame_id:X}' for c in secured)} ({secured[0].name} ..), none accepted in "
+                f"{now - self.started:.1f} s: the keys differ? (give plant-emulator and controller the same --key file)")
 
     def write(self, now: float) -> None:
         if self.done:
