@@ -316,7 +316,7 @@ def run_law_offline(args: argparse.Namespace, params, road, rerun: RerunOptions)
     from mr_hil.controller.laws import LawError, calibration_sections
     from mr_hil.dbc.contract import Contract
     from mr_hil.node.life import SetupError, interrupt_on_sigterm
-    from mr_hil.offline.closed_loop import run_law
+    from mr_hil.offline.closed_loop import law_health, run_law
 
     rate = args.rate or DEFAULT_RATE_HZ
     try:
@@ -334,7 +334,7 @@ def run_law_offline(args: argparse.Namespace, params, road, rerun: RerunOptions)
     except ValueError as exc:  # a rate that does not divide the plant rate
         raise SetupError(str(exc)) from None
     extra = {"law": {**law.describe(), "spec": args.law, "rate_hz": rate, "calibration": cal.source,
-                     "failed_ticks": getattr(law, "faults", 0) + law.nonfinite_ticks},
+                     **law_health(law)},
              "quantized": contract.path if contract is not None else None,
              "wall_time_s": time.perf_counter() - started}
     context = RunContext(law=args.law, dt_s=args.dt, duration_s=args.duration)
@@ -343,15 +343,19 @@ def run_law_offline(args: argparse.Namespace, params, road, rerun: RerunOptions)
 
 def write_offline(args: argparse.Namespace, run, out_dir: Path, extra: dict, rerun: RerunOptions,
                   context: RunContext) -> int:
-    """An offline run's files (and rerun, when asked), then its summary on the terminal."""
+    """An offline run's files (and rerun, when asked), then its summary and verdict on the terminal;
+    the exit code of the verdict (a law that failed on some ticks: degraded, 3)."""
     # lazy: numpy (0.2 s); --help must not wait
-    from mr_hil.plant.outputs import print_summary, summary_dict, write_outputs
+    from mr_hil.node.life import exit_code
+    from mr_hil.plant.outputs import offline_verdict, print_summary, summary_dict, write_outputs
 
     summary = summary_dict(run, args.seed, args.timeseries, extra)
+    summary["verdict"] = offline_verdict(extra.get("law", {}).get("failed_ticks", 0), run.interrupted)
     write_outputs(run, out_dir, summary, rerun, context)
     if not args.quiet:
         print_summary(summary, out_dir)
-    return 0  # Ctrl-C is a clean stop: what was computed is written
+    print(f"plant-emulator: {summary['verdict']['line']}", flush=True)  # as on the bus, also with --quiet
+    return exit_code(summary["verdict"], interrupted=run.interrupted)  # Ctrl-C: a clean stop, what was computed is written
 
 
 if __name__ == "__main__":  # pragma: no cover

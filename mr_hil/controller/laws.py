@@ -59,7 +59,19 @@ class Law:
         self.cal = cal
         self.batch = batch
         self.nonfinite_ticks = 0  # updates whose voltage was not finite somewhere (fail-safe there)
+        self.clear_health()
         self.reset()
+
+    def clear_health(self) -> None:
+        """Per scenario, the ticks the law failed (raised, or gave a non-finite voltage where its
+        inputs were fine) and per corner the ticks it left in fail-safe: the run's health."""
+        self.failed_ticks = np.zeros(self.batch, dtype=int)
+        self.failsafe_ticks = np.zeros((self.batch, N_CORNERS), dtype=int)
+
+    def count_failure(self, failsafe: np.ndarray) -> None:
+        """One tick's health: `failsafe` (B, 4) the corners it left in fail-safe because it failed."""
+        self.failed_ticks += failsafe.any(axis=1)
+        self.failsafe_ticks += failsafe
 
     def reset(self) -> None:
         """Forget all internal state (integrators, observers)."""
@@ -89,6 +101,7 @@ class Law:
         finite = np.isfinite(v)
         if not np.all(finite | ~ok):
             self.nonfinite_ticks += 1
+            self.count_failure(ok & ~finite)
         v = np.clip(v, 0.0, self.cal.voltage_max_v)
         return np.where(ok & finite, v, self.cal.failsafe_voltage_v)
 

@@ -57,14 +57,23 @@ class NodeSettings:
     cpu: int | None = None
 
 
-def verdict(reasons: list[str], invalid: str | None = None, hint: str = "") -> dict:
-    """The run judged: clean, degraded with the reasons (hint appended), or invalid (stopped)."""
+def verdict(reasons: list[str], invalid: str | None = None, hint: str = "", interrupted: bool = False) -> dict:
+    """The run judged: clean, degraded with the reasons (hint appended), or invalid (stopped);
+    the line says first when the run was interrupted before its end."""
     if invalid is not None:
         return {"clean": False, "invalid": True, "reasons": [invalid],
                 "line": f"run INVALID, stopped: {invalid}; give each bench its own port "
                         "(python -m mr_hil.cli.bus --free-port)"}
     line = "run clean" if not reasons else "run DEGRADED: " + "; ".join(reasons) + hint
+    if interrupted:
+        line = "run interrupted before the end of the road; " + line
     return {"clean": not reasons, "invalid": False, "reasons": reasons, "line": line}
+
+
+def law_failed(ticks: int) -> str:
+    """The reason a run whose law failed (raised, or gave NaN) is degraded: the same words offline,
+    on the ECU and in the plant's verdict."""
+    return f"the law failed on {ticks} ticks (fail-safe)"
 
 
 def exit_code(judged: dict, interrupted: bool) -> int:

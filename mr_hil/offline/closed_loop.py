@@ -43,6 +43,7 @@ def run_law(
     if isinstance(law, str):
         law = make_law(law, cal, batch=len(roads))
     law.reset()
+    law.clear_health()  # this run's health, per scenario (a compiled law cannot fail: it stays zero)
     speed_kmh = [p.speed_kmh for p in params] if isinstance(params, (list, tuple)) else params.speed_kmh
     duration_s = duration_s if duration_s is not None else max(r.default_duration_s for r in roads)
     run = Stepper(params, roads, damper="mr", duration_s=duration_s, dt_s=dt_s, speed_kmh=speed_kmh)
@@ -62,11 +63,17 @@ def run_law(
     return _python_loop(run, law, every, quant if contract is not None else None), law
 
 
+def law_health(law: Law, b: int = 0) -> dict:
+    """Scenario b's health after run_law: the ticks its law failed, and per corner the ticks it was in
+    fail-safe for that (a compiled law cannot fail: zeros)."""
+    return {"failed_ticks": int(law.failed_ticks[b]),
+            "failsafe_ticks": dict(zip(CORNERS, map(int, law.failsafe_ticks[b])))}
+
+
 def _python_loop(run: Stepper, law: Law, every: int, quant) -> RunResult:
     """A law in Python: sensors -> law.update -> hold, then the kernel for `every` steps."""
     period = every * run.dt_s
     run.set_voltage(law.cal.failsafe_voltage_v)
-    law.faults = 0  # ticks the law raised: fail-safe then, as in the ECU
     k = 0
     try:
         for k in range(0, run.n_steps, every):
@@ -75,8 +82,8 @@ def _python_loop(run: Stepper, law: Law, every: int, quant) -> RunResult:
                 m = {key: _quantize(quant, j, m[key]) for j, key in enumerate(LAW_INPUTS)}
             try:
                 v = law.update(period, m)
-            except Exception:  # a plug-in law must not end the run: fail-safe for this tick
-                law.faults += 1
+            except Exception:  # a plug-in law must not end the run: fail-safe for this tick, as in the ECU
+                law.count_failure(np.ones((run.batch, 4), dtype=bool))
                 v = np.full((run.batch, 4), law.cal.failsafe_voltage_v)
             if quant is not None:
                 v = _quantize(quant, Q_COMMAND, v)

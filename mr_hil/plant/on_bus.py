@@ -224,10 +224,8 @@ def judge(loop: dict, frames: PlantFrames, invalid: str | None = None) -> dict:
         missed = {c: n for c, n in loop["unanswered_ticks"].items() if n}
         if missed:
             reasons.append("ticks without a command (fail-safe) " + ", ".join(f"{c} {n}" for c, n in missed.items()))
-    judged = verdict(reasons, hint="; on a loaded machine try --lockstep" if loop.get("mode") == "realtime" else "")
-    if loop.get("interrupted"):
-        judged["line"] = "run interrupted before the end of the road; " + judged["line"]
-    return judged
+    return verdict(reasons, hint="; on a loaded machine try --lockstep" if loop.get("mode") == "realtime" else "",
+                   interrupted=bool(loop.get("interrupted")))
 
 
 class RerunStream:

@@ -9,6 +9,7 @@ import secrets
 from pathlib import Path
 
 from mr_hil import __version__
+from mr_hil.node.life import law_failed, verdict
 from mr_hil.recording import rerun_log
 from mr_hil.recording.options import RerunOptions, RunContext
 
@@ -34,6 +35,11 @@ def summary_dict(run, seed: int | None, timeseries: str, extra: dict | None = No
     }
     out.update(extra or {})
     return out
+
+
+def offline_verdict(law_failed_ticks: int, interrupted: bool) -> dict:
+    """An offline run judged as a run on the bus is: degraded where its law failed (fail-safe then)."""
+    return verdict([law_failed(law_failed_ticks)] if law_failed_ticks else [], interrupted=interrupted)
 
 
 def write_outputs(run, out_dir: Path, summary: dict, rerun: RerunOptions | None = None,

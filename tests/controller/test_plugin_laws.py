@@ -83,6 +83,23 @@ class NaNs(Law):
     name = "nans"
     def voltage(self, dt_s, m, ok):
         return np.where(m["body_vel_m_s"] > 0.05, np.nan, 1.0)
+
+class EveryHundredth(Law):
+    """Raises on every 100th call (issue 24: such a law passed as clean)."""
+    name = "every-hundredth"
+    def reset(self):
+        self.calls = 0
+    def voltage(self, dt_s, m, ok):
+        self.calls += 1
+        if self.calls % 100 == 0:
+            raise RuntimeError("boom")
+        return np.full(ok.shape, 1.0)
+
+class AlwaysNaN(Law):
+    """NaN on every call: the car is the passive-equal car, which must not read as a clean run."""
+    name = "always-nan"
+    def voltage(self, dt_s, m, ok):
+        return np.full(ok.shape, np.nan)
 '''
 
 
@@ -98,11 +115,38 @@ def test_a_failing_plug_in_law_gets_fail_safe_offline_and_the_run_goes_on(tmp_pa
     done = subprocess.run([sys.executable, "-m", "mr_hil.cli.plant_emulator", "--road", "bump1", "--law", f"{bad_laws}:{cls}",
                            "--out", tmp_path / "o", "--timeseries", "csv", "--quiet"], capture_output=True, text=True,
                           timeout=300)
-    assert done.returncode == 0, done.stderr
+    assert done.returncode == 3, done.stderr
     summary = json.loads((tmp_path / "o" / "summary.json").read_text())
     assert summary["law"]["failed_ticks"] > 10 and not summary["interrupted"]
     v = np.genfromtxt(tmp_path / "o" / "timeseries.csv", delimiter=",", names=True)["v1"]
     assert np.isclose(v, load_calibration().failsafe_voltage_v).any() and np.isclose(v, 1.0).any()
+
+
+# bump1 for 5 s at 500 Hz: 2500 ticks (0, 2, ..., 4998 ms)
+@pytest.mark.parametrize("cls,failed,corners", [("EveryHundredth", 25, 25), ("AlwaysNaN", 2500, 2500)])
+def test_a_broken_law_offline_is_a_degraded_run_that_says_why(tmp_path, bad_laws, cls, failed, corners):
+    done = subprocess.run([sys.executable, "-m", "mr_hil.cli.plant_emulator", "--road", "bump1", "--law", f"{bad_laws}:{cls}",
+                           "--out", tmp_path / "o", "--timeseries", "none", "--quiet"], capture_output=True, text=True,
+                          timeout=300)
+    assert done.returncode == 3, done.stdout + done.stderr
+    line = f"plant-emulator: run DEGRADED: the law failed on {failed} ticks (fail-safe)"
+    assert done.stdout.strip().splitlines()[-1] == line
+    summary = json.loads((tmp_path / "o" / "summary.json").read_text())
+    assert summary["verdict"] == {"clean": False, "invalid": False, "line": line.removeprefix("plant-emulator: "),
+                                  "reasons": [f"the law failed on {failed} ticks (fail-safe)"]}
+    assert summary["law"]["failed_ticks"] == failed
+    assert summary["law"]["failsafe_ticks"] == {"FL": corners, "FR": corners, "RL": corners, "RR": corners}
+
+
+def test_a_broken_law_in_a_batch_is_counted_per_scenario(params, bad_laws):
+    """NaN only where the body moves fast: the bump's scenario fails, the flat road's does not."""
+    cal = load_calibration()
+    roads = [make_road("bump1"), make_road("iso8608-A", seed=1, duration_s=5.0)]
+    _, law = run_law(params, roads, make_law(f"{bad_laws}:NaNs", cal, batch=2), cal, duration_s=2.0)
+    assert law.failed_ticks[0] > 10 and law.failed_ticks[1] == 0
+    assert (law.failsafe_ticks[0] > 0).all() and (law.failsafe_ticks[1] == 0).all()
+    _, builtin = run_law(params, roads, "pid", cal, duration_s=0.1)
+    assert builtin.failed_ticks.tolist() == [0, 0]
 
 
 def test_a_plug_in_law_on_the_ecu_in_lockstep_equals_it_offline(bench, params):

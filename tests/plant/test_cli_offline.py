@@ -25,6 +25,9 @@ def test_offline_run_writes_timeseries_and_summary(tmp_path, capsys):
     assert summary["metrics"]["peak_heave_m"] > 0.03
     printed = capsys.readouterr().out
     assert "peak heave" in printed and "summary.json" in printed
+    # judged as a bus run is: the same verdict shape, the same last line
+    assert summary["verdict"] == {"clean": True, "invalid": False, "reasons": [], "line": "run clean"}
+    assert printed.strip().splitlines()[-1] == "plant-emulator: run clean"
 
 
 @pytest.mark.parametrize(
