@@ -15,6 +15,8 @@ import time
 from dataclasses import dataclass, fields, replace
 from functools import lru_cache
 
+from mr_hil.dbc import CORNERS
+
 from .file import PASSIVE, Scenario, Sweep
 
 CHUNK = 32  # scenarios per task: task overhead stays small, memory stays bounded
@@ -115,7 +117,8 @@ def stacked_calibration(cals: list):
 
 
 def run_batch(chunk: Chunk, roads: list):
-    """The chunk's scenarios as one batch run (RunResult), exactly as their single runs."""
+    """The chunk's scenarios as one batch run (RunResult), exactly as their single runs, and its law
+    (None for the passive car), which holds the scenarios' health."""
     # lazy: the kernels load numba (0.3 s); hil-sweep --help must not wait
     from mr_hil.controller.laws import make_law
     from mr_hil.offline.closed_loop import run_law
@@ -125,10 +128,22 @@ def run_batch(chunk: Chunk, roads: list):
     speeds = [s.speed_kmh for s in chunk.scenarios]
     if chunk.law == PASSIVE:  # plant-emulator without --law: viscous dampers
         return simulate(params, roads, damper="passive", duration_s=chunk.duration_s, dt_s=chunk.dt_s,
-                        speed_kmh=speeds)
+                        speed_kmh=speeds), None
     cal = stacked_calibration([s.calibration for s in chunk.scenarios])
     return run_law(params, roads, make_law(chunk.law, cal, len(roads)), cal, rate_hz=chunk.rate_hz,
-                   duration_s=chunk.duration_s, dt_s=chunk.dt_s)[0]
+                   duration_s=chunk.duration_s, dt_s=chunk.dt_s)
+
+
+HEALTH_COLUMNS = ("law_failed_ticks", *(f"failsafe_ticks.{c}" for c in CORNERS))
+
+
+def health_columns(law, b: int) -> dict:
+    """Scenario b's health as row columns: the ticks its law failed and, per corner, the ticks in
+    fail-safe for that (zeros for the passive car and the compiled laws, which cannot fail)."""
+    if law is None:
+        return dict.fromkeys(HEALTH_COLUMNS, 0.0)
+    failsafe = law.failsafe_ticks[b]
+    return dict(zip(HEALTH_COLUMNS, map(float, (law.failed_ticks[b], *failsafe))))
 
 
 def run_chunk(chunk: Chunk, threads: int = 1) -> ChunkResult:
@@ -141,9 +156,10 @@ def run_chunk(chunk: Chunk, threads: int = 1) -> ChunkResult:
     marks = [mark()]
     roads = [road_of(s, chunk.road_settings) for s in chunk.scenarios]
     marks.append(mark())
-    run = run_batch(chunk, roads)
+    run, law = run_batch(chunk, roads)
     marks.append(mark())
-    rows = [{"duration_s": float(run.t[-1]), **flat_metrics(run.metrics(b))} for b in range(len(roads))]
+    rows = [{"duration_s": float(run.t[-1]), **health_columns(law, b), **flat_metrics(run.metrics(b))}
+            for b in range(len(roads))]
     marks.append(mark())
     seconds = {}
     for phase, (start, end) in zip(("roads", "kernel", "metrics"), zip(marks, marks[1:])):

@@ -67,12 +67,25 @@ def _spread(x: np.ndarray, fmt: str) -> str:
     return f"{med:{fmt}}" if x.size == 1 or lo == hi else f"{med:{fmt}} [{lo:{fmt}}, {hi:{fmt}}]"
 
 
+def health_lines(table: pa.Table) -> list[str]:
+    """How many rows are unhealthy (their law failed on some ticks: fail-safe then), by law."""
+    failed = np.asarray(table.column("law_failed_ticks").to_numpy(zero_copy_only=False), dtype=float)
+    bad = failed > 0
+    if not bad.any():
+        return [f"Health: all {table.num_rows} rows clean (no law failed on any tick).", ""]
+    laws = np.array(table.column("law").to_pylist())
+    by_law = ", ".join(f"{law} {int(np.sum(bad & (laws == law)))}" for law in dict.fromkeys(laws[bad]))
+    return [f"**Unhealthy rows**: {int(bad.sum())} of {table.num_rows} ({by_law}): the law failed on some ticks "
+            "and the dampers got the fail-safe voltage there; their figures are not the law's (columns "
+            "`law_failed_ticks`, `failsafe_ticks.*`).", ""]
+
+
 def summary_markdown(sweep: Sweep, table: pa.Table, complete: bool, facts: list[str], out_dir: Path) -> str:
     lines = [f"# Sweep `{sweep.name}`", ""]
     if not complete:
         lines += [f"**Incomplete**: {table.num_rows} of {len(sweep.scenarios)} scenarios "
                   f"(`hil-sweep {sweep.path} --out {out_dir} --resume` finishes it).", ""]
-    lines += facts + [""]
+    lines += facts + [""] + health_lines(table)
     lines += ["Each cell: median [p10, p90] over the road's seeds, speeds, cars and calibrations. "
               "\"vs passive\" is each scenario's value over the passive car's on the same road, seed, speed "
               "and car (below 1 is better than passive).", ""]

@@ -446,3 +446,45 @@ def test_the_local_cluster_listens_on_loopback_only():
         listening = [c.laddr for c in psutil.net_connections(kind="inet")
                      if c.status == psutil.CONN_LISTEN and c.pid in pids]
         assert listening and all(ip == "127.0.0.1" for ip, _ in listening), listening
+
+
+HEALTH_LAWS = '''
+import numpy as np
+from mr_hil.controller.laws import Law
+
+class EveryHundredth(Law):
+    name = "every-hundredth"
+    def reset(self):
+        self.calls = 0
+    def voltage(self, dt_s, m, ok):
+        self.calls += 1
+        if self.calls % 100 == 0:
+            raise RuntimeError("boom")
+        return np.full(ok.shape, 1.0)
+
+class AlwaysNaN(Law):
+    name = "always-nan"
+    def voltage(self, dt_s, m, ok):
+        return np.full(ok.shape, np.nan)
+'''
+
+
+def test_rows_carry_the_health_and_summary_counts_the_unhealthy_ones(cluster, tmp_path):
+    """A law that raises on every 100th tick and one that is NaN always: their rows say so, per corner."""
+    (tmp_path / "health_laws.py").write_text(HEALTH_LAWS)
+    text = (SWEEP.replace('laws = ["pid", "skyhook", "sweep_plugin_law:StrokeDamping"]',
+                          'laws = ["pid", "health_laws.py:EveryHundredth", "health_laws.py:AlwaysNaN"]')
+            .replace('roads = ["bump2", "iso8608-B"]', 'roads = ["bump2"]')
+            .replace('[sweep.calibration]\n"pid.p_v_per_m" = [50.0, 100.0]\n', ""))
+    out = tmp_path / "out"
+    assert run([str(write_sweep(tmp_path, text=text)), "--out", str(out), "--no-figures"], cluster) == 0
+    table = rows(out)
+    ticks = 250  # 1 s at 250 Hz
+    expected = {PASSIVE: 0, "pid": 0, "health_laws.py:EveryHundredth": ticks // 100, "health_laws.py:AlwaysNaN": ticks}
+    assert len(table) == 2 * 4  # 2 cars; passive and the three laws
+    for row in table:
+        assert row["law_failed_ticks"] == expected[row["law"]], row["law"]
+        assert [row[f"failsafe_ticks.{c}"] for c in ("FL", "FR", "RL", "RR")] == [expected[row["law"]]] * 4
+    summary = (out / "summary.md").read_text()
+    assert ("**Unhealthy rows**: 4 of 8 (health_laws.py:EveryHundredth 2, health_laws.py:AlwaysNaN 2)"
+            in summary), summary
