@@ -107,7 +107,8 @@ def run_on_bus(run: BusRun, params, road) -> int:
     extra = {"mode": "lockstep" if run.lockstep else "realtime", "bus": node.bench, "dbc": node.contract.path,
              "bus_load_pct": 100 * load.fraction, "failsafe_voltage_v": failsafe, "controller_wait_s": outcome.waited_s,
              "wall_time_s": time.perf_counter() - started, "realtime_tuning": tuning, "loop": outcome.loop,
-             "verdict": judged, "bus_statistics": frames.statistics(), "can_log": run.node.can_log, "run_id": run_id,
+             "verdict": judged, "controller_report": frames.report.summary() if frames.report is not None else None,
+             "bus_statistics": frames.statistics(), "can_log": run.node.can_log, "run_id": run_id,
              "faults": {**injector.summary(), "controller_status_at_end": frames.controller_status()}
              if injector else None, "rerun_recording_id": streamer.recording_id}
     summary = summary_dict(result, run.seed, run.timeseries, extra)
@@ -224,8 +225,32 @@ def judge(loop: dict, frames: PlantFrames, invalid: str | None = None) -> dict:
         missed = {c: n for c, n in loop["unanswered_ticks"].items() if n}
         if missed:
             reasons.append("ticks without a command (fail-safe) " + ", ".join(f"{c} {n}" for c, n in missed.items()))
+    reasons += controller_reasons(frames, lockstep=loop.get("mode") == "lockstep")
     return verdict(reasons, hint="; on a loaded machine try --lockstep" if loop.get("mode") == "realtime" else "",
                    interrupted=bool(loop.get("interrupted")))
+
+
+def controller_reasons(frames: PlantFrames, lockstep: bool) -> list[str]:
+    """What the ECU reported of its own health that degrades the run: a law fault always; in lockstep
+    without injected faults (where a healthy ECU never has them) also corners in fail-safe and stale
+    or invalid sensor frames. In real time the plant's own fail-safe figures say it; with --fault the
+    ECU's fail-safe is the injection's effect (summary.json's controller_report has every count)."""
+    report = frames.report.summary() if frames.report is not None else None
+    if report is None:
+        return []
+    reasons = []
+    if report["law_faults"]:
+        reasons.append(f"the controller reported law faults (FaultInternal in {report['law_faults']} of "
+                       f"{report['status_frames']} ControllerStatus frames)")
+    if lockstep and frames.faults is None:
+        corners = {c: n for c, n in report["failsafe"].items() if n}
+        if corners:
+            reasons.append("the controller reported corners in fail-safe (status frames) "
+                           + ", ".join(f"{c} {n}" for c, n in corners.items()))
+        for key, what in (("stale_sensors", "stale sensor frames"), ("invalid_frames", "invalid sensor frames")):
+            if report[key]:
+                reasons.append(f"the controller reported {what} in {report[key]} status frames")
+    return reasons
 
 
 class RerunStream:

@@ -73,6 +73,30 @@ class PlantRun:
     duration_s: float
 
 
+class ControllerReport:
+    """What the ECU said of its own health during the run, from every ControllerStatus frame: how
+    many reported a law fault (FaultInternal), each corner in fail-safe (FailSafeMask), stale or
+    invalid sensor frames, overruns."""
+
+    FLAGS = {"law_faults": "FaultInternal", "stale_sensors": "FaultStaleSensor", "invalid_frames": "FaultInvalidFrame",
+             "overruns": "FaultOverrun"}
+
+    def __init__(self):
+        self.frames = 0
+        self.flagged = dict.fromkeys(self.FLAGS, 0)  # status frames with that flag set
+        self.failsafe = np.zeros(4, dtype=int)  # status frames with that corner in fail-safe
+
+    def take(self, values: dict) -> None:
+        self.frames += 1
+        for key, signal in self.FLAGS.items():
+            self.flagged[key] += int(values[signal])
+        mask = int(values["FailSafeMask"])
+        self.failsafe += [(mask >> i) & 1 for i in range(4)]
+
+    def summary(self) -> dict:
+        return {"status_frames": self.frames, **self.flagged, "failsafe": dict(zip(CORNERS, map(int, self.failsafe)))}
+
+
 class PlantFrames:
     """The plant's frames out and the commands in, over one BusPort (shared by the phases)."""
 
@@ -89,6 +113,16 @@ class PlantFrames:
         self.sensor_intact = np.zeros(4, dtype=bool)  # ... and whether it went out unaltered (no fault)
         self.failsafe = np.ones(4, dtype=bool)
         self.events: list[tuple[float, str]] = []
+        self.report: ControllerReport | None = None  # the ECU's reports, counted once the run started
+
+    def drain(self, now: float, timeout: float = 0.0, until=None) -> bool:
+        """BusPort.drain, every ControllerStatus frame counted in `report` on the way."""
+        def take(name: str, values: dict) -> bool:
+            if name == CONTROLLER_STATUS and self.report is not None:
+                self.report.take(values)
+            return until is not None and until(name, values)
+
+        return self.port.drain(now, timeout=timeout, until=take)
 
     @property
     def parser(self):
@@ -227,10 +261,11 @@ class RealTimePlant:
         self.k = 0
         self.rows = None
         frames.failsafe = np.zeros(4, dtype=bool)  # the controller was found: all dampers commanded
+        frames.report = ControllerReport()
         self.done = n == 0
 
     def read(self, now: float) -> None:
-        self.frames.port.drain(now)
+        self.frames.drain(now)
         self.frames.check_bench()
 
     def drain_backlog(self, clock, slice_s: float = 5e-4, rounds: int = 1000) -> None:
@@ -239,7 +274,7 @@ class RealTimePlant:
         so the newest commands would look stale (6 ms at 1 kHz) to the first step."""
         for _ in range(rounds):
             started = clock()
-            more = self.frames.port.drain(started, until=lambda *_: clock() - started > slice_s)
+            more = self.frames.drain(started, until=lambda *_: clock() - started > slice_s)
             self.frames.check_bench()
             if not more:
                 break
@@ -294,6 +329,7 @@ class LockstepPlant:
         self.schedule = Schedule(frames.contract, frames.sync_schedule((DEFLECTION_MESSAGE, RUN_INFO)), tick_s)
         self.failsafe = np.zeros((stepper.n_steps + 1, 4), dtype=bool)
         frames.failsafe = np.zeros(4, dtype=bool)
+        frames.report = ControllerReport()
         self.k = self.tick = 0
         self.wait_s = LOCKSTEP_FIRST_WAIT_S
         self.lost_ticks = np.zeros(4, dtype=int)
@@ -308,7 +344,7 @@ class LockstepPlant:
     def answered(self, now: float, timeout: float) -> bool:
         """Follow's ready(): drain (up to `timeout`) until all four commands of this tick came."""
         f = self.frames
-        f.port.drain(now, timeout=timeout, until=self._take_command)
+        f.drain(now, timeout=timeout, until=self._take_command)
         f.check_bench()
         if np.any(self._answers > 1):  # the ECU answers a marker with one command per corner
             raise BenchInvalid(f"a second controller is on this bench ("
@@ -378,7 +414,7 @@ class LockstepPlant:
     def _send_tick(self, now: float) -> None:
         f, st = self.frames, self.stepper
         rows = st.sensor_rows(self.k)
-        f.port.drain(now)  # commands that came late for the last tick must not answer this one
+        f.drain(now)  # commands that came late for the last tick must not answer this one
         self._answers[:], self._others[:] = 0, 0
         f.send_sensors(rows, st.time(self.k))
         f.flood(self.every * st.dt_s)

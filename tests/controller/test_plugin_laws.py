@@ -161,9 +161,25 @@ def test_a_plug_in_law_on_the_ecu_in_lockstep_equals_it_offline(bench, params):
 
 def test_a_failing_plug_in_law_on_the_ecu_is_counted_and_the_ecu_goes_on(bench, bad_laws):
     summary, ctrl = bench.run("--lockstep", "--duration", 2, controller_args=("--law", f"{bad_laws}:Raises"),
-                              controller_codes=(3,))
+                              plant_codes=(3,), controller_codes=(3,))
     assert ctrl["law_faults"] > 10 and "the law failed on" in ctrl["verdict"]["line"]
     assert summary["loop"]["unanswered_ticks"] == {"FL": 0, "FR": 0, "RL": 0, "RR": 0}  # it answered every tick
+    # the plant takes the ECU's own report (ControllerStatus FaultInternal): the run is degraded
+    assert summary["controller_report"]["law_faults"] > 0 and not summary["verdict"]["clean"]
+    assert "the controller reported law faults (FaultInternal in" in summary["verdict"]["line"]
+
+
+@pytest.mark.xfail(strict=True, reason="the ECU clears FaultInternal on the next good tick, so a status frame (every "
+                   "10th tick) rarely shows a single failed tick: mr_hil/controller/runtime.py must latch it between "
+                   "status frames (as FaultInvalidFrame), NaN outputs included")
+def test_a_law_raising_every_100th_tick_on_the_ecu_degrades_the_plant_run(bench, bad_laws):
+    summary, ctrl = bench.run("--lockstep", "--duration", 2, controller_args=("--law", f"{bad_laws}:EveryHundredth"),
+                              plant_codes=(3,), controller_codes=(3,))
+    assert ctrl["law_faults"] >= 10
+    assert summary["controller_report"]["law_faults"] >= 10  # 2 s at 500 Hz: 10 raising ticks in the run
+    assert summary["verdict"]["reasons"] == [
+        f"the controller reported law faults (FaultInternal in {summary['controller_report']['law_faults']} of "
+        f"{summary['controller_report']['status_frames']} ControllerStatus frames)"]
 
 
 def test_the_example_documents_what_a_law_gets():
