@@ -83,30 +83,13 @@ class NaNs(Law):
     name = "nans"
     def voltage(self, dt_s, m, ok):
         return np.where(m["body_vel_m_s"] > 0.05, np.nan, 1.0)
-
-class EveryHundredth(Law):
-    """Raises on every 100th call (issue 24: such a law passed as clean)."""
-    name = "every-hundredth"
-    def reset(self):
-        self.calls = 0
-    def voltage(self, dt_s, m, ok):
-        self.calls += 1
-        if self.calls % 100 == 0:
-            raise RuntimeError("boom")
-        return np.full(ok.shape, 1.0)
-
-class AlwaysNaN(Law):
-    """NaN on every call: the car is the passive-equal car, which must not read as a clean run."""
-    name = "always-nan"
-    def voltage(self, dt_s, m, ok):
-        return np.full(ok.shape, np.nan)
 '''
 
 
 @pytest.fixture
 def bad_laws(tmp_path):
     path = tmp_path / "bad_laws.py"
-    path.write_text(BAD_LAWS)
+    path.write_text(BAD_LAWS + (ROOT / "tests" / "health_laws.py").read_text())  # and EveryHundredth, AlwaysNaN
     return path
 
 

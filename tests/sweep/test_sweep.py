@@ -448,30 +448,10 @@ def test_the_local_cluster_listens_on_loopback_only():
         assert listening and all(ip == "127.0.0.1" for ip, _ in listening), listening
 
 
-HEALTH_LAWS = '''
-import numpy as np
-from mr_hil.controller.laws import Law
-
-class EveryHundredth(Law):
-    name = "every-hundredth"
-    def reset(self):
-        self.calls = 0
-    def voltage(self, dt_s, m, ok):
-        self.calls += 1
-        if self.calls % 100 == 0:
-            raise RuntimeError("boom")
-        return np.full(ok.shape, 1.0)
-
-class AlwaysNaN(Law):
-    name = "always-nan"
-    def voltage(self, dt_s, m, ok):
-        return np.full(ok.shape, np.nan)
-'''
-
 
 def test_rows_carry_the_health_and_summary_counts_the_unhealthy_ones(cluster, tmp_path):
     """A law that raises on every 100th tick and one that is NaN always: their rows say so, per corner."""
-    (tmp_path / "health_laws.py").write_text(HEALTH_LAWS)
+    (tmp_path / "health_laws.py").write_text((HERE.parent / "health_laws.py").read_text())
     text = (SWEEP.replace('laws = ["pid", "skyhook", "sweep_plugin_law:StrokeDamping"]',
                           'laws = ["pid", "health_laws.py:EveryHundredth", "health_laws.py:AlwaysNaN"]')
             .replace('roads = ["bump2", "iso8608-B"]', 'roads = ["bump2"]')
