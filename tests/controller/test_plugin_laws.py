@@ -89,7 +89,7 @@ class NaNs(Law):
 @pytest.fixture
 def bad_laws(tmp_path):
     path = tmp_path / "bad_laws.py"
-    path.write_text(BAD_LAWS)
+    path.write_text(BAD_LAWS + (ROOT / "tests" / "health_laws.py").read_text())  # and EveryHundredth, AlwaysNaN
     return path
 
 
@@ -98,11 +98,38 @@ def test_a_failing_plug_in_law_gets_fail_safe_offline_and_the_run_goes_on(tmp_pa
     done = subprocess.run([sys.executable, "-m", "mr_hil.cli.plant_emulator", "--road", "bump1", "--law", f"{bad_laws}:{cls}",
                            "--out", tmp_path / "o", "--timeseries", "csv", "--quiet"], capture_output=True, text=True,
                           timeout=300)
-    assert done.returncode == 0, done.stderr
+    assert done.returncode == 3, done.stderr
     summary = json.loads((tmp_path / "o" / "summary.json").read_text())
     assert summary["law"]["failed_ticks"] > 10 and not summary["interrupted"]
     v = np.genfromtxt(tmp_path / "o" / "timeseries.csv", delimiter=",", names=True)["v1"]
     assert np.isclose(v, load_calibration().failsafe_voltage_v).any() and np.isclose(v, 1.0).any()
+
+
+# bump1 for 5 s at 500 Hz: 2500 ticks (0, 2, ..., 4998 ms)
+@pytest.mark.parametrize("cls,failed,corners", [("EveryHundredth", 25, 25), ("AlwaysNaN", 2500, 2500)])
+def test_a_broken_law_offline_is_a_degraded_run_that_says_why(tmp_path, bad_laws, cls, failed, corners):
+    done = subprocess.run([sys.executable, "-m", "mr_hil.cli.plant_emulator", "--road", "bump1", "--law", f"{bad_laws}:{cls}",
+                           "--out", tmp_path / "o", "--timeseries", "none", "--quiet"], capture_output=True, text=True,
+                          timeout=300)
+    assert done.returncode == 3, done.stdout + done.stderr
+    line = f"plant-emulator: run DEGRADED: the law failed on {failed} ticks (fail-safe)"
+    assert done.stdout.strip().splitlines()[-1] == line
+    summary = json.loads((tmp_path / "o" / "summary.json").read_text())
+    assert summary["verdict"] == {"clean": False, "invalid": False, "line": line.removeprefix("plant-emulator: "),
+                                  "reasons": [f"the law failed on {failed} ticks (fail-safe)"]}
+    assert summary["law"]["failed_ticks"] == failed
+    assert summary["law"]["failsafe_ticks"] == {"FL": corners, "FR": corners, "RL": corners, "RR": corners}
+
+
+def test_a_broken_law_in_a_batch_is_counted_per_scenario(params, bad_laws):
+    """NaN only where the body moves fast: the bump's scenario fails, the flat road's does not."""
+    cal = load_calibration()
+    roads = [make_road("bump1"), make_road("iso8608-A", seed=1, duration_s=5.0)]
+    _, law = run_law(params, roads, make_law(f"{bad_laws}:NaNs", cal, batch=2), cal, duration_s=2.0)
+    assert law.failed_ticks[0] > 10 and law.failed_ticks[1] == 0
+    assert (law.failsafe_ticks[0] > 0).all() and (law.failsafe_ticks[1] == 0).all()
+    _, builtin = run_law(params, roads, "pid", cal, duration_s=0.1)
+    assert builtin.failed_ticks.tolist() == [0, 0]
 
 
 def test_a_plug_in_law_on_the_ecu_in_lockstep_equals_it_offline(bench, params):
@@ -117,9 +144,25 @@ def test_a_plug_in_law_on_the_ecu_in_lockstep_equals_it_offline(bench, params):
 
 def test_a_failing_plug_in_law_on_the_ecu_is_counted_and_the_ecu_goes_on(bench, bad_laws):
     summary, ctrl = bench.run("--lockstep", "--duration", 2, controller_args=("--law", f"{bad_laws}:Raises"),
-                              controller_codes=(3,))
+                              plant_codes=(3,), controller_codes=(3,))
     assert ctrl["law_faults"] > 10 and "the law failed on" in ctrl["verdict"]["line"]
     assert summary["loop"]["unanswered_ticks"] == {"FL": 0, "FR": 0, "RL": 0, "RR": 0}  # it answered every tick
+    # the plant takes the ECU's own report (ControllerStatus FaultInternal): the run is degraded
+    assert summary["controller_report"]["law_faults"] > 0 and not summary["verdict"]["clean"]
+    assert "the controller reported law faults (FaultInternal in" in summary["verdict"]["line"]
+
+
+@pytest.mark.xfail(strict=True, reason="the ECU clears FaultInternal on the next good tick, so a status frame (every "
+                   "10th tick) rarely shows a single failed tick: mr_hil/controller/runtime.py must latch it between "
+                   "status frames (as FaultInvalidFrame), NaN outputs included")
+def test_a_law_raising_every_100th_tick_on_the_ecu_degrades_the_plant_run(bench, bad_laws):
+    summary, ctrl = bench.run("--lockstep", "--duration", 2, controller_args=("--law", f"{bad_laws}:EveryHundredth"),
+                              plant_codes=(3,), controller_codes=(3,))
+    assert ctrl["law_faults"] >= 10
+    assert summary["controller_report"]["law_faults"] >= 10  # 2 s at 500 Hz: 10 raising ticks in the run
+    assert summary["verdict"]["reasons"] == [
+        f"the controller reported law faults (FaultInternal in {summary['controller_report']['law_faults']} of "
+        f"{summary['controller_report']['status_frames']} ControllerStatus frames)"]
 
 
 def test_the_example_documents_what_a_law_gets():
