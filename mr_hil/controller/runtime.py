@@ -84,7 +84,8 @@ class ECU:
         self.law_id = contract.choice_value(CONTROLLER_STATUS, "Law", law.name) if law.name in \
             contract.choices(CONTROLLER_STATUS, "Law").values() else 15
         self.invalid_since_status = False
-        self.internal_fault = False
+        self.internal_fault = False  # the law raised on the last tick (an event once per episode)
+        self.law_fault_since_status = False  # the law failed (raised or NaN) since the last ControllerStatus
         self.overruns = 0
         self.overrun_since_status = False
         self.running_ticks = self.running_overruns = 0  # fixed-rate ticks while the plant runs (the verdict)
@@ -202,12 +203,15 @@ class ECU:
             else:  # a plug-in law: Law.update puts the fail-safe voltage where it gave NaN, and counts
                 before = self.law.nonfinite_ticks
                 v[:] = self.law.update(self.period, {key: self.inputs[None, j] for j, key in enumerate(LAW_INPUTS)})[0]
-                self.law_faults += self.law.nonfinite_ticks != before
+                failed = self.law.nonfinite_ticks != before
+                self.law_faults += failed
+                self.law_fault_since_status |= failed
             self.internal_fault = False
         except Exception as exc:  # a law must never take the ECU down: fail-safe, flag, go on
             v[:] = self.cal.failsafe_voltage_v
             usable[:] = False
             self.law_faults += 1
+            self.law_fault_since_status = True
             if not self.internal_fault:
                 self.events.append((now, f"law error: {exc!r}"))
             self.internal_fault = True
@@ -234,8 +238,9 @@ class ECU:
         self.port.send(CONTROLLER_STATUS, {
             "Law": self.law_id, "FailSafeMask": mask, "FaultStaleSensor": int(any(self.faulted)),
             "FaultInvalidFrame": int(self.invalid_since_status), "FaultOverrun": int(self.overrun_since_status),
-            "FaultInternal": int(self.internal_fault), "Overruns": min(self.overruns, 65535)})
-        self.invalid_since_status = self.overrun_since_status = False
+            "FaultInternal": int(self.internal_fault or self.law_fault_since_status),
+            "Overruns": min(self.overruns, 65535)})
+        self.invalid_since_status = self.overrun_since_status = self.law_fault_since_status = False
 
     def on_timeout(self, now: float) -> None:
         """Lockstep, no marker for a while: nothing is sent (the plant holds); see if it is gone."""

@@ -152,14 +152,13 @@ def test_a_failing_plug_in_law_on_the_ecu_is_counted_and_the_ecu_goes_on(bench, 
     assert "the controller reported law faults (FaultInternal in" in summary["verdict"]["line"]
 
 
-@pytest.mark.xfail(strict=True, reason="the ECU clears FaultInternal on the next good tick, so a status frame (every "
-                   "10th tick) rarely shows a single failed tick: mr_hil/controller/runtime.py must latch it between "
-                   "status frames (as FaultInvalidFrame), NaN outputs included")
 def test_a_law_raising_every_100th_tick_on_the_ecu_degrades_the_plant_run(bench, bad_laws):
     summary, ctrl = bench.run("--lockstep", "--duration", 2, controller_args=("--law", f"{bad_laws}:EveryHundredth"),
                               plant_codes=(3,), controller_codes=(3,))
     assert ctrl["law_faults"] >= 10
-    assert summary["controller_report"]["law_faults"] >= 10  # 2 s at 500 Hz: 10 raising ticks in the run
+    # 2 s at 500 Hz: 10 raising ticks, each latched into the next status frame; one may fall before the plant's
+    # run or after its last read
+    assert summary["controller_report"]["law_faults"] >= 9
     assert summary["verdict"]["reasons"] == [
         f"the controller reported law faults (FaultInternal in {summary['controller_report']['law_faults']} of "
         f"{summary['controller_report']['status_frames']} ControllerStatus frames)"]
