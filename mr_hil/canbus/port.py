@@ -25,12 +25,25 @@ BLF_OPTIONS = {"max_container_size": 16 * 1024, "compression_level": 1}
 
 
 def open_can_log(path):
-    """python-can's logger for FILE (format by extension), set up so that logging keeps a loop's time."""
+    """python-can's logger for FILE (format by extension), set up so that logging keeps a loop's time.
+
+    ValueError with one line naming the file when python-can cannot log there: an extension it has
+    no writer for (its list named), MF4 without asammdf, a folder that cannot be made."""
     import can  # lazy: python-can costs 0.09 s to import; --help must not wait
+    from can.io.logger import MESSAGE_WRITERS  # lazy: as above
 
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    return can.Logger(path, **(BLF_OPTIONS if path.suffix.lower() == ".blf" else {}))
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        return can.Logger(path, **(BLF_OPTIONS if path.suffix.lower() == ".blf" else {}))
+    except (NotImplementedError, ImportError) as exc:  # a writer's optional package: MF4's is asammdf
+        mf4 = ".mf4" in (s.lower() for s in path.suffixes)
+        raise ValueError(f"{path}: " + ("MF4 logging needs asammdf (pip install asammdf)" if mf4 else str(exc))) from None
+    except ValueError as exc:  # no writer for this extension, or one that cannot be compressed
+        raise ValueError(f"{path}: {exc}; python-can writes {', '.join(sorted(MESSAGE_WRITERS))} "
+                         "(text formats also .gz-compressed, e.g. bus.asc.gz)") from None
+    except OSError as exc:
+        raise ValueError(f"{path}: cannot write it ({exc.strerror or exc})") from None
 
 
 class BenchInvalid(RuntimeError):

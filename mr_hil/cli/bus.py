@@ -8,11 +8,11 @@ import sys
 
 from mr_hil.canbus.bus import BusError, bus_config, describe, free_port
 
-from .options import add_bus_arguments, bus_options
+from .options import Parser, add_bus_arguments, bus_options
 
 
 def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(prog="python -m mr_hil.cli.bus",
+    ap = Parser(prog="python -m mr_hil.cli.bus",
                                  description="Name a free UDP port for a bench, or show the bus that bus options open.")
     ap.add_argument("--free-port", action="store_true", help="print a UDP port no socket on this host uses, and exit")
     add_bus_arguments(ap)

@@ -8,11 +8,12 @@ import sys
 
 from mr_hil.canbus.busload import BUS_LOAD_LIMIT
 from mr_hil.canbus.codec import ContractError
+from mr_hil.cli.options import Parser
 from mr_hil.dbc.contract import Contract
 
 
 def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(prog="python -m mr_hil.cli.busload", description="Bus load of the contract, "
+    ap = Parser(prog="python -m mr_hil.cli.busload", description="Bus load of the contract, "
                                  "with worst-case bit stuffing.")
     ap.add_argument("--dbc", metavar="FILE", default=None, help="contract file (default: the shipped DBC)")
     ap.add_argument("--controller-rate", type=float, metavar="HZ", default=None,

@@ -12,9 +12,11 @@ from pathlib import Path
 from mr_hil import __version__
 
 from .options import (
+    Parser,
     add_bus_arguments,
     add_rerun_arguments,
     calibration_override,
+    check_outputs,
     node_settings,
     positive_float,
     rerun_options,
@@ -54,7 +56,7 @@ later runs load them from the cache.
 
 
 def build_parser() -> argparse.ArgumentParser:
-    ap = argparse.ArgumentParser(prog="controller", description=__doc__.split("\n")[0] + " " + __doc__.split("\n")[1],
+    ap = Parser(prog="controller", description=__doc__.split("\n")[0] + " " + __doc__.split("\n")[1],
                                  epilog=EPILOG, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--version", action="version", version=f"%(prog)s {__version__}")
     add_law_arguments(ap)
@@ -105,6 +107,7 @@ def main(argv: list[str] | None = None) -> int:
     rerun = rerun_options(ap, args)
     if args.rate is not None and args.rate > MAX_RATE_HZ:
         ap.error(f"--rate {args.rate:g} Hz is above the supported {MAX_RATE_HZ:g} Hz")
+    check_outputs(ap, {"--out": args.out}, {"--can-log": args.can_log, "--save": args.save})
     # lazy: cantools, python-can and numba cost about a second; --help must not wait
     from mr_hil.controller.on_bus import ControllerRun, run_controller
     from mr_hil.node.life import SetupError

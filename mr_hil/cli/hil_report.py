@@ -6,12 +6,13 @@ import argparse
 import sys
 from pathlib import Path
 
+from mr_hil.cli.options import Parser, check_outputs
 from mr_hil.cli.progress import Progress
 from mr_hil.paper import COST_TEXT
 
 
 def build_parser() -> argparse.ArgumentParser:
-    ap = argparse.ArgumentParser(prog="hil-report", description="`hil-report`: the paper's comparison as one "
+    ap = Parser(prog="hil-report", description="`hil-report`: the paper's comparison as one "
                                  "command, plus the reference laws.", epilog="tuning cost: " + COST_TEXT,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--out", metavar="DIR", default="report", help="output folder (default report/)")
@@ -29,6 +30,7 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv=None) -> int:
     ap = build_parser()
     args = ap.parse_args(argv)
+    check_outputs(ap, {"--out": args.out})
     # lazy: the report loads numba and numpy (0.35 s); --help must not wait
     from mr_hil.controller.config import CalibrationError
     from mr_hil.controller.laws import LawError

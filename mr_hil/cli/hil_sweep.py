@@ -7,7 +7,7 @@ import sys
 import time
 from pathlib import Path
 
-from mr_hil.cli.options import positive_int
+from mr_hil.cli.options import Parser, check_outputs, positive_int
 from mr_hil.cli.progress import Progress
 from mr_hil.sweep.engine import SweepOptions, default_workers, plan, run
 from mr_hil.sweep.file import SweepError, load_sweep
@@ -52,7 +52,7 @@ examples:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    ap = argparse.ArgumentParser(prog="hil-sweep", description="Run a grid of scenarios (laws x roads x seeds x speeds x parameters x "
+    ap = Parser(prog="hil-sweep", description="Run a grid of scenarios (laws x roads x seeds x speeds x parameters x "
                                              "calibrations) through the compiled batch kernels, on Dask.",
                                  epilog=EPILOG, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("sweep", metavar="SWEEP.toml", help="the sweep file (format below)")
@@ -77,6 +77,7 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> int:
     ap = build_parser()
     args = ap.parse_args(argv)
+    check_outputs(ap, {"--out": args.out})
     started = time.perf_counter()
     options = SweepOptions(Path(args.out), args.resume, args.workers, args.scheduler, args.chunk, args.dashboard,
                            figures=not args.no_figures, quiet=args.quiet)

@@ -8,7 +8,7 @@ from pathlib import Path
 
 from mr_hil.campaign.file import MODES, CampaignError, load_campaign
 from mr_hil.campaign.runner import EXIT_INVALID, CaseRunner, RunOptions, checked_cases, run_campaign
-from mr_hil.cli.options import add_bus_arguments, bus_options, positive_float
+from mr_hil.cli.options import Parser, add_bus_arguments, bus_options, check_outputs, positive_float
 from mr_hil.cli.plant_emulator import main as plant_main
 from mr_hil.cli.progress import Progress
 
@@ -46,7 +46,7 @@ examples:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    ap = argparse.ArgumentParser(prog="hil-test", description="Run a test campaign on the HIL bench: every case, "
+    ap = Parser(prog="hil-test", description="Run a test campaign on the HIL bench: every case, "
                                  "its expectations judged; junit.xml, report.md and each case's files in DIR.",
                                  epilog=EPILOG, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("campaign", metavar="CAMPAIGN.toml", help="the campaign file (format: README, 'Test campaigns')")
@@ -63,11 +63,13 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
+    ap = build_parser()
+    args = ap.parse_args(argv)
+    out = Path(args.out or Path("results") / Path(args.campaign).stem)
+    check_outputs(ap, {"--out": out})
     options = RunOptions(bus_options(args), args.wait)
     try:
         campaign = load_campaign(args.campaign, mode=args.mode)
-        out = Path(args.out or Path("results") / Path(args.campaign).stem)
         cases = checked_cases(campaign, args.case, options, out)
     except CampaignError as exc:
         print(f"hil-test: {exc}", file=sys.stderr)

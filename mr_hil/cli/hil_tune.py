@@ -6,6 +6,7 @@ import argparse
 import sys
 from pathlib import Path
 
+from mr_hil.cli.options import Parser
 from mr_hil.controller.config import DEFAULT_CALIBRATION, load_calibration
 from mr_hil.offline.closed_loop import DEFAULT_RATE_HZ
 from mr_hil.paper import COST_TEXT, tuning
@@ -15,7 +16,7 @@ from mr_hil.sweep.file import SweepError, load_sweep
 
 
 def build_parser() -> argparse.ArgumentParser:
-    ap = argparse.ArgumentParser(prog="python -m mr_hil.cli.hil_tune", description=tuning.__doc__.split("\n\n")[0],
+    ap = Parser(prog="python -m mr_hil.cli.hil_tune", description=tuning.__doc__.split("\n\n")[0],
                                  epilog=COST_TEXT + ". With --sweep: J over the sweep's scenarios (mean, or "
                                  "--quantile), and the comparison with the two-bump tune.")
     ap.add_argument("--law", choices=sorted(tuning.SEARCH), required=True)

@@ -7,10 +7,11 @@ import argparse
 import sys
 
 from mr_hil.canbus.secoc import KeyFileError, new_key_file
+from mr_hil.cli.options import Parser
 
 
 def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(prog="python -m mr_hil.cli.key",
+    ap = Parser(prog="python -m mr_hil.cli.key",
                                  description="Make a key file for authenticated commands (give it to both processes).")
     ap.add_argument("--new-key", metavar="FILE", required=True, help="write a new random AES-128 key, mode 600")
     args = ap.parse_args(argv)

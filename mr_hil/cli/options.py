@@ -1,5 +1,6 @@
-"""What the command lines share: argparse types for numbers and overrides, and the option groups
-of the bus and of rerun with the typed values they turn into (one definition each).
+"""What the command lines share: the parser (a usage error is one line), argparse types for numbers
+and overrides, the check of output paths before a run, and the option groups of the bus and of
+rerun with the typed values they turn into (one definition each).
 
 rerun's flags are defined without importing rerun: importing it costs about 0.6 s, which `--help`
 and every run without rerun should not pay. `add_script_args` defines the flags of
@@ -11,11 +12,21 @@ from __future__ import annotations
 
 import argparse
 import math
+import os
+from pathlib import Path
 
 from mr_hil.canbus.bus import HOST_LOCAL_HOP_LIMIT, VIRTUAL_GROUP, VIRTUAL_PORT, BusOptions
 from mr_hil.node.life import NodeSettings
 from mr_hil.recording.options import DEFAULT_URL, DEFAULT_VERTICAL_SCALE, GRPC_PORT, WEB_PORT, RerunOptions
 from mr_hil.settings import parse_value
+
+
+class Parser(argparse.ArgumentParser):
+    """argparse's parser whose usage errors are one line: the problem, then where the options are
+    explained (not the usage block, in which a one-line reason got lost)."""
+
+    def error(self, message: str):
+        self.exit(2, f"{self.prog}: error: {message} (see {self.prog} --help)\n")
 
 
 def _number(text: str, convert, kind: str, ok, must: str):
@@ -68,6 +79,31 @@ def _scale(text: str) -> float:
     return _number(text, float, "a number", lambda v: math.isfinite(v) and 0.1 <= v <= 50, "must be between 0.1 and 50")
 
 
+# -- output paths ----------------------------------------------------------------------------------
+def output_problem(path, folder: bool) -> str | None:
+    """Why nothing could be written at `path` (a folder, or a file), or None. Asked before a run
+    (creating nothing), so that a run is never lost at its end for want of a place to write it."""
+    path = Path(path).absolute()
+    if path.exists() and path.is_dir() != folder:
+        return "is a file, not a folder" if folder else "is a folder, not a file"
+    start = path if folder else path.parent
+    existing = next(p for p in (start, *start.parents) if p.exists())
+    if not existing.is_dir():
+        return f"{existing} is a file, not a folder"
+    if not os.access(existing, os.W_OK | os.X_OK):
+        return f"no permission to write in {existing}"
+    return None
+
+
+def check_outputs(ap: argparse.ArgumentParser, folders: dict, files: dict | None = None) -> None:
+    """Refuse (exit 2, one line) output folders and files, by option, that could not be written."""
+    for outputs, folder in ((folders, True), (files or {}, False)):
+        for flag, path in outputs.items():
+            problem = None if path is None else output_problem(path, folder)
+            if problem:
+                ap.error(f"{flag} {path}: {problem}")
+
+
 # -- the bus -------------------------------------------------------------------------------------
 def add_bus_arguments(ap: argparse.ArgumentParser, default_note: str = "") -> None:
     g = ap.add_argument_group("CAN bus")
@@ -80,13 +116,14 @@ def add_bus_arguments(ap: argparse.ArgumentParser, default_note: str = "") -> No
     g.add_argument("--port", type=int, metavar="N", default=None,
                    help=f"UDP port of the virtual bus (default {VIRTUAL_PORT}); give each bench its own: "
                         "`python -m mr_hil.cli.bus --free-port` names a free one")
-    g.add_argument("--hop-limit", type=int, metavar="N", default=HOST_LOCAL_HOP_LIMIT,
+    g.add_argument("--hop-limit", type=int, metavar="N", default=None,
                    help="multicast hop limit of a udp_multicast bus, from whichever source (default 0: frames "
                         "never leave this host); N > 0 sends every frame onto the network, N routers far")
 
 
 def bus_options(args: argparse.Namespace) -> BusOptions:
-    return BusOptions(interface=args.bus, channel=args.channel, port=args.port, hop_limit=args.hop_limit)
+    hop_limit = HOST_LOCAL_HOP_LIMIT if args.hop_limit is None else args.hop_limit  # None: not given
+    return BusOptions(interface=args.bus, channel=args.channel, port=args.port, hop_limit=hop_limit)
 
 
 def node_settings(node: str, args: argparse.Namespace) -> NodeSettings:

@@ -22,9 +22,11 @@ from mr_hil.plant.faults import HELP as FAULTS_HELP
 from mr_hil.recording.options import RerunOptions, RunContext
 
 from .options import (
+    Parser,
     add_bus_arguments,
     add_rerun_arguments,
     calibration_override,
+    check_outputs,
     node_settings,
     nonnegative_float,
     override,
@@ -92,7 +94,7 @@ later runs load them from the cache.
 
 
 def build_parser() -> argparse.ArgumentParser:
-    ap = argparse.ArgumentParser(
+    ap = Parser(
         prog="plant-emulator",
         description="7-DOF full-car plant with passive or MR (LuGre) dampers.",
         epilog=EPILOG,
@@ -199,6 +201,9 @@ MODE_OPTIONS = (
     ("wait", "--wait", {"realtime", "lockstep"}),
     ("can_log", "--can-log", {"realtime", "lockstep"}),
     ("fault", "--fault", {"realtime", "lockstep"}),
+    ("channel", "--channel", {"realtime", "lockstep"}),
+    ("port", "--port", {"realtime", "lockstep"}),
+    ("hop_limit", "--hop-limit", {"realtime", "lockstep"}),
     ("bus_load_limit", "--bus-load-limit", {"realtime", "lockstep"}),
     ("key", "--key", {"realtime", "lockstep"}),
     ("rt_priority", "--rt-priority", {"realtime", "lockstep"}),
@@ -237,6 +242,7 @@ def main(argv: list[str] | None = None) -> int:
     rerun = rerun_options(ap, args)
     mode = run_mode(args)
     check_mode_options(ap, args, mode)
+    check_outputs(ap, {"--out": args.out or "results"}, {"--can-log": args.can_log, "--save": args.save})
     # lazy: the model, numba and (on a bus) cantools and python-can cost seconds; --help must not wait
     from mr_hil.node.life import SetupError
     from mr_hil.plant.params import ParameterError, load_parameters

@@ -9,11 +9,12 @@ import sys
 import tempfile
 from pathlib import Path
 
+from mr_hil.cli.options import Parser
 from mr_hil.recording.screenshots import SHOTS, ScreenshotError, record, screenshot
 
 
 def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(prog="python -m mr_hil.cli.screenshots",
+    ap = Parser(prog="python -m mr_hil.cli.screenshots",
                                  description="Pictures of the rerun viewer from fresh lockstep runs (make screenshots).")
     ap.add_argument("--out", type=Path, default=Path("docs/viewer"), help="where the PNGs go (default docs/viewer)")
     ap.add_argument("--size", default="1600x1000", help="page size in CSS pixels (default 1600x1000)")

@@ -1,6 +1,6 @@
 """A node's connection to the bench, opened in order and closed whatever happens: the key (SecOC
 authenticator), the contract (its authenticated variant with a key), the bus-load check, the
-parser and packer, the bus, the CAN log, the BusPort; then SIGTERM as Ctrl-C and real-time tuning.
+parser and packer, the CAN log, the bus, the BusPort; then SIGTERM as Ctrl-C and real-time tuning.
 Every problem before the run is a SetupError with one line.
 """
 
@@ -58,14 +58,16 @@ class NodeProcess:
         return Packer(contract, authenticator=self.auth), parser
 
     def open(self) -> BusPort:
-        """Codecs, bus, CAN log and port (SetupError before anything is left open)."""
+        """Codecs, CAN log, bus and port (SetupError before anything is left open)."""
         packer, parser = self.codecs()
+        try:
+            self.can_log = open_can_log(self.settings.can_log) if self.settings.can_log else None
+        except ValueError as exc:
+            raise SetupError(f"--can-log {exc}") from None
         try:
             self.bus = open_bus(self.settings.bus, self.contract.bitrate)
         except BusError as exc:
             raise SetupError(str(exc)) from None
-        if self.settings.can_log:
-            self.can_log = open_can_log(self.settings.can_log)
         self.port = BusPort(self.bus, self.contract, self.settings.node, packer=packer, parser=parser,
                             can_log=self.can_log)
         return self.port

@@ -185,4 +185,5 @@ def test_bus_config_without_configuration_is_a_usage_error(tmp_path, no_can_conf
     assert "Traceback" not in out.stderr
     assert out.stderr.strip().splitlines()[-1].endswith(
         "error: --bus config: python-can's configuration names no interface (set one in ~/.canrc or CAN_INTERFACE, "
-        "or use --bus virtual)")
+        "or use --bus virtual) (see " + ("controller" if command[0].endswith("controller") else "plant-emulator")
+        + " --help)")
