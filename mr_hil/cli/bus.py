@@ -3,7 +3,6 @@ bus options opens, without opening it."""
 
 from __future__ import annotations
 
-import argparse
 import sys
 
 from mr_hil.canbus.bus import BusError, bus_config, describe, free_port

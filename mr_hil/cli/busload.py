@@ -3,7 +3,6 @@ stuffing (exit 1 above the 50 % limit)."""
 
 from __future__ import annotations
 
-import argparse
 import sys
 
 from mr_hil.canbus.busload import BUS_LOAD_LIMIT

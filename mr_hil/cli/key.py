@@ -3,7 +3,6 @@
 
 from __future__ import annotations
 
-import argparse
 import sys
 
 from mr_hil.canbus.secoc import KeyFileError, new_key_file
