@@ -35,8 +35,7 @@ from mr_hil.canbus.bus import BusError, BusOptions, bus_config, describe, free_p
 from mr_hil.controller.config import SCHEMA
 from mr_hil.settings import flatten
 
-from .file import EXTERNAL, MODES, PASSIVE, VERDICTS, Campaign, CampaignError, Case, Expectation, folder_name, \
-    law_label
+from .file import EXTERNAL, MODES, PASSIVE, VERDICTS, Campaign, CampaignError, Case, Expectation, folder_name, law_label
 from .processes import Children, log_tail
 from .report import WORDS, plot_case, status_counts, write_junit, write_report
 
@@ -296,7 +295,7 @@ class CaseRunner:
                                ("--wait", self.options.wait_s))
         controller = None
         if case.law != EXTERNAL:
-            argv = ["--law", case.law, "--once", "--out", str(folder)] + bus
+            argv = ["--law", case.law, "--once", "--out", str(folder)] + bus + _options(("--wait", self.options.wait_s))
             argv += (["--rate", repr(rate)] if rate else []) + _sets("--set", case.calibration)
             result.commands["controller"] = shlex.join(["controller", *argv])
             controller = self.children.start([*self.python, "mr_hil.cli.controller", *argv], folder / "controller.log")

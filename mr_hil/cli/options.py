@@ -18,7 +18,6 @@ from pathlib import Path
 from mr_hil.canbus.bus import HOST_LOCAL_HOP_LIMIT, VIRTUAL_GROUP, VIRTUAL_PORT, BusOptions
 from mr_hil.node.life import NodeSettings
 from mr_hil.recording.options import DEFAULT_URL, DEFAULT_VERTICAL_SCALE, GRPC_PORT, WEB_PORT, RerunOptions
-from mr_hil.settings import parse_value
 
 
 class Parser(argparse.ArgumentParser):
@@ -57,6 +56,8 @@ def _override(text: str, example: str) -> tuple[str, object]:
     key = key.strip()
     if not sep or "." not in key:
         raise argparse.ArgumentTypeError(f"{text!r}: expected SECTION.KEY=VALUE, e.g. {example}")
+    from mr_hil.settings import parse_value  # lazy: tomllib costs about 10 ms, which --help must not pay
+
     return key, parse_value(value)
 
 

@@ -75,7 +75,8 @@ The last line says whether the run was clean. Exit status: 0 a clean run (or one
 Ctrl-C/SIGTERM), 3 a run that completed but was degraded (the plant late on more than 1 % of
 its steps, dampers in fail-safe, ticks without commands, commands that were not authentic: the
 line and summary.json's "verdict" say which), 4 a run stopped as invalid (a second plant or a
-second controller on the bench), 1 no controller answered, 2 a usage error.
+second controller on the bench, or commands that came but none was authentic: the keys differ?),
+1 no controller answered, 2 a usage error.
 
 {FAULTS_HELP}
 

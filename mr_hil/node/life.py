@@ -61,9 +61,8 @@ def verdict(reasons: list[str], invalid: str | None = None, hint: str = "", inte
     """The run judged: clean, degraded with the reasons (hint appended), or invalid (stopped);
     the line says first when the run was interrupted before its end."""
     if invalid is not None:
-        return {"clean": False, "invalid": True, "reasons": [invalid],
-                "line": f"run INVALID, stopped: {invalid}; give each bench its own port "
-                        "(python -m mr_hil.cli.bus --free-port)"}
+        port = "; give each bench its own port (python -m mr_hil.cli.bus --free-port)" if "a second" in invalid else ""
+        return {"clean": False, "invalid": True, "reasons": [invalid], "line": f"run INVALID, stopped: {invalid}{port}"}
     line = "run clean" if not reasons else "run DEGRADED: " + "; ".join(reasons) + hint
     if interrupted:
         line = "run interrupted before the end of the road; " + line
