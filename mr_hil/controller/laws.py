@@ -27,6 +27,7 @@ from pathlib import Path
 import numpy as np
 
 from mr_hil.dbc import LAW_INPUTS
+from mr_hil.settings import closest
 
 from . import law_kernel as lk
 from .config import CALIBRATION_KEYS, Calibration, load_calibration
@@ -273,7 +274,9 @@ def law_class(spec: str) -> type[Law]:
         where = spec
     else:
         known = ", ".join([*LAWS, *registered])
-        raise LawError(f"unknown law {spec!r}; allowed: {known}; or {LAW_FORMS}")
+        near = closest(spec, [*LAWS, *registered])
+        hint = f"did you mean {near!r}? " if near else ""
+        raise LawError(f"unknown law {spec!r}; {hint}allowed: {known}; or {LAW_FORMS}")
     if not (isinstance(cls, type) and issubclass(cls, Law)):
         raise LawError(f"law {where}: {cls!r} is not a subclass of mr_hil.controller.laws.Law")
     return cls

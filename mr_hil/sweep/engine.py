@@ -94,8 +94,11 @@ def default_workers() -> int:
 
 
 def _lost(exc: BaseException) -> bool:
-    """A task's error that says the client lost its scheduler (distributed cancels every future then)."""
-    return getattr(exc, "reason", None) == "scheduler-connection-lost"
+    """A task's error that says the client lost its scheduler: distributed cancels every future
+    then, or the gather of a result meets the closed connection first (no task raises CommClosedError)."""
+    from distributed.comm.core import CommClosedError  # lazy: as run_sweep's distributed import
+
+    return getattr(exc, "reason", None) == "scheduler-connection-lost" or isinstance(exc, CommClosedError)
 
 
 def _silence_distributed_logs() -> None:
@@ -215,7 +218,7 @@ def run_sweep(job: Job, options: SweepOptions, progress, facts: dict) -> None:
                 try:
                     result = future.result()
                 except Exception as exc:  # noqa: BLE001 - the task's own error, raised here
-                    if _lost(exc):
+                    if _lost(exc) or engine.client.status != "running":  # the client is reconnecting, or gave up
                         _silence_distributed_logs()  # the client's own attempts to reconnect: not the user's news
                         where = f"at {options.scheduler}" if options.scheduler else "of the local cluster"
                         raise ClusterLost(f"the Dask scheduler {where} went away: the finished rows are kept; "

@@ -315,7 +315,9 @@ def test_a_case_expects_a_clean_run_unless_it_says_what_it_tolerates(tmp_path, c
     assert not stats["verdict"]["clean"] and stats["law_faults"] > 0
     cases = {c.get("name"): c for c in junit_cases(out)}
     message = cases["broken law"].find("failure").get("message")
-    assert message.startswith("run verdict degraded, accepted: clean (controller: run DEGRADED: the law failed on")
+    assert message.startswith("run verdict degraded, accepted: clean (plant-emulator: run DEGRADED: the controller "
+                              "reported law faults")  # the plant takes the ECU's report, and so does the case
+    assert "controller: run DEGRADED: the law failed on" in message
     assert "peak_heave_m" not in message  # the metric held: only the health failed
     assert cases["broken law, degraded accepted"].find("failure") is None
     assert cases["pid offline"].find("failure") is None

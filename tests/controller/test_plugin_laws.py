@@ -159,9 +159,11 @@ def test_a_law_raising_every_100th_tick_on_the_ecu_degrades_the_plant_run(bench,
     # 2 s at 500 Hz: 10 raising ticks, each latched into the next status frame; one may fall before the plant's
     # run or after its last read
     assert summary["controller_report"]["law_faults"] >= 9
-    assert summary["verdict"]["reasons"] == [
+    # the raising ticks that fall on a status tick also put all four corners in fail-safe in that frame
+    assert summary["verdict"]["reasons"][0] == (
         f"the controller reported law faults (FaultInternal in {summary['controller_report']['law_faults']} of "
-        f"{summary['controller_report']['status_frames']} ControllerStatus frames)"]
+        f"{summary['controller_report']['status_frames']} ControllerStatus frames)")
+    assert all(r.startswith("the controller reported ") for r in summary["verdict"]["reasons"])
 
 
 def test_the_example_documents_what_a_law_gets():
