@@ -11,16 +11,7 @@ from pathlib import Path
 
 from mr_hil import __version__
 
-from .options import (
-    Parser,
-    add_bus_arguments,
-    add_rerun_arguments,
-    calibration_override,
-    check_outputs,
-    node_settings,
-    positive_float,
-    rerun_options,
-)
+from . import options
 
 MAX_RATE_HZ = 1000.0
 ONCE_WAIT_S = 60.0  # mr_hil.controller.runtime.ONCE_WAIT_S (not imported: --help must not wait)
@@ -60,7 +51,7 @@ later runs load them from the cache.
 
 
 def build_parser() -> argparse.ArgumentParser:
-    ap = Parser(prog="controller", description=__doc__.split("\n")[0] + " " + __doc__.split("\n")[1],
+    ap = options.Parser(prog="controller", description=__doc__.split("\n")[0] + " " + __doc__.split("\n")[1],
                                  epilog=EPILOG, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--version", action="version", version=f"%(prog)s {__version__}")
     add_law_arguments(ap)
@@ -69,11 +60,11 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--key", metavar="FILE", default=None,
                     help="authenticate the damper commands (AES-CMAC, SecOC) with this key file, the plant's too; "
                          "make one with: python -m mr_hil.cli.key --new-key FILE (it must be private: chmod 600)")
-    ap.add_argument("--bus-load-limit", type=positive_float, default=50.0, metavar="PCT",
+    ap.add_argument("--bus-load-limit", type=options.positive_float, default=50.0, metavar="PCT",
                     help="refuse to start above this bus load, worst-case stuffing (default 50)")
-    add_bus_arguments(ap, "; default: python-can's configuration if it names an interface, else virtual")
+    options.add_bus_arguments(ap, "; default: python-can's configuration if it names an interface, else virtual")
     add_process_arguments(ap)
-    add_rerun_arguments(ap)
+    options.add_rerun_arguments(ap)
     return ap
 
 
@@ -83,12 +74,13 @@ def add_law_arguments(ap: argparse.ArgumentParser) -> None:
                     help="control law (default fuzzy): a built-in name, MODULE:CLASS or path/to/file.py:CLASS (a "
                          "plug-in law, examples/plugin_law.py), or a name an installed package registers in the "
                          "'mr_suspension_hil.laws' entry-point group")
-    ap.add_argument("--rate", type=positive_float, default=None, metavar="HZ",
+    ap.add_argument("--rate", type=options.positive_float, default=None, metavar="HZ",
                     help=f"loop rate in Hz, at most {MAX_RATE_HZ:g} (default: the contract's command cycle, 500 Hz; "
                          "250 Hz with --key); above it the contract needs --bus-load-limit raised (1000 Hz needs "
                          "67.6 %%; a virtual bus has no wire)")
     ap.add_argument("--calibration", metavar="FILE", default=None, help="ECU calibration (TOML; default: shipped)")
-    ap.add_argument("--set", dest="overrides", type=calibration_override, action="append", metavar="SECTION.KEY=VALUE",
+    ap.add_argument("--set", dest="overrides", type=options.calibration_override, action="append",
+                    metavar="SECTION.KEY=VALUE",
                     default=None, help="override one key of the calibration, checked like the file (repeatable), "
                                        "e.g. --set pid.p_v_per_m=50 --set pid.voltage_map=one-sided")
 
@@ -96,8 +88,9 @@ def add_law_arguments(ap: argparse.ArgumentParser) -> None:
 def add_process_arguments(ap: argparse.ArgumentParser) -> None:
     """How the process runs and what it leaves."""
     ap.add_argument("--once", action="store_true", help="exit after the plant announces the end of its run")
-    ap.add_argument("--wait", type=positive_float, default=None, metavar="S",
-                    help=f"with --once: give up (exit 1) when no plant appears within S seconds (default {ONCE_WAIT_S:g})")
+    ap.add_argument("--wait", type=options.positive_float, default=None, metavar="S",
+                    help=f"with --once: give up (exit 1) when no plant appears within S seconds "
+                         f"(default {ONCE_WAIT_S:g})")
     ap.add_argument("--out", metavar="DIR", default="results/controller", help="where controller_stats.json goes")
     ap.add_argument("--can-log", metavar="FILE", default=None,
                     help="log all frames with python-can (.blf, .asc, .log, ...; by extension)")
@@ -110,17 +103,18 @@ def add_process_arguments(ap: argparse.ArgumentParser) -> None:
 def main(argv: list[str] | None = None) -> int:
     ap = build_parser()
     args = ap.parse_args(argv)
-    rerun = rerun_options(ap, args)
+    rerun = options.rerun_options(ap, args)
     if args.rate is not None and args.rate > MAX_RATE_HZ:
         ap.error(f"--rate {args.rate:g} Hz is above the supported {MAX_RATE_HZ:g} Hz")
     if args.wait is not None and not args.once:
         ap.error("--wait applies with --once (without it the controller serves plants until Ctrl-C or SIGTERM)")
-    check_outputs(ap, {"--out": args.out}, {"--can-log": args.can_log, "--save": args.save})
+    options.check_outputs(ap, {"--out": args.out}, {"--can-log": args.can_log, "--save": args.save})
     # lazy: cantools, python-can and numba cost about a second; --help must not wait
     from mr_hil.controller.on_bus import ControllerRun, run_controller
     from mr_hil.node.life import SetupError
 
-    run = ControllerRun(node_settings("ECU", args), law=args.law, rate_hz=args.rate, calibration=args.calibration,
+    run = ControllerRun(options.node_settings("ECU", args), law=args.law, rate_hz=args.rate,
+                        calibration=args.calibration,
                         overrides=dict(args.overrides or ()), once=args.once,
                         wait_s=ONCE_WAIT_S if args.wait is None else args.wait, out_dir=Path(args.out),
                         quiet=args.quiet, rerun=rerun)

@@ -21,18 +21,7 @@ from mr_hil import __version__
 from mr_hil.plant.faults import HELP as FAULTS_HELP
 from mr_hil.recording.options import RerunOptions, RunContext
 
-from .options import (
-    Parser,
-    add_bus_arguments,
-    add_rerun_arguments,
-    calibration_override,
-    check_outputs,
-    node_settings,
-    nonnegative_float,
-    override,
-    positive_float,
-    rerun_options,
-)
+from . import options
 
 DEFAULT_DT_S = 1e-3
 DEFAULT_RATE_HZ = 500.0
@@ -95,7 +84,7 @@ later runs load them from the cache.
 
 
 def build_parser() -> argparse.ArgumentParser:
-    ap = Parser(
+    ap = options.Parser(
         prog="plant-emulator",
         description="7-DOF full-car plant with passive or MR (LuGre) dampers.",
         epilog=EPILOG,
@@ -106,8 +95,8 @@ def build_parser() -> argparse.ArgumentParser:
     add_car_arguments(ap)
     add_output_arguments(ap)
     add_hil_arguments(ap.add_argument_group("HIL on a bus"))
-    add_bus_arguments(ap, "; without --bus (and --lockstep) the plant runs offline")
-    add_rerun_arguments(ap, scene=True)
+    options.add_bus_arguments(ap, "; without --bus (and --lockstep) the plant runs offline")
+    options.add_rerun_arguments(ap, scene=True)
     return ap
 
 
@@ -119,38 +108,40 @@ def add_run_arguments(ap: argparse.ArgumentParser) -> None:
     ap.add_argument("--law", metavar="LAW", default=None,
                     help="offline: run MR dampers under this control law in the same process: a built-in name "
                          "(below), MODULE:CLASS or path/to/file.py:CLASS (a plug-in law), or a registered name")
-    ap.add_argument("--rate", type=positive_float, metavar="HZ", default=None,
-                    help=f"controller rate of --law (default {DEFAULT_RATE_HZ:g}), or the tick of --lockstep (default: the "
+    ap.add_argument("--rate", type=options.positive_float, metavar="HZ", default=None,
+                    help=f"controller rate of --law (default {DEFAULT_RATE_HZ:g}), or the tick of --lockstep "
+                         "(default: the "
                          "contract's command cycle, 500 Hz; 250 Hz with --key), in Hz; must divide the plant rate")
     ap.add_argument("--calibration", metavar="FILE", default=None,
                     help="ECU calibration file for --law (TOML; default: the shipped controller.toml)")
     ap.add_argument("--quantize", action="store_true",
                     help="with --law: pass sensors and commands through the DBC's scaling, as over CAN, so the run "
                          "equals the lockstep run bit for bit (same states_sha256)")
-    ap.add_argument("--voltage", type=nonnegative_float, metavar="V", default=None,
+    ap.add_argument("--voltage", type=options.nonnegative_float, metavar="V", default=None,
                     help="offline, --damper mr: constant voltage (default: the passive-equal voltage, about 0.76 V)")
 
 
 def add_car_arguments(ap: argparse.ArgumentParser) -> None:
     """The car, the drive and the integration."""
-    ap.add_argument("--speed", type=positive_float, metavar="KMH", default=None,
+    ap.add_argument("--speed", type=options.positive_float, metavar="KMH", default=None,
                     help="vehicle speed in km/h (default from the parameter file: 10)")
-    ap.add_argument("--duration", type=positive_float, metavar="S", default=None,
+    ap.add_argument("--duration", type=options.positive_float, metavar="S", default=None,
                     help="simulated time in s (default: 5 for bumps and step, 10 for sine and ISO roads, and for a "
                          "CSV road the time until the rear axle reaches its end)")
-    ap.add_argument("--dt", type=positive_float, metavar="S", default=DEFAULT_DT_S,
+    ap.add_argument("--dt", type=options.positive_float, metavar="S", default=DEFAULT_DT_S,
                     help=f"integration step in s (default {DEFAULT_DT_S:g})")
     ap.add_argument("--seed", type=int, default=None, help="random seed for ISO 8608 roads and --fault")
-    ap.add_argument("--sine-amplitude", type=positive_float, metavar="M", default=0.01,
+    ap.add_argument("--sine-amplitude", type=options.positive_float, metavar="M", default=0.01,
                     help="sine road amplitude in m (default 0.01)")
-    ap.add_argument("--sine-frequency", type=positive_float, metavar="HZ", default=1.0,
+    ap.add_argument("--sine-frequency", type=options.positive_float, metavar="HZ", default=1.0,
                     help="sine road frequency in Hz (default 1)")
     ap.add_argument("--params", metavar="FILE", default=None,
                     help="parameter file (TOML; default: the shipped Table 1 file, parameters.toml)")
-    ap.add_argument("--set", dest="overrides", type=override, action="append", metavar="SECTION.KEY=VALUE",
+    ap.add_argument("--set", dest="overrides", type=options.override, action="append", metavar="SECTION.KEY=VALUE",
                     default=None, help="override one key of the parameter file, checked like the file (repeatable), "
                                        "e.g. --set body.mass_kg=1300 --set corners.wheel_mass_kg=[30,30,30,30]")
-    ap.add_argument("--set-calibration", dest="calibration_overrides", type=calibration_override, action="append",
+    ap.add_argument("--set-calibration", dest="calibration_overrides", type=options.calibration_override,
+                    action="append",
                     metavar="SECTION.KEY=VALUE", default=None,
                     help="with --law: override one key of the calibration file (repeatable), e.g. pid.p_v_per_m=50")
 
@@ -169,16 +160,16 @@ def add_hil_arguments(hil) -> None:
                      help="wait for the four commands of each tick before advancing (tick = 1/--rate)")
     hil.add_argument("--dbc", metavar="FILE", default=None,
                      help="bus contract (default: the shipped DBC); also the scaling of --quantize")
-    hil.add_argument("--failsafe-voltage", type=nonnegative_float, metavar="V", default=None,
+    hil.add_argument("--failsafe-voltage", type=options.nonnegative_float, metavar="V", default=None,
                      help="voltage for a damper with a stale or missing command (default: passive-equal)")
-    hil.add_argument("--wait", type=positive_float, metavar="S", default=None,
+    hil.add_argument("--wait", type=options.positive_float, metavar="S", default=None,
                      help="how long to wait for the controller before giving up (default 60)")
     hil.add_argument("--can-log", metavar="FILE", default=None,
                      help="log all frames with python-can (.blf, .asc, .log, ...; by extension)")
     hil.add_argument("--fault", metavar="SPEC", default=None,
                      help="inject faults into the sensor stream, e.g. loss=0.05,corrupt=0.01 (kinds below; "
                           "--seed makes it repeatable)")
-    hil.add_argument("--bus-load-limit", type=positive_float, metavar="PCT", default=None,
+    hil.add_argument("--bus-load-limit", type=options.positive_float, metavar="PCT", default=None,
                      help="refuse to start above this bus load, worst-case stuffing (default 50)")
     hil.add_argument("--key", metavar="FILE", default=None,
                      help="accept only authenticated damper commands (AES-CMAC, SecOC; the same key file as the "
@@ -198,18 +189,9 @@ MODE_OPTIONS = (
     ("calibration_overrides", "--set-calibration", {"law"}),
     ("quantize", "--quantize", {"law"}),
     ("rate", "--rate", {"law", "lockstep"}),
-    ("failsafe_voltage", "--failsafe-voltage", {"realtime", "lockstep"}),
-    ("wait", "--wait", {"realtime", "lockstep"}),
-    ("can_log", "--can-log", {"realtime", "lockstep"}),
-    ("fault", "--fault", {"realtime", "lockstep"}),
-    ("channel", "--channel", {"realtime", "lockstep"}),
-    ("port", "--port", {"realtime", "lockstep"}),
-    ("hop_limit", "--hop-limit", {"realtime", "lockstep"}),
-    ("bus_load_limit", "--bus-load-limit", {"realtime", "lockstep"}),
-    ("key", "--key", {"realtime", "lockstep"}),
-    ("rt_priority", "--rt-priority", {"realtime", "lockstep"}),
-    ("cpu", "--cpu", {"realtime", "lockstep"}),
-)
+) + tuple((name, "--" + name.replace("_", "-"), {"realtime", "lockstep"}) for name in (  # on a bus only
+    "failsafe_voltage", "wait", "can_log", "fault", "channel", "port", "hop_limit", "bus_load_limit", "key",
+    "rt_priority", "cpu"))
 MODE_NAMES = {"offline": "an offline run without --law", "law": "an offline --law run",
               "realtime": "a real-time run on a bus", "lockstep": "a --lockstep run"}
 
@@ -240,10 +222,10 @@ def check_mode_options(ap, args, mode: str) -> None:
 def main(argv: list[str] | None = None) -> int:
     ap = build_parser()
     args = ap.parse_args(argv)
-    rerun = rerun_options(ap, args)
+    rerun = options.rerun_options(ap, args)
     mode = run_mode(args)
     check_mode_options(ap, args, mode)
-    check_outputs(ap, {"--out": args.out or "results"}, {"--can-log": args.can_log, "--save": args.save})
+    options.check_outputs(ap, {"--out": args.out or "results"}, {"--can-log": args.can_log, "--save": args.save})
     # lazy: the model, numba and (on a bus) cantools and python-can cost seconds; --help must not wait
     from mr_hil.node.life import SetupError
     from mr_hil.plant.params import ParameterError, load_parameters
@@ -277,7 +259,8 @@ def bus_run(args: argparse.Namespace, road_name: str, rerun: RerunOptions):
     """The options of a run on a bus, typed."""
     from mr_hil.plant.on_bus import BusRun  # lazy: cantools and python-can (0.2 s); --help, offline runs must not wait
 
-    return BusRun(node_settings("PLANT", args), Path(args.out or f"results/{road_name}-hil"), lockstep=args.lockstep,
+    return BusRun(options.node_settings("PLANT", args), Path(args.out or f"results/{road_name}-hil"),
+                  lockstep=args.lockstep,
                   rate_hz=args.rate, dt_s=args.dt, duration_s=args.duration, seed=args.seed, fault=args.fault,
                   failsafe_voltage_v=args.failsafe_voltage, wait_s=args.wait, timeseries=args.timeseries,
                   quiet=args.quiet, rerun=rerun)
@@ -362,7 +345,8 @@ def write_offline(args: argparse.Namespace, run, out_dir: Path, extra: dict, rer
     if not args.quiet:
         print_summary(summary, out_dir)
     print(f"plant-emulator: {summary['verdict']['line']}", flush=True)  # as on the bus, also with --quiet
-    return exit_code(summary["verdict"], interrupted=run.interrupted)  # Ctrl-C: a clean stop, what was computed is written
+    # Ctrl-C: a clean stop, what was computed is written
+    return exit_code(summary["verdict"], interrupted=run.interrupted)
 
 
 if __name__ == "__main__":  # pragma: no cover
