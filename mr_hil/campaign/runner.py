@@ -131,6 +131,18 @@ def calibration_for(law: str, overrides: dict) -> dict:
     return {k: v for k, v in overrides.items() if k.partition(".")[0] in known}
 
 
+def as_typed(name: str) -> str:
+    """How a user types `name` here: the script beside this Python (a venv's bin/, as the quick start
+    leaves it: `.venv/bin/controller`), relative to the working folder where it is inside it."""
+    script = Path(sys.executable).parent / name
+    if not script.exists():
+        return name
+    try:
+        return str(script.relative_to(Path.cwd()))
+    except ValueError:
+        return str(script)
+
+
 def _options(*pairs: tuple[str, object]) -> list[str]:
     """(flag, value) pairs as command-line options, None left out; numbers exactly (repr)."""
     return [arg for flag, value in pairs if value is not None
@@ -270,7 +282,7 @@ class CaseRunner:
     def in_process(self, result: CaseResult, command: str, argv: list[str], folder: Path) -> int:
         """plant-emulator's own main() in this process (its output to folder/plant.log, its command line
         to result.commands[command]); its exit status."""
-        result.commands[command] = shlex.join(["plant-emulator", *argv])
+        result.commands[command] = shlex.join([as_typed("plant-emulator"), *argv])
         text = io.StringIO()
         with redirect_stdout(text), redirect_stderr(text):
             try:
@@ -297,9 +309,9 @@ class CaseRunner:
         if case.law != EXTERNAL:
             argv = ["--law", case.law, "--once", "--out", str(folder)] + bus + _options(("--wait", self.options.wait_s))
             argv += (["--rate", repr(rate)] if rate else []) + _sets("--set", case.calibration)
-            result.commands["controller"] = shlex.join(["controller", *argv])
+            result.commands["controller"] = shlex.join([as_typed("controller"), *argv])
             controller = self.children.start([*self.python, "mr_hil.cli.controller", *argv], folder / "controller.log")
-        result.commands["plant-emulator"] = shlex.join(["plant-emulator", *plant_argv])
+        result.commands["plant-emulator"] = shlex.join([as_typed("plant-emulator"), *plant_argv])
         plant = self.children.start([*self.python, "mr_hil.cli.plant_emulator", *plant_argv], folder / "plant.log")
         timeout = 300.0 + 10.0 * case.run_duration_s  # start-up on a loaded machine, then the run
         code = result.exit_status["plant-emulator"] = plant.wait(timeout)

@@ -59,7 +59,8 @@ class ControllerAbsent(RuntimeError):
 
 
 class CommandsNotAuthentic(RuntimeError):
-    """Commands came while the plant waited, but none was authentic: the run cannot start."""
+    """Commands came while the plant waited, but none could be taken (not authentic, or of another
+    contract's length): the run cannot start."""
 
 
 class Schedule:
@@ -249,6 +250,12 @@ class Announce:
         parser = self.frames.parser
         if any(parser.accepted[n] for n in COMMANDS) or now - self.started < NOT_AUTHENTIC_S:
             return
+        if parser.rejected["length"] >= NOT_AUTHENTIC_FRAMES:  # a key on one side only, or another --dbc
+            length = self.frames.contract[COMMANDS[0]].length
+            raise CommandsNotAuthentic(
+                f"{parser.rejected['length']} frames of the wrong length rejected (damper commands here are {length} "
+                f"bytes), none accepted in {now - self.started:.1f} s: --key on one side only, or another --dbc? "
+                "(give plant-emulator and controller the same --key file, or neither)")
         rejected = {k: parser.rejected[k] for k in AUTH_REJECTS if parser.rejected[k]}
         if sum(rejected.values()) >= NOT_AUTHENTIC_FRAMES:
             secured = [self.frames.contract[n] for n in COMMANDS if self.frames.contract[n].secured]

@@ -2,6 +2,7 @@
 
 import json
 import os
+import shlex
 import shutil
 import signal
 import subprocess
@@ -107,6 +108,10 @@ def test_passing_lockstep_campaign_runs_controller_and_plant_with_the_cases_sett
     assert "![pid, heavier car, softer gain](pid-heavier-car-softer-gain/figure.png)" in report
     assert (folder / "figure.png").stat().st_size > 10_000
     assert {"timeseries.csv", "plant.log", "controller.log", "case.json"} <= {p.name for p in folder.iterdir()}
+    # "Run by hand" as a user types it here: the commands beside this Python (the venv's), which exist
+    commands = json.loads((folder / "case.json").read_text())["commands"]
+    for line in commands.values():
+        assert (Path.cwd() / shlex.split(line)[0]).is_file() and shlex.split(line)[0] in report, line
 
 
 def test_failing_campaign_exits_1_and_junit_names_metric_limit_and_measured_value(tmp_path, capsys):

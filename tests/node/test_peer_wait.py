@@ -41,6 +41,17 @@ def test_keys_that_differ_stop_the_plant_at_once_with_the_reason_and_its_files(b
     assert stats["plant_runs_not_started"] == 1 and stats["stopped_by"] == "plant fault"
 
 
+def test_a_key_on_the_plant_only_stops_it_at_once_with_the_reason(bench, tmp_path):
+    key = new_key_file(tmp_path / "one.key")
+    ctrl = bench.controller("--once")
+    plant = bench.plant("--lockstep", "--key", key, "--duration", 2, "--wait", 60)
+    plant.wait_for("waiting for the controller")
+    code, text = plant.finish(timeout=30)  # without the check: "no controller answered" after 60 s, exit 1
+    assert code == 4 and "--key on one side only" in last_line(text), text
+    assert json.loads((bench.out / "summary.json").read_text())["verdict"]["invalid"]
+    ctrl.finish(timeout=30)
+
+
 def test_controller_once_gives_up_when_no_plant_comes(bench):
     ctrl = bench.controller("--once", "--wait", 2)
     ctrl.wait_for("waiting for the plant")
