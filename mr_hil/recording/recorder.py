@@ -160,7 +160,10 @@ class Recorder:
                 time.sleep(0.005)
                 continue
             n = min(free, len(rows) - start)
-            self.rows[np.arange(self.written, self.written + n) % self.capacity] = rows[start : start + n]
+            at = self.written % self.capacity  # two slice copies: no index arrays on the loop's thread
+            first = min(n, self.capacity - at)
+            self.rows[at : at + first] = rows[start : start + first]
+            self.rows[: n - first] = rows[start + first : start + n]
             start += n
             self.commit(n)
 
