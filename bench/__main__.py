@@ -21,6 +21,7 @@ import can
 import numpy as np
 from skfuzzy import control as ctrl
 
+from bench.table import fmt
 from mr_hil.canbus.bus import free_port
 from mr_hil.canbus.codec import Packer, Parser
 from mr_hil.canbus.port import BusPort
@@ -385,10 +386,6 @@ def rerun_cost(quick: bool):
 
 CASES = [("fuzzy", fuzzy), ("integrator", integrator), ("offline", offline_loop), ("startup", startup),
          ("codec", codec), ("rerun", rerun_cost), ("controller-1khz", controller_1khz), ("lockstep", lockstep)]
-
-
-def fmt(v):
-    return "-" if v is None else f"{v:.3g}" if abs(v) < 1000 else f"{v:,.0f}"
 
 
 def main(argv=None) -> int:

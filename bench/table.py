@@ -7,9 +7,12 @@ import json
 import sys
 from pathlib import Path
 
-from bench.__main__ import fmt
-
 DEFAULT = Path(__file__).resolve().parent.parent / "docs" / "bench-results.json"
+
+
+def fmt(v) -> str:
+    """A figure as the tables show it: 3 significant digits, thousands separated."""
+    return "-" if v is None else f"{v:.3g}" if abs(v) < 1000 else f"{v:,.0f}"
 
 
 def table(result: dict) -> str:

@@ -7,19 +7,15 @@ import sys
 from pathlib import Path
 
 from mr_hil.cli.options import Parser
-from mr_hil.controller.config import DEFAULT_CALIBRATION, load_calibration
-from mr_hil.offline.closed_loop import DEFAULT_RATE_HZ
-from mr_hil.paper import COST_TEXT, tuning
-from mr_hil.plant.params import load_parameters
-from mr_hil.sweep.engine import ClusterUnavailable, Engine
-from mr_hil.sweep.file import SweepError, load_sweep
+from mr_hil.paper import COST_TEXT, TUNED_LAWS
 
 
 def build_parser() -> argparse.ArgumentParser:
-    ap = Parser(prog="python -m mr_hil.cli.hil_tune", description=tuning.__doc__.split("\n\n")[0],
+    ap = Parser(prog="python -m mr_hil.cli.hil_tune",
+                description="Auto-tuning of the paper's controllers (the paper used Simulink's PID auto-tune).",
                                  epilog=COST_TEXT + ". With --sweep: J over the sweep's scenarios (mean, or "
                                  "--quantile), and the comparison with the two-bump tune.")
-    ap.add_argument("--law", choices=sorted(tuning.SEARCH), required=True)
+    ap.add_argument("--law", choices=TUNED_LAWS, required=True)
     ap.add_argument("--rate", type=float, default=None, help="controller rate in Hz (default 500, or the sweep's)")
     ap.add_argument("--params", default=None, help="plant parameter file (default: shipped)")
     ap.add_argument("--calibration", default=None, help="starting calibration (default: shipped)")
@@ -46,6 +42,12 @@ def main(argv=None) -> int:
         ap.error("--quantile, --workers and --scheduler apply to --sweep only")
     if args.quantile is not None and not 0.0 < args.quantile <= 1.0:
         ap.error(f"--quantile {args.quantile:g}: must be in (0, 1]")
+    # lazy: the tuner loads numba, the kernels and dask (about a second); --help must not wait
+    from mr_hil.controller.config import DEFAULT_CALIBRATION, load_calibration
+    from mr_hil.offline.closed_loop import DEFAULT_RATE_HZ
+    from mr_hil.paper import tuning
+    from mr_hil.plant.params import load_parameters
+
     try:
         params, cal = load_parameters(args.params), load_calibration(args.calibration)
     except ValueError as exc:
@@ -63,8 +65,14 @@ def main(argv=None) -> int:
     return 0
 
 
-def tune_on_sweep(ap: argparse.ArgumentParser, args: argparse.Namespace, params, cal, say) -> tuning.TuneResult:
-    """The robust tune on Dask; a bad sweep file or an unreachable scheduler is a usage error."""
+def tune_on_sweep(ap: argparse.ArgumentParser, args: argparse.Namespace, params, cal, say):
+    """The robust tune on Dask (a paper.tuning.TuneResult); a bad sweep file or an unreachable
+    scheduler is a usage error."""
+    # lazy: as main's
+    from mr_hil.paper import tuning
+    from mr_hil.sweep.engine import ClusterUnavailable, Engine
+    from mr_hil.sweep.file import SweepError, load_sweep
+
     try:
         sweep = load_sweep(args.sweep)
         job = tuning.RobustTuning(args.law, sweep, tuning.sweep_scenarios(sweep, args.law), params, cal, args.rate,
