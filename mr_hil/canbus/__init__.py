@@ -1,0 +1,6 @@
+"""Generic CAN: a DBC as a contract, SecOC, opening a python-can bus, a node's port, bus load.
+
+Light to import: the modules load cantools and python-can; this holds only what a command line
+needs before them."""
+
+BUS_LOAD_LIMIT = 0.50  # refuse configurations above half the bitrate (docs/contract.md)

@@ -13,9 +13,8 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+from . import BUS_LOAD_LIMIT
 from .codec import Contract, ContractError
-
-BUS_LOAD_LIMIT = 0.50  # refuse configurations above half the bitrate (docs/contract.md)
 
 
 def frame_bits_worst_case(dlc: int, extended: bool = False) -> int:

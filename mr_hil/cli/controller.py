@@ -60,7 +60,7 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--key", metavar="FILE", default=None,
                     help="authenticate the damper commands (AES-CMAC, SecOC) with this key file, the plant's too; "
                          "make one with: python -m mr_hil.cli.key --new-key FILE (it must be private: chmod 600)")
-    ap.add_argument("--bus-load-limit", type=options.positive_float, default=50.0, metavar="PCT",
+    ap.add_argument("--bus-load-limit", type=options.positive_float, default=None, metavar="PCT",
                     help="refuse to start above this bus load, worst-case stuffing (default 50)")
     options.add_bus_arguments(ap, "; default: python-can's configuration if it names an interface, else virtual")
     add_process_arguments(ap)

@@ -15,6 +15,7 @@ import math
 import os
 from pathlib import Path
 
+from mr_hil.canbus import BUS_LOAD_LIMIT
 from mr_hil.canbus.bus import HOST_LOCAL_HOP_LIMIT, VIRTUAL_GROUP, VIRTUAL_PORT, BusOptions
 from mr_hil.node.life import NodeSettings
 from mr_hil.recording.options import DEFAULT_URL, DEFAULT_VERTICAL_SCALE, GRPC_PORT, WEB_PORT, RerunOptions
@@ -130,7 +131,8 @@ def bus_options(args: argparse.Namespace) -> BusOptions:
 def node_settings(node: str, args: argparse.Namespace) -> NodeSettings:
     """A bus process's settings from the options the plant and the controller share."""
     return NodeSettings(node, bus_options(args), dbc=args.dbc, key_file=args.key, can_log=args.can_log,
-                        bus_load_limit_pct=args.bus_load_limit or 50.0, rt_priority=args.rt_priority, cpu=args.cpu)
+                        bus_load_limit_pct=args.bus_load_limit or 100 * BUS_LOAD_LIMIT, rt_priority=args.rt_priority,
+                        cpu=args.cpu)
 
 
 # -- rerun ---------------------------------------------------------------------------------------

@@ -10,7 +10,17 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from mr_hil import __version__, jit
-from mr_hil.node.life import EXIT_NO_PEER, NodeSettings, SetupError, exit_code, freeze_gc, say_unless, verdict
+from mr_hil.node.life import (
+    EXIT_NO_PEER,
+    SECOND_NODE_HINT,
+    NodeSettings,
+    SetupError,
+    exit_code,
+    freeze_gc,
+    law_failed,
+    say_unless,
+    verdict,
+)
 from mr_hil.node.process import NodeProcess
 from mr_hil.recording import rerun_log
 from mr_hil.recording.options import RerunOptions, RunContext
@@ -117,7 +127,7 @@ def judge(stats: dict, bench: str = "bench") -> dict:
     """Clean, degraded with the figures (stale or invalid sensors, overruns, plant runs that never
     started on our commands), invalid, or no plant at all (with once)."""
     if stats["invalid"]:
-        return verdict([], stats["invalid"])
+        return verdict([], stats["invalid"], SECOND_NODE_HINT)  # the ECU stops as invalid on a second node only
     if stats["stopped_by"].startswith(NO_PLANT):
         why = f"{stats['stopped_by'].replace('within', 'came within')} on the {bench}"
         return {**verdict([why]), "no_peer": True,
@@ -136,7 +146,7 @@ def judge(stats: dict, bench: str = "bench") -> dict:
     if rejected:
         reasons.append(f"{rejected} frames rejected ({', '.join(f'{k} {v}' for k, v in stats['frames_rejected'].items())})")
     if stats["law_faults"]:
-        reasons.append(f"the law failed on {stats['law_faults']} ticks (fail-safe)")
+        reasons.append(law_failed(stats["law_faults"]))
     fixed = stats["loops"]["fixed_rate"]
     ticks, over = fixed["ticks_while_running"], fixed["overruns_while_running"]
     if ticks and over > OVERRUN_SHARE_LIMIT * ticks:

@@ -13,6 +13,7 @@ import gc
 import signal
 from dataclasses import dataclass
 
+from mr_hil.canbus import BUS_LOAD_LIMIT
 from mr_hil.canbus.bus import BusOptions
 
 EXIT_CLEAN, EXIT_NO_PEER, EXIT_USAGE, EXIT_DEGRADED, EXIT_INVALID = 0, 1, 2, 3, 4
@@ -52,17 +53,19 @@ class NodeSettings:
     dbc: str | None = None  # None: the shipped contract (its authenticated variant with a key)
     key_file: str | None = None
     can_log: str | None = None
-    bus_load_limit_pct: float = 50.0
+    bus_load_limit_pct: float = 100 * BUS_LOAD_LIMIT
     rt_priority: int | None = None
     cpu: int | None = None
 
 
+SECOND_NODE_HINT = "; give each bench its own port (python -m mr_hil.cli.bus --free-port)"  # for BenchInvalid
+
+
 def verdict(reasons: list[str], invalid: str | None = None, hint: str = "", interrupted: bool = False) -> dict:
-    """The run judged: clean, degraded with the reasons (hint appended), or invalid (stopped);
+    """The run judged: clean, degraded with the reasons, or invalid (stopped), the hint appended;
     the line says first when the run was interrupted before its end."""
     if invalid is not None:
-        port = "; give each bench its own port (python -m mr_hil.cli.bus --free-port)" if "a second" in invalid else ""
-        return {"clean": False, "invalid": True, "reasons": [invalid], "line": f"run INVALID, stopped: {invalid}{port}"}
+        return {"clean": False, "invalid": True, "reasons": [invalid], "line": f"run INVALID, stopped: {invalid}{hint}"}
     line = "run clean" if not reasons else "run DEGRADED: " + "; ".join(reasons) + hint
     if interrupted:
         line = "run interrupted before the end of the road; " + line

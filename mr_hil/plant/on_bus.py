@@ -13,7 +13,16 @@ import numpy as np
 
 from mr_hil.canbus.port import BenchInvalid
 from mr_hil.dbc import CORNERS
-from mr_hil.node.life import EXIT_NO_PEER, NodeSettings, SetupError, exit_code, freeze_gc, say_unless, verdict
+from mr_hil.node.life import (
+    EXIT_NO_PEER,
+    SECOND_NODE_HINT,
+    NodeSettings,
+    SetupError,
+    exit_code,
+    freeze_gc,
+    say_unless,
+    verdict,
+)
 from mr_hil.node.loop import CatchUp, Follow, Loop, RingStats, SkipMissed
 from mr_hil.node.process import NodeProcess
 from mr_hil.recording import rerun_log
@@ -22,6 +31,7 @@ from mr_hil.recording.options import RerunOptions, RunContext
 from .faults import FaultInjector, parse_faults
 from .outputs import print_summary, summary_dict, write_outputs
 from .runtime import (
+    AUTH_REJECTS,
     Announce,
     CommandsNotAuthentic,
     ControllerAbsent,
@@ -67,6 +77,7 @@ class Outcome:
     node: object = None  # LockstepPlant or RealTimePlant once the road started
     runner: Loop | None = None
     invalid: str | None = None
+    invalid_hint: str = ""  # what to do about it (a second node: a port of its own)
     no_peer: bool = False
 
 
@@ -104,7 +115,7 @@ def run_on_bus(run: BusRun, params, road) -> int:
     if outcome.no_peer:
         streamer.close(result)
         return EXIT_NO_PEER
-    judged = judge(outcome.loop, frames, outcome.invalid)
+    judged = judge(outcome.loop, frames, outcome.invalid, outcome.invalid_hint)
     extra = {"mode": "lockstep" if run.lockstep else "realtime", "bus": node.bench, "dbc": node.contract.path,
              "bus_load_pct": 100 * load.fraction, "failsafe_voltage_v": failsafe, "controller_wait_s": outcome.waited_s,
              "wall_time_s": time.perf_counter() - started, "realtime_tuning": tuning, "loop": outcome.loop,
@@ -183,7 +194,7 @@ def drive(run: BusRun, frames: PlantFrames, stepper: Stepper, streamer: RerunStr
         except Exception:  # the bus may be gone
             pass
         if isinstance(exc, BenchInvalid):
-            outcome.invalid = str(exc)
+            outcome.invalid, outcome.invalid_hint = str(exc), SECOND_NODE_HINT
             frames.events.append((stepper.time(stepper.completed), f"run invalid: {outcome.invalid}"))
     return outcome
 
@@ -210,12 +221,12 @@ def loop_statistics(node, runner: Loop, wall_s: float) -> dict:
             "failsafe_s": dict(zip(CORNERS, (failsafe.sum(axis=0) * st.dt_s).round(6).tolist()))}
 
 
-def judge(loop: dict, frames: PlantFrames, invalid: str | None = None) -> dict:
+def judge(loop: dict, frames: PlantFrames, invalid: str | None = None, invalid_hint: str = "") -> dict:
     """Clean, degraded or invalid, with the figures: what a user must see before trusting the numbers."""
     if invalid is not None:
-        return verdict([], invalid)
+        return verdict([], invalid, invalid_hint)
     reasons = []
-    rejected = {k: v for k, v in frames.parser.rejected.items() if k in ("mac", "replayed", "stale")}
+    rejected = {k: v for k, v in frames.parser.rejected.items() if k in AUTH_REJECTS}
     if rejected:
         reasons.append("commands rejected as not authentic: " + ", ".join(f"{k} {v}" for k, v in rejected.items()))
     if loop.get("mode") == "realtime" and "steps" in loop:

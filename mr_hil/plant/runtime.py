@@ -124,15 +124,18 @@ class PlantFrames:
         self.failsafe = np.ones(4, dtype=bool)
         self.events: list[tuple[float, str]] = []
         self.report: ControllerReport | None = None  # the ECU's reports, counted once the run started
+        self._until = None  # the stop test of the drain under way
 
     def drain(self, now: float, timeout: float = 0.0, until=None) -> bool:
         """BusPort.drain, every ControllerStatus frame counted in `report` on the way."""
-        def take(name: str, values: dict) -> bool:
-            if name == CONTROLLER_STATUS and self.report is not None:
-                self.report.take(values)
-            return until is not None and until(name, values)
+        self._until = until
+        return self.port.drain(now, timeout=timeout, until=self._take)
 
-        return self.port.drain(now, timeout=timeout, until=take)
+    def _take(self, name: str, values: dict) -> bool:
+        """drain's stop test (bound once: the drain runs every step)."""
+        if name == CONTROLLER_STATUS and self.report is not None:
+            self.report.take(values)
+        return self._until is not None and self._until(name, values)
 
     @property
     def parser(self):

@@ -55,9 +55,13 @@ class Job:
     sweep: Sweep
     store: object  # mr_hil.sweep.store.Store
     todo: list[Scenario]
-    kept: int  # scenarios already in the folder (--resume)
     started: float  # time.perf_counter() when the command started
     load_s: float  # reading the sweep file
+
+    @property
+    def kept(self) -> int:
+        """Scenarios already in the folder (--resume)."""
+        return len(self.sweep.scenarios) - len(self.todo)
 
 
 Say = Callable[[str], None]
@@ -286,7 +290,7 @@ def plan(sweep: Sweep, options: SweepOptions, started: float, load_s: float) -> 
                          "another --out")
     done = store.done_ids() if options.resume else set()
     todo = [s for s in sweep.scenarios if s.id not in done]
-    return Job(sweep, store, todo, len(sweep.scenarios) - len(todo), started, load_s)
+    return Job(sweep, store, todo, started, load_s)
 
 
 def run(job: Job, options: SweepOptions, progress, say: Say) -> int:

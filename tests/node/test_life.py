@@ -13,6 +13,7 @@ from mr_hil.node.life import (
     EXIT_CLEAN,
     EXIT_DEGRADED,
     EXIT_INVALID,
+    SECOND_NODE_HINT,
     NodeSettings,
     SetupError,
     exit_code,
@@ -61,7 +62,7 @@ def test_sigterm_is_an_interrupt():
 
 def test_one_verdict_shape_and_one_exit_code_mapping():
     clean, degraded = verdict([]), verdict(["a", "b"], hint="; try x")
-    invalid = verdict(["ignored"], invalid="a second plant")
+    invalid = verdict(["ignored"], invalid="a second plant", hint=SECOND_NODE_HINT)
     assert clean == {"clean": True, "invalid": False, "reasons": [], "line": "run clean"}
     assert degraded["line"] == "run DEGRADED: a; b; try x" and not degraded["clean"]
     assert invalid["line"].startswith("run INVALID, stopped: a second plant; give each bench its own port")
