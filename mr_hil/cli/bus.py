@@ -10,16 +10,21 @@ from mr_hil.canbus.bus import BusError, bus_config, describe, free_port
 from .options import Parser, add_bus_arguments, bus_options
 
 
-def main(argv: list[str] | None = None) -> int:
+def build_parser() -> Parser:
     ap = Parser(prog="python -m mr_hil.cli.bus",
-                                 description="Name a free UDP port for a bench, or show the bus that bus options open.")
+                description="Name a free UDP port for a bench, or show the bus that bus options open.")
     ap.add_argument("--free-port", action="store_true", help="print a UDP port no socket on this host uses, and exit")
     add_bus_arguments(ap)
+    return ap
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = build_parser()
     args = ap.parse_args(argv)
     if args.free_port:
         print(free_port())
         return 0
-    options = bus_options(args)
+    options = bus_options(ap, args)
     try:
         cfg = bus_config(options)
     except BusError as exc:

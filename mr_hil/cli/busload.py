@@ -11,12 +11,17 @@ from mr_hil.cli.options import Parser
 from mr_hil.dbc.contract import Contract
 
 
-def main(argv: list[str] | None = None) -> int:
+def build_parser() -> Parser:
     ap = Parser(prog="python -m mr_hil.cli.busload", description="Bus load of the contract, "
-                                 "with worst-case bit stuffing.")
+                "with worst-case bit stuffing.")
     ap.add_argument("--dbc", metavar="FILE", default=None, help="contract file (default: the shipped DBC)")
     ap.add_argument("--controller-rate", type=float, metavar="HZ", default=None,
                     help="controller rate: damper commands are sent at this rate (default: DBC cycle time)")
+    return ap
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = build_parser()
     args = ap.parse_args(argv)
     try:
         load = Contract(args.dbc).bus_load(args.controller_rate)

@@ -16,6 +16,16 @@ from . import options
 MAX_RATE_HZ = 1000.0
 ONCE_WAIT_S = 60.0  # mr_hil.controller.runtime.ONCE_WAIT_S (not imported: --help must not wait)
 LAW_NAMES = ("passive-mr", "pid", "fuzzy", "skyhook", "skyhook-onoff", "groundhook", "sh-add")
+EXIT_STATUS = {
+    0: "a clean run (or stopped by Ctrl-C or SIGTERM without --once)",
+    1: "no plant appeared within --wait seconds (--once), or an error at run time",
+    2: "a usage error: one line naming the option or key and what is allowed",
+    3: "the run was degraded: stale or invalid sensor frames put corners in fail-safe, more than 1 % of the "
+       "fixed-rate ticks overran, or a plant ended before its run having accepted none of our commands "
+       "(with --key: the keys differ?)",
+    4: "the run was stopped as invalid: a second controller or a second plant on the bench",
+}
+
 EPILOG = f"""\
 laws: {", ".join(LAW_NAMES)} (gains from the calibration file; see plant-emulator --help),
 or a plug-in law of your own: --law my_laws.py:MyLaw (a subclass of mr_hil.controller.laws.Law, with its
@@ -33,12 +43,8 @@ per plant tick marker, no wall-clock sleep, and no command that does not answer 
 run is then repeatable bit for bit. Its statistics then report ticks and compute time (period,
 lateness and overruns only mean something in the fixed-rate loop).
 
-The last line says whether the run was clean. Exit status: 0 clean (or stopped by Ctrl-C or
-SIGTERM without --once), 3 the run was degraded (stale or invalid sensor frames put corners in
-fail-safe, more than 1 % of the fixed-rate ticks of the run overran, or a plant ended before its
-run started because it accepted none of our commands: with --key, the keys differ), 4 the run was
-stopped as invalid (a second controller or a second plant on the bench), 1 no plant appeared within
---wait seconds (--once), 2 a usage error.
+The last line says whether the run was clean (controller_stats.json's "verdict" says why).
+{options.exit_status(EXIT_STATUS)}
 
 examples:
   controller --bus virtual --law fuzzy --rate 500
@@ -113,7 +119,7 @@ def main(argv: list[str] | None = None) -> int:
     from mr_hil.controller.on_bus import ControllerRun, run_controller
     from mr_hil.node.life import SetupError
 
-    run = ControllerRun(options.node_settings("ECU", args), law=args.law, rate_hz=args.rate,
+    run = ControllerRun(options.node_settings(ap, "ECU", args), law=args.law, rate_hz=args.rate,
                         calibration=args.calibration,
                         overrides=dict(args.overrides or ()), once=args.once,
                         wait_s=ONCE_WAIT_S if args.wait is None else args.wait, out_dir=Path(args.out),

@@ -7,12 +7,21 @@ import sys
 import time
 from pathlib import Path
 
-from mr_hil.cli.options import Parser, check_outputs, positive_int
+from mr_hil.cli.options import Parser, check_outputs, exit_status, positive_int
 from mr_hil.cli.progress import Progress
-from mr_hil.sweep.engine import SweepOptions, default_workers, plan, run
+from mr_hil.sweep.engine import SweepOptions, plan, run
 from mr_hil.sweep.file import SweepError, load_sweep
 
-EPILOG = """\
+EXIT_STATUS = {
+    0: "done (also when stopped after the last row)",
+    1: "a chunk of runs failed",
+    2: "a bad sweep file or option (the message names the key)",
+    3: "the Dask scheduler went away (the finished rows are kept)",
+    130: "stopped by Ctrl-C (the finished chunks are kept)",
+    143: "stopped by SIGTERM (the finished chunks are kept)",
+}
+
+EPILOG = f"""\
 the sweep file (TOML; every list is one axis of the grid):
   [sweep]
   name = "robustness"                        # required
@@ -41,9 +50,8 @@ results.parquet columns: scenario_id, plant_id (shared with the row's passive re
 road, seed, speed_kmh, duration_s, rate_hz, params.KEY and calibration.KEY for every swept key,
 then the metrics: peak_heave_m, ..., corners.FL.peak_deflection_m, ... (as in summary.json).
 
-exit status: 0 done (also when stopped after the last row); 2 a bad sweep file or option (the
-message names the key); 1 a run failed; 3 the Dask scheduler went away; 130 (Ctrl-C) or 143
-(SIGTERM): stopped. After 1, 3, 130 or 143 the finished rows are kept: --resume finishes the sweep.
+{exit_status(EXIT_STATUS)}
+After 1, 3, 130 or 143 the finished rows are kept: --resume finishes the sweep.
 A worker lost mid-sweep costs nothing: Dask runs its tasks again elsewhere, each row is written once.
 
 examples:
@@ -63,7 +71,7 @@ def build_parser() -> argparse.ArgumentParser:
                     help="finish the sweep already in DIR: run only the scenarios whose rows are missing")
     engine = ap.add_mutually_exclusive_group()
     engine.add_argument("--workers", type=positive_int, metavar="N", default=None,
-                        help=f"worker processes of the local Dask cluster (default: the CPU count, {default_workers()})")
+                        help="worker processes of the local Dask cluster (default: the CPU count)")
     engine.add_argument("--scheduler", metavar="ADDRESS", default=None,
                         help="use an existing Dask cluster (e.g. tcp://127.0.0.1:8786) instead of a local one; its "
                              "workers need this package installed")

@@ -8,11 +8,18 @@ from pathlib import Path
 
 from mr_hil.campaign.file import MODES, CampaignError, load_campaign
 from mr_hil.campaign.runner import EXIT_INVALID, CaseRunner, RunOptions, checked_cases, run_campaign
-from mr_hil.cli.options import Parser, add_bus_arguments, bus_options, check_outputs, positive_float
+from mr_hil.cli.options import Parser, add_bus_arguments, bus_options, check_outputs, exit_status, positive_float
 from mr_hil.cli.plant_emulator import main as plant_main
 from mr_hil.cli.progress import Progress
 
-EPILOG = """\
+EXIT_STATUS = {
+    0: "every case passed",
+    1: "a case failed or could not run",
+    2: "the campaign file or an option is invalid (one line naming the key)",
+    130: "interrupted by Ctrl-C or SIGTERM: the processes are stopped, their files and the verdicts so far written",
+}
+
+EPILOG = f"""\
 modes (a case's own mode, else the campaign's; --mode runs every case that can in that mode):
   lockstep  controller and plant-emulator on the bus, the plant waiting for each tick's commands:
             deterministic, repeatable bit for bit (default)
@@ -40,9 +47,7 @@ outputs in DIR (default results/<campaign file name>):
                    plant.log, controller.log, case.json (settings, commands, verdicts), figure.png,
                    and reference-passive/ (and reference-LAW/) with the reference runs' files
 
-exit status: 0 every case passed, 1 a case failed or could not run, 2 the campaign file or an
-option is invalid (one line naming the key), 130 interrupted (Ctrl-C or SIGTERM: the processes
-are stopped, their files and the verdicts so far are written).
+{exit_status(EXIT_STATUS)}
 
 examples:
   hil-test campaigns/example.toml
@@ -56,7 +61,7 @@ def build_parser() -> argparse.ArgumentParser:
     ap = Parser(prog="hil-test", description="Run a test campaign on the HIL bench: every case, "
                                  "its expectations judged; junit.xml, report.md and each case's files in DIR.",
                                  epilog=EPILOG, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("campaign", metavar="CAMPAIGN.toml", help="the campaign file (format: README, 'Test campaigns')")
+    ap.add_argument("campaign", metavar="CAMPAIGN.toml", help="the campaign file (format: below, and docs/guide/campaigns.md)")
     ap.add_argument("--out", metavar="DIR", help="output folder (default results/<campaign file name>)")
     ap.add_argument("--mode", choices=MODES, help="run every case in this mode instead of its own (those that "
                     "cannot, e.g. a fault case offline, are not run)")
@@ -75,7 +80,7 @@ def main(argv: list[str] | None = None) -> int:
     args = ap.parse_args(argv)
     out = Path(args.out or Path("results") / Path(args.campaign).stem)
     check_outputs(ap, {"--out": out})
-    options = RunOptions(bus_options(args), args.wait)
+    options = RunOptions(bus_options(ap, args, environment=False), args.wait)
     try:
         campaign = load_campaign(args.campaign, mode=args.mode)
         cases = checked_cases(campaign, args.case, options, out)

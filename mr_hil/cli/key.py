@@ -9,10 +9,15 @@ from mr_hil.canbus.secoc import KeyFileError, new_key_file
 from mr_hil.cli.options import Parser
 
 
-def main(argv: list[str] | None = None) -> int:
+def build_parser() -> Parser:
     ap = Parser(prog="python -m mr_hil.cli.key",
-                                 description="Make a key file for authenticated commands (give it to both processes).")
+                description="Make a key file for authenticated commands (give it to both processes).")
     ap.add_argument("--new-key", metavar="FILE", required=True, help="write a new random AES-128 key, mode 600")
+    return ap
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = build_parser()
     args = ap.parse_args(argv)
     try:
         path = new_key_file(args.new_key)

@@ -13,10 +13,11 @@ from __future__ import annotations
 import argparse
 import math
 import os
+import textwrap
 from pathlib import Path
 
 from mr_hil.canbus import BUS_LOAD_LIMIT
-from mr_hil.canbus.bus import HOST_LOCAL_HOP_LIMIT, VIRTUAL_GROUP, VIRTUAL_PORT, BusOptions
+from mr_hil.canbus.bus import HOST_LOCAL_HOP_LIMIT, VIRTUAL_GROUP, VIRTUAL_PORT, BusError, BusOptions
 from mr_hil.node.life import NodeSettings
 from mr_hil.recording.options import DEFAULT_URL, DEFAULT_VERTICAL_SCALE, GRPC_PORT, WEB_PORT, RerunOptions
 
@@ -27,6 +28,15 @@ class Parser(argparse.ArgumentParser):
 
     def error(self, message: str):
         self.exit(2, f"{self.prog}: error: {message} (see {self.prog} --help)\n")
+
+
+def exit_status(codes: dict[int, str]) -> str:
+    """The 'exit status' paragraph of a command's --help, from its table (the guide's exit-code table
+    is built from the same tables: mr_hil.cli.reference)."""
+    lines = ["exit status:"]
+    for code, meaning in codes.items():
+        lines += textwrap.wrap(meaning, 96, initial_indent=f"  {code:<5}", subsequent_indent=" " * 7)
+    return "\n".join(lines)
 
 
 def _number(text: str, convert, kind: str, ok, must: str):
@@ -107,6 +117,9 @@ def check_outputs(ap: argparse.ArgumentParser, folders: dict, files: dict | None
 
 
 # -- the bus -------------------------------------------------------------------------------------
+PORT_VARIABLE = "MR_HIL_PORT"
+
+
 def add_bus_arguments(ap: argparse.ArgumentParser, default_note: str = "") -> None:
     g = ap.add_argument_group("CAN bus")
     g.add_argument("--bus", metavar="INTERFACE", default=None,
@@ -116,21 +129,38 @@ def add_bus_arguments(ap: argparse.ArgumentParser, default_note: str = "") -> No
     g.add_argument("--channel", metavar="CH", default=None,
                    help=f"interface channel; for virtual, the IPv4 multicast group (default {VIRTUAL_GROUP})")
     g.add_argument("--port", type=int, metavar="N", default=None,
-                   help=f"UDP port of the virtual bus (default {VIRTUAL_PORT}); give each bench its own: "
-                        "`python -m mr_hil.cli.bus --free-port` names a free one")
+                   help=f"UDP port of the virtual bus (default ${PORT_VARIABLE}, else {VIRTUAL_PORT}); give each bench "
+                        f"its own: `export {PORT_VARIABLE}=$(python -m mr_hil.cli.bus --free-port)` in its shell")
     g.add_argument("--hop-limit", type=int, metavar="N", default=None,
                    help="multicast hop limit of a udp_multicast bus, from whichever source (default 0: frames "
                         "never leave this host); N > 0 sends every frame onto the network, N routers far")
 
 
-def bus_options(args: argparse.Namespace) -> BusOptions:
+def bus_options(ap: argparse.ArgumentParser, args: argparse.Namespace, environment: bool = True) -> BusOptions:
+    """The bus the options name; `environment`: $MR_HIL_PORT is the default --port (hil-test, which
+    gives each case a free port of its own, takes only a typed --port for an external ECU)."""
     hop_limit = HOST_LOCAL_HOP_LIMIT if args.hop_limit is None else args.hop_limit  # None: not given
-    return BusOptions(interface=args.bus, channel=args.channel, port=args.port, hop_limit=hop_limit)
+    try:
+        port = args.port if args.port is not None or not environment else environment_port()
+    except BusError as exc:
+        ap.error(str(exc))
+    return BusOptions(interface=args.bus, channel=args.channel, port=port, hop_limit=hop_limit)
 
 
-def node_settings(node: str, args: argparse.Namespace) -> NodeSettings:
+def environment_port() -> int | None:
+    """$MR_HIL_PORT, the default --port of every command of one shell (one bench per shell, like
+    ROS_DOMAIN_ID); BusError naming the variable when it is not a port."""
+    text = os.environ.get(PORT_VARIABLE, "").strip()
+    if not text:
+        return None
+    if not text.isdigit() or not 1 <= int(text) <= 65535:
+        raise BusError(f"{PORT_VARIABLE}={text!r} (in the environment) is not a UDP port (1..65535)")
+    return int(text)
+
+
+def node_settings(ap: argparse.ArgumentParser, node: str, args: argparse.Namespace) -> NodeSettings:
     """A bus process's settings from the options the plant and the controller share."""
-    return NodeSettings(node, bus_options(args), dbc=args.dbc, key_file=args.key, can_log=args.can_log,
+    return NodeSettings(node, bus_options(ap, args), dbc=args.dbc, key_file=args.key, can_log=args.can_log,
                         bus_load_limit_pct=args.bus_load_limit or 100 * BUS_LOAD_LIMIT, rt_priority=args.rt_priority,
                         cpu=args.cpu)
 
@@ -162,7 +192,7 @@ def add_rerun_arguments(ap: argparse.ArgumentParser, *, scene: bool = False) -> 
                             "so both processes of one run share it)")
     group.add_argument("--bind", metavar="IP", default="127.0.0.1",
                        help="address --serve listens on (default 127.0.0.1: this machine only; from another "
-                            "machine use an SSH tunnel, see the README; 0.0.0.0 opens it to the network)")
+                            "machine use an SSH tunnel, see docs/guide/viewer.md; 0.0.0.0 opens it to the network)")
     group.add_argument("--serve-port", metavar="PORT", type=_port, default=GRPC_PORT,
                        help=f"--serve: the gRPC port viewers and the other process connect to (default {GRPC_PORT})")
     group.add_argument("--web-viewer-port", metavar="PORT", type=_port, default=WEB_PORT,

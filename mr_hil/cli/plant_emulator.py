@@ -27,6 +27,16 @@ DEFAULT_DT_S = 1e-3
 DEFAULT_RATE_HZ = 500.0
 TIMESERIES = ("csv", "parquet", "none")
 
+EXIT_STATUS = {
+    0: "a clean run (or one stopped by Ctrl-C or SIGTERM, files written)",
+    1: "no controller answered within --wait seconds",
+    2: "a usage error: one line naming the option or key and what is allowed",
+    3: "the run completed, degraded: the plant late on more than 1 % of its steps, dampers in fail-safe, "
+       "lockstep ticks without commands, or commands that were not authentic",
+    4: "the run was stopped as invalid: a second plant or a second controller on the bench, or commands "
+       "that came but none was authentic (the keys differ?)",
+}
+
 EPILOG = f"""\
 roads: bump1, bump2, step, sine, iso8608-A .. iso8608-H, or a CSV file with header
 distance_m,left_m,right_m (distance along the road, left and right track heights).
@@ -60,12 +70,8 @@ road, announces the end (RunState finished) and exits 0. A damper whose command 
 3 command periods gets --failsafe-voltage. Ctrl-C or SIGTERM writes what was run and exits 0.
 Options that do not apply to the chosen mode are refused, not ignored.
 
-The last line says whether the run was clean. Exit status: 0 a clean run (or one stopped by
-Ctrl-C/SIGTERM), 3 a run that completed but was degraded (the plant late on more than 1 % of
-its steps, dampers in fail-safe, ticks without commands, commands that were not authentic: the
-line and summary.json's "verdict" say which), 4 a run stopped as invalid (a second plant or a
-second controller on the bench, or commands that came but none was authentic: the keys differ?),
-1 no controller answered, 2 a usage error.
+The last line says whether the run was clean (summary.json's "verdict" says why).
+{options.exit_status(EXIT_STATUS)}
 
 {FAULTS_HELP}
 
@@ -247,7 +253,7 @@ def main(argv: list[str] | None = None) -> int:
         if mode in ("realtime", "lockstep"):
             from mr_hil.plant.on_bus import run_on_bus  # lazy: cantools and python-can (0.2 s), only on a bus
 
-            return run_on_bus(bus_run(args, road.name, rerun), params, road)
+            return run_on_bus(bus_run(ap, args, road.name, rerun), params, road)
         if mode == "law":
             return run_law_offline(args, params, road, rerun)
         return run_offline(args, params, road, rerun)
@@ -255,11 +261,11 @@ def main(argv: list[str] | None = None) -> int:
         ap.error(str(exc))
 
 
-def bus_run(args: argparse.Namespace, road_name: str, rerun: RerunOptions):
+def bus_run(ap: argparse.ArgumentParser, args: argparse.Namespace, road_name: str, rerun: RerunOptions):
     """The options of a run on a bus, typed."""
     from mr_hil.plant.on_bus import BusRun  # lazy: cantools and python-can (0.2 s); --help, offline runs must not wait
 
-    return BusRun(options.node_settings("PLANT", args), Path(args.out or f"results/{road_name}-hil"),
+    return BusRun(options.node_settings(ap, "PLANT", args), Path(args.out or f"results/{road_name}-hil"),
                   lockstep=args.lockstep,
                   rate_hz=args.rate, dt_s=args.dt, duration_s=args.duration, seed=args.seed, fault=args.fault,
                   failsafe_voltage_v=args.failsafe_voltage, wait_s=args.wait, timeseries=args.timeseries,

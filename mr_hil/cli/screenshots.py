@@ -1,4 +1,4 @@
-"""`python -m mr_hil.cli.screenshots` (make screenshots): the README's pictures of the rerun viewer."""
+"""`python -m mr_hil.cli.screenshots` (make screenshots): the guide's pictures of the rerun viewer (docs/viewer/)."""
 
 from __future__ import annotations
 
@@ -12,12 +12,17 @@ from mr_hil.cli.options import Parser
 from mr_hil.recording.screenshots import SHOTS, ScreenshotError, record, screenshot
 
 
-def main(argv: list[str] | None = None) -> int:
+def build_parser() -> Parser:
     ap = Parser(prog="python -m mr_hil.cli.screenshots",
-                                 description="Pictures of the rerun viewer from fresh lockstep runs (make screenshots).")
+                description="Pictures of the rerun viewer from fresh lockstep runs (make screenshots).")
     ap.add_argument("--out", type=Path, default=Path("docs/viewer"), help="where the PNGs go (default docs/viewer)")
     ap.add_argument("--size", default="1600x1000", help="page size in CSS pixels (default 1600x1000)")
     ap.add_argument("--keep", action="store_true", help="keep the recordings (next to the PNGs)")
+    return ap
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = build_parser()
     args = ap.parse_args(argv)
     work = args.out if args.keep else Path(tempfile.mkdtemp(prefix="viewer-shots-"))
     try:

@@ -3,7 +3,7 @@
 For each road: the controller and the plant run in lockstep on a free port of the host-local
 bus, each saving its half of the recording; rerun merges them; `mr_hil/recording/tools/rrd-screenshot`
 opens the result in rerun's web viewer in headless Chromium (loopback only) with the time
-cursor at the given simulated time, and saves a PNG. `make screenshots` writes the README's.
+cursor at the given simulated time, and saves a PNG. `make screenshots` writes the guide's (docs/viewer/).
 """
 
 from __future__ import annotations
