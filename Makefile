@@ -5,21 +5,21 @@ VENV ?= .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed-stamp
 
-.PHONY: demo test report bench bench-quick screenshots setup clean
+.PHONY: demo test docs report bench bench-quick screenshots setup clean
 
 setup: $(STAMP)
 
 $(STAMP): pyproject.toml
 	@test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
 	$(BIN)/python -m pip install --quiet --upgrade pip
-	$(BIN)/python -m pip install --quiet -e '.[test,report,mdf,fmi]'
+	$(BIN)/python -m pip install --quiet -e '.[test,report,mdf,fmi,docs]'
 	@touch $(STAMP)
 
 # The main job: controller and plant as two processes on the host-local virtual bus, on a UDP
 # port of their own (a free one unless PORT=N is given), so two benches on one host never meet.
 DEMO_OUT ?= results/demo
 # SCHED_FIFO for both loops where the OS allows it (skipped quietly where not): on a shared machine it
-# is what keeps a real-time run clean (README, 'The verdict'); `make demo RT=` runs without it.
+# is what keeps a real-time run clean (docs/guide/bench.md, 'The verdict'); `make demo RT=` runs without it.
 RT ?= --rt-priority 10
 demo: $(STAMP)
 	@mkdir -p $(DEMO_OUT)
@@ -32,13 +32,17 @@ demo: $(STAMP)
 	echo "recording: $(DEMO_OUT)/demo.rrd (open it with: $(BIN)/rerun $(DEMO_OUT)/demo.rrd)"; \
 	exit $$status  # 0 clean, 3 degraded (the plant's last line says why)
 
-# The README's pictures of the rerun viewer (docs/viewer/), from fresh lockstep runs; needs Chromium
+# The guide's pictures of the rerun viewer (docs/viewer/), from fresh lockstep runs; needs Chromium
 # (Debian: apt-get install chromium libegl-mesa0 libgl1-mesa-dri fonts-dejavu-core).
 screenshots: $(STAMP)
 	$(BIN)/python -m mr_hil.cli.screenshots --out docs/viewer
 
 test: $(STAMP)
 	$(BIN)/python -m pytest
+
+# The user guide as a static site in site/ (offline; --strict: a broken link or anchor stops it).
+docs: $(STAMP)
+	NO_MKDOCS_2_WARNING=1 $(BIN)/mkdocs build --strict --site-dir site
 
 bench: $(STAMP)
 	$(BIN)/python -m bench
@@ -50,4 +54,4 @@ report: $(STAMP)
 	$(BIN)/hil-report --out report
 
 clean:
-	rm -rf $(VENV) results *.egg-info
+	rm -rf $(VENV) results site *.egg-info

@@ -1,5 +1,5 @@
-"""`python -m bench.table [FILE]`: a bench-results JSON (make bench) as the README's Markdown table,
-so the figures in the README are the figures of one recorded run, never typed by hand."""
+"""`python -m bench.table [FILE]`: a bench-results JSON (make bench) as the guide's Markdown table
+(docs/guide/benchmarks.md), so its figures are the figures of one recorded run, never typed by hand."""
 
 from __future__ import annotations
 

@@ -438,7 +438,7 @@ def test_the_papers_claims_and_the_verdicts_this_bench_measures(tmp_path, capsys
         "fuzzy better than passive on bump2": True,
         "fuzzy better than PID on bump1": False, "fuzzy better than PID on bump2": False,
     }
-    assert "campaigns/paper.toml" in (ROOT / "README.md").read_text()
+    assert "campaigns/paper.toml" in (ROOT / "docs" / "guide" / "laws.md").read_text()
 
 
 def test_values_reach_the_command_line_exactly():

@@ -156,7 +156,7 @@ def test_a_worker_killed_mid_sweep_costs_nothing(cluster, sweep_file, reference,
 
 def test_a_lost_scheduler_ends_the_sweep_with_one_line_and_resume_completes_it(cluster, sweep_file, reference,
                                                                                tmp_path):
-    """`dask scheduler` and `dask worker` as the README starts them (127.0.0.1 only); the scheduler
+    """`dask scheduler` and `dask worker` as docs/guide/sweeps.md starts them (127.0.0.1 only); the scheduler
     killed while the sweep runs; --resume on another cluster finishes it."""
     scheduler = subprocess.Popen([DASK, "scheduler", "--host", "127.0.0.1", "--port", "0", "--no-dashboard"],
                                  env=ENV, stderr=subprocess.PIPE, text=True, start_new_session=True)

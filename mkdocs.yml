@@ -1,0 +1,42 @@
+site_name: MR-suspension HIL bench
+site_description: A hardware-in-the-loop bench for semi-active (MR damper) full-car suspensions over CAN
+docs_dir: docs
+site_dir: site
+theme:
+  name: material
+  features:
+    - navigation.sections
+    - content.code.copy
+  palette:
+    scheme: default
+markdown_extensions:
+  - admonition
+  - tables
+  - toc:
+      permalink: true
+  - pymdownx.superfences
+validation:
+  links:
+    not_found: warn
+    anchors: warn
+    absolute_links: warn
+    unrecognized_links: warn
+nav:
+  - Getting started: index.md
+  - The bench on a bus: guide/bench.md
+  - The plant and its model: guide/plant.md
+  - Control laws: guide/laws.md
+  - Your own ECU: guide/ecu.md
+  - The bus contract: contract.md
+  - Test campaigns: guide/campaigns.md
+  - Sweeps: guide/sweeps.md
+  - The viewer: guide/viewer.md
+  - Security: guide/security.md
+  - Faults and bad input: guide/faults.md
+  - Benchmarks: guide/benchmarks.md
+  - Reference: guide/reference.md
+  - Design: design.md
+  - Working on the bench: guide/development.md
+  - The paper's comparison (generated):
+      - Metrics: report/metrics.md
+      - Frequency response: report/frequency_response.md
