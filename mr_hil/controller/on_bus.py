@@ -135,8 +135,13 @@ def judge(stats: dict, bench: str = "bench") -> dict:
     reasons = []
     if stats["plant_runs_not_started"]:
         n = stats["plant_runs_not_started"]
-        key = "; the keys differ? give both the same --key file" if stats.get("authenticated") else ""
-        reasons.append(f"no plant accepted our commands ({n} plant run{'s' * (n > 1)} ended before starting{key})")
+        ended = f"{n} plant run{'s' * (n > 1)} ended before starting"
+        if stats.get("authenticated") and not stats["secoc_synced"]:
+            reasons.append(f"no SecOcSync from the plant, so none of our authenticated commands went out ({ended}): "
+                           "--key on this side only? give both the same --key file, or neither")
+        else:
+            key = "; the keys differ? give both the same --key file" if stats.get("authenticated") else ""
+            reasons.append(f"no plant accepted our commands ({ended}{key})")
     episodes = {c: n for c, n in stats["stale_episodes"].items() if n}
     if episodes:
         ticks = stats["failsafe_ticks"]

@@ -93,6 +93,7 @@ class ECU:
         self.run_ids: list[int] = []  # RunIds in the order they came (a second plant alternates them)
         self.seen_running = False
         self.runs_not_started = 0  # plant runs that ended (finished/fault) before running: it took none of our commands
+        self.secoc_synced = False  # with a key: the plant's SecOcSync came, so commands went out
         self.invalid: str | None = None
         self._invalid_since: int | None = None  # the tick a second controller was first seen
         self._invalid_why: str | None = None
@@ -224,8 +225,11 @@ class ECU:
     # -- write --------------------------------------------------------------------------------
     def write(self, now: float) -> None:
         auth = self.port.packer.authenticator
-        if auth is not None and not auth.ready:
-            return  # authenticated commands need the plant's freshness (SecOcSync) first
+        if auth is not None and not auth.ready:  # authenticated commands need the plant's freshness (SecOcSync)
+            if self.ticks % self.status_every == 0:
+                self.send_status()  # first; a plant without a key, which sends none, sees an ECU that commands nothing
+            return
+        self.secoc_synced |= auth is not None
         for i, name in enumerate(COMMANDS):
             counter = self.parser.values.get(BODY[i], {}).get("AliveCounter", 0)
             self.port.send(name, {COMMAND_SIGNAL: float(self.voltages[i]), "SensorCounterEcho": int(counter),
@@ -255,6 +259,7 @@ class ECU:
             "stale_episodes": dict(zip(CORNERS, map(int, self.stale_episodes))),
             "law_faults": self.law_faults,
             "plant_runs_not_started": self.runs_not_started,
+            "secoc_synced": self.secoc_synced,
             "invalid": self.invalid,
             "events": [{"t_s": round(t - origin, 6), "event": e} for t, e in self.events],
         }

@@ -51,6 +51,7 @@ UNMATCHED_MARGIN = 8
 # with another key (one that has only just adopted this run's freshness is accepted within a round).
 NOT_AUTHENTIC_S = 1.0
 NOT_AUTHENTIC_FRAMES = 4 * ANNOUNCE_ROUNDS
+NOT_AUTHENTIC_STATUS = 4  # ControllerStatus frames of an ECU that sends no command (it waits for a SecOcSync)
 AUTH_REJECTS = ("mac", "replayed", "stale")  # the parser's reasons for a frame that is not authentic
 
 
@@ -259,6 +260,14 @@ class Announce:
                 f"{parser.rejected['length']} frames of the wrong length rejected (damper commands here are {length} "
                 f"bytes), none accepted in {now - self.started:.1f} s: --key on one side only, or another --dbc? "
                 "(give plant-emulator and controller the same --key file, or neither)")
+        statuses = parser.accepted[CONTROLLER_STATUS]
+        if self.frames.auth is None and not any(parser.rejected[k] for k in ("length", *AUTH_REJECTS)) \
+                and statuses >= NOT_AUTHENTIC_STATUS:
+            raise CommandsNotAuthentic(
+                f"a controller is on the bench ({statuses} ControllerStatus frames in {now - self.started:.1f} s) but "
+                "sends no damper commands: --key on the controller only? (it waits for the plant's SecOcSync, which "
+                "a plant without --key does not send; give plant-emulator and controller the same --key file, or "
+                "neither)")
         rejected = {k: parser.rejected[k] for k in AUTH_REJECTS if parser.rejected[k]}
         if sum(rejected.values()) >= NOT_AUTHENTIC_FRAMES:
             secured = [self.frames.contract[n] for n in COMMANDS if self.frames.contract[n].secured]

@@ -52,6 +52,22 @@ def test_a_key_on_the_plant_only_stops_it_at_once_with_the_reason(bench, tmp_pat
     ctrl.finish(timeout=30)
 
 
+def test_a_key_on_the_controller_only_stops_both_at_once_with_the_reason(bench, tmp_path):
+    """The ECU with a key waits for the plant's SecOcSync and sends no command; a plant without a key
+    never sends one. Both say so within seconds (before: the plant waited its whole --wait)."""
+    key = new_key_file(tmp_path / "one.key")
+    ctrl = bench.controller("--once", "--key", key)
+    plant = bench.plant("--lockstep", "--duration", 2, "--wait", 60)
+    plant.wait_for("waiting for the controller")
+    code, text = plant.finish(timeout=30)
+    line = last_line(text)
+    assert code == 4 and "sends no damper commands" in line and "--key on the controller only?" in line, text
+    assert json.loads((bench.out / "summary.json").read_text())["verdict"]["invalid"]
+    c_code, c_text = ctrl.finish(timeout=30)
+    c_line = last_line(c_text)
+    assert c_code == 3 and "no SecOcSync from the plant" in c_line and "--key on this side only?" in c_line, c_text
+
+
 def test_controller_once_gives_up_when_no_plant_comes(bench):
     ctrl = bench.controller("--once", "--wait", 2)
     ctrl.wait_for("waiting for the plant")
