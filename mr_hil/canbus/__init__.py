@@ -4,3 +4,4 @@ Light to import: the modules load cantools and python-can; this holds only what 
 needs before them."""
 
 BUS_LOAD_LIMIT = 0.50  # refuse configurations above half the bitrate (docs/contract.md)
+ASAMMDF_MISSING = "needs asammdf (pip install '.[mdf]')"  # MDF4 files: CAN logs (.mf4) and the plant's time series

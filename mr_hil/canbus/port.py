@@ -14,6 +14,7 @@ import time
 from collections import Counter, deque
 from pathlib import Path
 
+from . import ASAMMDF_MISSING
 from .codec import INTERLEAVE_WINDOW, Contract, Packer, Parser
 
 ECHO_WINDOW = 64  # own frames per id awaiting their echo (a multicast bus returns them in order)
@@ -24,8 +25,9 @@ ECHO_WINDOW = 64  # own frames per id awaiting their echo (a multicast bus retur
 BLF_OPTIONS = {"max_container_size": 16 * 1024, "compression_level": 1}
 
 
-def open_can_log(path):
-    """python-can's logger for FILE (format by extension), set up so that logging keeps a loop's time.
+def open_can_log(path, database=None):
+    """python-can's logger for FILE (format by extension), set up so that logging keeps a loop's time;
+    an MF4 log (mr_hil.canbus.mf4) carries `database` (the DBC) as an attachment.
 
     ValueError with one line naming the file when python-can cannot log there: an extension it has
     no writer for (its list named), MF4 without asammdf, a folder that cannot be made."""
@@ -35,10 +37,14 @@ def open_can_log(path):
     path = Path(path)
     try:
         path.parent.mkdir(parents=True, exist_ok=True)
+        if path.suffix.lower() == ".mf4":
+            from .mf4 import BlockMF4Writer  # lazy: python-can's MF4 writer imports asammdf (0.5 s)
+
+            return BlockMF4Writer(path, database=database)
         return can.Logger(path, **(BLF_OPTIONS if path.suffix.lower() == ".blf" else {}))
     except (NotImplementedError, ImportError) as exc:  # a writer's optional package: MF4's is asammdf
         mf4 = ".mf4" in (s.lower() for s in path.suffixes)
-        raise ValueError(f"{path}: " + ("MF4 logging needs asammdf (pip install asammdf)" if mf4 else str(exc))) from None
+        raise ValueError(f"{path}: " + ("MF4 " + ASAMMDF_MISSING if mf4 else str(exc))) from None
     except ValueError as exc:  # no writer for this extension, or one that cannot be compressed
         raise ValueError(f"{path}: {exc}; python-can writes {', '.join(sorted(MESSAGE_WRITERS))} "
                          "(text formats also .gz-compressed, e.g. bus.asc.gz)") from None

@@ -11,11 +11,12 @@ with rerun's own, so an upgrade that changes them is caught); only the help text
 from __future__ import annotations
 
 import argparse
+import importlib.util
 import math
 import os
 from pathlib import Path
 
-from mr_hil.canbus import BUS_LOAD_LIMIT
+from mr_hil.canbus import ASAMMDF_MISSING, BUS_LOAD_LIMIT
 from mr_hil.canbus.bus import HOST_LOCAL_HOP_LIMIT, VIRTUAL_GROUP, VIRTUAL_PORT, BusOptions
 from mr_hil.node.life import NodeSettings
 from mr_hil.recording.options import DEFAULT_URL, DEFAULT_VERTICAL_SCALE, GRPC_PORT, WEB_PORT, RerunOptions
@@ -98,12 +99,22 @@ def output_problem(path, folder: bool) -> str | None:
 
 
 def check_outputs(ap: argparse.ArgumentParser, folders: dict, files: dict | None = None) -> None:
-    """Refuse (exit 2, one line) output folders and files, by option, that could not be written."""
+    """Refuse (exit 2, one line) output folders and files, by option, that could not be written
+    (an .mf4 file also without asammdf to write it)."""
     for outputs, folder in ((folders, True), (files or {}, False)):
         for flag, path in outputs.items():
             problem = None if path is None else output_problem(path, folder)
             if problem:
                 ap.error(f"{flag} {path}: {problem}")
+            if not folder and path is not None and Path(path).suffix.lower() == ".mf4":
+                require_asammdf(ap, f"{flag} {path}")
+
+
+def require_asammdf(ap: argparse.ArgumentParser, what: str) -> None:
+    """Refuse (exit 2) an MDF4 output before the run when asammdf is not installed (found, not imported:
+    importing it costs 0.5 s)."""
+    if importlib.util.find_spec("asammdf") is None:
+        ap.error(f"{what}: {ASAMMDF_MISSING}")
 
 
 # -- the bus -------------------------------------------------------------------------------------

@@ -61,7 +61,7 @@ class NodeProcess:
         """Codecs, CAN log, bus and port (SetupError before anything is left open)."""
         packer, parser = self.codecs()
         try:
-            self.can_log = open_can_log(self.settings.can_log) if self.settings.can_log else None
+            self.can_log = open_can_log(self.settings.can_log, self.contract.path) if self.settings.can_log else None
         except ValueError as exc:
             raise SetupError(f"--can-log {exc}") from None
         try:
