@@ -17,7 +17,7 @@ import numpy as np
 from can.io.mf4 import MF4Writer
 from can.util import channel2int, len2dlc
 
-BLOCK = 1024  # frames per block handed to asammdf: 0.25 s of a plant's traffic, 0.25 ms on the loop's thread (4096: 0.6 ms)
+BLOCK = 1024  # frames a block: 0.25 s of a plant's traffic, 0.25 ms on the loop's thread (4096: 0.6 ms)
 
 
 class BlockMF4Writer(MF4Writer):

@@ -93,7 +93,8 @@ def add_process_arguments(ap: argparse.ArgumentParser) -> None:
                          f"(default {ONCE_WAIT_S:g})")
     ap.add_argument("--out", metavar="DIR", default="results/controller", help="where controller_stats.json goes")
     ap.add_argument("--can-log", metavar="FILE", default=None,
-                    help="log all frames with python-can (.blf, .asc, .log, ...; by extension)")
+                    help="log all frames with python-can (.blf, .asc, .log, ... by extension; .mf4: ASAM "
+                         "MDF4, the DBC attached, needs asammdf)")
     ap.add_argument("--rt-priority", type=int, metavar="N", default=None,
                     help="SCHED_FIFO priority where the OS allows (skipped quietly where not)")
     ap.add_argument("--cpu", type=int, metavar="N", default=None, help="pin to this CPU where the OS allows")

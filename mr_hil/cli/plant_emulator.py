@@ -165,7 +165,8 @@ def add_hil_arguments(hil) -> None:
     hil.add_argument("--wait", type=options.positive_float, metavar="S", default=None,
                      help="how long to wait for the controller before giving up (default 60)")
     hil.add_argument("--can-log", metavar="FILE", default=None,
-                     help="log all frames with python-can (.blf, .asc, .log, ...; by extension)")
+                     help="log all frames with python-can (.blf, .asc, .log, ... by extension; .mf4: ASAM "
+                          "MDF4, the DBC attached, needs asammdf)")
     hil.add_argument("--fault", metavar="SPEC", default=None,
                      help="inject faults into the sensor stream, e.g. loss=0.05,corrupt=0.01 (kinds below; "
                           "--seed makes it repeatable)")

@@ -85,7 +85,7 @@ def test_lockstep_mf4_logs_of_both_processes_decode_in_asammdf_as_in_cantools(be
         counts = check_asammdf_decodes_like_cantools(log, dbc, messages)
         check_complete(counts, node_stats)
         data, name, _ = MDF(log).extract_attachment(0)
-        assert (str(name), data) == (Path(dbc).name, Path(dbc).read_bytes())  # the log carries the DBC it was sent under
+        assert (str(name), data) == (Path(dbc).name, Path(dbc).read_bytes())  # the DBC it was sent under
     assert summary["can_log"] == str(tmp_path / "plant.mf4") and summary["verdict"]["clean"]
 
 
@@ -129,7 +129,7 @@ def test_block_writer_keeps_every_frame_as_python_can_reads_it(tmp_path):
         log(msg)
     log.stop()
     back = list(can.LogReader(str(path)))
-    key = lambda m: (m.is_error_frame, m.is_remote_frame, m.timestamp)  # noqa: E731 - the reader gives groups in turn
+    key = lambda m: (m.is_error_frame, m.is_remote_frame, m.timestamp)  # noqa: E731 - the reader gives one group, then the next
     assert len(back) == len(sent)
     for got, want in zip(sorted(back, key=key), sorted(sent, key=key)):
         assert got.timestamp == pytest.approx(want.timestamp, abs=1e-5)  # to a float's precision after a year
