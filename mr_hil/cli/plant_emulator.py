@@ -4,7 +4,7 @@ Offline (no bus): run a road with passive dampers, MR dampers at a constant volt
 dampers under a control law in the same process (`--law`, at `--rate`, zero-order hold).
 On a bus (`--bus`, `--lockstep`): the HIL plant, MR dampers commanded by the `controller`
 process over CAN, in real time or in lockstep. Every mode writes DIR/summary.json and the time
-series (DIR/timeseries.csv or .parquet, see --timeseries).
+series (DIR/timeseries.csv, .parquet or .mf4, see --timeseries).
 
 Building the parser imports nothing heavy (numba, CAN, rerun load only when a run needs them),
 so `--help` answers at once.
@@ -18,6 +18,7 @@ import time
 from pathlib import Path
 
 from mr_hil import __version__
+from mr_hil.plant.columns import help_text as columns_help
 from mr_hil.plant.faults import HELP as FAULTS_HELP
 from mr_hil.recording.options import RerunOptions, RunContext
 
@@ -25,8 +26,9 @@ from . import options
 
 DEFAULT_DT_S = 1e-3
 DEFAULT_RATE_HZ = 500.0
-TIMESERIES = ("csv", "parquet", "none")
+TIMESERIES = ("csv", "parquet", "mf4", "none")
 
+COLUMNS_HELP = columns_help(96)
 EPILOG = f"""\
 roads: bump1, bump2, step, sine, iso8608-A .. iso8608-H, or a CSV file with header
 distance_m,left_m,right_m (distance along the road, left and right track heights).
@@ -36,12 +38,10 @@ distance_m,left_m,right_m (distance along the road, left and right track heights
   sine   --sine-amplitude M at --sine-frequency HZ on both tracks
   iso8608-A..H  ISO 8608 random road of that class (--seed makes it repeatable)
 
-outputs: DIR/summary.json (settings and metrics) and, by --timeseries, DIR/timeseries.csv or
-DIR/timeseries.parquet with the same columns: t_s, states x1..x7 [m, rad], rates xd1..7,
-accelerations xdd1..7, road zr1..4 [m], applied voltages v1..4 [V], damper forces f1..4 [N],
-body point heights zb/zbd/zbdd1..4, deflections s1..4 [m] and rates sd1..4 [m/s], dynamic tyre
-loads tyre_dyn1..4 [N], LuGre states z1..4; on a bus also fail-safe flags failsafe1..4 (and in
-real time command ages cmd_age_ms1..4). Corners are 1 FL, 2 FR, 3 RL, 4 RR.
+outputs: DIR/summary.json (settings and metrics) and, by --timeseries, DIR/timeseries.csv,
+.parquet or .mf4 (ASAM MDF4 for asammdf or CANape: t_s the master channel, each channel with its
+unit and description) with the same columns:
+{COLUMNS_HELP}
 
 examples:
   plant-emulator --road bump1
@@ -50,11 +50,13 @@ examples:
   plant-emulator --road bump1 --law fuzzy --rate 500
   plant-emulator --road bump1 --law fuzzy --quantize      the lockstep run's numbers, offline
   plant-emulator --road iso8608-C --law fuzzy --duration 600 --timeseries parquet
+  plant-emulator --road bump1 --law fuzzy --timeseries mf4      for asammdf (pip install '.[mdf]')
 
 on the bus (start the controller in another terminal, in either order):
   plant-emulator --road bump1 --bus virtual                 real time, 1 kHz physics
   plant-emulator --road bump1 --bus virtual --lockstep      deterministic, bit for bit
   plant-emulator --road bump1 --bus socketcan --channel vcan0 --can-log bus.blf
+  plant-emulator --road bump1 --bus virtual --lockstep --can-log bus.mf4   MDF4, the DBC attached
 The plant waits (RunState init, car at rest) until all four dampers are commanded, runs the
 road, announces the end (RunState finished) and exits 0. A damper whose command is older than
 3 command periods gets --failsafe-voltage. Ctrl-C or SIGTERM writes what was run and exits 0.
@@ -150,7 +152,7 @@ def add_output_arguments(ap: argparse.ArgumentParser) -> None:
     ap.add_argument("--out", metavar="DIR", default=None, help="output folder (default results/ROAD-WHAT)")
     ap.add_argument("--timeseries", choices=TIMESERIES, default="csv",
                     help="time-series output: csv (default), parquet (same columns, much faster for long runs), "
-                         "or none (summary.json only)")
+                         "mf4 (ASAM MDF4, needs asammdf), or none (summary.json only)")
     ap.add_argument("--quiet", action="store_true", help="print nothing but errors")
 
 
@@ -227,6 +229,8 @@ def main(argv: list[str] | None = None) -> int:
     mode = run_mode(args)
     check_mode_options(ap, args, mode)
     options.check_outputs(ap, {"--out": args.out or "results"}, {"--can-log": args.can_log, "--save": args.save})
+    if args.timeseries == "mf4":
+        options.require_asammdf(ap, "--timeseries mf4")
     # lazy: the model, numba and (on a bus) cantools and python-can cost seconds; --help must not wait
     from mr_hil.node.life import SetupError
     from mr_hil.plant.params import ParameterError, load_parameters

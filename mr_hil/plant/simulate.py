@@ -21,6 +21,7 @@ import numpy as np
 from mr_hil.dbc import CORNERS, LAW_INPUTS
 
 from . import kernel as pk
+from .mdf4 import write_mf4
 from .metrics import compute_metrics
 from .params import CarParameters, load_parameters
 from .roads import Road, make_road
@@ -210,7 +211,10 @@ class RunResult:
         return h.hexdigest()
 
     def write_timeseries(self, path, kind: str = "csv", b: int = 0) -> None:
-        """Scenario b's time series as CSV or Parquet (same columns and units), with pyarrow."""
+        """Scenario b's time series as CSV or Parquet (same columns and units), with pyarrow, or MDF4."""
+        if kind == "mf4":
+            write_mf4(path, self.columns(b))
+            return
         import pyarrow as pa  # lazy: pyarrow costs 0.1 s to import; runs that write no file do not need it
 
         table = pa.table({name: np.ascontiguousarray(col, dtype=float) for name, col in self.columns(b).items()})
@@ -225,7 +229,7 @@ class RunResult:
                 fh.write((",".join(table.column_names) + "\n").encode())
                 pacsv.write_csv(table, fh, pacsv.WriteOptions(include_header=False))
         else:
-            raise ValueError(f"unknown time-series format {kind!r}; allowed: csv, parquet")
+            raise ValueError(f"unknown time-series format {kind!r}; allowed: csv, parquet, mf4")
 
 
 class Stepper:
