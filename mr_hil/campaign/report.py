@@ -140,16 +140,27 @@ def _link(target: Path, base: Path) -> str:
 
 
 def _columns(folder: Path, names: list[str]) -> dict | None:
-    """Columns of a run's time series (csv or parquet), or None when it wrote none."""
+    """Columns of a run's time series (csv, parquet or mf4), or None when it wrote none."""
     from pyarrow import csv, parquet  # lazy: pyarrow costs 0.15 s at start-up; hil-test --help must not wait
 
     if (folder / "timeseries.csv").exists():
         table = csv.read_csv(folder / "timeseries.csv", convert_options=csv.ConvertOptions(include_columns=names))
     elif (folder / "timeseries.parquet").exists():
         table = parquet.read_table(folder / "timeseries.parquet", columns=names)
+    elif (folder / "timeseries.mf4").exists():
+        return _mf4_columns(folder / "timeseries.mf4", names)
     else:
         return None
     return {name: table.column(name).to_numpy() for name in names}
+
+
+def _mf4_columns(path: Path, names: list[str]) -> dict:
+    """Columns of an MDF4 time series (t_s its master channel)."""
+    from asammdf import MDF  # lazy: asammdf costs 0.5 s to import; only campaigns run with --timeseries mf4 read it
+
+    with MDF(path) as mdf:
+        signals = mdf.select([name for name in names if name != "t_s"])
+        return {"t_s": signals[0].timestamps, **{s.name: s.samples for s in signals}}
 
 
 def plot_case(result) -> Path | None:

@@ -207,6 +207,7 @@ class RunOptions:
 
     bus: BusOptions = BusOptions()  # interface None: not given (a free port of the virtual bus per case)
     wait_s: float | None = None  # how long each plant waits for the ECU (None: plant-emulator's default)
+    timeseries: str = "csv"  # the time-series format of every plant run (plant-emulator --timeseries)
 
 
 PlantMain = Callable[[list[str]], int]  # plant-emulator's main(argv): the offline runs, in this process
@@ -231,7 +232,8 @@ class CaseRunner:
 
     def plant_arguments(self, case: Case, out: Path) -> list[str]:
         argv = ["--road", case.road, "--out", str(out)]
-        argv += _options(("--speed", case.speed_kmh), ("--duration", case.duration_s), ("--seed", case.seed))
+        argv += _options(("--speed", case.speed_kmh), ("--duration", case.duration_s), ("--seed", case.seed),
+                         ("--timeseries", None if self.options.timeseries == "csv" else self.options.timeseries))
         return argv + _sets("--set", case.params)
 
     def offline_arguments(self, case: Case, law: str, out: Path) -> list[str]:

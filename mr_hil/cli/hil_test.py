@@ -8,7 +8,8 @@ from pathlib import Path
 
 from mr_hil.campaign.file import MODES, CampaignError, load_campaign
 from mr_hil.campaign.runner import EXIT_INVALID, CaseRunner, RunOptions, checked_cases, run_campaign
-from mr_hil.cli.options import Parser, add_bus_arguments, bus_options, check_outputs, positive_float
+from mr_hil.cli.options import Parser, add_bus_arguments, bus_options, check_outputs, positive_float, require_asammdf
+from mr_hil.cli.plant_emulator import TIMESERIES
 from mr_hil.cli.plant_emulator import main as plant_main
 from mr_hil.cli.progress import Progress
 
@@ -36,7 +37,7 @@ bus: without bus options each case runs on a free port of the host-local virtual
 outputs in DIR (default results/<campaign file name>):
   junit.xml        one testcase per case; a failure names the metric, the limit, the measured value
   report.md        a table of every case and, per case, its checks and a figure
-  <case>/          the case's own files: summary.json, timeseries.csv, controller_stats.json,
+  <case>/          the case's own files: summary.json, timeseries.csv (--timeseries), controller_stats.json,
                    plant.log, controller.log, case.json (settings, commands, verdicts), figure.png,
                    and reference-passive/ (and reference-LAW/) with the reference runs' files
 
@@ -64,6 +65,9 @@ def build_parser() -> argparse.ArgumentParser:
                     help="run only this case (repeatable); the others are reported as not run")
     ap.add_argument("--wait", type=positive_float, metavar="S", default=None,
                     help="how long each plant waits for the ECU (default 60 s; an external ECU may need more)")
+    ap.add_argument("--timeseries", choices=TIMESERIES, default="csv",
+                    help="the time series every plant run of the cases writes: csv (default), parquet, mf4 (ASAM "
+                         "MDF4, needs asammdf) or none (no figures then)")
     ap.add_argument("--quiet", action="store_true", help="no progress display; only the verdicts")
     add_bus_arguments(ap, "; default: virtual, a free port per case (with law 'external': the options given, "
                           "else python-can's default port 43113)")
@@ -75,7 +79,9 @@ def main(argv: list[str] | None = None) -> int:
     args = ap.parse_args(argv)
     out = Path(args.out or Path("results") / Path(args.campaign).stem)
     check_outputs(ap, {"--out": out})
-    options = RunOptions(bus_options(args), args.wait)
+    if args.timeseries == "mf4":
+        require_asammdf(ap, "--timeseries mf4")
+    options = RunOptions(bus_options(args), args.wait, args.timeseries)
     try:
         campaign = load_campaign(args.campaign, mode=args.mode)
         cases = checked_cases(campaign, args.case, options, out)
