@@ -384,8 +384,39 @@ def rerun_cost(quick: bool):
                 f"logging adds {1e6 * (t_with - t_without):.1f} us per tick (the recorder child does the rest)")]
 
 
+def mdf4_cost(quick: bool, tmp: Path):
+    """MDF4 files against what the bench writes otherwise: a run's time series against Parquet (the
+    same run's columns), and a frame of an .mf4 CAN log against a frame of a .blf one."""
+    from mr_hil.canbus.port import open_can_log  # lazy: as the processes import it
+
+    seconds = 10 if quick else 60
+    run = simulate(load_parameters(), make_road("iso8608-C", seed=1), damper="mr", voltage_v=0.76, duration_s=seconds)
+    shape = (len(run.t), len(run.columns()))  # the derived signals computed once, before the timings
+    t_pq, t_mf4 = float("inf"), float("inf")
+    for _ in range(5):  # in turns: a neighbour's burst of load falls on both
+        t_pq = min(t_pq, best_of(lambda: run.write_timeseries(tmp / "bench.parquet", "parquet"), 1))
+        t_mf4 = min(t_mf4, best_of(lambda: run.write_timeseries(tmp / "bench.mf4", "mf4"), 1))
+    mb = [(tmp / f"bench.{k}").stat().st_size / 1e6 for k in ("mf4", "parquet")]
+    frame = can.Message(arbitration_id=0x110, data=bytes(range(8)), is_extended_id=False, is_rx=False)
+    n = 20000 if quick else 100000
+
+    def per_frame(log, frames: int) -> float:
+        t = best_of(lambda: [log(frame) for _ in range(frames)], 3) / frames
+        log.stop()
+        return t
+
+    t_blf, t_log = per_frame(open_can_log(tmp / "bench.blf"), n), per_frame(open_can_log(tmp / "bench.mf4"), n)
+    t_stock = per_frame(can.Logger(tmp / "stock.mf4"), n // 20)  # python-can's own MF4 writer, a frame at a time
+    return [Row(f"time series of a {seconds} s run ({shape[0]} rows x {shape[1]} columns): MDF4 (asammdf) vs Parquet",
+                1e3 * t_mf4, "ms", 1e3 * t_pq, "ms (Parquet)", t_mf4 / t_pq, "<= 5x Parquet", t_mf4 <= 5 * t_pq,
+                f"{mb[0]:.1f} MB vs {mb[1]:.1f} MB"),
+            Row("CAN log, one frame: .mf4 (blocks of 512 to asammdf) vs .blf", 1e6 * t_log, "us", 1e6 * t_blf,
+                "us (.blf)", t_log / t_blf, "<= 10x .blf", t_log <= 10 * t_blf,
+                f"python-can's own MF4 writer: {1e6 * t_stock:.0f} us a frame")]
+
+
 CASES = [("fuzzy", fuzzy), ("integrator", integrator), ("offline", offline_loop), ("startup", startup),
-         ("codec", codec), ("rerun", rerun_cost), ("controller-1khz", controller_1khz), ("lockstep", lockstep)]
+         ("codec", codec), ("rerun", rerun_cost), ("controller-1khz", controller_1khz), ("lockstep", lockstep), ("mdf4", mdf4_cost)]
 
 
 def main(argv=None) -> int:
@@ -400,7 +431,7 @@ def main(argv=None) -> int:
     with tempfile.TemporaryDirectory() as tmp:
         for name, fn in cases:
             progress.message(f"{name} ...")
-            params = (args.quick, Path(tmp)) if fn in (controller_1khz, lockstep, startup) else (args.quick,)
+            params = (args.quick, Path(tmp)) if fn in (controller_1khz, lockstep, startup, mdf4_cost) else (args.quick,)
             rows += fn(*params)
             progress.advance(1, f"{name} done")
         progress.finish()

@@ -2,13 +2,14 @@
 frames gathered a block at a time.
 
 python-can's MF4Writer hands every frame to asammdf on its own (`MDF.extend` with one record):
-83 us a frame, stalls up to 30 ms, and one data block (and its bookkeeping in memory) per frame,
-so an hour of this bench's 4,500 frames/s would hold 16 million blocks. Here a frame costs a few
-array stores (3 us) and a block of BLOCK frames goes to asammdf at once (0.25 ms). The file is python-can's
-own layout (CAN_DataFrame, CAN_ErrorFrame, CAN_RemoteFrame groups, the DBC attached when given),
-which python-can's MF4Reader and asammdf's bus-logging extraction read. As with python-can's
-writer, the file is complete when stop() saves it (a run's end, Ctrl-C and SIGTERM included); a
-killed process leaves it empty (asammdf keeps the blocks in a temporary file until then).
+60-80 us a frame, stalls up to 50 ms, and one data block (and its bookkeeping in memory, 215 bytes)
+per frame: an hour of this bench's 4,500 frames/s would hold 16 million blocks, 3.5 GB. Here a
+frame is one tuple on a list (0.7 us) and a block of BLOCK frames goes to asammdf at once. The file
+is python-can's own layout (CAN_DataFrame, CAN_ErrorFrame, CAN_RemoteFrame groups, the DBC
+attached when given), which python-can's MF4Reader and asammdf's bus-logging extraction read. As
+with python-can's writer, the file is complete when stop() saves it (a run's end, Ctrl-C and
+SIGTERM included); a killed process leaves it empty (asammdf keeps the blocks in a temporary file
+until then): for a log that survives SIGKILL, log .blf.
 """
 
 from __future__ import annotations
@@ -17,7 +18,7 @@ import numpy as np
 from can.io.mf4 import MF4Writer
 from can.util import channel2int, len2dlc
 
-BLOCK = 1024  # frames a block: 0.25 s of a plant's traffic, 0.25 ms on the loop's thread (4096: 0.6 ms)
+BLOCK = 512  # frames a block: 0.1 s of a plant's traffic, 0.35 ms on the loop's thread to hand over
 
 
 class BlockMF4Writer(MF4Writer):
@@ -26,48 +27,41 @@ class BlockMF4Writer(MF4Writer):
 
     def __init__(self, file, database=None, block: int = BLOCK, **kwargs):
         super().__init__(file, database=database, **kwargs)  # NotImplementedError without asammdf
-        self._records = np.zeros(block, dtype=self._std_buffer.dtype)
-        self._times = np.zeros(block)
-        self._data = np.zeros((block, 64), dtype=np.uint8)
-        self._n = 0
+        self._block = block
+        self._rows: list[tuple] = []  # per frame (time, channel, id, ide, dir, dlc, length, edl, brs, esi)
+        self._payloads: list[bytes] = []
 
     def on_message_received(self, msg) -> None:
         if msg.is_remote_frame or msg.is_error_frame:
             super().on_message_received(msg)
             return
-        n, r, p = self._n, self._records[self._n], "CAN_DataFrame."
         timestamp = msg.timestamp
         if timestamp is None:
             timestamp = self.last_timestamp
         else:
             self.last_timestamp = max(self.last_timestamp, timestamp)
-        self._times[n] = timestamp - self._start_time
-        channel = channel2int(msg.channel)
-        r[p + "BusChannel"] = 0 if channel is None else channel
-        r[p + "ID"], r[p + "IDE"], r[p + "Dir"] = msg.arbitration_id, msg.is_extended_id, not msg.is_rx
-        size = len(msg.data)
-        r[p + "DataLength"] = size
-        self._data[n, :size] = msg.data
-        if msg.is_fd:
-            r[p + "DLC"], r[p + "EDL"] = len2dlc(msg.dlc), 1
-            r[p + "BRS"], r[p + "ESI"] = msg.bitrate_switch, msg.error_state_indicator
-        else:
-            r[p + "DLC"] = msg.dlc
-        self._n = n + 1
-        if self._n == len(self._times):
+        data = bytes(msg.data)
+        fd = msg.is_fd
+        self._rows.append((timestamp - self._start_time, channel2int(msg.channel) or 0, msg.arbitration_id,
+                           msg.is_extended_id, not msg.is_rx, len2dlc(msg.dlc) if fd else msg.dlc, len(data), fd,
+                           fd and msg.bitrate_switch, fd and msg.error_state_indicator))
+        self._payloads.append(data)
+        if len(self._rows) >= self._block:
             self.flush_frames()
 
     def flush_frames(self) -> None:
         """Hand the gathered data frames to asammdf (one block) and start the next."""
-        n = self._n
-        if not n:
+        if not self._rows:
             return
-        records = self._records[:n].copy()
-        records["CAN_DataFrame.DataBytes"] = self._data[:n]
-        self._mdf.extend(0, [(self._times[:n].copy(), None), (records, None)])
-        self._records[:n] = 0
-        self._data[:n] = 0
-        self._n = 0
+        p = "CAN_DataFrame."
+        columns = np.array(self._rows, dtype=float).T  # every field fits a float exactly (ids: 29 bits)
+        records = np.zeros(len(self._rows), dtype=self._std_buffer.dtype)
+        for i, field in enumerate(("BusChannel", "ID", "IDE", "Dir", "DLC", "DataLength", "EDL", "BRS", "ESI"), 1):
+            records[p + field] = columns[i]
+        payload = b"".join(d.ljust(64, b"\0") for d in self._payloads)
+        records[p + "DataBytes"] = np.frombuffer(payload, dtype=np.uint8).reshape(-1, 64)
+        self._mdf.extend(0, [(columns[0].copy(), None), (records, None)])
+        self._rows, self._payloads = [], []
 
     def stop(self) -> None:
         self.flush_frames()
