@@ -91,7 +91,7 @@ def test_can_log_problems_are_refused_before_the_run(files, module, args):
 @pytest.mark.parametrize("module, args", [(PLANT, LOCKSTEP + on_bus()), (ECU, on_bus("--once"))])
 def test_an_mf4_log_without_asammdf_is_refused(files, module, args):
     line = refused(module, [*args, "--can-log", files / "bus.mf4", "--out", files / "o"], files)
-    assert f"--can-log {files / 'bus.mf4'}: MF4 logging needs asammdf (pip install asammdf)" in line
+    assert f"--can-log {files / 'bus.mf4'}: needs asammdf (pip install '.[mdf]')" in line
     assert not (files / "bus.mf4").exists() and not (files / "o").exists()
 
 
