@@ -37,9 +37,10 @@ bus: without bus options each case runs on a free port of the host-local virtual
 outputs in DIR (default results/<campaign file name>):
   junit.xml        one testcase per case; a failure names the metric, the limit, the measured value
   report.md        a table of every case and, per case, its checks and a figure
-  <case>/          the case's own files: summary.json, timeseries.csv (--timeseries), controller_stats.json,
-                   plant.log, controller.log, case.json (settings, commands, verdicts), figure.png,
-                   and reference-passive/ (and reference-LAW/) with the reference runs' files
+  <case>/          the case's own files: summary.json, timeseries.csv (or .parquet, .mf4: --timeseries),
+                   controller_stats.json, plant.log, controller.log, case.json (settings, commands,
+                   verdicts), figure.png, and reference-passive/ (and reference-LAW/) with the
+                   reference runs' files
 
 exit status: 0 every case passed, 1 a case failed or could not run, 2 the campaign file or an
 option is invalid (one line naming the key), 130 interrupted (Ctrl-C or SIGTERM: the processes
