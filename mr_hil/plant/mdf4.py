@@ -16,8 +16,8 @@ SYNC_TIME = 1  # MDF4's cn_sync_type of a time master channel
 COMPRESSION = 0  # asammdf's levels: 0 none (the data blocks as they are, fastest), 1 deflate, 2 transposed + deflate
 
 
-def write_mf4(path, columns: dict[str, np.ndarray], comment: str = "") -> None:
-    """`columns` (t_s first, then the others, as Stepper.columns gives them) to an MDF4 file."""
+def write_mf4(path, columns: dict[str, np.ndarray]) -> None:
+    """`columns` (t_s first, then the others, as RunResult.columns gives them) to an MDF4 file."""
     from asammdf import MDF, Signal  # lazy: asammdf costs 0.5 s to import; only runs that write MDF4 need it
 
     t = np.ascontiguousarray(columns["t_s"], dtype=float)
@@ -33,7 +33,7 @@ def write_mf4(path, columns: dict[str, np.ndarray], comment: str = "") -> None:
                               master_metadata=("t_s", SYNC_TIME)))
     mdf = MDF(version="4.10")
     try:
-        mdf.header.comment = f"plant-emulator {__version__}" + (f": {comment}" if comment else "")
+        mdf.header.comment = f"plant-emulator {__version__}; the run's settings: summary.json beside this file"
         mdf.append(signals, acq_name="plant-emulator", comment="time series of a plant run, one row per step",
                    common_timebase=True)
         mdf.groups[0].channels[0].comment = describe("t_s")[1]  # the master channel: the simulated time
