@@ -24,7 +24,7 @@ from skfuzzy import control as ctrl
 from bench.table import fmt
 from mr_hil.canbus.bus import free_port
 from mr_hil.canbus.codec import Packer, Parser
-from mr_hil.canbus.port import BusPort
+from mr_hil.canbus.port import BusPort, open_can_log
 from mr_hil.cli.progress import Progress
 from mr_hil.controller import law_kernel as lk
 from mr_hil.controller.config import load_calibration
@@ -387,8 +387,6 @@ def rerun_cost(quick: bool):
 def mdf4_cost(quick: bool, tmp: Path):
     """MDF4 files against what the bench writes otherwise: a run's time series against Parquet (the
     same run's columns), and a frame of an .mf4 CAN log against a frame of a .blf one."""
-    from mr_hil.canbus.port import open_can_log  # lazy: as the processes import it
-
     seconds = 10 if quick else 60
     run = simulate(load_parameters(), make_road("iso8608-C", seed=1), damper="mr", voltage_v=0.76, duration_s=seconds)
     shape = (len(run.t), len(run.columns()))  # the derived signals computed once, before the timings
@@ -411,12 +409,13 @@ def mdf4_cost(quick: bool, tmp: Path):
                 1e3 * t_mf4, "ms", 1e3 * t_pq, "ms (Parquet)", t_mf4 / t_pq, "<= 5x Parquet", t_mf4 <= 5 * t_pq,
                 f"{mb[0]:.1f} MB vs {mb[1]:.1f} MB"),
             Row("CAN log, one frame: .mf4 (blocks of 512 to asammdf) vs .blf", 1e6 * t_log, "us", 1e6 * t_blf,
-                "us (.blf)", t_log / t_blf, "<= 10x .blf", t_log <= 10 * t_blf,
+                "us (.blf)", t_log / t_blf, "<= 4x .blf", t_log <= 4 * t_blf,
                 f"python-can's own MF4 writer: {1e6 * t_stock:.0f} us a frame")]
 
 
 CASES = [("fuzzy", fuzzy), ("integrator", integrator), ("offline", offline_loop), ("startup", startup),
-         ("codec", codec), ("rerun", rerun_cost), ("controller-1khz", controller_1khz), ("lockstep", lockstep), ("mdf4", mdf4_cost)]
+         ("codec", codec), ("rerun", rerun_cost), ("controller-1khz", controller_1khz), ("lockstep", lockstep),
+         ("mdf4", mdf4_cost)]
 
 
 def main(argv=None) -> int:
