@@ -33,6 +33,7 @@ nav:
   - The viewer: guide/viewer.md
   - Security: guide/security.md
   - Faults and bad input: guide/faults.md
+  - "Interoperability: MDF4": guide/mdf4.md
   - Benchmarks: guide/benchmarks.md
   - Reference: guide/reference.md
   - Design: design.md

@@ -7,7 +7,6 @@ regression must not wander onto another test's bench) and --wait 1, so that a re
 in a second instead of waiting for a controller.
 """
 
-import importlib.util
 import subprocess
 import sys
 
@@ -29,11 +28,15 @@ def files(tmp_path):
     return tmp_path
 
 
-def refused(module: str, args: list, cwd, hint: bool = True) -> str:
+def refused(module: str, args: list, cwd, hint: bool = True, without: str | None = None) -> str:
     """The one line `module args` answers with: exit 2, nothing else on stderr, no traceback; with
-    `hint`, the line says where the options are explained (a usage error, not a bad settings file)."""
+    `hint`, the line says where the options are explained (a usage error, not a bad settings file);
+    `without`: a package the process is to see as not installed."""
     args = [free_port() if a == "PORT" else a for a in args]  # each run its own port
-    done = subprocess.run([sys.executable, "-m", module, *map(str, args)], capture_output=True, text=True,
+    start = ["-m", module] if without is None else [  # a None in sys.modules: find_spec and import say missing
+        "-c", f"import runpy, sys; sys.modules[{without!r}] = None; runpy.run_module({module!r}, run_name='__main__', "
+              "alter_sys=True)"]
+    done = subprocess.run([sys.executable, *start, *map(str, args)], capture_output=True, text=True,
                           timeout=120, cwd=cwd)
     lines = done.stderr.strip().splitlines()
     assert done.returncode == 2 and "Traceback" not in done.stderr, done.stdout + done.stderr
@@ -87,11 +90,10 @@ def test_can_log_problems_are_refused_before_the_run(files, module, args):
     assert not (files / "o").exists()
 
 
-@pytest.mark.skipif(importlib.util.find_spec("asammdf") is not None, reason="asammdf is installed: MF4 logs work")
 @pytest.mark.parametrize("module, args", [(PLANT, LOCKSTEP + on_bus()), (ECU, on_bus("--once"))])
 def test_an_mf4_log_without_asammdf_is_refused(files, module, args):
-    line = refused(module, [*args, "--can-log", files / "bus.mf4", "--out", files / "o"], files)
-    assert f"--can-log {files / 'bus.mf4'}: MF4 logging needs asammdf (pip install asammdf)" in line
+    line = refused(module, [*args, "--can-log", files / "bus.mf4", "--out", files / "o"], files, without="asammdf")
+    assert f"--can-log {files / 'bus.mf4'}: needs asammdf (pip install '.[mdf]')" in line
     assert not (files / "bus.mf4").exists() and not (files / "o").exists()
 
 
