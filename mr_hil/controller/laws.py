@@ -14,7 +14,8 @@ plain Python subclasses `Law` and implements `voltage(dt_s, m, ok)` with numpy; 
 the same interface, slower. Such a plug-in law is named on the command line as MODULE:CLASS or
 path/to/file.py:CLASS, or by the name an installed package registers in the entry-point group
 "mr_suspension_hil.laws"; it may declare its own calibration section (`section`, `defaults`),
-read from the calibration file like the built-in ones (examples/plugin_law.py).
+read from the calibration file like the built-in ones (examples/plugin_law.py). A controller FMU
+(FMI co-simulation) is a law too: fmu:PATH.fmu (mr_hil.controller.fmu_law, docs/guide/fmu-law.md).
 """
 
 from __future__ import annotations
@@ -29,6 +30,7 @@ import numpy as np
 from mr_hil.dbc import LAW_INPUTS
 from mr_hil.settings import closest
 
+from . import fmu_law
 from . import law_kernel as lk
 from .config import CALIBRATION_KEYS, Calibration, load_calibration
 from .fuzzy import surface_table
@@ -217,10 +219,49 @@ class Groundhook(CompiledLaw):
     gains_section = "groundhook"
 
 
+class FmuLaw(Law):
+    """A controller FMU (mr_hil.controller.fmu_law): one instance per scenario, one doStep per tick with the
+    law's time t (0 at reset, + dt_s per update); its parameters from its calibration section. A corner
+    whose inputs are not finite is stepped with 0.0 there (the FMU runs all four corners; that corner
+    gets the fail-safe voltage)."""
+
+    fmu: fmu_law.FmuDescription  # set on the class law_class makes for one FMU file
+
+    def __init__(self, cal: Calibration, batch: int = 1):
+        try:
+            values = fmu_law.parameter_values(self.fmu, cal.section(self.section), cal.source)
+            self.runner = fmu_law.FmuRunner(self.fmu, batch, values)
+        except fmu_law.FmuError as exc:
+            raise LawError(f"law '{PREFIX_FMU}{self.fmu.path}': {exc}") from None
+        super().__init__(cal, batch)
+
+    def reset(self) -> None:
+        self.runner.start()
+
+    def voltage(self, dt_s: float, m: dict, ok: np.ndarray) -> np.ndarray:
+        return self.runner.step(dt_s, np.concatenate([m[key] for key in self.uses], axis=1))
+
+    def describe(self) -> dict:
+        return {**super().describe(), "fmu": self.fmu.summary()}
+
+
+PREFIX_FMU = fmu_law.PREFIX
+
+
+def _fmu_law_class(spec: str) -> type[Law]:
+    try:
+        desc = fmu_law.describe(spec.removeprefix(PREFIX_FMU))
+    except fmu_law.FmuError as exc:
+        raise LawError(f"law {spec!r}: {exc}") from None
+    return type(f"Fmu_{desc.model_identifier}", (FmuLaw,), {
+        "name": f"{PREFIX_FMU}{desc.model_name}", "uses": desc.uses, "section": desc.section,
+        "defaults": desc.defaults, "fmu": desc, "source": desc.path})
+
+
 LAWS = {cls.name: cls for cls in (PassiveMR, PID, Fuzzy, Skyhook, SkyhookOnOff, Groundhook, SHADD)}
 ENTRY_POINTS = "mr_suspension_hil.laws"  # installed packages register plug-in laws here by name
-LAW_FORMS = "a built-in name, MODULE:CLASS, path/to/file.py:CLASS, or a name registered in the " \
-            f"'{ENTRY_POINTS}' entry-point group"
+LAW_FORMS = "a built-in name, MODULE:CLASS, path/to/file.py:CLASS, fmu:PATH.fmu (a controller FMU), or a " \
+            f"name registered in the '{ENTRY_POINTS}' entry-point group"
 
 
 class LawError(ValueError):
@@ -252,6 +293,8 @@ def law_class(spec: str) -> type[Law]:
     """The Law subclass a --law value names (see LAW_FORMS); LawError with what is allowed."""
     if spec in LAWS:
         return LAWS[spec]
+    if spec.startswith(PREFIX_FMU):
+        return _fmu_law_class(spec)
     registered = _registered() if ":" not in spec else {}
     if spec in registered:
         try:

@@ -55,12 +55,12 @@ def run_controller(run: ControllerRun) -> int:
     load = process.check_bus_load(controller_rate_hz=rate)
     try:
         cal = load_calibration(run.calibration, overrides=run.overrides, extra=calibration_sections(run.law))
+        law = make_law(run.law, cal)  # before the bench opens: an FMU law's parameters are checked here
     except (CalibrationError, LawError, ValueError) as exc:
         raise SetupError(str(exc)) from None
     with process:
         port = process.open()
         jit.warm(warm, "controller")
-        law = make_law(run.law, cal)
         run.out_dir.mkdir(parents=True, exist_ok=True)
         say = say_unless(run.quiet)
         ecu = ECU(process.contract, law, cal, rate, port=port)
