@@ -3,7 +3,7 @@
     [campaign]
     name = "ride comfort"          # required
     mode = "lockstep"              # lockstep (default) | realtime | offline: the cases' mode
-    law = "pid"                    # the cases' ECU: a built-in name, MODULE:CLASS, FILE.py:CLASS, or
+    law = "pid"                    # the cases' ECU: a built-in name, MODULE:CLASS, FILE.py:CLASS, fmu:FILE.fmu, or
                                    # "external" (an ECU already on the bus; hil-test starts only the plant)
     rate_hz = 500                  # optional: the ECU's rate (and the lockstep tick)
 
@@ -117,7 +117,9 @@ class Campaign:
 
 
 def law_label(spec: str) -> str:
-    """A short name for a law spec: "pid", "plugin_law.py:HybridOnOff"."""
+    """A short name for a law spec: "pid", "plugin_law.py:HybridOnOff", "fmu:PidFmu.fmu"."""
+    if spec.startswith("fmu:"):  # mr_hil.controller.fmu_law.PREFIX
+        return f"fmu:{Path(spec.removeprefix('fmu:')).name}"
     source, sep, name = spec.rpartition(":")
     return f"{Path(source).name}:{name}" if sep and source.endswith(".py") else spec
 
@@ -149,11 +151,9 @@ EXPECT = Table({"metric": Key(TEXT), "min": Key(FINITE, None), "max": Key(FINITE
 def _law(spec: str, where: str, base: Path) -> str:
     """The law spec with a FILE.py path made absolute (relative to the campaign file), loaded once
     to check it (LawError names what is wrong)."""
-    from mr_hil.controller.laws import LawError, law_class  # lazy: the laws load numba (about 1 s)
+    from mr_hil.controller.laws import LawError, law_class, relative_to  # lazy: the laws load numba (about 1 s)
 
-    source, sep, name = spec.rpartition(":")
-    if sep and source.endswith(".py") and not Path(source).is_absolute():
-        spec = f"{(base / source).resolve()}:{name}"
+    spec = relative_to(spec, base)
     try:
         law_class(spec)
     except LawError as exc:

@@ -20,7 +20,9 @@ EPILOG = f"""\
 laws: {", ".join(LAW_NAMES)} (gains from the calibration file; see plant-emulator --help),
 or a plug-in law of your own: --law my_laws.py:MyLaw (a subclass of mr_hil.controller.laws.Law, with its
 own [section] in the calibration file; a law that raises or returns NaN gets the fail-safe
-voltage for that tick, counted, and the ECU goes on).
+voltage for that tick, counted, and the ECU goes on), or a controller FMU: --law fmu:PATH.fmu
+(FMI 2.0/3.0 co-simulation, run by FMPy: one doStep per tick, its time in the ECU's update time;
+its variables and calibration section: docs/guide/fmu-law.md).
 
 The controller runs like an ECU until Ctrl-C or SIGTERM; with --once it exits when the plant
 announces the end of its run, when a plant it saw goes silent for 10 s, or when no plant appears
@@ -72,7 +74,8 @@ def add_law_arguments(ap: argparse.ArgumentParser) -> None:
     """The law, its rate and its calibration."""
     ap.add_argument("--law", default="fuzzy", metavar="LAW",
                     help="control law (default fuzzy): a built-in name, MODULE:CLASS or path/to/file.py:CLASS (a "
-                         "plug-in law, examples/plugin_law.py), or a name an installed package registers in the "
+                         "plug-in law, examples/plugin_law.py), fmu:PATH.fmu (a controller FMU, docs/guide/fmu-law.md), "
+                         "or a name an installed package registers in the "
                          "'mr_suspension_hil.laws' entry-point group")
     ap.add_argument("--rate", type=options.positive_float, default=None, metavar="HZ",
                     help=f"loop rate in Hz, at most {MAX_RATE_HZ:g} (default: the contract's command cycle, 500 Hz; "

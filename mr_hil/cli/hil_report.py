@@ -21,7 +21,7 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--calibration", metavar="FILE", default=None, help="ECU calibration (default: shipped)")
     ap.add_argument("--law", metavar="SPEC", action="append", default=[],
                     help="also compare this law (repeatable): a plug-in, MODULE:CLASS or path/to/file.py:CLASS, "
-                         "or a registered name")
+                         "fmu:PATH.fmu (a controller FMU), or a registered name")
     ap.add_argument("--no-frequency", action="store_true", help="skip the sine-dwell frequency response")
     ap.add_argument("--quiet", action="store_true", help="no progress display")
     return ap

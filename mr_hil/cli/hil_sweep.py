@@ -30,8 +30,9 @@ the sweep file (TOML; every list is one axis of the grid):
   "pid.p_v_per_m" = [50.0, 75.0, 100.0]
   "damper_model.sigma_b_n_s_per_m_v" = [1000.0, 1250.0, 1500.0]   # the ECU's damper model off by 20 %
 
-A plug-in law is named as on plant-emulator: MODULE:CLASS, path/to/file.py:CLASS (relative to the
-sweep file) or an entry-point name; its own calibration keys can be swept ("hybrid.alpha").
+A plug-in law is named as on plant-emulator: MODULE:CLASS, path/to/file.py:CLASS or fmu:PATH.fmu
+(relative to the sweep file) or an entry-point name; its own calibration keys can be swept
+("hybrid.alpha", an FMU's "fmu_<modelIdentifier>.<parameter>").
 The passive car (law "passive") is always run once per road, seed, speed and car: summary.md
 and the figures compare every law with it. A road that is not random runs once, whatever the
 seeds. Each row equals the single run `plant-emulator --road R --law L --seed S --speed V

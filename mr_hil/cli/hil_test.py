@@ -26,8 +26,8 @@ worst of the plant's and the ECU's own verdicts (law faults, fail-safe ticks, re
 steps, overruns: summary.json and controller_stats.json "verdict") against the case's `verdict`:
 "clean" (the default) or "degraded" (what a fault case tolerates); an invalid run always fails.
 
-laws: a built-in name (pid, fuzzy, skyhook, ...), MODULE:CLASS, FILE.py:CLASS (relative to the
-campaign file), or "external": an ECU of your own already on the bus; hil-test then starts only
+laws: a built-in name (pid, fuzzy, skyhook, ...), MODULE:CLASS, FILE.py:CLASS or fmu:FILE.fmu (a
+controller FMU; both relative to the campaign file), or "external": an ECU of your own already on the bus; hil-test then starts only
 the plant, on the bus options given here (e.g. --port N, the port your ECU listens on).
 
 bus: without bus options each case runs on a free port of the host-local virtual bus; with them

@@ -92,9 +92,9 @@ class FmuDescription:
         return {name: float(default) for name, (_, _, default) in self.parameters.items()}
 
     def summary(self) -> dict:
+        inputs = [n for key in self.uses for n in INPUT_NAMES[key]] + [TIME_INPUT] * (self.time_ref is not None)
         return {"path": self.path, "fmi_version": self.fmi_version, "model_name": self.model_name,
-                "guid": self.guid, "generation_tool": self.generation_tool,
-                "inputs": [n for key in self.uses for n in INPUT_NAMES[key]] + [TIME_INPUT] * (self.time_ref is not None),
+                "guid": self.guid, "generation_tool": self.generation_tool, "inputs": inputs,
                 "outputs": list(OUTPUT_NAMES), "section": self.section}
 
 
@@ -128,7 +128,8 @@ def _describe(path: str, mtime_ns: int, size: int) -> FmuDescription:
         v = variables.get(name)
         if v is None or v.causality != "output" or v.type not in REAL:
             others = [n for n, w in variables.items() if w.causality == "output" and n not in OUTPUT_NAMES]
-            problems.append(f"no Real output {name!r} ({did_you_mean(name, others) if others else 'it has no outputs'})")
+            hint = did_you_mean(name, others) if others else "it has no other outputs"
+            problems.append(f"no Real output {name!r} ({hint})")
         else:
             outputs.append(v.valueReference)
     if problems:
@@ -184,23 +185,26 @@ def _extract(path: str, guid: str) -> str:
     return extract(path, where)
 
 
-def parameter_values(desc: FmuDescription, settings: dict, where: str) -> dict:
-    """The calibration section's values as the FMU's types (an Integer must be whole, a Boolean 0 or 1)."""
-    out = {}
+def parameter_values(desc: FmuDescription, settings: dict, where: str, batch: int = 1) -> list[dict]:
+    """Per scenario, the calibration section's values as the FMU's types (an Integer must be whole, a
+    Boolean 0 or 1). A value may be one per scenario ((B, 1), a sweep's batch) or one for all."""
+    out = [{} for _ in range(batch)]
     for name, value in settings.items():
         kind = desc.parameters[name][0]
         cast = PARAMETER_TYPES[kind]
-        if cast is not float and (value != int(value) or (cast is bool and value not in (0, 1))):
-            allowed = "0 or 1" if cast is bool else "a whole number"
-            raise FmuError(f"{where}: [{desc.section}] {name} = {value!r}: the FMU's {kind} parameter takes {allowed}")
-        out[name] = cast(value)
+        for b, x in enumerate(np.broadcast_to(np.asarray(value, dtype=float).reshape(-1), (batch,))):
+            x = float(x)
+            if cast is not float and (x != int(x) or (cast is bool and x not in (0, 1))):
+                allowed = "0 or 1" if cast is bool else "a whole number"
+                raise FmuError(f"{where}: [{desc.section}] {name} = {x!r}: the FMU's {kind} parameter takes {allowed}")
+            out[b][name] = cast(x)
     return out
 
 
 class FmuRunner:
     """`batch` instances of one controller FMU; step() is one doStep of each (scenario b: row b)."""
 
-    def __init__(self, desc: FmuDescription, batch: int, parameters: dict):
+    def __init__(self, desc: FmuDescription, batch: int, parameters: list[dict]):
         self.desc, self.batch, self.parameters = desc, batch, parameters
         self.n_in = len(desc.input_refs)
         self.inputs = np.zeros((batch, self.n_in))
@@ -218,9 +222,9 @@ class FmuRunner:
             raise FmuError(f"cannot instantiate it ({exc})") from None
 
     def start(self) -> None:
-        """(Re)start every instance at t = 0 with the calibration's parameters."""
-        for instance in self.instances:
-            instance.start(self.parameters)
+        """(Re)start every instance at t = 0 with its scenario's parameters."""
+        for instance, parameters in zip(self.instances, self.parameters):
+            instance.start(parameters)
         self.t = 0.0
 
     def step(self, h: float, inputs: np.ndarray) -> np.ndarray:

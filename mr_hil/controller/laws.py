@@ -53,6 +53,7 @@ class Law:
     kernel_id: int | None = None  # built-in laws: their id in mr_hil.controller.law_kernel
     section: str | None = None  # a plug-in law's calibration section
     defaults: dict[str, float] = {}  # its keys and their defaults
+    source_file: str | None = None  # a file that defines the law besides its module (an FMU), hashed by hil-sweep
 
     @property
     def settings(self) -> dict[str, float]:
@@ -229,7 +230,7 @@ class FmuLaw(Law):
 
     def __init__(self, cal: Calibration, batch: int = 1):
         try:
-            values = fmu_law.parameter_values(self.fmu, cal.section(self.section), cal.source)
+            values = fmu_law.parameter_values(self.fmu, cal.section(self.section), cal.source, batch)
             self.runner = fmu_law.FmuRunner(self.fmu, batch, values)
         except fmu_law.FmuError as exc:
             raise LawError(f"law '{PREFIX_FMU}{self.fmu.path}': {exc}") from None
@@ -255,7 +256,7 @@ def _fmu_law_class(spec: str) -> type[Law]:
         raise LawError(f"law {spec!r}: {exc}") from None
     return type(f"Fmu_{desc.model_identifier}", (FmuLaw,), {
         "name": f"{PREFIX_FMU}{desc.model_name}", "uses": desc.uses, "section": desc.section,
-        "defaults": desc.defaults, "fmu": desc, "source": desc.path})
+        "defaults": desc.defaults, "fmu": desc, "source_file": desc.path})
 
 
 LAWS = {cls.name: cls for cls in (PassiveMR, PID, Fuzzy, Skyhook, SkyhookOnOff, Groundhook, SHADD)}
@@ -323,6 +324,18 @@ def law_class(spec: str) -> type[Law]:
     if not (isinstance(cls, type) and issubclass(cls, Law)):
         raise LawError(f"law {where}: {cls!r} is not a subclass of mr_hil.controller.laws.Law")
     return cls
+
+
+def relative_to(spec: str, base: Path) -> str:
+    """A --law value with its file (path/to/file.py:CLASS, fmu:PATH.fmu) made absolute, relative to `base`
+    (the folder of the campaign or sweep file that names it)."""
+    if spec.startswith(PREFIX_FMU):
+        path = spec.removeprefix(PREFIX_FMU)
+        return spec if Path(path).is_absolute() else f"{PREFIX_FMU}{(base / path).resolve()}"
+    source, sep, name = spec.rpartition(":")
+    if sep and source.endswith(".py") and not Path(source).is_absolute():
+        return f"{(base / source).resolve()}:{name}"
+    return spec
 
 
 def calibration_sections(spec: str) -> dict:

@@ -145,15 +145,13 @@ def resolve_law(where: str, name, base: Path) -> str:
     """The law spec a sweep runs for a listed name: "passive", a built-in law, or a plug-in law as
     mr_hil.controller.laws finds it (MODULE:CLASS, path/to/file.py:CLASS relative to the sweep file, or
     an entry-point name)."""
-    from mr_hil.controller.laws import LAW_FORMS, LAWS, LawError, law_class  # lazy: numba, about 1 s
+    from mr_hil.controller.laws import LAW_FORMS, LAWS, LawError, law_class, relative_to  # lazy: numba, about 1 s
 
     if not isinstance(name, str) or not name:
         raise SweepError(f"{where}: {name!r} is not a law name")
     if name == PASSIVE:
         return name
-    source, sep, cls = name.rpartition(":")
-    spec = f"{(base / source).resolve()}:{cls}" if sep and source.endswith(".py") and not Path(source).is_absolute() \
-        else name
+    spec = relative_to(name, base)
     try:
         law_class(spec)
     except LawError as exc:
@@ -167,13 +165,13 @@ def resolve_law(where: str, name, base: Path) -> str:
 
 
 def law_digest(spec: str) -> str | None:
-    """Hash of a plug-in law's source file (None for the built-in laws, covered by code_version)."""
+    """Hash of a plug-in law's source file, or of its FMU (None for the built-in laws, covered by code_version)."""
     from mr_hil.controller.laws import LAWS, law_class  # lazy: the laws load numba
 
     if spec == PASSIVE or spec in LAWS:
         return None
-    module = sys.modules.get(law_class(spec).__module__)
-    path = getattr(module, "__file__", None)
+    cls = law_class(spec)
+    path = cls.source_file or getattr(sys.modules.get(cls.__module__), "__file__", None)
     return hashlib.sha256(Path(path).read_bytes()).hexdigest() if path else None
 
 

@@ -3,6 +3,7 @@ pythonfmu here and run through FMPy, gives the built-in pid's commands offline a
 that do not fit the convention are refused with one line; its compute time and overruns are the
 ECU's like any law's."""
 
+import json
 import re
 import subprocess
 import sys
@@ -120,7 +121,8 @@ def test_offline_on_bump1_it_gives_the_builtin_pids_commands(params, pid_fmu, ga
     np.testing.assert_allclose(ours.voltage_v, builtin.voltage_v, rtol=0, atol=1e-9)
     np.testing.assert_allclose(ours.states, builtin.states, rtol=0, atol=1e-9)
     saturated = np.isclose(builtin.voltage_v, cal.voltage_max_v).mean()
-    print(f"{gains}: max |dv| {np.abs(ours.voltage_v - builtin.voltage_v).max():.1e} V, saturated {100 * saturated:.1f} %")
+    dv = np.abs(ours.voltage_v - builtin.voltage_v).max()
+    print(f"{gains}: max |dv| {dv:.1e} V, saturated {100 * saturated:.1f} %")
     assert saturated > (0.05 if "p" in gains else 0)  # the anti-windup's branch is taken
     assert law.describe()["fmu"]["model_name"] == "PidFmu" and law.failed_ticks.tolist() == [0]
 
@@ -225,6 +227,72 @@ def test_the_controller_refuses_a_bad_fmu_before_it_starts(tmp_path, pid_fmu):
     cal.write_text(SHIPPED.read_text() + "\n[fmu_PidFmu]\none_sided = 2.5\n")
     for args, line in (((f"fmu:{bad}",), "bad.fmu': not a valid FMU"),
                        ((f"fmu:{pid_fmu}", "--calibration", cal), "one_sided = 2.5: the FMU's Integer parameter")):
-        done = subprocess.run([sys.executable, "-m", "mr_hil.cli.controller", "--bus", "virtual", "--law", *map(str, args),
-                               "--once", "--wait", "5", "--out", tmp_path], capture_output=True, text=True, timeout=300)
+        done = subprocess.run([sys.executable, "-m", "mr_hil.cli.controller", "--bus", "virtual", "--law",
+                               *map(str, args), "--once", "--wait", "5", "--out", tmp_path],
+                              capture_output=True, text=True, timeout=300)
         assert done.returncode == 2 and line in done.stderr.strip().splitlines()[-1], done.stdout + done.stderr
+
+
+def test_an_fmi3_fmu_of_the_same_pid_gives_the_same_commands(params, tmp_path):
+    """The example as FMI 3.0 co-simulation (pythonfmu3: Float64, Int32, and the independent variable time)."""
+    script = EXAMPLE.read_text().replace(
+        "from pythonfmu import Fmi2Causality, Fmi2Slave, Fmi2Variability, Integer, Real",
+        "from pythonfmu3 import Fmi3Causality, Fmi3Slave, Fmi3Variability, Float64 as Real, Int32 as Integer")
+    script = script.replace("Fmi2", "Fmi3").replace("class PidFmu(", "class PidFmu3(").replace(
+        "        super().__init__(**kwargs)\n", "        super().__init__(**kwargs)\n        self.time = 0.0\n"
+        "        self.register_variable(Real('time', causality=Fmi3Causality.independent,"
+        " variability=Fmi3Variability.continuous))\n", 1)
+    (tmp_path / "pid_fmu3.py").write_text(script)
+    done = subprocess.run([sys.executable, "-m", "pythonfmu3", "build", "-f", tmp_path / "pid_fmu3.py", "-d", tmp_path],
+                          capture_output=True, text=True, timeout=120)
+    assert done.returncode == 0, done.stdout + done.stderr
+    spec = f"fmu:{tmp_path / 'PidFmu3.fmu'}"
+    assert law_class(spec).fmu.fmi_version == "3.0" and law_class(spec).section == "fmu_PidFmu3"
+    cal = load_calibration(overrides={"pid.i_v_per_m_s": 40.0, "fmu_PidFmu3.i_v_per_m_s": 40.0},
+                           extra=calibration_sections(spec))
+    law = make_law(spec, cal)
+    ours, _ = run_law(params, make_road("bump1"), law, cal)
+    again, _ = run_law(params, make_road("bump1"), law, cal)  # fmi3Reset
+    builtin, _ = run_law(params, make_road("bump1"), "pid", cal)
+    np.testing.assert_allclose(ours.voltage_v, builtin.voltage_v, rtol=0, atol=1e-9)
+    np.testing.assert_array_equal(again.voltage_v, ours.voltage_v)
+
+
+def test_a_campaign_case_names_the_fmu_relative_to_its_file(tmp_path, pid_fmu):
+    from mr_hil.cli.hil_test import main
+
+    (tmp_path / "laws").mkdir()
+    (tmp_path / "laws" / "pid.fmu").write_bytes(pid_fmu.read_bytes())
+    path = tmp_path / "campaign.toml"
+    path.write_text('[campaign]\nname = "fmu"\nlaw = "fmu:laws/pid.fmu"\n\n'
+                    '[[case]]\nname = "fmu pid"\nroad = "bump1"\nduration_s = 1.0\n'
+                    'calibration = { "fmu_PidFmu.p_v_per_m" = 60.0, "pid.p_v_per_m" = 60.0 }\n\n'
+                    '[[case.expect]]\nmetric = "peak_heave_m"\nmin = 1.0\nmax = 1.0\nrelative_to = "pid"\n')
+    assert main([str(path), "--out", str(tmp_path / "out")]) == 0
+    stats = json.loads((tmp_path / "out" / "fmu-pid" / "controller_stats.json").read_text())
+    assert stats["law"]["settings"]["fmu_PidFmu"]["p_v_per_m"] == 60.0
+    assert stats["law"]["fmu"]["path"] == str((tmp_path / "laws" / "pid.fmu").resolve())
+
+
+def test_sweep_rows_run_the_fmu_in_a_worker_with_each_rows_parameter(tmp_path, pid_fmu):
+    """One batch of the FMU law, one instance per scenario, each with its row's value of the FMU's parameter:
+    each row equals the built-in pid's row with that gain."""
+    import pyarrow.parquet as pq  # lazy: only this test reads the sweep's table
+
+    from mr_hil.cli.hil_sweep import main
+
+    (tmp_path / "pid.fmu").write_bytes(pid_fmu.read_bytes())
+    path = tmp_path / "sweep.toml"
+    path.write_text('[sweep]\nname = "fmu"\nlaws = ["pid", "fmu:pid.fmu"]\nroads = ["bump1"]\nseeds = [1]\n'
+                    'speeds_kmh = [10]\nduration_s = 2.0\nrate_hz = 500\n\n[sweep.calibration]\n'
+                    '"pid.p_v_per_m" = [50.0, 100.0]\n"fmu_PidFmu.p_v_per_m" = [50.0, 100.0]\n')
+    assert main([str(path), "--out", str(tmp_path / "out"), "--workers", "1", "--no-figures", "--quiet"]) == 0
+    table = pq.read_table(tmp_path / "out" / "results.parquet").to_pylist()
+    pid = {r["calibration.pid.p_v_per_m"]: r for r in table if r["law"] == "pid"}
+    ours = [r for r in table if r["law"].startswith("fmu:")]
+    assert len(ours) == 4 and ours[0]["law"] == "fmu:pid.fmu"
+    same = ("road", "seed", "speed_kmh", "duration_s", "rate_hz", "law_failed_ticks")
+    for row in ours:
+        builtin = pid[row["calibration.fmu_PidFmu.p_v_per_m"]]
+        metrics = [k for k in builtin if k in same or k.startswith(("peak_", "rms_", "wk_", "settling", "corners."))]
+        assert len(metrics) > 20 and {k: row[k] for k in metrics} == {k: builtin[k] for k in metrics}
