@@ -74,8 +74,8 @@ def add_law_arguments(ap: argparse.ArgumentParser) -> None:
     """The law, its rate and its calibration."""
     ap.add_argument("--law", default="fuzzy", metavar="LAW",
                     help="control law (default fuzzy): a built-in name, MODULE:CLASS or path/to/file.py:CLASS (a "
-                         "plug-in law, examples/plugin_law.py), fmu:PATH.fmu (a controller FMU, docs/guide/fmu-law.md), "
-                         "or a name an installed package registers in the "
+                         "plug-in law, examples/plugin_law.py), fmu:PATH.fmu (a controller FMU, "
+                         "docs/guide/fmu-law.md), or a name an installed package registers in the "
                          "'mr_suspension_hil.laws' entry-point group")
     ap.add_argument("--rate", type=options.positive_float, default=None, metavar="HZ",
                     help=f"loop rate in Hz, at most {MAX_RATE_HZ:g} (default: the contract's command cycle, 500 Hz; "

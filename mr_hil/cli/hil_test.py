@@ -27,8 +27,9 @@ steps, overruns: summary.json and controller_stats.json "verdict") against the c
 "clean" (the default) or "degraded" (what a fault case tolerates); an invalid run always fails.
 
 laws: a built-in name (pid, fuzzy, skyhook, ...), MODULE:CLASS, FILE.py:CLASS or fmu:FILE.fmu (a
-controller FMU; both relative to the campaign file), or "external": an ECU of your own already on the bus; hil-test then starts only
-the plant, on the bus options given here (e.g. --port N, the port your ECU listens on).
+controller FMU; both relative to the campaign file), or "external": an ECU of your own already on
+the bus; hil-test then starts only the plant, on the bus options given here (e.g. --port N, the
+port your ECU listens on).
 
 bus: without bus options each case runs on a free port of the host-local virtual bus; with them
 (--bus, --channel, --port, --hop-limit) every case runs on that bus.

@@ -107,8 +107,8 @@ def add_run_arguments(ap: argparse.ArgumentParser) -> None:
                     help="offline: damper type (default passive; MR with --law and on a bus)")
     ap.add_argument("--law", metavar="LAW", default=None,
                     help="offline: run MR dampers under this control law in the same process: a built-in name "
-                         "(below), MODULE:CLASS or path/to/file.py:CLASS (a plug-in law), fmu:PATH.fmu (a controller FMU, "
-                         "docs/guide/fmu-law.md), or a registered name")
+                         "(below), MODULE:CLASS or path/to/file.py:CLASS (a plug-in law), fmu:PATH.fmu (a "
+                         "controller FMU, docs/guide/fmu-law.md), or a registered name")
     ap.add_argument("--rate", type=options.positive_float, metavar="HZ", default=None,
                     help=f"controller rate of --law (default {DEFAULT_RATE_HZ:g}), or the tick of --lockstep "
                          "(default: the "

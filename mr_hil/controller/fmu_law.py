@@ -172,12 +172,13 @@ def _start(v) -> float:
 
 
 def _unzipped(desc: FmuDescription) -> str:
-    """The FMU extracted once per process (removed at exit)."""
-    return _extract(desc.path, desc.guid)
+    """The FMU extracted once per process and version of its file (removed at exit)."""
+    stat = Path(desc.path).stat()
+    return _extract(desc.path, stat.st_mtime_ns, stat.st_size)
 
 
 @lru_cache(maxsize=32)
-def _extract(path: str, guid: str) -> str:
+def _extract(path: str, mtime_ns: int, size: int) -> str:
     from fmpy import extract  # lazy: FMPy costs 0.1 s; only for an FMU law
 
     where = tempfile.mkdtemp(prefix="mr_hil_fmu_")
@@ -229,10 +230,10 @@ class FmuRunner:
 
     def step(self, h: float, inputs: np.ndarray) -> np.ndarray:
         """One doStep(t, h) per instance with inputs (B, n_in) set first; the outputs (B, 4) after."""
+        t, self.t = self.t, self.t + h  # the next communication point is this one plus the step, failed or not
         self.inputs[:] = inputs
         for instance in self.instances:
-            instance.step(self.t, h)
-        self.t += h  # FMI: the next communication point is this one plus the step
+            instance.step(t, h)  # FMPy raises on a status worse than Warning: the law failed this tick
         return self.outputs.copy()
 
     def close(self) -> None:

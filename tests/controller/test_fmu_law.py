@@ -69,16 +69,18 @@ class {cls}(Fmi2Slave):
         end = time.perf_counter() + {spin_s!r}  # a deliberately slow law: it spins
         while time.perf_counter() < end:
             pass
-        return True
+        return not {fails_after_s!r} <= current_time < {fails_after_s!r} + 0.1  # False: fmi2Error
 '''
 ALL_INPUTS = [n for names in fmu_law.INPUT_NAMES.values() for n in names]
 
 
-def variant(tmp_path: Path, cls: str, inputs=ALL_INPUTS, outputs=fmu_law.OUTPUT_NAMES, spin_s=0.0) -> Path:
+def variant(tmp_path: Path, cls: str, inputs=ALL_INPUTS, outputs=fmu_law.OUTPUT_NAMES, spin_s=0.0,
+            fails_after_s=1e9) -> Path:
     """An FMU built from VARIANT (its own module name: pythonfmu imports the script by its name)."""
     (tmp_path / cls).mkdir()
     script = tmp_path / cls / f"{cls.lower()}.py"
-    script.write_text(VARIANT.format(cls=cls, inputs=list(inputs), outputs=list(outputs), spin_s=spin_s))
+    script.write_text(VARIANT.format(cls=cls, inputs=list(inputs), outputs=list(outputs), spin_s=spin_s,
+                                     fails_after_s=fails_after_s))
     return build(script, tmp_path / cls)
 
 
@@ -162,6 +164,20 @@ def test_an_fmu_too_slow_for_the_rate_is_reported_as_overruns(bench, tmp_path):
     assert fixed["timing"]["update"]["p50_us"] > 4000  # the doStep, measured in the ECU's tick
     assert fixed["overruns_while_running"] >= 0.9 * fixed["ticks_while_running"] > 0
     assert re.search(r"\d+ of \d+ fixed-rate ticks of the run overran", ctrl["verdict"]["line"])
+
+
+def test_a_step_the_fmu_fails_is_a_law_failure_fail_safe_counted_and_the_run_goes_on(tmp_path):
+    """doStep returns fmi2Error for 0.1 s of law time (50 ticks at 500 Hz): those ticks get the fail-safe voltage."""
+    failing = variant(tmp_path, "Failing", fails_after_s=1.0)
+    done = subprocess.run([sys.executable, "-m", "mr_hil.cli.plant_emulator", "--road", "bump1", "--law",
+                           f"fmu:{failing}", "--duration", "2", "--out", tmp_path / "o", "--timeseries", "csv",
+                           "--quiet"], capture_output=True, text=True, timeout=300)
+    assert done.returncode == 3, done.stdout + done.stderr
+    last = done.stdout.strip().splitlines()[-1]
+    assert last == "plant-emulator: run DEGRADED: the law failed on 50 ticks (fail-safe)"
+    v = np.genfromtxt(tmp_path / "o" / "timeseries.csv", delimiter=",", names=True)
+    held = v["v1"][(v["t_s"] >= 1.0) & (v["t_s"] < 1.1)]
+    assert np.allclose(held, load_calibration().failsafe_voltage_v) and np.allclose(v["v1"][v["t_s"] >= 1.1], 0.5)
 
 
 # -- refusals: one line naming what is wrong, before any run ---------------------------------------
