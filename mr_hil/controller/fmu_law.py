@@ -82,6 +82,7 @@ class FmuDescription:
     time_ref: int | None
     output_refs: tuple[int, ...]
     parameters: dict = field(default_factory=dict)  # name -> (type, value reference, default)
+    once_per_process: bool = False  # canBeInstantiatedOnlyOncePerProcess: no batch of it
 
     @property
     def section(self) -> str:
@@ -139,7 +140,7 @@ def _describe(path: str, mtime_ns: int, size: int) -> FmuDescription:
                   if v.causality == "parameter" and v.variability in ("fixed", "tunable") and v.type in PARAMETER_TYPES}
     return FmuDescription(path, md.fmiVersion, md.modelName, md.coSimulation.modelIdentifier, md.guid,
                           md.generationTool or "", uses, refs, None if time is None else time.valueReference,
-                          tuple(outputs), parameters)
+                          tuple(outputs), parameters, bool(md.coSimulation.canBeInstantiatedOnlyOncePerProcess))
 
 
 def _check_inputs(variables: dict) -> tuple[tuple, tuple, list[str]]:
@@ -206,6 +207,9 @@ class FmuRunner:
     """`batch` instances of one controller FMU; step() is one doStep of each (scenario b: row b)."""
 
     def __init__(self, desc: FmuDescription, batch: int, parameters: list[dict]):
+        if batch > 1 and desc.once_per_process:
+            raise FmuError(f"it can be instantiated only once per process (canBeInstantiatedOnlyOncePerProcess); "
+                           f"a batch of {batch} scenarios needs {batch} (hil-sweep --chunk 1)")
         self.desc, self.batch, self.parameters = desc, batch, parameters
         self.n_in = len(desc.input_refs)
         self.inputs = np.zeros((batch, self.n_in))

@@ -3,6 +3,7 @@ pythonfmu here and run through FMPy, gives the built-in pid's commands offline a
 that do not fit the convention are refused with one line; its compute time and overruns are the
 ECU's like any law's."""
 
+import hashlib
 import json
 import re
 import subprocess
@@ -21,6 +22,7 @@ from mr_hil.dbc import CORNERS, LAW_INPUTS
 from mr_hil.dbc.contract import Contract
 from mr_hil.offline.closed_loop import run_law
 from mr_hil.plant.roads import make_road
+from mr_hil.sweep.file import law_digest
 
 ROOT = Path(__file__).resolve().parents[2]
 EXAMPLE = ROOT / "examples" / "pid_fmu.py"
@@ -99,6 +101,23 @@ def test_the_fmu_is_described_from_its_model_description(pid_fmu):
     assert cls.defaults == {"p_v_per_m": cal.pid_p, "i_v_per_m_s": cal.pid_i, "d_v_s_per_m": cal.pid_d,
                             "voltage_max_v": cal.voltage_max_v, "one_sided": 0.0}  # the shipped calibration's
     assert calibration_sections(f"fmu:{pid_fmu}") == {"fmu_PidFmu": cls.defaults}
+    assert law_digest(f"fmu:{pid_fmu}") == hashlib.sha256(pid_fmu.read_bytes()).hexdigest()  # a sweep row's id
+
+
+def test_an_fmu_that_can_be_instantiated_once_per_process_runs_alone_not_in_a_batch(params, tmp_path, pid_fmu):
+    once = tmp_path / "once.fmu"
+    with zipfile.ZipFile(pid_fmu) as src, zipfile.ZipFile(once, "w") as dst:
+        for item in src.infolist():
+            data = src.read(item)
+            if item.filename == "modelDescription.xml":
+                data = data.replace(b'canBeInstantiatedOnlyOncePerProcess="false"',
+                                    b'canBeInstantiatedOnlyOncePerProcess="true"')
+            dst.writestr(item, data)
+    spec = f"fmu:{once}"
+    cal = load_calibration(extra=calibration_sections(spec))
+    make_law(spec, cal)
+    with pytest.raises(LawError, match="only once per process .* a batch of 2 scenarios needs 2 "):
+        make_law(spec, cal, batch=2)
 
 
 def pid_calibration(spec: str, **pid) -> tuple:
