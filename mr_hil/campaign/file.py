@@ -149,7 +149,7 @@ EXPECT = Table({"metric": Key(TEXT), "min": Key(FINITE, None), "max": Key(FINITE
 
 
 def _law(spec: str, where: str, base: Path) -> str:
-    """The law spec with a FILE.py path made absolute (relative to the campaign file), loaded once
+    """The law spec with a FILE.py or fmu:FILE.fmu path made absolute (relative to the campaign file), loaded once
     to check it (LawError names what is wrong)."""
     from mr_hil.controller.laws import LawError, law_class, relative_to  # lazy: the laws load numba (about 1 s)
 

@@ -220,6 +220,9 @@ class Groundhook(CompiledLaw):
     gains_section = "groundhook"
 
 
+PREFIX_FMU = fmu_law.PREFIX  # --law fmu:PATH.fmu
+
+
 class FmuLaw(Law):
     """A controller FMU (mr_hil.controller.fmu_law): one instance per scenario, one doStep per tick with the
     law's time t (0 at reset, + dt_s per update); its parameters from its calibration section. A corner
@@ -244,9 +247,6 @@ class FmuLaw(Law):
 
     def describe(self) -> dict:
         return {**super().describe(), "fmu": self.fmu.summary()}
-
-
-PREFIX_FMU = fmu_law.PREFIX
 
 
 def _fmu_law_class(spec: str) -> type[Law]:

@@ -143,8 +143,8 @@ def _as_float(value):
 
 def resolve_law(where: str, name, base: Path) -> str:
     """The law spec a sweep runs for a listed name: "passive", a built-in law, or a plug-in law as
-    mr_hil.controller.laws finds it (MODULE:CLASS, path/to/file.py:CLASS relative to the sweep file, or
-    an entry-point name)."""
+    mr_hil.controller.laws finds it (MODULE:CLASS, path/to/file.py:CLASS or fmu:PATH.fmu relative to the
+    sweep file, or an entry-point name)."""
     from mr_hil.controller.laws import LAW_FORMS, LAWS, LawError, law_class, relative_to  # lazy: numba, about 1 s
 
     if not isinstance(name, str) or not name:
