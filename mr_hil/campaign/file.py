@@ -27,6 +27,10 @@
     relative_to = "passive"        # optional: metric / the same case with passive dampers, or with a
                                    # law ("pid", a plug-in): metric / the same case under that law
 
+    [[case.expect]]
+    health = "controller.failsafe_ticks.FL"   # or a health figure of a process's file (campaign/health.py)
+    max = 50
+
 A case passes when its runs' verdicts (the plant's summary.json and the ECU's controller_stats.json
 "verdict": law faults, fail-safe ticks, rejected frames, late steps, overruns) are no worse than
 its `verdict` and every expectation holds. hil-test --mode M runs every case in M instead of its own
@@ -45,6 +49,7 @@ import re
 from dataclasses import dataclass, replace
 from pathlib import Path
 
+from mr_hil.campaign import health
 from mr_hil.controller.config import CalibrationError, load_calibration
 from mr_hil.plant.faults import parse_faults
 from mr_hil.settings import Invalid, closest, read_toml
@@ -64,10 +69,11 @@ class CampaignError(ValueError):
 
 @dataclass(frozen=True)
 class Expectation:
-    metric: str  # dotted path in summary.json's "metrics"
+    metric: str  # dotted path in summary.json's "metrics", or a health figure (mr_hil.campaign.health)
     min: float | None
     max: float | None
     relative_to: str | None  # None, PASSIVE, or a law spec (paths resolved)
+    health: bool = False  # `metric` names a health figure of a process's file, not a metric
 
     @property
     def quantity(self) -> str:
@@ -144,8 +150,24 @@ CASE = Table({
     "calibration": Key(DottedTable('a table of dotted keys, e.g. { "pid.p_v_per_m" = 50.0 }'), {}),
     "expect": Key(None, []),
 })
-EXPECT = Table({"metric": Key(TEXT), "min": Key(FINITE, None), "max": Key(FINITE, None),
-                "relative_to": Key(TEXT, None)})
+EXPECT = Table({"metric": Key(TEXT, None), "health": Key(TEXT, None), "min": Key(FINITE, None),
+                "max": Key(FINITE, None), "relative_to": Key(TEXT, None)})
+
+
+def _health_expectation(e: dict, here: str) -> Expectation:
+    figure, figures = e["health"], health.paths()
+    if figure not in figures:
+        near = closest(figure, tuple(figures))
+        hint = f"did you mean {near!r}?" if near else "e.g. 'controller.failsafe_ticks.FL' or 'plant.loop.late_steps' " \
+                                                      "(docs/guide/campaigns.md lists them)"
+        raise CampaignError(f"{here}: health = {figure!r}: unknown health figure; {hint}")
+    if e["relative_to"] is not None:
+        raise CampaignError(f"{here}: relative_to applies to a metric, not to a health figure ({figure!r})")
+    if e["min"] is None and e["max"] is None:
+        raise CampaignError(f"{here}: health {figure!r} needs min or max (or both)")
+    if e["min"] is not None and e["max"] is not None and e["min"] > e["max"]:
+        raise CampaignError(f"{here}: min = {e['min']:g} is above max = {e['max']:g}")
+    return Expectation(figure, e["min"], e["max"], None, health=True)
 
 
 def _law(spec: str, where: str, base: Path) -> str:
@@ -186,6 +208,11 @@ def _expectations(raw, where: str, base: Path, metrics: tuple[str, ...]) -> tupl
 def _expectation(table: dict, here: str, base: Path, metrics: tuple[str, ...]) -> Expectation:
     e = EXPECT.read(table, here, CampaignError)
     metric, low, high, ref = e["metric"], e["min"], e["max"], e["relative_to"]
+    if (metric is None) == (e["health"] is None):
+        raise CampaignError(f"{here}: metric or health, not both (a metric of summary.json, or a health figure)"
+                            if metric else f"{here}: an expectation needs metric or health (with min and/or max)")
+    if e["health"] is not None:
+        return _health_expectation(e, here)
     if metric not in metrics:
         near = closest(metric, metrics)
         hint = f"did you mean {near!r}?" if near else "a dotted path in summary.json's metrics, e.g. " \

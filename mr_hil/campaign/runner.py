@@ -35,6 +35,7 @@ from mr_hil.canbus.bus import BusError, BusOptions, bus_config, describe, free_p
 from mr_hil.controller.config import SCHEMA
 from mr_hil.settings import flatten
 
+from . import health as figures
 from .file import EXTERNAL, MODES, PASSIVE, VERDICTS, Campaign, CampaignError, Case, Expectation, folder_name, law_label
 from .processes import Children, log_tail
 from .report import WORDS, plot_case, status_counts, write_junit, write_report
@@ -74,7 +75,8 @@ class Check:
 
     def to_json(self) -> dict:
         e = self.expectation
-        return {"metric": e.metric, "relative_to": e.relative_to, "min": e.min, "max": e.max,
+        return {"metric": e.metric, "health": getattr(e, "health", False), "relative_to": e.relative_to,
+                "min": e.min, "max": e.max,
                 "measured": self.quantity, "value": self.value, "reference": self.reference,
                 "passed": self.passed, "text": self.text}
 
@@ -91,6 +93,7 @@ class CaseResult:
     exit_status: dict = field(default_factory=dict)
     verdicts: dict = field(default_factory=dict)  # the processes' own verdict lines
     health: dict = field(default_factory=dict)  # the processes' verdict words: clean, degraded, invalid
+    files: dict = field(default_factory=dict)  # plant/controller -> its summary.json/controller_stats.json
     summary: dict | None = None  # the case's summary.json
     references: dict = field(default_factory=dict)  # relative_to -> (folder, summary)
     figure: Path | None = None
@@ -183,6 +186,17 @@ def judge(e: Expectation, metrics: dict, reference: dict | None) -> Check:
     return Check(e, quantity, value, ref, not (low or high), f"{e.quantity} = {shown}{ratio}, {verdict}")
 
 
+def judge_figure(e: Expectation, files: dict) -> Check:
+    """A health expectation's verdict on the figure in the processes' files."""
+    value, why = figures.value(e.metric, files)
+    if value is None:
+        return Check(e, None, None, None, False, f"{e.metric}: {why}; limit {e.limits}")
+    low, high = e.min is not None and value < e.min, e.max is not None and value > e.max
+    limit = e.min if low else e.max if high else None
+    verdict = f"{'below min' if low else 'above max'} {limit:g}" if low or high else f"within {e.limits}"
+    return Check(e, value, value, None, not (low or high), f"{e.metric} = {_format(value, limit)}, {verdict}")
+
+
 def verdict_word(verdict: dict | None) -> str:
     """A process's verdict (node.life.verdict) as one word; a run without one (offline) is clean."""
     if not verdict:
@@ -258,7 +272,8 @@ class CaseRunner:
             if ok:
                 self.read_verdicts(result)
                 result.checks = [judge_health(case.verdict, result.health, result.verdicts)]
-                result.checks += [judge(e, result.summary["metrics"],
+                result.checks += [judge_figure(e, result.files) if e.health else
+                                  judge(e, result.summary["metrics"],
                                         result.references[e.relative_to][1]["metrics"] if e.relative_to else None)
                                   for e in case.expect]
                 result.status = "passed" if all(k.passed for k in result.checks) else "failed"
@@ -336,11 +351,13 @@ class CaseRunner:
 
     def read_verdicts(self, result: CaseResult) -> None:
         """The processes' verdicts (lines and words) from the files they wrote."""
-        for name, file in VERDICT_FILES:
+        for (name, file), process in zip(VERDICT_FILES, figures.FILES):
             try:
-                verdict = json.loads((result.folder / file).read_text(encoding="utf-8")).get("verdict")
+                data = json.loads((result.folder / file).read_text(encoding="utf-8"))
             except (OSError, ValueError):
                 continue
+            result.files[process] = data
+            verdict = data.get("verdict")
             result.health[name] = verdict_word(verdict)
             if verdict and verdict.get("line"):
                 result.verdicts[name] = verdict["line"]

@@ -23,12 +23,13 @@ from pathlib import Path
 
 import cantools
 
+from mr_hil.canbus import REJECT_REASONS
+
 CRC_SIGNAL = "Crc"
 COUNTER_SIGNAL = "AliveCounter"
 FRESHNESS_SIGNAL, MAC_SIGNAL = "SecOcFreshness", "SecOcMac"  # see mr_hil/canbus/secoc.py
 SYNC_MESSAGE = "SecOcSync"
 INTERLEAVE_WINDOW, INTERLEAVE_LIMIT = 32, 16  # a second sender of a message: see Parser.interleaved
-REJECT_REASONS = ("unknown_id", "length", "crc", "mac", "replayed", "stale", "counter", "range")
 NOT_FROM_THE_SENDER = ("counter", "mac", "replayed", "stale")  # rejects that used no fresh counter value
 
 

@@ -334,6 +334,82 @@ def test_a_case_expects_a_clean_run_unless_it_says_what_it_tolerates(tmp_path, c
     assert "| broken law | lockstep | `broken.py:SometimesRaises` | bump1 | degraded | **FAIL** |" in report
 
 
+def test_a_case_can_limit_single_health_figures_of_either_process(tmp_path, capsys):
+    """A fault case that tolerates a degraded run but not just any: limits on the ECU's fail-safe ticks
+    and rejected frames (one held, one not), on the plant's unanswered ticks; a real-time figure in a
+    lockstep case is a failed check that says so."""
+    path = campaign(tmp_path, """
+        [campaign]
+        name = "health figures"
+        law = "pid"
+
+        [[case]]
+        name = "loss tolerated within limits"
+        road = "bump1"
+        duration_s = 1
+        fault = "loss=0.05,corrupt=0.01"
+        seed = 1
+        verdict = "degraded"
+
+        [[case.expect]]
+        health = "controller.failsafe_ticks.FL"
+        max = 1000
+
+        [[case.expect]]
+        health = "controller.frames_rejected.crc"
+        max = 2
+
+        [[case.expect]]
+        health = "controller.frames_rejected.range"
+        max = 0
+
+        [[case.expect]]
+        health = "plant.loop.unanswered_ticks.RR"
+        max = 0
+
+        [[case.expect]]
+        health = "plant.loop.late_steps"
+        max = 0
+        """)
+    out = tmp_path / "out"
+    assert main([str(path), "--out", str(out), "--quiet"]) == 1
+    checks = {c["metric"]: c for c in json.loads((out / "loss-tolerated-within-limits" / "case.json")
+                                                   .read_text())["checks"][1:]}
+    stats = json.loads((out / "loss-tolerated-within-limits" / "controller_stats.json").read_text())
+    assert checks["controller.failsafe_ticks.FL"]["passed"]
+    assert checks["controller.failsafe_ticks.FL"]["measured"] == stats["failsafe_ticks"]["FL"] > 0
+    assert not checks["controller.frames_rejected.crc"]["passed"]  # the injected bit flips: more than 2
+    assert checks["controller.frames_rejected.range"]["passed"]  # none rejected: a counter absent is 0
+    assert checks["controller.frames_rejected.range"]["measured"] == 0
+    assert checks["plant.loop.unanswered_ticks.RR"]["passed"]
+    late = checks["plant.loop.late_steps"]
+    assert not late["passed"] and "not in the plant's summary.json" in late["text"] and "real time" in late["text"]
+
+
+@pytest.mark.parametrize("expect, message", [
+    ('health = "controller.failsafe_tick.FL"\nmax = 1', "did you mean 'controller.failsafe_ticks.FL'?"),
+    ('health = "controller.law_faults"', "needs min or max"),
+    ('health = "controller.law_faults"\nmetric = "peak_heave_m"\nmax = 1', "metric or health, not both"),
+    ('health = "controller.law_faults"\nmax = 1\nrelative_to = "passive"', "relative_to applies to a metric"),
+])
+def test_a_bad_health_expectation_is_refused_with_one_line(tmp_path, capsys, expect, message):
+    path = campaign(tmp_path, f"""
+        [campaign]
+        name = "bad"
+        law = "pid"
+
+        [[case]]
+        name = "c"
+        road = "bump1"
+
+        [[case.expect]]
+        {expect}
+        """.replace("\n", "\n        "))
+    assert main([str(path), "--out", str(tmp_path / "out")]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and message in err[0] and "expect 1" in err[0], err
+
+
 def test_duplicate_case_names_and_folders_are_refused(tmp_path, capsys):
     case = BASE[BASE.index("[[case]]"):]
     path = campaign(tmp_path, BASE + case)
