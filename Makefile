@@ -5,7 +5,7 @@ VENV ?= .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed-stamp
 
-.PHONY: demo test docs report bench bench-quick screenshots setup clean
+.PHONY: demo test docs report bench bench-quick soak screenshots setup clean
 
 setup: $(STAMP)
 
@@ -46,6 +46,10 @@ docs: $(STAMP)
 
 bench: $(STAMP)
 	$(BIN)/python -m bench
+
+# 30 minutes of plant + ECU in real time with recordings and CAN logs: memory, files, timing over time.
+soak: $(STAMP)
+	$(BIN)/python -m bench.soak --out results/soak
 
 bench-quick: $(STAMP)
 	$(BIN)/python -m bench --quick --out results/bench-quick.json

@@ -218,7 +218,20 @@ def loop_statistics(node, runner: Loop, wall_s: float) -> dict:
             "step_compute_us": percentiles(timing.column("step"), 1e6),
             "recording_us": percentiles(timing.column("log"), 1e6),
             "command_age_ms": percentiles(node.age[:k], 1e3),
-            "failsafe_s": dict(zip(CORNERS, (failsafe.sum(axis=0) * st.dt_s).round(6).tolist()))}
+            "failsafe_s": dict(zip(CORNERS, (failsafe.sum(axis=0) * st.dt_s).round(6).tolist())),
+            "by_minute": by_minute(late, failsafe, st.dt_s)}
+
+
+def by_minute(late: np.ndarray, failsafe: np.ndarray, dt_s: float) -> list[dict]:
+    """A long run's timing minute by minute (simulated minutes): whether it held all along."""
+    per = int(round(60.0 / dt_s))
+    out = []
+    for start in range(0, len(late), per):
+        window = late[start:start + per]
+        out.append({"minute": start // per, "late_steps": int(np.sum(window > dt_s)),
+                    "step_lateness_us": percentiles(window, 1e6),
+                    "failsafe_steps": int(failsafe[start:start + per].any(axis=1).sum())})
+    return out
 
 
 def judge(loop: dict, frames: PlantFrames, invalid: str | None = None, invalid_hint: str = "") -> dict:
