@@ -27,7 +27,7 @@ from mr_hil.plant.params import load_parameters
 from mr_hil.plant.roads import make_road
 from mr_hil.plant.simulate import simulate
 
-from .frequency import DEFAULT_AMPLITUDE_M, OUTPUTS, sine_dwell
+from .frequency import DEFAULT_AMPLITUDE_M, MEASURES, OUTPUTS, sine_dwell
 from .tuning import SearchHooks, Tuner, calibration_with
 
 ROADS = ("bump1", "bump2")
@@ -184,34 +184,69 @@ def frequency_response(params, cal, tuned_cal, rate_hz, progress, extra_laws=())
     return results
 
 
-def write_frequency(results, out: Path) -> str:
-    import matplotlib  # lazy: an optional extra, 0.2 s at start-up
+FREQUENCY_NOTE = (
+    "## The fundamental and the distortion\n\n"
+    "Each cell: the fundamental's gain (the projection of the output on sin and cos at the dwell frequency, over "
+    "the same whole periods, against the road's) and, in brackets, the distortion: the RMS of what is not the "
+    "fundamental (offset, harmonics, slow wander) over the RMS of the output. Where the distortion is large the "
+    "RMS ratio above is not a gain of the loop: see [fidelity](../guide/fidelity.md). The phase, the offset, the "
+    "largest other component and the change from one period to the next are in `frequency_response.csv`.\n")
+OUTPUT_NAMES = {"heave_m_per_m": "heave [m/m]", "pitch_rad_per_m": "pitch [rad/m]", "roll_rad_per_m": "roll [rad/m]"}
 
+
+def write_frequency(results, out: Path) -> str:
+    """frequency_response.csv, .md and .png from sine_dwell's results per label; the figure's name."""
     labels = list(results)
     freqs = results[labels[0]]["frequency_hz"]
     with open(out / "frequency_response.csv", "w", newline="") as fh:
         w = csv.writer(fh)
-        w.writerow(["frequency_hz"] + [f"{lab} {k}" for lab in labels for k in OUTPUTS])
+        # the RMS ratios first, as before; then the analysis of each point
+        w.writerow(["frequency_hz"] + [f"{lab} {k}" for lab in labels for k in OUTPUTS]
+                   + [f"{lab} {k} {m}" for lab in labels for k in OUTPUTS for m in MEASURES])
         for i, f in enumerate(freqs):
-            w.writerow([f] + [f"{results[lab][k][i]:.5g}" for lab in labels for k in OUTPUTS])
-    md = ["| f [Hz] | " + " | ".join(labels) + " |", "|---|" + "---|" * len(labels)]
-    md += [f"| {f:g} | " + " | ".join(f"{results[lab]['heave_m_per_m'][i]:.3f}" for lab in labels) + " |"
-           for i, f in enumerate(freqs)]
+            w.writerow([f] + [f"{results[lab][k][i]:.5g}" for lab in labels for k in OUTPUTS]
+                       + [f"{results[lab]['analysis'][k][m][i]:.5g}" for lab in labels for k in OUTPUTS for m in MEASURES])
+    head = ["| f [Hz] | " + " | ".join(labels) + " |", "|---|" + "---|" * len(labels)]
+    rms = head + [f"| {f:g} | " + " | ".join(f"{results[lab]['heave_m_per_m'][i]:.3f}" for lab in labels) + " |"
+                  for i, f in enumerate(freqs)]
+    fundamental = []
+    for key, name in OUTPUT_NAMES.items():
+        fundamental += ["", f"### {name}: fundamental gain (distortion)", "", *head]
+        fundamental += [f"| {f:g} | " + " | ".join(_fundamental_cell(results[lab]["analysis"][key], i)
+                                                   for lab in labels) + " |" for i, f in enumerate(freqs)]
     (out / "frequency_response.md").write_text(
         f"Heave gain RMS(x5)/RMS(z_r) [m/m], all four wheels in phase, amplitude {DEFAULT_AMPLITUDE_M} m.\n\n"
-        + "\n".join(md) + "\n", encoding="utf-8")
-    fig, axes = figure(3, 1, figsize=(8, 9), sharex=True, margins=(0.11, 0.97, 0.06, 0.95))
+        + "\n".join(rms) + "\n\n" + FREQUENCY_NOTE + "\n".join(fundamental) + "\n", encoding="utf-8")
+    return plot_frequency(results, out)
+
+
+def _fundamental_cell(analysis: dict, i: int) -> str:
+    return f"{analysis['gain'][i]:.3g} ({100 * analysis['distortion'][i]:.0f} %)"
+
+
+def plot_frequency(results, out: Path) -> str:
+    """The RMS ratio (left, as the paper's Figure 10) and the fundamental's gain (right) of every label."""
+    import matplotlib  # lazy: an optional extra, 0.2 s at start-up
+
+    labels = list(results)
+    freqs = results[labels[0]]["frequency_hz"]
+    fig, axes = figure(3, 2, figsize=(12, 9), sharex=True, sharey="row", margins=(0.08, 0.98, 0.06, 0.93))
     colors = matplotlib.rcParams["axes.prop_cycle"].by_key()["color"]
     for j, lab in enumerate(labels):
         color, ls = STYLE.get(lab, (colors[j % len(colors)], ":"))
-        for ax, key in zip(axes, OUTPUTS):
-            ax.loglog(freqs, results[lab][key], color=color, ls=ls, marker=".", label=lab)
-    for ax, name in zip(axes, ("heave [m/m]", "pitch [rad/m]", "roll [rad/m]")):
-        ax.set_ylabel(name)
-        ax.grid(alpha=0.3, which="both")
-    axes[0].legend(fontsize=8, ncol=2)
-    axes[0].set_title(f"Sine-dwell frequency response, {DEFAULT_AMPLITUDE_M} m in phase (cf. the paper's Figure 10)")
-    axes[-1].set_xlabel("frequency [Hz]")
+        for row, key in zip(axes, OUTPUTS):
+            row[0].loglog(freqs, results[lab][key], color=color, ls=ls, marker=".", label=lab)
+            row[1].loglog(freqs, results[lab]["analysis"][key]["gain"], color=color, ls=ls, marker=".", label=lab)
+    for row, name in zip(axes, OUTPUT_NAMES.values()):
+        row[0].set_ylabel(name)
+        for ax in row:
+            ax.grid(alpha=0.3, which="both")
+    axes[0, 0].legend(fontsize=8, ncol=2)
+    axes[0, 0].set_title("RMS(output) / RMS(road)")
+    axes[0, 1].set_title("fundamental's gain")
+    fig.suptitle(f"Sine-dwell frequency response, {DEFAULT_AMPLITUDE_M} m in phase (cf. the paper's Figure 10)")
+    for ax in axes[-1]:
+        ax.set_xlabel("frequency [Hz]")
     fig.savefig(out / "frequency_response.png", dpi=110)
     return "frequency_response.png"
 
