@@ -34,7 +34,7 @@ MIN_WINDOW_S, MIN_CYCLES = 2.0, 5
 OUTPUTS = {"heave_m_per_m": 4, "pitch_rad_per_m": 5, "roll_rad_per_m": 6}  # gain -> its row of the kernel's q
 # What analyse() returns for one output at one frequency, besides the RMS ratio.
 MEASURES = ("gain", "phase_deg", "distortion", "offset_rel", "other_hz", "other_rel", "period_change")
-ZERO_PAD = 8  # the spectrum of the residual is read on a grid 8x finer than 1 / window
+ZERO_PAD = 8  # the spectrum of the residual is read on a grid at least 8x finer than 1 / window
 
 
 def dwell_road(frequency_hz: float, amplitude_m: float, duration_s: float, speed_mps: float) -> Road:
@@ -63,9 +63,10 @@ def largest_component(residual: np.ndarray, dt_s: float) -> tuple[float, float]:
     """(frequency, amplitude) of the largest sinusoid in a residual of zero mean: Hann window, zero-padded
     spectrum (a sinusoid's amplitude is 2 |X| / sum(window))."""
     taper = np.hanning(len(residual))
-    spectrum = np.abs(np.fft.rfft(residual * taper, ZERO_PAD * len(residual))) * 2 / taper.sum()
+    n_fft = 1 << (ZERO_PAD * len(residual) - 1).bit_length()  # a power of two (the report: 0.9 s -> 0.3 s)
+    spectrum = np.abs(np.fft.rfft(residual * taper, n_fft)) * 2 / taper.sum()
     k = int(np.argmax(spectrum))
-    return float(np.fft.rfftfreq(ZERO_PAD * len(residual), dt_s)[k]), float(spectrum[k])
+    return float(np.fft.rfftfreq(n_fft, dt_s)[k]), float(spectrum[k])
 
 
 def analyse(t: np.ndarray, u: np.ndarray, y: np.ndarray, frequency_hz: float) -> dict:
