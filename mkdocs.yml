@@ -26,6 +26,7 @@ nav:
   - The bench on a bus: guide/bench.md
   - The plant and its model: guide/plant.md
   - Control laws: guide/laws.md
+  - "Fidelity: the sine-dwell spikes": guide/fidelity.md
   - "Interoperability: a controller FMU as the law": guide/fmu-law.md
   - Your own ECU: guide/ecu.md
   - The bus contract: contract.md
