@@ -171,7 +171,7 @@ def metric_paths() -> tuple[str, ...]:
     n = 8
     zeros4 = np.zeros((n, 4))
     metrics = compute_metrics(np.arange(n) * 1e-3, np.zeros((n, 7)), np.zeros((n, 7)), zeros4, zeros4, zeros4,
-                              dt_s=1e-3)
+                              dt_s=1e-3, speed_m_s=1.0)
     return tuple(flat_metrics(metrics))
 
 

@@ -9,8 +9,12 @@ written out per corner instead of as matrix products, because the matrices are m
 with the deflection s_i = z_b,i - x_i (z_b,i = x5 + p_i x6 + r_i x7) and its rate sd_i,
 
     suspension force  F_i = ks_i s_i + f_i        (f_i the damper force, resisting extension)
-    wheel i           m_i xdd_i = F_i - kt_i (x_i - zr_i)
+    wheel i           m_i xdd_i = F_i + T_i
     body              M x5dd = -sum F_i,  I_p x6dd = -sum p_i F_i,  I_r x7dd = -sum r_i F_i
+
+with T_i = tyre_force(...) the tyre's force beyond its static load: kt_i (zr_i - x_i) for the
+paper's linear tyre; for the unilateral tyre (the default) the contact force N_i + kt_i (zr_i - x_i)
+(N_i the static load) cannot fall below zero, so T_i stops at -N_i while the wheel flies.
 
 and the damper is viscous (f = c_i sd_i) or the LuGre MR model, eqs. (12)-(13):
 f = (sa + s0 v) z + s1 zd + (s2 + sb v) sd, zd = sd - a0 |sd| z. About 120 flops per evaluation,
@@ -51,13 +55,16 @@ WHEELBASE = 36  # m
 IN_PHASE = 37  # 1.0: the rear wheels see the front track at once (sine-dwell rigs)
 SPAN_START, SPAN_LEN = 38, 39  # the scenario's rows of the road table
 INV_MASS = 40  # +j: 1 / (mass or inertia) of dof j (a product is cheaper than a division)
-N_S = 47
+STATIC_LOAD = 47  # +i: corner i's static tyre load (N), params.static_tyre_load_n
+UNILATERAL = 51  # 1.0: the tyre cannot pull (it leaves the road), 0.0: the paper's linear tyre
+N_S = 52
 
 # Sensor rows (sensors()): the first four are what a control law reads.
 BODY_DISP, BODY_VEL, BODY_ACCEL, DEFLECTION_RATE, DEFLECTION = 0, 1, 2, 3, 4
 N_SENSORS = 5
 
-# Columns of derived(): accelerations, damper forces, the sensor signals, dynamic tyre loads.
+# Columns of derived(): accelerations, damper forces, the sensor signals, dynamic tyre loads
+# (tyre_force: the contact force minus the static load; -static load while the wheel flies).
 D_QDD, D_FORCE, D_SENSORS, D_TYRE = 0, 7, 11, 31
 N_DERIVED = 35
 
@@ -118,6 +125,21 @@ def road_heights(S, roads, t, cur, zr):
 
 
 @kernel(inline="always")
+def tyre_force(kt, static, unilateral, x, zr):
+    """The tyre's force on its wheel beyond the static load (N, up +): kt (zr - x).
+
+    The one tyre law of the project (the kernels, the references, the metrics' tyre loads). With
+    `unilateral` (non-zero) the contact force static + kt (zr - x) is never below zero: the wheel
+    leaves the road and only its weight and the suspension act on it, so the force beyond static
+    stops at -static. While the wheel is on the road both laws are the same, bit for bit.
+    """
+    f = kt * (zr - x)
+    if unilateral != 0.0 and f < -static:
+        return -static
+    return f
+
+
+@kernel(inline="always")
 def rate(S, y, zr, v, dy, force):
     """dy = dY/dt for state y, road zr (4,) and held voltage v (4,); damper forces into force (4,).
 
@@ -147,7 +169,8 @@ def rate(S, y, zr, v, dy, force):
         force[i] = f
         suspension = S[SPRING_K + i] * s + f
         dy[i] = y[N_DOF + i]
-        dy[N_DOF + i] = (suspension - S[TYRE_K + i] * (y[i] - zr[i])) * S[INV_MASS + i]
+        tyre = tyre_force(S[TYRE_K + i], S[STATIC_LOAD + i], S[UNILATERAL], y[i], zr[i])
+        dy[N_DOF + i] = (suspension + tyre) * S[INV_MASS + i]
         heave_f += suspension
         pitch_m += p * suspension
         roll_m += r * suspension
@@ -284,7 +307,7 @@ def accelerations(S, states, volts, zr, out, w):
 @kernel
 def derived(S, states, volts, zr, out, w, sens):
     """Per sample of one scenario: accelerations (7), damper forces (4), the five sensor rows
-    (4 each) and the dynamic tyre loads kt (zr - x) (4), into out (N, 35).
+    (4 each) and the dynamic tyre loads tyre_force (4), into out (N, 35).
 
     w: work_space(); sens: (5, 4) scratch.
     """
@@ -297,6 +320,6 @@ def derived(S, states, volts, zr, out, w, sens):
             out[k, D_QDD + j] = dy[N_DOF + j]
         for i in range(N_CORNERS):
             out[k, D_FORCE + i] = force[i]
-            out[k, D_TYRE + i] = S[TYRE_K + i] * (zr[k, i] - y[i])
+            out[k, D_TYRE + i] = tyre_force(S[TYRE_K + i], S[STATIC_LOAD + i], S[UNILATERAL], y[i], zr[k, i])
             for r in range(N_SENSORS):
                 out[k, D_SENSORS + 4 * r + i] = sens[r, i]

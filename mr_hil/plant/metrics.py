@@ -98,9 +98,23 @@ def settling_time_s(t, heave_m, t_ref_s: float | None, band_m: float = SETTLING_
     return float(t[last + 1] - t_ref_s)
 
 
-def compute_metrics(t, q, qdd, deflection_m, voltage_v, tyre_load_ratio, *, settle_ref_s=None, dt_s=None) -> dict:
+def longest_run(mask) -> np.ndarray:
+    """Per column of a (time, corner) boolean array: the most consecutive True samples."""
+    mask = np.asarray(mask, dtype=bool)
+    edges = np.diff(np.pad(mask, ((1, 1), (0, 0))).astype(np.int8), axis=0)  # +1 where a run starts, -1 after it
+    out = np.zeros(mask.shape[1], dtype=np.int64)
+    for i in range(mask.shape[1]):
+        starts, ends = np.flatnonzero(edges[:, i] == 1), np.flatnonzero(edges[:, i] == -1)
+        if starts.size:
+            out[i] = np.max(ends - starts)
+    return out
+
+
+def compute_metrics(t, q, qdd, deflection_m, voltage_v, tyre_load_ratio, *, speed_m_s: float, settle_ref_s=None,
+                    dt_s=None) -> dict:
     """All metrics for one run (arrays have time as axis 0; corners as last axis); tyre_load_ratio
-    the dynamic tyre load over the static one (+ = more load than static); dt_s the sample step
+    the dynamic tyre load over the static one (+ = more load than static; -1: no contact force, the
+    wheel off the road); speed_m_s the car's speed (lift-off distances); dt_s the sample step
     (default: from t)."""
     t = np.asarray(t)
     fs = 1.0 / (dt_s if dt_s is not None else float(np.median(np.diff(t))))
@@ -108,13 +122,18 @@ def compute_metrics(t, q, qdd, deflection_m, voltage_v, tyre_load_ratio, *, sett
     heave_acc = qdd[:, HEAVE]
     weighted = wk_filter(heave_acc, fs)
     dt = 1.0 / fs
+    # No contact force: the unilateral tyre's wheel flies (its ratio is -1 exactly); the linear
+    # tyre's would pull the wheel down (below -1). Resolution: one sample.
+    airborne = np.asarray(tyre_load_ratio) <= -1.0
+    lift_off_s = np.sum(airborne, axis=0) * dt
     per_corner = {
         "peak_deflection_m": np.max(np.abs(deflection_m), axis=0),
         "rms_deflection_m": _rms(deflection_m),
         "rms_dynamic_tyre_load_ratio": _rms(tyre_load_ratio),
         "peak_dynamic_tyre_load_ratio": np.max(np.abs(tyre_load_ratio), axis=0),
-        # Unloading beyond the static load: the (linear) tyre would leave the road.
-        "wheel_lift_off_s": np.sum(tyre_load_ratio < -1.0, axis=0) * dt,
+        "wheel_lift_off_s": lift_off_s,  # total time without contact force
+        "wheel_lift_off_m": lift_off_s * speed_m_s,  # the distance travelled meanwhile
+        "longest_wheel_lift_off_s": longest_run(airborne) * dt,
         "mean_voltage_v": np.mean(voltage_v, axis=0),
         "peak_voltage_v": np.max(voltage_v, axis=0),
     }

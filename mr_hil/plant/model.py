@@ -9,7 +9,9 @@ s = T q with T = [-I4 | 1, p, r], so the energies are
     E_D = 1/2 sdot' Cs sdot,
 
 and Lagrange's equations give M qddot + C qdot + K q = B zr with K = T' Ks T + Kt (wheels),
-C = T' Cs T and B the tyre input. This avoids the printed eq. (7), which has typos (it uses
+C = T' Cs T and B the tyre input: the paper's linear tyre. The unilateral tyre (the default) is
+this while every wheel touches the road; a wheel in the air gets -N_i (its static load) in place
+of its tyre term kt_i (zr_i - x_i) (kernel.tyre_force). This avoids the printed eq. (7), which has typos (it uses
 displacements for damping terms and a·x6 for b·x6 at corner 4). A damper force f_i (positive
 resisting extension) enters as the generalized force -T' f: -f on the body, +f on the wheel.
 """
@@ -63,10 +65,20 @@ class FullCarModel:
         return np.sqrt(w2) / (2 * np.pi)
 
     def stored_energy_j(self, q, qd, zr) -> np.ndarray:
-        """Kinetic + spring + tyre energy (per scenario), for the energy-balance check."""
+        """Kinetic + spring + tyre energy (per scenario), from the equilibrium, for the energy checks.
+
+        With u = x - zr the wheel's height over its static place, the tyre's energy is 1/2 kt u²
+        while it touches (kt u <= N, the static load); a unilateral tyre in the air (kt u > N) holds
+        N u - N²/(2 kt): the work of its weight, which the deviation coordinates leave to the tyre
+        term (continuous with its slope at lift-off).
+        """
         q, qd, zr = np.atleast_2d(q), np.atleast_2d(qd), np.atleast_2d(zr)
         kinetic = 0.5 * np.einsum("bi,ij,bj->b", qd, self.M, qd)
         s = q @ self.T.T
         spring = 0.5 * np.sum(self.params.spring_stiffness_n_per_m * s**2, axis=1)
-        tyre = 0.5 * np.sum(self.params.tyre_stiffness_n_per_m * (q[:, :N_CORNERS] - zr) ** 2, axis=1)
-        return kinetic + spring + tyre
+        kt, u = self.params.tyre_stiffness_n_per_m, q[:, :N_CORNERS] - zr
+        tyre = 0.5 * kt * u**2
+        if self.params.unilateral_tyre:
+            static = self.params.static_tyre_load_n()
+            tyre = np.where(kt * u > static, static * u - static**2 / (2 * kt), tyre)
+        return kinetic + spring + np.sum(tyre, axis=1)

@@ -5,6 +5,10 @@ own with ``--params``; every value is checked (present, numeric, finite, positiv
 is reported by its key, and an unknown section or key is refused with the closest valid one,
 so a typo never turns into a silently wrong car. Dotted overrides ("body.mass_kg") for
 campaigns and sweeps go through the same checks.
+
+[tyre] model chooses the tyre law (docs/guide/tyre.md): "unilateral" (the default: the contact
+force static + k_t (z_r - x_w) never falls below zero, the wheel can leave the road) or "linear"
+(the paper's spring, which can pull the wheel down).
 """
 
 from __future__ import annotations
@@ -17,10 +21,11 @@ from pathlib import Path
 import numpy as np
 
 from mr_hil.settings import read_toml
-from mr_hil.settings.kinds import Number, PerCorner
+from mr_hil.settings.kinds import Choice, Number, PerCorner
 from mr_hil.settings.schema import Key, Sections
 
 DEFAULT_PARAMETERS = resources.files("mr_hil.plant") / "data" / "parameters.toml"
+TYRE_MODELS = ("unilateral", "linear")  # the first is the default
 
 
 class ParameterError(ValueError):
@@ -64,6 +69,7 @@ class CarParameters:
     lugre: LuGre = field(repr=False)
     speed_kmh: float = 10.0
     gravity_m_per_s2: float = 9.81
+    tyre_model: str = TYRE_MODELS[0]
     source: str = "<defaults>"
 
     @property
@@ -80,12 +86,27 @@ class CarParameters:
         """Lateral lever of each corner's body point (+ right of the COG, docs/design.md §2)."""
         return np.array([-self.c_m, self.d_m, -self.c_m, self.d_m])
 
+    @property
+    def unilateral_tyre(self) -> bool:
+        return self.tyre_model == "unilateral"
+
     def static_tyre_load_n(self) -> np.ndarray:
-        """Static tyre loads from the mass distribution (docs/design.md §6), wheel mass included."""
-        front = self.b_m / self.wheelbase_m
-        left = self.d_m / (self.c_m + self.d_m)
-        share = np.array([front * left, front * (1 - left), (1 - front) * left, (1 - front) * (1 - left)])
-        return (self.body_mass_kg * share + self.wheel_mass_kg) * self.gravity_m_per_s2
+        """Static tyre loads (N, FL FR RL RR) from the car's own statics (docs/design.md §2):
+        K q_s = gravity for the deflections q_s under the weights, the loads -k_t x_s.
+
+        Four springs under a rigid body are one support too many for the lever rule: the product
+        split front b/(a+b) × left d/(c+d) balances forces and moments but twists the body, and
+        differs from these loads by 69 N a corner on Table 1. These are the loads at which the
+        model's equilibrium (q = 0) sits, so the unilateral tyre lifts off exactly where its
+        contact force reaches zero.
+        """
+        levers = np.column_stack([np.ones(4), self.pitch_lever_m, self.roll_lever_m])
+        T = np.hstack([-np.eye(4), levers])  # deflections s = T q (model.FullCarModel.T)
+        K = T.T @ np.diag(self.spring_stiffness_n_per_m) @ T
+        K[:4, :4] += np.diag(self.tyre_stiffness_n_per_m)
+        weights = -self.gravity_m_per_s2 * np.concatenate([self.wheel_mass_kg, [self.body_mass_kg, 0.0, 0.0]])
+        q_static = np.linalg.solve(K, weights)
+        return -self.tyre_stiffness_n_per_m * q_static[:4]
 
     def passive_equal_voltage_v(self) -> float:
         """Voltage whose LuGre viscous slope equals the mean passive damping (about 0.76 V)."""
@@ -110,6 +131,7 @@ SCHEMA = Sections({
               "sigma_1_n_s_per_m": Key(NONNEGATIVE), "sigma_2_n_s_per_m": Key(NONNEGATIVE),
               "sigma_b_n_s_per_m_v": Key(POSITIVE), "a0_per_m": Key(POSITIVE), "voltage_max_v": Key(POSITIVE)},
     "vehicle": {"speed_kmh": Key(POSITIVE, 10.0), "gravity_m_per_s2": Key(POSITIVE, 9.81)},
+    "tyre": {"model": Key(Choice(TYRE_MODELS), TYRE_MODELS[0])},
 }, overrides_of="parameter")
 
 
@@ -132,6 +154,6 @@ def load_parameters(path: str | Path | None = None, overrides: dict | None = Non
         lugre=LuGre(sigma_a=lugre["sigma_a_n_per_m"], sigma_0=lugre["sigma_0_n_per_m_v"],
                     sigma_1=lugre["sigma_1_n_s_per_m"], sigma_2=lugre["sigma_2_n_s_per_m"],
                     sigma_b=lugre["sigma_b_n_s_per_m_v"], a0=lugre["a0_per_m"], voltage_max_v=lugre["voltage_max_v"]),
-        **vehicle,
+        **vehicle, tyre_model=v["tyre"]["model"],
         source=where + (f" with overrides {dict(overrides)}" if overrides else ""),
     )

@@ -1,22 +1,31 @@
 """Independent references for the compiled kernel (tests and benchmarks, never the product path).
 
 The equations in their readable form: the matrices of model.FullCarModel (derived from the
-energies), M qdd = -K q + B zr - T' f, with the LuGre damper of damper.py, evaluated with numpy.
-Two integrators of them:
+energies), M qdd = -K_s q + E t - T' f, with K_s = T' Ks T the springs, t the tyre forces beyond
+static on the wheels (E places them; kernel.tyre_force, the project's one tyre law) and the LuGre
+damper of damper.py, evaluated with numpy. Two integrators of them:
 - `rk3_reference`: the same scheme as the kernel (Kutta RK3, fixed step, the same substep
   rule), so the kernel must agree to round-off: this catches a sign or index error in the
   hand-written sparse kernel.
 - `radau_reference`: scipy's solve_ivp with an implicit, error-controlled method at tight
-  tolerances: this checks the scheme itself.
+  tolerances: this checks the scheme itself. The unilateral tyre's force has a kink where the
+  contact force reaches zero, which an error-controlled method steps across only roughly; so
+  there the reference integrates the piecewise system: each wheel on the road or in the air,
+  each piece smooth (a flying wheel's tyre force is exactly -static; a wheel on the road has
+  the linear law), ended by an event where a contact force crosses zero, and restarted there
+  with that wheel's other law.
 Slow by design: they are the yardstick, not the product.
 """
 
 from __future__ import annotations
 
 import math
+from types import SimpleNamespace
 
 import numpy as np
 
+
+from . import kernel as pk
 from .damper import lugre_force, lugre_zdot
 from .model import N_CORNERS, N_DOF, FullCarModel
 from .params import CarParameters
@@ -33,9 +42,29 @@ class MatrixCar:
         self.model = FullCarModel.from_params(params)
         self.params, self.damper = params, damper
         m_inv = np.diag(1.0 / np.diag(self.model.M))
-        self.qdd_from_q = -m_inv @ self.model.K
-        self.qdd_from_road = m_inv @ self.model.B_road
+        springs = self.model.T.T @ np.diag(params.spring_stiffness_n_per_m) @ self.model.T
+        self.qdd_from_q = -m_inv @ springs
+        self.qdd_from_tyre = m_inv[:, :N_CORNERS]  # a tyre force acts on its wheel only
         self.qdd_from_force = -m_inv @ self.model.T.T
+        self.static_n = params.static_tyre_load_n()
+        self.flying = None  # None: the car's tyre law; else per corner True (in the air) / False (on the road)
+
+    def tyre_force(self, xw, zr):
+        """Tyre forces beyond static (B, 4) for wheel heights xw and road zr (B, 4), through
+        kernel.tyre_force; with `flying` set, each corner's smooth piece of the unilateral law."""
+        kt, out = self.params.tyre_stiffness_n_per_m, np.empty(np.shape(xw))
+        unilateral = float(self.params.unilateral_tyre)
+        for b, i in np.ndindex(out.shape):
+            if self.flying is None:
+                out[b, i] = pk.tyre_force(kt[i], self.static_n[i], unilateral, xw[b, i], zr[b, i])
+            else:
+                out[b, i] = -self.static_n[i] if self.flying[i] else pk.tyre_force(kt[i], self.static_n[i], 0.0,
+                                                                                  xw[b, i], zr[b, i])
+        return out
+
+    def contact_force(self, xw, zr):
+        """The contact force of each tyre while it touches (static + kt (zr - x): its zero is lift-off)."""
+        return self.static_n + self.params.tyre_stiffness_n_per_m * (np.asarray(zr) - np.asarray(xw))
 
     def damper_force(self, sd, z, voltage_v):
         """Damper force and LuGre z-rate for deflection rate sd (voltage already clamped)."""
@@ -48,7 +77,8 @@ class MatrixCar:
         """(qdot, qddot, zdot, damper force) for q, qd (B, 7), z and zr (B, 4)."""
         sd = qd @ self.model.T.T
         f, zd = self.damper_force(sd, z, voltage_v)
-        qdd = q @ self.qdd_from_q.T + zr @ self.qdd_from_road.T + f @ self.qdd_from_force.T
+        tyre = self.tyre_force(q[:, :N_CORNERS], zr)
+        qdd = q @ self.qdd_from_q.T + tyre @ self.qdd_from_tyre.T + f @ self.qdd_from_force.T
         return qd, qdd, zd, f
 
     def rate(self, y, zr, voltage_v):
@@ -90,18 +120,50 @@ def rk3_reference(params: CarParameters, road: Road, *, damper: str = "passive",
 
 
 def radau_reference(params: CarParameters, road: Road, *, damper: str = "passive", voltage_v: float = 0.0,
-                    duration_s: float = 5.0, method: str = "Radau", rtol: float = 1e-9, t_eval=None):
-    """solve_ivp over the road at the car's speed (params.speed_kmh), absolute tolerance ATOL;
-    returns the scipy result with y = (q, qd, z) stacked."""
+                    duration_s: float = 5.0, method: str = "Radau", rtol: float = 1e-9, t_eval=None, y0=None):
+    """solve_ivp over the road at the car's speed (params.speed_kmh), absolute tolerance ATOL, from
+    y0 (default the static equilibrium, zero); the unilateral tyre piece by piece (module doc).
+
+    Returns t, y = (q, qd, z) stacked (18, n), `switches` [(time, corner, "off" | "on")], nfev.
+    """
     from scipy.integrate import solve_ivp  # lazy: scipy.integrate costs 0.4 s to import; only this yardstick needs it
 
     car = MatrixCar(params, damper)
     speed = params.speed_kmh / 3.6
     v = _voltage(params, damper, voltage_v)
+    zr = lambda t: road.corner_heights(t, speed, params.wheelbase_m)  # noqa: E731
 
     def rhs(t, y):
-        return car.rate(y, road.corner_heights(t, speed, params.wheelbase_m), v)[0]
+        return car.rate(y, zr(t), v)[0]
 
-    y0 = np.zeros(2 * N_DOF + N_CORNERS)
-    # max_step keeps the solver from stepping over the bump's start before it has seen it.
-    return solve_ivp(rhs, (0.0, duration_s), y0, method=method, rtol=rtol, atol=ATOL, t_eval=t_eval, max_step=0.01)
+    def crossing(i, flying):
+        def event(t, y):  # the contact force of corner i (its linear law): zero at lift-off and touch-down
+            return car.contact_force(y[:N_CORNERS], zr(t))[i]
+        event.terminal, event.direction = True, (1.0 if flying else -1.0)
+        return event
+
+    y = np.zeros(2 * N_DOF + N_CORNERS) if y0 is None else np.asarray(y0, dtype=float)
+    t0, ts, ys, switches, nfev = 0.0, [], [], [], 0
+    car.flying = (car.contact_force(y[:N_CORNERS], zr(0.0)) <= 0.0) if params.unilateral_tyre else None
+    while True:
+        todo = None if t_eval is None else np.asarray(t_eval)[(np.asarray(t_eval) >= t0) if not ts else
+                                                                (np.asarray(t_eval) > t0)]
+        events = None if car.flying is None else [crossing(i, car.flying[i]) for i in range(N_CORNERS)]
+        # max_step keeps the solver from stepping over the bump's start before it has seen it.
+        sol = solve_ivp(rhs, (t0, duration_s), y, method=method, rtol=rtol, atol=ATOL, t_eval=todo, max_step=0.01,
+                        events=events)
+        if not sol.success:
+            raise RuntimeError(f"radau_reference: {sol.message}")
+        nfev += sol.nfev
+        ts.append(sol.t)
+        ys.append(sol.y)
+        if sol.status != 1:  # the end of the run
+            break
+        t0 = min(float(te[0]) for te in sol.t_events if len(te))
+        y = next(ye[0] for te, ye in zip(sol.t_events, sol.y_events) if len(te) and te[0] == t0)
+        for i, te in enumerate(sol.t_events):
+            if len(te) and te[0] == t0:
+                car.flying[i] = not car.flying[i]
+                switches.append((t0, i, "off" if car.flying[i] else "on"))
+    return SimpleNamespace(t=np.concatenate(ts), y=np.concatenate(ys, axis=1), switches=switches, nfev=nfev,
+                           success=True)

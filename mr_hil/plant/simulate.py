@@ -91,6 +91,8 @@ def scenario_vector(params: CarParameters, damper: str, speed_kmh: float, road: 
     masses = np.concatenate([params.wheel_mass_kg, [params.body_mass_kg, params.pitch_inertia_kg_m2,
                                                     params.roll_inertia_kg_m2]])
     s[pk.INV_MASS : pk.INV_MASS + N_DOF] = 1.0 / masses
+    s[pk.STATIC_LOAD : pk.STATIC_LOAD + N_CORNERS] = params.static_tyre_load_n()
+    s[pk.UNILATERAL] = float(params.unilateral_tyre)
     return s
 
 
@@ -168,11 +170,12 @@ class RunResult:
                 "tyre_dyn": d(pk.D_TYRE)}
 
     def metrics(self, b: int = 0) -> dict:
-        d, p = self.derived, self.params[b]
-        settle = self.roads[b].rear_exit_time_s(self.speed_kmh[b] / 3.6, p.wheelbase_m)
+        d, p, speed = self.derived, self.params[b], self.speed_kmh[b] / 3.6
+        settle = self.roads[b].rear_exit_time_s(speed, p.wheelbase_m)
+        static = self.S[b, pk.STATIC_LOAD : pk.STATIC_LOAD + N_CORNERS]  # the loads the kernel used
         return compute_metrics(
             self.t, self.q[:, b], self.qdd[:, b], d["s"][:, b], self.voltage_v[:, b],
-            d["tyre_dyn"][:, b] / p.static_tyre_load_n(), settle_ref_s=settle, dt_s=self.dt_s,
+            d["tyre_dyn"][:, b] / static, settle_ref_s=settle, dt_s=self.dt_s, speed_m_s=speed,
         )
 
     def columns(self, b: int = 0) -> dict[str, np.ndarray]:
