@@ -22,6 +22,8 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--law", metavar="SPEC", action="append", default=[],
                     help="also compare this law (repeatable): a plug-in, MODULE:CLASS or path/to/file.py:CLASS, "
                          "or a registered name")
+    ap.add_argument("--tyre", choices=("linear", "unilateral"), default="linear",
+                    help="tyre model (default linear, the paper's; unilateral: the wheel can leave the road)")
     ap.add_argument("--no-frequency", action="store_true", help="skip the sine-dwell frequency response")
     ap.add_argument("--quiet", action="store_true", help="no progress display")
     return ap
@@ -39,7 +41,7 @@ def main(argv=None) -> int:
 
     rate = {} if args.rate is None else {"rate_hz": args.rate}  # None: the report's default
     options = ReportOptions(Path(args.out), params_file=args.params, calibration_file=args.calibration,
-                            laws=tuple(args.law), frequency=not args.no_frequency, **rate)
+                            laws=tuple(args.law), frequency=not args.no_frequency, tyre_model=args.tyre, **rate)
     try:
         params, cal = load_inputs(options)
     except (ParameterError, CalibrationError, LawError) as exc:

@@ -6,6 +6,10 @@ bump1 and bump2: response and control-signal figures like the paper's Figures 6-
 metrics table with the change against passive (Markdown and CSV), and the sine-dwell
 frequency response (Figure 10) as a figure and a table. Everything is batched; about half
 a minute on a 2-core machine.
+
+The car is the paper's, linear tyre included (ReportOptions.tyre_model, `hil-report --tyre`):
+on bump1 at 10 km/h that tyre pulls the right wheels down for some laws where a real one would
+leave the road; docs/guide/tyre.md gives the differences.
 """
 
 from __future__ import annotations
@@ -56,6 +60,7 @@ class ReportOptions:
     calibration_file: str | None = None
     laws: tuple[str, ...] = ()  # plug-in laws compared as well
     frequency: bool = True  # the sine-dwell frequency response
+    tyre_model: str = "linear"  # the paper's tyre, whatever the parameter file says
 
     @property
     def steps(self) -> int:
@@ -233,7 +238,8 @@ def load_inputs(options: ReportOptions):
     """The car and the calibration (with the plug-in laws' sections); ParameterError, CalibrationError
     or LawError where a file or a law is wrong."""
     sections = {k: v for spec in options.laws for k, v in calibration_sections(spec).items()}
-    return load_parameters(options.params_file), load_calibration(options.calibration_file, extra=sections)
+    params = load_parameters(options.params_file, overrides={"tyre.model": options.tyre_model})
+    return params, load_calibration(options.calibration_file, extra=sections)
 
 
 def make_report(options: ReportOptions, params, cal, progress: Callable[[str], None]) -> dict:

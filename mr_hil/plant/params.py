@@ -108,6 +108,15 @@ class CarParameters:
         q_static = np.linalg.solve(K, weights)
         return -self.tyre_stiffness_n_per_m * q_static[:4]
 
+    def tipping(self) -> str | None:
+        """Why this car cannot stand on its wheels (a static tyre load not above zero), or None."""
+        loads = self.static_tyre_load_n()
+        if np.all(loads > 0):
+            return None
+        i = int(np.argmin(loads))
+        return (f"the {('FL', 'FR', 'RL', 'RR')[i]} tyre's static load is {loads[i]:.0f} N: the car does not stand on "
+                "its four wheels (its centre of gravity is outside them, or a spring is missing)")
+
     def passive_equal_voltage_v(self) -> float:
         """Voltage whose LuGre viscous slope equals the mean passive damping (about 0.76 V)."""
         return (float(np.mean(self.passive_damping_n_s_per_m)) - self.lugre.sigma_2) / self.lugre.sigma_b
@@ -145,6 +154,14 @@ def load_parameters(path: str | Path | None = None, overrides: dict | None = Non
     where = str(path) if path is not None else "parameters.toml (shipped)"
     data = read_toml(DEFAULT_PARAMETERS if path is None else Path(path), where, ParameterError, "parameter file")
     v = SCHEMA.read(data, where, overrides, ParameterError)
+    car = _car(v, where, overrides)
+    tipping = car.tipping()
+    if tipping:
+        raise ParameterError(f"{where}: {tipping}")
+    return car
+
+
+def _car(v: dict, where: str, overrides: dict | None) -> CarParameters:
     body, geometry, corners, lugre, vehicle = (v[s] for s in ("body", "geometry", "corners", "lugre", "vehicle"))
     return CarParameters(
         body_mass_kg=body["mass_kg"], pitch_inertia_kg_m2=body["pitch_inertia_kg_m2"],

@@ -73,6 +73,9 @@ def scenario_vector(params: CarParameters, damper: str, speed_kmh: float, road: 
     """One scenario's constants as the kernel's vector S (mr_hil.plant.kernel layout)."""
     if damper not in DAMPERS:
         raise ValueError(f"unknown damper {damper!r}; allowed: {', '.join(DAMPERS)}")
+    tipping = params.tipping() if params.unilateral_tyre else None  # a unilateral tyre cannot hold it down
+    if tipping:
+        raise ValueError(f"{params.source}: {tipping}")
     s = np.zeros(pk.N_S)
     lg = params.lugre
     s[[pk.BODY_MASS, pk.PITCH_INERTIA, pk.ROLL_INERTIA]] = (params.body_mass_kg, params.pitch_inertia_kg_m2,
