@@ -28,6 +28,7 @@ def summary_dict(run, seed: int | None, timeseries: str, extra: dict | None = No
         "integrator": {"method": "rk3 (Kutta), fixed step, compiled kernel", "steps": len(run.t) - 1,
                        "substeps": run.substeps},
         "parameters": run.params[0].source,
+        "tyre": run.params[0].tyre_model,
         "interrupted": run.interrupted,
         "states_sha256": run.fingerprint(),
         "metrics": run.metrics(),

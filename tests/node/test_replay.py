@@ -2,7 +2,8 @@
 no bus, and the damper commands compared byte for byte with committed references.
 
 The recording (tests/node/replay/bump1-lockstep.blf) holds the frames the plant sent in a 2 s
-lockstep run of bump1; each law's expected commands are in tests/node/replay/<law>.commands (one
+lockstep run of bump1 (recorded before the unilateral tyre became the default: a plant with the
+paper's linear tyre; the ECU's replay reads only the frames, whichever plant sent them); each law's expected commands are in tests/node/replay/<law>.commands (one
 line per tick: the four DamperCmd payloads in hex). A change of any law's numbers, of the
 codec, of the fail-safe policy or of the ECU's tick handling shows here as the first tick
 that differs. `pytest tests/node/test_replay.py --regen-replay` records a new run and rewrites the
