@@ -166,12 +166,12 @@ def metric_paths() -> tuple[str, ...]:
     # lazy: numpy and the metrics cost about 0.2 s; hil-test --help must not wait
     import numpy as np
 
-    from mr_hil.plant.metrics import compute_metrics, flat_metrics  # the sweep's columns are the same paths
+    from mr_hil.plant.metrics import Tyres, compute_metrics, flat_metrics  # the sweep's columns are the same paths
 
     n = 8
     zeros4 = np.zeros((n, 4))
-    metrics = compute_metrics(np.arange(n) * 1e-3, np.zeros((n, 7)), np.zeros((n, 7)), zeros4, zeros4, zeros4,
-                              dt_s=1e-3, speed_m_s=1.0)
+    metrics = compute_metrics(np.arange(n) * 1e-3, np.zeros((n, 7)), np.zeros((n, 7)), zeros4, zeros4,
+                              Tyres(zeros4, 1.0), dt_s=1e-3)
     return tuple(flat_metrics(metrics))
 
 

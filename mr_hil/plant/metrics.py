@@ -8,6 +8,8 @@ time (importing scipy.signal alone takes over a second).
 
 from __future__ import annotations
 
+from typing import NamedTuple
+
 import numpy as np
 
 from mr_hil.dbc import CORNERS
@@ -110,12 +112,16 @@ def longest_run(mask) -> np.ndarray:
     return out
 
 
-def compute_metrics(t, q, qdd, deflection_m, voltage_v, tyre_load_ratio, *, speed_m_s: float, settle_ref_s=None,
-                    dt_s=None) -> dict:
-    """All metrics for one run (arrays have time as axis 0; corners as last axis); tyre_load_ratio
-    the dynamic tyre load over the static one (+ = more load than static; -1: no contact force, the
-    wheel off the road); speed_m_s the car's speed (lift-off distances); dt_s the sample step
-    (default: from t)."""
+class Tyres(NamedTuple):
+    """The tyres over a run, for the metrics."""
+
+    load_ratio: np.ndarray  # (time, corner) dynamic load over static: + more than static, -1 no contact force
+    speed_m_s: float  # the car's speed: the distance travelled while a wheel is off the road
+
+
+def compute_metrics(t, q, qdd, deflection_m, voltage_v, tyres: Tyres, *, settle_ref_s=None, dt_s=None) -> dict:
+    """All metrics for one run (arrays have time as axis 0; corners as last axis); dt_s the sample
+    step (default: from t)."""
     t = np.asarray(t)
     fs = 1.0 / (dt_s if dt_s is not None else float(np.median(np.diff(t))))
     heave, pitch, roll = q[:, HEAVE], q[:, PITCH], q[:, ROLL]
@@ -124,7 +130,8 @@ def compute_metrics(t, q, qdd, deflection_m, voltage_v, tyre_load_ratio, *, spee
     dt = 1.0 / fs
     # No contact force: the unilateral tyre's wheel flies (its ratio is -1 exactly); the linear
     # tyre's would pull the wheel down (below -1). Resolution: one sample.
-    airborne = np.asarray(tyre_load_ratio) <= -1.0
+    tyre_load_ratio = np.asarray(tyres.load_ratio)
+    airborne = tyre_load_ratio <= -1.0
     lift_off_s = np.sum(airborne, axis=0) * dt
     per_corner = {
         "peak_deflection_m": np.max(np.abs(deflection_m), axis=0),
@@ -132,7 +139,7 @@ def compute_metrics(t, q, qdd, deflection_m, voltage_v, tyre_load_ratio, *, spee
         "rms_dynamic_tyre_load_ratio": _rms(tyre_load_ratio),
         "peak_dynamic_tyre_load_ratio": np.max(np.abs(tyre_load_ratio), axis=0),
         "wheel_lift_off_s": lift_off_s,  # total time without contact force
-        "wheel_lift_off_m": lift_off_s * speed_m_s,  # the distance travelled meanwhile
+        "wheel_lift_off_m": lift_off_s * tyres.speed_m_s,  # the distance travelled meanwhile
         "longest_wheel_lift_off_s": longest_run(airborne) * dt,
         "mean_voltage_v": np.mean(voltage_v, axis=0),
         "peak_voltage_v": np.max(voltage_v, axis=0),

@@ -120,9 +120,9 @@ def rk3_reference(params: CarParameters, road: Road, *, damper: str = "passive",
 
 
 def radau_reference(params: CarParameters, road: Road, *, damper: str = "passive", voltage_v: float = 0.0,
-                    duration_s: float = 5.0, method: str = "Radau", rtol: float = 1e-9, t_eval=None, y0=None):
-    """solve_ivp over the road at the car's speed (params.speed_kmh), absolute tolerance ATOL, from
-    y0 (default the static equilibrium, zero); the unilateral tyre piece by piece (module doc).
+                    duration_s: float = 5.0, method: str = "Radau", rtol: float = 1e-9, t_eval=None):
+    """solve_ivp over the road at the car's speed (params.speed_kmh) from the static equilibrium,
+    absolute tolerance ATOL; the unilateral tyre piece by piece (module doc).
 
     Returns t, y = (q, qd, z) stacked (18, n), `switches` [(time, corner, "off" | "on")], nfev.
     """
@@ -142,11 +142,11 @@ def radau_reference(params: CarParameters, road: Road, *, damper: str = "passive
         event.terminal, event.direction = True, (1.0 if flying else -1.0)
         return event
 
-    y = np.zeros(2 * N_DOF + N_CORNERS) if y0 is None else np.asarray(y0, dtype=float)
+    y = np.zeros(2 * N_DOF + N_CORNERS)
     t0, ts, ys, switches, nfev = 0.0, [], [], [], 0
     car.flying = (car.contact_force(y[:N_CORNERS], zr(0.0)) <= 0.0) if params.unilateral_tyre else None
     while True:
-        todo = None if t_eval is None else np.asarray(t_eval)[(np.asarray(t_eval) >= t0) if not ts else
+        todo = None if t_eval is None else np.asarray(t_eval)[(np.asarray(t_eval) >= t0) if t0 == 0.0 else
                                                                 (np.asarray(t_eval) > t0)]
         events = None if car.flying is None else [crossing(i, car.flying[i]) for i in range(N_CORNERS)]
         # max_step keeps the solver from stepping over the bump's start before it has seen it.
@@ -155,8 +155,9 @@ def radau_reference(params: CarParameters, road: Road, *, damper: str = "passive
         if not sol.success:
             raise RuntimeError(f"radau_reference: {sol.message}")
         nfev += sol.nfev
-        ts.append(sol.t)
-        ys.append(sol.y)
+        if len(sol.t):  # a piece between two events may hold no sample of t_eval
+            ts.append(np.asarray(sol.t))
+            ys.append(np.asarray(sol.y))
         if sol.status != 1:  # the end of the run
             break
         t0 = min(float(te[0]) for te in sol.t_events if len(te))

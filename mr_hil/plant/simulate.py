@@ -21,7 +21,7 @@ import numpy as np
 from mr_hil.dbc import CORNERS, LAW_INPUTS
 
 from . import kernel as pk
-from .metrics import compute_metrics
+from .metrics import Tyres, compute_metrics
 from .params import CarParameters, load_parameters
 from .roads import Road, make_road
 
@@ -178,7 +178,7 @@ class RunResult:
         static = self.S[b, pk.STATIC_LOAD : pk.STATIC_LOAD + N_CORNERS]  # the loads the kernel used
         return compute_metrics(
             self.t, self.q[:, b], self.qdd[:, b], d["s"][:, b], self.voltage_v[:, b],
-            d["tyre_dyn"][:, b] / static, settle_ref_s=settle, dt_s=self.dt_s, speed_m_s=speed,
+            Tyres(d["tyre_dyn"][:, b] / static, speed), settle_ref_s=settle, dt_s=self.dt_s,
         )
 
     def columns(self, b: int = 0) -> dict[str, np.ndarray]:

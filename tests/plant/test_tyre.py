@@ -256,3 +256,21 @@ def test_a_car_that_cannot_stand_on_its_wheels_is_refused(params):
     tipping = params.replace(spring_stiffness_n_per_m=np.array([0.0, 15000.0, 15000.0, 15000.0]))
     with pytest.raises(ValueError, match="RR tyre's static load"):
         simulate(tipping, FLAT, duration_s=0.01)
+
+
+def test_the_kernel_against_radau_on_a_rough_road(params):
+    """The issue's road, ISO 8608 class D at 60 km/h (Table 1 car, passive): wheels in the air much
+    of the time, 56 lift-offs and landings in 0.4 s. Measured: at 1 ms the wheels within 5.1e-3 of
+    their peaks, the body within 8.3e-4; at 0.1 ms 2.2e-5 and 2.2e-6."""
+    car, duration = params.replace(speed_kmh=60.0), 0.4
+    road = make_road("iso8608-D", speed_kmh=60.0, seed=1, duration_s=duration)
+    fine = simulate(car, road, damper="passive", duration_s=duration, dt_s=1e-4)
+    ref = radau_reference(car, road, damper="passive", duration_s=duration, t_eval=fine.t)
+    assert len(ref.switches) > 40
+    coarse = simulate(car, road, damper="passive", duration_s=duration)
+    for run, every, (wheels, body) in ((coarse, 10, (2e-2, 3e-3)), (fine, 1, (1e-4, 1e-5))):
+        y = ref.y[:N_DOF, ::every]
+        err = np.max(np.abs(run.q[:, 0, :] - y.T), axis=0) / np.max(np.abs(y), axis=1)
+        print(f"{run.dt_s * 1e3:g} ms: {len(ref.switches)} lift-offs and landings; error / peak, wheels "
+              f"{err[:N_CORNERS].max():.1e}, body {err[N_CORNERS:].max():.1e}")
+        assert err[:N_CORNERS].max() < wheels and err[N_CORNERS:].max() < body
