@@ -134,7 +134,7 @@ def tyre_force(kt, static, unilateral, x, zr):
     stops at -static. While the wheel is on the road both laws are the same, bit for bit.
     """
     f = kt * (zr - x)
-    if unilateral != 0.0 and f < -static:
+    if f < -static and unilateral != 0.0:
         return -static
     return f
 

@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import dataclasses
 from dataclasses import dataclass, field
+from functools import cached_property
 from importlib import resources
 from pathlib import Path
 
@@ -100,6 +101,11 @@ class CarParameters:
         model's equilibrium (q = 0) sits, so the unilateral tyre lifts off exactly where its
         contact force reaches zero.
         """
+        return self._statics.copy()
+
+    @cached_property
+    def _statics(self) -> np.ndarray:
+        """static_tyre_load_n, solved once per car (every scenario vector needs it; 30 us a solve)."""
         levers = np.column_stack([np.ones(4), self.pitch_lever_m, self.roll_lever_m])
         T = np.hstack([-np.eye(4), levers])  # deflections s = T q (model.FullCarModel.T)
         K = T.T @ np.diag(self.spring_stiffness_n_per_m) @ T

@@ -73,9 +73,9 @@ def scenario_vector(params: CarParameters, damper: str, speed_kmh: float, road: 
     """One scenario's constants as the kernel's vector S (mr_hil.plant.kernel layout)."""
     if damper not in DAMPERS:
         raise ValueError(f"unknown damper {damper!r}; allowed: {', '.join(DAMPERS)}")
-    tipping = params.tipping() if params.unilateral_tyre else None  # a unilateral tyre cannot hold it down
-    if tipping:
-        raise ValueError(f"{params.source}: {tipping}")
+    static = params.static_tyre_load_n()
+    if params.unilateral_tyre and not np.all(static > 0):  # a unilateral tyre cannot hold it down
+        raise ValueError(f"{params.source}: {params.tipping()}")
     s = np.zeros(pk.N_S)
     lg = params.lugre
     s[[pk.BODY_MASS, pk.PITCH_INERTIA, pk.ROLL_INERTIA]] = (params.body_mass_kg, params.pitch_inertia_kg_m2,
@@ -94,7 +94,7 @@ def scenario_vector(params: CarParameters, damper: str, speed_kmh: float, road: 
     masses = np.concatenate([params.wheel_mass_kg, [params.body_mass_kg, params.pitch_inertia_kg_m2,
                                                     params.roll_inertia_kg_m2]])
     s[pk.INV_MASS : pk.INV_MASS + N_DOF] = 1.0 / masses
-    s[pk.STATIC_LOAD : pk.STATIC_LOAD + N_CORNERS] = params.static_tyre_load_n()
+    s[pk.STATIC_LOAD : pk.STATIC_LOAD + N_CORNERS] = static
     s[pk.UNILATERAL] = float(params.unilateral_tyre)
     return s
 

@@ -220,8 +220,10 @@ from mr_hil.offline.closed_loop import run_law
 from mr_hil.controller.config import load_calibration
 from mr_hil.plant.params import load_parameters
 from mr_hil.plant.roads import make_road
-run, _ = run_law(load_parameters(), make_road("bump2"), "skyhook", load_calibration(), duration_s=0.3)
-print(json.dumps({"sha": run.fingerprint(), "peak": run.metrics()["peak_heave_m"]}))
+car = load_parameters().replace(speed_kmh=30.0)  # bump1 at 30 km/h: the front wheels leave the road
+run, _ = run_law(car, make_road("bump1", speed_kmh=30.0), "skyhook", load_calibration(), duration_s=0.3)
+m = run.metrics()
+print(json.dumps({"sha": run.fingerprint(), "peak": m["peak_heave_m"], "lift_off": m["corners"]["FR"]["wheel_lift_off_s"]}))
 """
 
 
@@ -234,4 +236,5 @@ def test_the_kernels_run_as_plain_python_and_agree():
         assert done.returncode == 0, done.stderr
         results[jit] = json.loads(done.stdout.strip().splitlines()[-1])
     assert results["0"]["peak"] == pytest.approx(results["1"]["peak"], rel=1e-12)
+    assert results["0"]["lift_off"] == results["1"]["lift_off"] > 0.05  # through the unilateral tyre's clamp
     print(f"compiled and Python runs: states_sha256 {'equal' if results['0']['sha'] == results['1']['sha'] else 'differ'}")
