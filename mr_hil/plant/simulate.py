@@ -22,7 +22,7 @@ from mr_hil.dbc import CORNERS, LAW_INPUTS
 
 from . import kernel as pk
 from .mdf4 import write_mf4
-from .metrics import compute_metrics
+from .metrics import Tyres, compute_metrics
 from .params import CarParameters, load_parameters
 from .roads import Road, make_road
 
@@ -74,6 +74,9 @@ def scenario_vector(params: CarParameters, damper: str, speed_kmh: float, road: 
     """One scenario's constants as the kernel's vector S (mr_hil.plant.kernel layout)."""
     if damper not in DAMPERS:
         raise ValueError(f"unknown damper {damper!r}; allowed: {', '.join(DAMPERS)}")
+    static = params.static_tyre_load_n()
+    if params.unilateral_tyre and not np.all(static > 0):  # a unilateral tyre cannot hold it down
+        raise ValueError(f"{params.source}: {params.tipping()}")
     s = np.zeros(pk.N_S)
     lg = params.lugre
     s[[pk.BODY_MASS, pk.PITCH_INERTIA, pk.ROLL_INERTIA]] = (params.body_mass_kg, params.pitch_inertia_kg_m2,
@@ -92,6 +95,8 @@ def scenario_vector(params: CarParameters, damper: str, speed_kmh: float, road: 
     masses = np.concatenate([params.wheel_mass_kg, [params.body_mass_kg, params.pitch_inertia_kg_m2,
                                                     params.roll_inertia_kg_m2]])
     s[pk.INV_MASS : pk.INV_MASS + N_DOF] = 1.0 / masses
+    s[pk.STATIC_LOAD : pk.STATIC_LOAD + N_CORNERS] = static
+    s[pk.UNILATERAL] = float(params.unilateral_tyre)
     return s
 
 
@@ -169,11 +174,12 @@ class RunResult:
                 "tyre_dyn": d(pk.D_TYRE)}
 
     def metrics(self, b: int = 0) -> dict:
-        d, p = self.derived, self.params[b]
-        settle = self.roads[b].rear_exit_time_s(self.speed_kmh[b] / 3.6, p.wheelbase_m)
+        d, p, speed = self.derived, self.params[b], self.speed_kmh[b] / 3.6
+        settle = self.roads[b].rear_exit_time_s(speed, p.wheelbase_m)
+        static = self.S[b, pk.STATIC_LOAD : pk.STATIC_LOAD + N_CORNERS]  # the loads the kernel used
         return compute_metrics(
             self.t, self.q[:, b], self.qdd[:, b], d["s"][:, b], self.voltage_v[:, b],
-            d["tyre_dyn"][:, b] / p.static_tyre_load_n(), settle_ref_s=settle, dt_s=self.dt_s,
+            Tyres(d["tyre_dyn"][:, b] / static, speed), settle_ref_s=settle, dt_s=self.dt_s,
         )
 
     def columns(self, b: int = 0) -> dict[str, np.ndarray]:
