@@ -25,6 +25,7 @@ nav:
   - Getting started: index.md
   - The bench on a bus: guide/bench.md
   - The plant and its model: guide/plant.md
+  - "The tyre: when the wheel leaves the road": guide/tyre.md
   - Control laws: guide/laws.md
   - "Fidelity: the sine-dwell spikes": guide/fidelity.md
   - "Interoperability: a controller FMU as the law": guide/fmu-law.md
