@@ -345,6 +345,25 @@ def simulate(
     return run.result(run.n_steps)
 
 
+def simulate_voltages(params: CarParameters, road: Road, volts, *, dt_s: float = DEFAULT_DT_S,
+                      speed_kmh: float | None = None) -> RunResult:
+    """The MR car over one road driven by a given voltage history: volts (N, 4), row k held from
+    t_k to t_k+1 (zero-order hold, clamped to [0, V_max] by the driver); N steps.
+
+    The offline run an external master (an FMU's importer) is compared with.
+    """
+    volts = np.asarray(volts, dtype=float)
+    if volts.ndim != 2 or volts.shape[1] != N_CORNERS or len(volts) == 0:
+        raise ValueError(f"voltage history must be (steps, {N_CORNERS}), got shape {volts.shape}")
+    speed_kmh = params.speed_kmh if speed_kmh is None else speed_kmh
+    run = Stepper(params, [road], damper="mr", duration_s=len(volts) * dt_s, dt_s=dt_s, speed_kmh=speed_kmh)
+    changes = np.flatnonzero(np.any(np.diff(volts, axis=0) != 0, axis=1)) + 1  # where a new voltage starts
+    for k0, k1 in zip([0, *changes], [*changes, len(volts)]):
+        run.set_voltage(volts[k0])
+        run.step(int(k0), int(k1 - k0))
+    return run.result(run.n_steps)
+
+
 def warm() -> None:
     """Compile (or load from the cache) the plant kernels, for jit.warm()."""
     p, road = load_parameters(), make_road("bump1", duration_s=0.01)
