@@ -20,11 +20,12 @@ MAY_IMPORT = {
     "plant": {"jit", "settings", "canbus", "dbc", "node", "recording"},
     "controller": {"jit", "settings", "canbus", "dbc", "node", "recording"},
     "offline": {"jit", "dbc", "plant", "controller"},
+    "fmi": {"jit", "settings", "dbc", "plant"},
     "campaign": {"jit", "settings", "canbus", "dbc", "node", "plant", "controller", "offline", "recording"},
     "sweep": {"jit", "settings", "dbc", "plant", "controller", "offline"},
     "paper": {"jit", "settings", "dbc", "plant", "controller", "offline", "sweep"},
     "cli": {"jit", "settings", "canbus", "dbc", "node", "recording", "plant", "controller", "offline", "campaign",
-            "sweep", "paper"},
+            "sweep", "paper", "fmi"},
 }
 LIMIT_LINES, LIMIT_PARAMETERS = 60, 8
 

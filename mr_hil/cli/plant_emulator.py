@@ -50,6 +50,8 @@ examples:
   plant-emulator --road bump1 --law fuzzy --rate 500
   plant-emulator --road bump1 --law fuzzy --quantize      the lockstep run's numbers, offline
   plant-emulator --road iso8608-C --law fuzzy --duration 600 --timeseries parquet
+  plant-emulator --export-fmu car.fmu                       the car as an FMI 2.0 co-simulation FMU
+  plant-emulator --export-fmu car.fmu --fmi 3 --road iso8608-C --seed 7 --speed 50
 
 on the bus (start the controller in another terminal, in either order):
   plant-emulator --road bump1 --bus virtual                 real time, 1 kHz physics
@@ -95,6 +97,7 @@ def build_parser() -> argparse.ArgumentParser:
     add_car_arguments(ap)
     add_output_arguments(ap)
     add_hil_arguments(ap.add_argument_group("HIL on a bus"))
+    add_fmu_arguments(ap.add_argument_group("FMU export (docs/guide/fmu-plant.md)"))
     options.add_bus_arguments(ap, "; without --bus (and --lockstep) the plant runs offline")
     options.add_rerun_arguments(ap, scene=True)
     return ap
@@ -102,7 +105,8 @@ def build_parser() -> argparse.ArgumentParser:
 
 def add_run_arguments(ap: argparse.ArgumentParser) -> None:
     """The road, the dampers and the law of an offline run."""
-    ap.add_argument("--road", required=True, metavar="NAME", help="road name or CSV file (see below)")
+    ap.add_argument("--road", metavar="NAME", default=None,
+                    help="road name or CSV file (see below); required but with --export-fmu (default bump1 there)")
     ap.add_argument("--damper", choices=("passive", "mr"), default=None,
                     help="offline: damper type (default passive; MR with --law and on a bus)")
     ap.add_argument("--law", metavar="LAW", default=None,
@@ -180,6 +184,16 @@ def add_hil_arguments(hil) -> None:
     hil.add_argument("--cpu", type=int, metavar="N", default=None, help="pin to this CPU where the OS allows")
 
 
+def add_fmu_arguments(fmu) -> None:
+    fmu.add_argument("--export-fmu", metavar="FILE.fmu", default=None,
+                     help="write the car as an FMI co-simulation FMU and exit: inputs the damper voltages "
+                          "(DamperCmd_XX.Voltage), outputs the DBC sensors and the states; --road, --speed, --seed, "
+                          "--sine-*, --dt, --duration (the default stop time), --params and --set give its parameters' "
+                          "start values. Runs where numpy, numba and scipy are installed (it embeds Python)")
+    fmu.add_argument("--fmi", type=int, choices=(2, 3), default=None,
+                     help="FMI version of --export-fmu: 2 (FMI 2.0, pythonfmu; the default) or 3 (FMI 3.0, pythonfmu3)")
+
+
 # Options that only some modes take: (attribute, flag, modes). A mode is offline, law (offline
 # with --law), realtime or lockstep; an option given outside its modes is refused.
 MODE_OPTIONS = (
@@ -189,14 +203,18 @@ MODE_OPTIONS = (
     ("calibration_overrides", "--set-calibration", {"law"}),
     ("quantize", "--quantize", {"law"}),
     ("rate", "--rate", {"law", "lockstep"}),
+    ("fmi", "--fmi", {"export"}),
+    ("out", "--out", {"offline", "law", "realtime", "lockstep"}),
 ) + tuple((name, "--" + name.replace("_", "-"), {"realtime", "lockstep"}) for name in (  # on a bus only
     "failsafe_voltage", "wait", "can_log", "fault", "channel", "port", "hop_limit", "bus_load_limit", "key",
     "rt_priority", "cpu"))
 MODE_NAMES = {"offline": "an offline run without --law", "law": "an offline --law run",
-              "realtime": "a real-time run on a bus", "lockstep": "a --lockstep run"}
+              "realtime": "a real-time run on a bus", "lockstep": "a --lockstep run", "export": "--export-fmu"}
 
 
 def run_mode(args) -> str:
+    if args.export_fmu is not None:
+        return "export"
     if args.bus is not None or args.lockstep:
         return "lockstep" if args.lockstep else "realtime"
     return "law" if args.law is not None else "offline"
@@ -225,6 +243,10 @@ def main(argv: list[str] | None = None) -> int:
     rerun = options.rerun_options(ap, args)
     mode = run_mode(args)
     check_mode_options(ap, args, mode)
+    if mode == "export":
+        return export_fmu(ap, args)
+    if args.road is None:
+        ap.error("the following arguments are required: --road")
     options.check_outputs(ap, {"--out": args.out or "results"}, {"--can-log": args.can_log, "--save": args.save})
     # lazy: the model, numba and (on a bus) cantools and python-can cost seconds; --help must not wait
     from mr_hil.node.life import SetupError
@@ -253,6 +275,36 @@ def main(argv: list[str] | None = None) -> int:
         return run_offline(args, params, road, rerun)
     except SetupError as exc:
         ap.error(str(exc))
+
+
+def export_fmu(ap, args) -> int:
+    """--export-fmu: the FMU, its parameters' start values from the car and road options."""
+    if not args.export_fmu.endswith(".fmu"):
+        ap.error(f"--export-fmu {args.export_fmu}: the file name must end in .fmu")
+    options.check_outputs(ap, {}, {"--export-fmu": args.export_fmu})
+    if args.lockstep or args.bus is not None or args.law is not None:
+        ap.error("--export-fmu writes the plant for another master; drop --bus, --lockstep and --law")
+    # lazy: the exporter loads cantools, numba and pythonfmu (seconds); --help must not wait
+    from mr_hil.fmi.export import export_fmu as write_fmu
+    from mr_hil.fmi.variables import RoadSettings
+    from mr_hil.plant.params import ParameterError
+    from mr_hil.plant.roads import RoadError, make_road
+
+    overrides = dict(args.overrides or ())
+    if args.speed is not None:
+        overrides["vehicle.speed_kmh"] = args.speed
+    settings = RoadSettings(road=args.road or "bump1", seed=-1 if args.seed is None else args.seed,
+                            sine_amplitude_m=args.sine_amplitude, sine_frequency_hz=args.sine_frequency, dt_s=args.dt)
+    try:
+        road = make_road(settings.road, duration_s=args.duration, seed=args.seed, sine_amplitude_m=args.sine_amplitude,
+                         sine_frequency_hz=args.sine_frequency)  # checked now, built again by the FMU
+        path = write_fmu(args.export_fmu, fmi=args.fmi or 2, params_path=args.params, overrides=overrides,
+                         settings=settings, duration_s=args.duration or road.default_duration_s, dbc=args.dbc)
+    except (ParameterError, RoadError) as exc:
+        ap.error(str(exc))
+    if not args.quiet:
+        print(f"plant-emulator: wrote {path} (FMI {args.fmi or 2}.0 co-simulation; see docs/guide/fmu-plant.md)")
+    return 0
 
 
 def bus_run(args: argparse.Namespace, road_name: str, rerun: RerunOptions):
