@@ -384,8 +384,35 @@ def rerun_cost(quick: bool):
                 f"logging adds {1e6 * (t_with - t_without):.1f} us per tick (the recorder child does the rest)")]
 
 
+# 8 -----------------------------------------------------------------------------------------
+def fmu(quick: bool, tmp: Path):
+    """The car exported as an FMU (FMI 2.0, pythonfmu) and run by FMPy's simulate_fmu, against the
+    in-process kernel on the same scenario (MR at 0.76 V, bump1): real-time factors."""
+    import fmpy  # lazy: FMPy and the exporter (pythonfmu) only for this case
+
+    from mr_hil.fmi.export import export_fmu
+
+    duration = 1.0 if quick else 5.0
+    p, road = load_parameters(), make_road("bump1", duration_s=duration)
+    t_kernel = best_of(lambda: simulate(p, road, damper="mr", voltage_v=0.76, duration_s=duration), 3)
+    t0 = time.perf_counter()
+    path = export_fmu(tmp / "car.fmu", duration_s=duration)
+    t_export = time.perf_counter() - t0
+    rows = []
+    for step in (1e-3, 1e-2):
+        volts = {f"{c}.Voltage": 0.76 for c in COMMANDS}
+        t_fmu = best_of(lambda: fmpy.simulate_fmu(str(path), stop_time=duration, output_interval=step,
+                                                  start_values=volts), 1 if quick else 3)
+        rtf, rtf_kernel = duration / t_fmu, duration / t_kernel
+        rows.append(Row(f"car FMU in FMPy, {step * 1e3:g} ms communication step (MR, bump1 {duration:g} s, all outputs)",
+                        rtf, "x real time", rtf_kernel, "x real time (kernel)", rtf_kernel / rtf, ">= 1x real time",
+                        rtf >= 1, f"load and {duration / step:.0f} steps in {t_fmu:.2f} s (the kernel's ratio times "
+                                  f"slower: FMI's per-step calls); export {t_export:.2f} s"))
+    return rows
+
+
 CASES = [("fuzzy", fuzzy), ("integrator", integrator), ("offline", offline_loop), ("startup", startup),
-         ("codec", codec), ("rerun", rerun_cost), ("controller-1khz", controller_1khz), ("lockstep", lockstep)]
+         ("codec", codec), ("rerun", rerun_cost), ("controller-1khz", controller_1khz), ("lockstep", lockstep), ("fmu", fmu)]
 
 
 def main(argv=None) -> int:
@@ -400,7 +427,7 @@ def main(argv=None) -> int:
     with tempfile.TemporaryDirectory() as tmp:
         for name, fn in cases:
             progress.message(f"{name} ...")
-            params = (args.quick, Path(tmp)) if fn in (controller_1khz, lockstep, startup) else (args.quick,)
+            params = (args.quick, Path(tmp)) if fn in (controller_1khz, lockstep, startup, fmu) else (args.quick,)
             rows += fn(*params)
             progress.advance(1, f"{name} done")
         progress.finish()

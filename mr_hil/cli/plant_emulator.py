@@ -189,7 +189,8 @@ def add_fmu_arguments(fmu) -> None:
                      help="write the car as an FMI co-simulation FMU and exit: inputs the damper voltages "
                           "(DamperCmd_XX.Voltage), outputs the DBC sensors and the states; --road, --speed, --seed, "
                           "--sine-*, --dt, --duration (the default stop time), --params and --set give its parameters' "
-                          "start values. Runs where numpy, numba and scipy are installed (it embeds Python)")
+                          "start values; --road external: the road heights under the wheels are inputs zr1..zr4. "
+                          "Runs where numpy, numba and scipy are installed (it embeds Python)")
     fmu.add_argument("--fmi", type=int, choices=(2, 3), default=None,
                      help="FMI version of --export-fmu: 2 (FMI 2.0, pythonfmu; the default) or 3 (FMI 3.0, pythonfmu3)")
 
@@ -293,8 +294,12 @@ def export_fmu(ap, args) -> int:
     overrides = dict(args.overrides or ())
     if args.speed is not None:
         overrides["vehicle.speed_kmh"] = args.speed
-    settings = RoadSettings(road=args.road or "bump1", seed=-1 if args.seed is None else args.seed,
-                            sine_amplitude_m=args.sine_amplitude, sine_frequency_hz=args.sine_frequency, dt_s=args.dt)
+    external = args.road == "external"
+    if external and args.seed is not None:
+        ap.error("--seed does not apply to --road external: the master owns the road")
+    settings = RoadSettings(road="bump1" if external else args.road or "bump1", external_road=external,
+                            seed=-1 if args.seed is None else args.seed, sine_amplitude_m=args.sine_amplitude,
+                            sine_frequency_hz=args.sine_frequency, dt_s=args.dt)
     try:
         road = make_road(settings.road, duration_s=args.duration, seed=args.seed, sine_amplitude_m=args.sine_amplitude,
                          sine_frequency_hz=args.sine_frequency)  # checked now, built again by the FMU

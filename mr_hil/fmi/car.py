@@ -1,7 +1,7 @@
 """The car inside the FMU, whatever the FMI version: the plant's compiled step (mr_hil.plant.kernel,
 the one model of the project) driven by a master's communication steps.
 
-The master sets the voltages (and, with external_road, the road heights) and asks for a step of
+The master sets the voltages (and, exported with an external road, the road heights) and asks for a step of
 H seconds; the car takes H / dt_s fixed plant steps of dt_s with the voltages held (zero-order
 hold), each step splitting into RK3 substeps where the LuGre state is stiff, exactly as the
 offline run does (mr_hil.plant.simulate.simulate_voltages gives the same numbers, bit for bit).
@@ -42,6 +42,7 @@ class Car:
         self.command = np.zeros(pk.N_CORNERS)  # the voltage inputs as set
         self.road_in = np.zeros(pk.N_CORNERS)  # the road inputs as set
         self.started = False
+        self.external = any(v.role[0] == "road" for v in table)  # exported with an external road
         self.t0 = 0.0  # the experiment's start time: the plant's t = 0 (at rest, road distance 0)
         self.stop_time: float | None = None
         # The real outputs in table order, as positions in (state, sensor rows flattened): a master
@@ -74,7 +75,6 @@ class Car:
         self.dt = float(self.setting("dt_s"))
         if not (math.isfinite(self.dt) and self.dt > 0):
             raise FmuError(f"dt_s must be a positive number of seconds, got {self.dt!r}")
-        self.external = bool(self.setting("external_road"))
         if self.external:
             self.road = Road("external", np.array([-1.0, 0.0]), np.zeros(2), np.zeros(2), 1.0)
             self.roads, spans = road_table([self.road])

@@ -2,12 +2,13 @@
 the modelDescription lists and the user guide prints (docs/guide/fmu-plant.md; a test checks it).
 
 - inputs: the four damper voltages by the DBC's command signals (DamperCmd_FL.Voltage ...), and
-  the road heights under the four wheels zr1..zr4 (read only with the parameter external_road);
+  for an FMU exported with an external road (`--road external`) the road heights under the four
+  wheels zr1..zr4;
 - outputs: every sensor of the DBC contract by message and signal name (BodySensor_FL.BodyAccel,
   SuspensionDeflection.Deflection_FL ...) in the DBC's units, the 18 states x1..x7, xd1..xd7,
   z1..z4 (the names of the plant's time series) and the RK3 substeps taken;
 - parameters: every key of the car's parameter file by its dotted name (corner lists as [1]..[4]),
-  and the road, its seed and sine settings, the plant's own step dt_s.
+  and (but with an external road) the road, its seed and sine settings; the plant's own step dt_s.
 """
 
 from __future__ import annotations
@@ -62,7 +63,7 @@ class RoadSettings:
     sine_amplitude_m: float = 0.01
     sine_frequency_hz: float = 1.0
     dt_s: float = 1e-3
-    external_road: bool = False
+    external_road: bool = False  # the road heights are inputs (the FMU has no road of its own)
 
 
 SETTING_TEXT = {
@@ -71,9 +72,8 @@ SETTING_TEXT = {
     "sine_amplitude_m": ("real", "m", "amplitude of the sine road"),
     "sine_frequency_hz": ("real", "Hz", "frequency of the sine road"),
     "dt_s": ("real", "s", "the plant's own fixed step (RK3); a communication step must be a multiple of it"),
-    "external_road": ("boolean", "", "true: the road heights come from the inputs zr1..zr4 (held over each "
-                                     "communication step), not from the road parameter"),
 }
+ROAD_SETTINGS = ("road", "seed", "sine_amplitude_m", "sine_frequency_hz")  # not with an external road
 
 
 def key_unit(key: str) -> str:
@@ -120,8 +120,10 @@ def variables(values: dict, settings: RoadSettings, units: dict[tuple[str, str],
     out = [Variable(f"{COMMANDS[i]}.{COMMAND_SIGNAL}", "input", "real", units[COMMANDS[i], COMMAND_SIGNAL],
                     f"{c} damper voltage command (clamped to [0, lugre.voltage_max_v] by the driver)", ("voltage", i),
                     0.0) for i, c in enumerate(CORNERS)]
-    out += [Variable(f"zr{i + 1}", "input", "real", "m", f"road height under the {c} wheel (with external_road)",
-                     ("road", i), 0.0) for i, c in enumerate(CORNERS)]
+    if settings.external_road:
+        out += [Variable(f"zr{i + 1}", "input", "real", "m", f"road height under the {c} wheel (held over a "
+                                                               "communication step)", ("road", i), 0.0)
+                for i, c in enumerate(CORNERS)]
     for i, c in enumerate(CORNERS):
         out += [Variable(f"{BODY[i]}.{s}", "output", "real", units[BODY[i], s], f"{SENSOR_TEXT[s]} above the {c} wheel",
                          ("sensor", row, i)) for row, s in enumerate(SENSOR_SIGNALS)]
@@ -133,6 +135,8 @@ def variables(values: dict, settings: RoadSettings, units: dict[tuple[str, str],
                                                               "where the LuGre state is stiff)", ("substeps",)))
     out += _parameters(values)
     for name, (kind, unit, text) in SETTING_TEXT.items():
+        if settings.external_road and name in ROAD_SETTINGS:
+            continue
         out.append(Variable(name, "parameter", kind, unit, text, ("setting", name), getattr(settings, name)))
     return out
 

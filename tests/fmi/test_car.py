@@ -89,9 +89,9 @@ def test_the_master_steps_on_the_plant_grid_from_where_the_car_is(table):
         car.do_step(10.0, 0.001)
 
 
-def test_the_external_road_gives_each_corner_its_input(table):
-    car = Car(table)
-    car.values["external_road"] = True
+def test_the_external_road_gives_each_corner_its_input():
+    car = Car(variables(parameter_values(), RoadSettings(external_road=True), dbc_units()))
+    assert "road" not in car.values and car.external
     car.start()
     for i, h in enumerate((0.011, -0.022, 0.033, -0.044)):
         car.set_input(("road", i), h)

@@ -27,6 +27,14 @@ def test_export_takes_the_car_and_road_options_as_start_values(tmp_path, capsys)
     assert float(start["corners.wheel_mass_kg[4]"]) == 33
 
 
+def test_export_with_an_external_road_has_the_road_inputs(tmp_path):
+    path = tmp_path / "car.fmu"
+    assert main(["--export-fmu", str(path), "--road", "external", "--quiet"]) == 0
+    variables = {v.name: v for v in read_model_description(str(path)).modelVariables}
+    assert all(variables[f"zr{i}"].causality == "input" and variables[f"zr{i}"].unit == "m" for i in range(1, 5))
+    assert not {"road", "seed", "sine_amplitude_m"} & set(variables)
+
+
 @pytest.mark.parametrize("argv,message", [
     (["--export-fmu", "car.zip"], "--export-fmu car.zip: the file name must end in .fmu"),
     (["--export-fmu", "car.fmu", "--law", "pid"], "--export-fmu writes the plant for another master"),
@@ -37,6 +45,7 @@ def test_export_takes_the_car_and_road_options_as_start_values(tmp_path, capsys)
     (["--export-fmu", "car.fmu", "--fmi", "4"], "invalid choice: 4"),
     (["--road", "bump1", "--fmi", "3"], "--fmi does not apply to an offline run without --law; it is for --export-fmu"),
     (["--dt", "0.001"], "the following arguments are required: --road"),
+    (["--export-fmu", "car.fmu", "--road", "external", "--seed", "2"], "--seed does not apply to --road external"),
 ])
 def test_usage_errors_are_one_line_and_exit_2(tmp_path, monkeypatch, capsys, argv, message):
     monkeypatch.chdir(tmp_path)

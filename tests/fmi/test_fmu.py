@@ -21,6 +21,7 @@ from fmpy.validation import validate_fmu
 from mr_hil.dbc import BODY, COMMANDS, CORNERS, DEFLECTION_MESSAGE, DEFLECTION_SIGNALS, SENSOR_SIGNALS
 from mr_hil.dbc.contract import DEFAULT_DBC
 from mr_hil.fmi.export import export_fmu
+from mr_hil.fmi.variables import RoadSettings
 from mr_hil.plant.params import load_parameters
 from mr_hil.plant.roads import make_road
 from mr_hil.plant.simulate import simulate_voltages
@@ -88,7 +89,8 @@ def test_fmpy_validates_it_and_reads_the_dbc_names_and_units(fmu):
     params = {v.name: v for v in md.modelVariables if v.causality == "parameter"}
     assert float(params["body.mass_kg"].start) == 1100.0 and params["body.mass_kg"].unit == "kg"
     assert float(params["corners.tyre_stiffness_n_per_m[4]"].start) == 2.5e6
-    assert {"road", "seed", "vehicle.speed_kmh", "dt_s", "external_road"} <= set(params)
+    assert {"road", "seed", "vehicle.speed_kmh", "dt_s"} <= set(params)
+    assert not {"zr1", "zr2", "zr3", "zr4"} & set(causality)  # road inputs: only exported with an external road
 
 
 def test_fmpy_simulation_gives_the_offline_states_for_the_same_voltages(fmu):
@@ -183,14 +185,17 @@ def test_a_step_off_the_plant_grid_is_refused_with_the_reason(fmu):
     assert any("not a whole multiple of the plant step dt_s = 0.001 s" in m for m in messages), messages
 
 
-def test_an_external_road_moves_each_wheel_by_its_own_input(fmu):
-    """external_road: zr1..zr4 are the road under FL, FR, RL, RR; a wheel follows its road (the tyre
-    is 170 times stiffer than the spring) and the others barely move."""
+def test_an_external_road_moves_each_wheel_by_its_own_input(tmp_path):
+    """Exported with an external road, zr1..zr4 are the road under FL, FR, RL, RR; a wheel follows
+    its road (the tyre is 170 times stiffer than the spring) and the others barely move."""
+    fmu = export_fmu(tmp_path / "external.fmu", settings=RoadSettings(external_road=True))
+    assert validate_fmu(str(fmu)) == []
+    assert "road" not in {v.name for v in read_model_description(str(fmu)).modelVariables}
     for corner in range(4):
         table = np.array([(0.0, *(0.01 * (np.arange(4) == corner)))],
                          dtype=[("time", float)] + [(f"zr{i}", float) for i in range(1, 5)])
         r = fmpy.simulate_fmu(str(fmu), stop_time=0.3, step_size=0.001, input=table,
-                              start_values={"external_road": True}, output=[f"x{i}" for i in range(1, 8)])
+                              output=[f"x{i}" for i in range(1, 8)])
         wheels = np.array([r[f"x{i}"][-1] for i in range(1, 5)])
         assert abs(wheels[corner] - 0.01) < 1e-3
         assert np.max(np.abs(np.delete(wheels, corner))) < 2e-3
