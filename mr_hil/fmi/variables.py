@@ -89,16 +89,23 @@ def parameter_values(path: str | Path | None = None, overrides: dict | None = No
     return {f"{section}.{key}": value for section, keys in tables.items() for key, value in keys.items()}
 
 
+def _kind(value) -> str:
+    return "boolean" if isinstance(value, bool) else "string" if isinstance(value, str) else "real"
+
+
 def _parameters(values: dict) -> list[Variable]:
+    """The parameter file's keys as parameters: numbers real, corner lists four reals ([1]..[4]),
+    a text or a switch of the file string or boolean."""
     out = []
     for dotted, value in values.items():
-        unit = key_unit(dotted)
+        unit, text = key_unit(dotted), f"{dotted} (parameters.toml)"
         if isinstance(value, list):
             out += [Variable(f"{dotted}[{i + 1}]", "parameter", "real", unit, f"{dotted}, {corner} (parameters.toml)",
                              ("param", dotted, i), float(v)) for i, (corner, v) in enumerate(zip(CORNERS, value))]
         else:
-            out.append(Variable(dotted, "parameter", "real", unit, f"{dotted} (parameters.toml)", ("param", dotted, -1),
-                                float(value)))
+            kind = _kind(value)
+            out.append(Variable(dotted, "parameter", kind, unit if kind == "real" else "", text, ("param", dotted, -1),
+                                float(value) if kind == "real" else value))
     return out
 
 

@@ -124,3 +124,12 @@ def test_an_fmu_of_other_sources_than_the_loaded_mr_hil_is_refused(tmp_path):
     with pytest.raises(bundle.BundleError, match=rf"differs from the mr_hil already loaded .*from {bundle_root}.* "
                                                  r"in mr_hil/plant/kernel.py: load the FMU in a process of its own"):
         bundle.install(tmp_path)
+
+
+def test_a_key_of_text_or_a_switch_becomes_a_string_or_boolean_parameter():
+    """A parameter file key that is not a number (a model choice, a switch) keeps its type."""
+    values = {**parameter_values(), "tyre.model": "unilateral", "tyre.lift_off": True}
+    by_name = {v.name: v for v in variables(values, RoadSettings(), dbc_units())}
+    assert (by_name["tyre.model"].type, by_name["tyre.model"].start) == ("string", "unilateral")
+    assert (by_name["tyre.lift_off"].type, by_name["tyre.lift_off"].start) == ("boolean", True)
+    assert Car(list(by_name.values())).overrides()["tyre.model"] == "unilateral"
