@@ -190,13 +190,13 @@ def add_fmu_arguments(fmu) -> None:
                           "(DamperCmd_XX.Voltage), outputs the DBC sensors and the states; --road, --speed, --seed, "
                           "--sine-*, --dt, --duration (the default stop time), --params and --set give its parameters' "
                           "start values; --road external: the road heights under the wheels are inputs zr1..zr4. "
-                          "Runs where numpy, numba and scipy are installed (it embeds Python)")
+                          "It runs in the master's Python (or the one it loads), which needs numpy, numba and scipy")
     fmu.add_argument("--fmi", type=int, choices=(2, 3), default=None,
                      help="FMI version of --export-fmu: 2 (FMI 2.0, pythonfmu; the default) or 3 (FMI 3.0, pythonfmu3)")
 
 
 # Options that only some modes take: (attribute, flag, modes). A mode is offline, law (offline
-# with --law), realtime or lockstep; an option given outside its modes is refused.
+# with --law), realtime, lockstep or export (--export-fmu); an option given outside its modes is refused.
 MODE_OPTIONS = (
     ("damper", "--damper", {"offline", "law"}),
     ("voltage", "--voltage", {"offline"}),
@@ -245,6 +245,8 @@ def main(argv: list[str] | None = None) -> int:
     mode = run_mode(args)
     check_mode_options(ap, args, mode)
     if mode == "export":
+        if rerun.enabled:
+            ap.error("--export-fmu records nothing: drop the rerun options (--save, --connect, --serve, ...)")
         return export_fmu(ap, args)
     if args.road is None:
         ap.error("the following arguments are required: --road")
@@ -297,7 +299,10 @@ def export_fmu(ap, args) -> int:
     external = args.road == "external"
     if external and args.seed is not None:
         ap.error("--seed does not apply to --road external: the master owns the road")
-    settings = RoadSettings(road="bump1" if external else args.road or "bump1", external_road=external,
+    road_name = "bump1" if external or args.road is None else args.road
+    if Path(road_name).suffix.lower() == ".csv":  # the FMU reads the file where it runs: by its full path
+        road_name = str(Path(road_name).resolve())
+    settings = RoadSettings(road=road_name, external_road=external,
                             seed=-1 if args.seed is None else args.seed, sine_amplitude_m=args.sine_amplitude,
                             sine_frequency_hz=args.sine_frequency, dt_s=args.dt)
     try:

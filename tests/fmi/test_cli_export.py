@@ -35,6 +35,14 @@ def test_export_with_an_external_road_has_the_road_inputs(tmp_path):
     assert not {"road", "seed", "sine_amplitude_m"} & set(variables)
 
 
+def test_a_csv_road_is_named_by_its_full_path(tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    (tmp_path / "my_road.csv").write_text("distance_m,left_m,right_m\n0,0,0\n5,0.03,0\n6,0,0\n")
+    assert main(["--export-fmu", "car.fmu", "--road", "my_road.csv", "--quiet"]) == 0
+    start = {v.name: v.start for v in read_model_description("car.fmu").modelVariables}
+    assert start["road"] == str(tmp_path / "my_road.csv")
+
+
 @pytest.mark.parametrize("argv,message", [
     (["--export-fmu", "car.zip"], "--export-fmu car.zip: the file name must end in .fmu"),
     (["--export-fmu", "car.fmu", "--law", "pid"], "--export-fmu writes the plant for another master"),
@@ -46,6 +54,7 @@ def test_export_with_an_external_road_has_the_road_inputs(tmp_path):
     (["--road", "bump1", "--fmi", "3"], "--fmi does not apply to an offline run without --law; it is for --export-fmu"),
     (["--dt", "0.001"], "the following arguments are required: --road"),
     (["--export-fmu", "car.fmu", "--road", "external", "--seed", "2"], "--seed does not apply to --road external"),
+    (["--export-fmu", "car.fmu", "--save", "x.rrd"], "--export-fmu records nothing"),
 ])
 def test_usage_errors_are_one_line_and_exit_2(tmp_path, monkeypatch, capsys, argv, message):
     monkeypatch.chdir(tmp_path)
