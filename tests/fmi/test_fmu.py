@@ -143,7 +143,7 @@ def test_two_instances_in_one_process_step_interleaved_each_with_its_own_car(fmu
         slave.freeInstance()
     for i, (_, _, params) in enumerate(cars):
         reference = offline_states(volts, params, duration_s=1.0)
-        assert np.max(np.abs(got[i] - reference)) <= 1e-9 * np.max(np.abs(reference[:, 4])), f"car {i}"
+        assert np.array_equal(got[i], reference), f"car {i}"  # the values handed over as they are: bit for bit
     assert np.max(np.abs(got[0] - got[1])) > 1e-4 and np.max(np.abs(got[0] - got[2])) > 1e-4
 
 
