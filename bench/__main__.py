@@ -406,8 +406,8 @@ def fmu(quick: bool, tmp: Path):
         rtf, rtf_kernel = duration / t_fmu, duration / t_kernel
         rows.append(Row(f"car FMU in FMPy, {step * 1e3:g} ms communication step (MR, bump1 {duration:g} s, all outputs)",
                         rtf, "x real time", rtf_kernel, "x real time (kernel)", rtf_kernel / rtf, ">= 1x real time",
-                        rtf >= 1, f"load and {duration / step:.0f} steps in {t_fmu:.2f} s (the kernel's ratio times "
-                                  f"slower: FMI's per-step calls); export {t_export:.2f} s"))
+                        rtf >= 1, f"load and {duration / step:.0f} steps in {t_fmu:.2f} s; ratio: how many times the "
+                                  f"in-process kernel is faster (FMI's per-step calls); export {t_export:.2f} s"))
     return rows
 
 
