@@ -146,7 +146,10 @@ class Car:
 
     def outputs_now(self) -> np.ndarray:
         """The real outputs now, in the order of real_outputs: the state at t_k, and the sensors of
-        it with the voltage held from t_k."""
+        it with the voltage held from t_k. Before start() (a master may ask in initialization mode)
+        the car at rest: every state and sensor zero (static equilibrium)."""
+        if not self.started:
+            return np.zeros(len(self._source))
         if not self.fresh:
             pk.sensors(self.S, self.y, self.zr0, self.v, self.rows, self.w)
             self._now[: pk.N_STATES] = self.y
@@ -157,6 +160,8 @@ class Car:
     def output(self, role: tuple):
         """One output's value now (outputs_now() for all of them)."""
         if role[0] == "substeps":
-            return int(self.substeps)
+            return int(self.substeps) if self.started else 0
+        if not self.started:
+            return 0.0
         self.outputs_now()
         return float(self._now[role[1] if role[0] == "state" else pk.N_STATES + role[1] * pk.N_CORNERS + role[2]])

@@ -133,3 +133,13 @@ def test_a_key_of_text_or_a_switch_becomes_a_string_or_boolean_parameter():
     assert (by_name["tyre.model"].type, by_name["tyre.model"].start) == ("string", "unilateral")
     assert (by_name["tyre.lift_off"].type, by_name["tyre.lift_off"].start) == ("boolean", True)
     assert Car(list(by_name.values())).overrides()["tyre.model"] == "unilateral"
+
+
+def test_before_initialization_ends_the_outputs_are_the_car_at_rest(table):
+    """A master may read outputs in initialization mode: the car at rest, whose sensors after the
+    start are zero too (static equilibrium, no force)."""
+    car = Car(table)
+    before = car.outputs_now().copy()
+    assert not before.any() and car.output(("substeps",)) == 0 and car.output(("sensor", 2, 0)) == 0.0
+    car.start()
+    assert np.array_equal(car.outputs_now(), before)
