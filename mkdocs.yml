@@ -37,6 +37,7 @@ nav:
   - Security: guide/security.md
   - Faults and bad input: guide/faults.md
   - "Interoperability: MDF4": guide/mdf4.md
+  - "Interoperability: the plant as an FMU": guide/fmu-plant.md
   - Benchmarks: guide/benchmarks.md
   - Reference: guide/reference.md
   - Design: design.md
