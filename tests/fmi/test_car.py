@@ -13,7 +13,7 @@ from mr_hil.fmi import bundle
 from mr_hil.fmi.car import Car, FmuError
 from mr_hil.fmi.variables import RoadSettings, dbc_units, parameter_values, variables
 from mr_hil.plant import kernel as pk
-from mr_hil.plant.params import SCHEMA, ParameterError, load_parameters
+from mr_hil.plant.params import SCHEMA, TYRE_MODELS, ParameterError, load_parameters
 from mr_hil.plant.roads import make_road
 
 
@@ -35,17 +35,23 @@ def test_every_key_of_the_parameter_file_is_a_parameter_with_its_unit(table):
     assert names["vehicle.speed_kmh"].unit == "km/h" and names["corners.wheel_mass_kg[3]"].unit == "kg"
 
 
+def other_choice(value: str) -> str:
+    """A text parameter's other allowed value (the tyre model is the one there is)."""
+    return next(m for m in TYRE_MODELS if m != value)
+
+
 def test_each_car_parameter_reaches_the_car(table):
     """Changed alone, each parameter gives the car that the parameter file with that change gives."""
     for v in table:
         if v.role[0] != "param":
             continue
         car = Car(table)
-        car.values[v.name] = v.start * 1.25
+        new = other_choice(v.start) if isinstance(v.start, str) else v.start * 1.25
+        car.values[v.name] = new
         car.start()
         key, corner = v.role[1], v.role[2]
-        value = v.start * 1.25 if corner < 0 else [x * (1.25 if i == corner else 1) for i, x in
-                                                   enumerate(parameter_values()[key])]
+        value = new if corner < 0 else [x * (1.25 if i == corner else 1) for i, x in
+                                        enumerate(parameter_values()[key])]
         assert same_car(car.params, load_parameters(overrides={key: value})), v.name
         assert not same_car(car.params, load_parameters()), v.name
 
