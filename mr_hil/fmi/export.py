@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import json
 import shutil
+import subprocess
 import sys
 import tempfile
 from pathlib import Path
@@ -69,17 +70,21 @@ def export_fmu(path, *, fmi: int = 2, params_path=None, overrides: dict | None =
     with tempfile.TemporaryDirectory(prefix="mr_hil_fmu_") as tmp:
         entry = _stage(Path(tmp), content, fmi)
         project = [Path(tmp) / "mr_hil", Path(tmp) / bundle.MANIFEST]
-        try:
-            if fmi == 2:
-                from pythonfmu import FmuBuilder  # lazy: only an export needs the builder
-            else:
-                from pythonfmu3 import FmuBuilder  # lazy: only an FMI 3 export needs it
-            # into a folder of its own (pythonfmu3 takes dest as a folder), then to path
-            built = FmuBuilder.build_FMU(entry, dest=Path(tmp) / "out", project_files=project)
-            path.parent.mkdir(parents=True, exist_ok=True)
-            shutil.move(built, path)
-        finally:  # the builders leave the staging folder on sys.path and the entry imported
-            sys.modules.pop(entry.stem, None)
-            while tmp in sys.path:
-                sys.path.remove(tmp)
+        built = _build(fmi, entry, Path(tmp) / "out", project)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        shutil.move(built, path)
     return path
+
+
+def _build(fmi: int, entry: Path, dest: Path, project: list[Path]) -> Path:
+    """The builder's command line in a process of its own: in this process a pythonfmu FMU that ran
+    here (a controller FMU's law) may have left its own bundled copy of pythonfmu imported, which has
+    no binaries to package (the FMU would be built without them); and the builder leaves its staging
+    folder on sys.path and the entry module imported."""
+    builder = "pythonfmu" if fmi == 2 else "pythonfmu3"
+    done = subprocess.run([sys.executable, "-m", builder, "build", "-f", str(entry), "-d", str(dest), *map(str, project)],
+                          capture_output=True, text=True, check=False)
+    fmus = sorted(dest.glob("*.fmu"))
+    if done.returncode != 0 or len(fmus) != 1:
+        raise RuntimeError(f"{builder} build failed (exit {done.returncode}): {done.stderr.strip()[-500:]}")
+    return fmus[0]

@@ -214,3 +214,16 @@ def test_an_fmu_loads_again_and_again_in_one_process(fmu, tmp_path, fmi):
         r = fmpy.simulate_fmu(str(path), stop_time=0.05, output=["x5"], start_values={"vehicle.speed_kmh": 100.0})
         first = r["x5"][-1] if first is None else first
         assert r["x5"][-1] == first != 0.0  # at 100 km/h the bump is under the front wheels by then
+
+
+def test_an_export_after_a_controller_fmu_ran_in_this_process_still_holds_its_binaries(tmp_path):
+    """A pythonfmu controller FMU run as a law leaves its own bundled copy of pythonfmu imported
+    (without binaries); an export in-process with it built a car FMU with no binaries at all."""
+    from mr_hil.controller.config import load_calibration
+    from mr_hil.offline.closed_loop import run_law
+
+    subprocess.run([sys.executable, "-m", "pythonfmu", "build", "-f", ROOT / "examples" / "pid_fmu.py", "-d",
+                    tmp_path], check=True, capture_output=True)
+    run_law(load_parameters(), make_road("bump1"), f"fmu:{tmp_path / 'PidFmu.fmu'}", load_calibration(),
+            duration_s=0.05)
+    assert "linux64" in fmpy.supported_platforms(str(export_fmu(tmp_path / "car.fmu")))
