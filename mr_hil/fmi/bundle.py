@@ -81,6 +81,16 @@ def _check_loaded(files: dict[str, str]) -> None:
                           "process of its own (another Python, or FMPy's use_remoting=True on Windows)")
 
 
+def leave_host_path(resources) -> None:
+    """Take the FMU's extracted resources off the host's sys.path, where pythonfmu put them (at every
+    instantiation) to import the entry module: they hold a partial mr_hil, which would shadow the
+    host's own for every later import and for the processes it spawns, which inherit sys.path (a
+    Dask worker would import this copy and fail)."""
+    here = Path(resources).resolve()  # (not the exporter's staging folder, which its builder removes itself)
+    if here.name == "resources" and here != Path(sys.modules["mr_hil"].__file__).resolve().parent.parent:
+        sys.path[:] = [p for p in sys.path if not p or Path(p).resolve() != here]
+
+
 def install(resources: Path) -> Path:
     """Make the FMU's mr_hil importable (see the module's text); the folder it comes from."""
     manifest = json.loads((resources / MANIFEST).read_text(encoding="utf-8"))

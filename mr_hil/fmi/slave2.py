@@ -20,7 +20,7 @@ from pythonfmu.variables import Boolean, Integer, Real, String
 from mr_hil import __version__
 
 from .car import Car
-from .bundle import MODEL_NAME, read_manifest
+from .bundle import MODEL_NAME, leave_host_path, read_manifest
 
 TYPES = {"real": Real, "integer": Integer, "boolean": Boolean, "string": String}
 
@@ -34,6 +34,7 @@ class CarSlave2(Fmi2Slave):
 
     def __init__(self, **kwargs):
         super().__init__(**kwargs)
+        leave_host_path(self.resources)
         manifest = read_manifest(self.resources)
         self.modelName = MODEL_NAME
         self.description = manifest["description"]

@@ -15,7 +15,7 @@ from pythonfmu3.variables import Boolean, Float64, Int32, String
 
 from mr_hil import __version__
 
-from .bundle import MODEL_NAME, read_manifest
+from .bundle import MODEL_NAME, leave_host_path, read_manifest
 from .car import Car
 
 TYPES = {"real": Float64, "integer": Int32, "boolean": Boolean, "string": String}
@@ -30,6 +30,7 @@ class CarSlave3(Fmi3Slave):
 
     def __init__(self, **kwargs):
         super().__init__(**kwargs)
+        leave_host_path(self.resources)
         manifest = read_manifest(self.resources)
         self.modelName = MODEL_NAME
         self.description = manifest["description"]

@@ -189,7 +189,9 @@ class Engine:
         addresses = self.worker_addresses()
         if not addresses:
             raise RuntimeError("the Dask cluster has no workers")
-        submit = lambda a: self.client.submit(warm_kernels, workers=[a], allow_other_workers=False,  # noqa: E731
+        # Loose restrictions: a worker that dies while warming (the nanny starts another, at another
+        # address) must not leave its task waiting for it for ever; it then warms a worker still there.
+        submit = lambda a: self.client.submit(warm_kernels, workers=[a], allow_other_workers=True,  # noqa: E731
                                               pure=False, key=f"hil-sweep-warm-{a}")
         cached = self.cluster is not None and any(jit.CACHE_DIR.glob("*.nbi"))
         first = [] if cached else [submit(addresses[0]).result()]

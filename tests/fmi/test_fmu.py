@@ -227,3 +227,13 @@ def test_an_export_after_a_controller_fmu_ran_in_this_process_still_holds_its_bi
     run_law(load_parameters(), make_road("bump1"), f"fmu:{tmp_path / 'PidFmu.fmu'}", load_calibration(),
             duration_s=0.05)
     assert "linux64" in fmpy.supported_platforms(str(export_fmu(tmp_path / "car.fmu")))
+
+
+def test_the_fmu_leaves_the_host_processes_sys_path_as_it_was(fmu):
+    """pythonfmu puts each extraction's resources (a partial mr_hil) on sys.path; left there, they
+    shadowed the host's mr_hil for the processes it spawned (a Dask worker failed to import, and a
+    sweep waited for it for ever)."""
+    before = list(sys.path)
+    for _ in range(2):
+        fmpy.simulate_fmu(str(fmu), stop_time=0.01)
+    assert sys.path == before
