@@ -24,6 +24,7 @@ COMMANDS = {
     "hil-sweep": "mr_hil.cli.hil_sweep",
     "hil-report": "mr_hil.cli.hil_report",
     "mr_hil.cli.bus": "mr_hil.cli.bus",
+    "mr_hil.cli.kernels": "mr_hil.cli.kernels",
     "mr_hil.cli.key": "mr_hil.cli.key",
     "mr_hil.cli.busload": "mr_hil.cli.busload",
     "mr_hil.cli.hil_tune": "mr_hil.cli.hil_tune",

@@ -16,7 +16,7 @@ import math
 import numpy as np
 
 from mr_hil.dbc import LAW_INPUTS
-from mr_hil.jit import kernel
+from mr_hil.jit import F1, F2, F3, Float, Int, kernel
 
 N_CORNERS = 4
 # Law inputs, rows of the (4, 4) input block: [input, corner], in dbc.LAW_INPUTS order (the plant
@@ -63,7 +63,7 @@ def fuzzy_surface(table, e, de):
 
 
 @kernel(inline="always")
-def observe_z(C, z, sd, dt):
+def observe_z(C: F1, z: Float, sd: Float, dt: Float) -> Float:
     """The ECU's LuGre state after dt with the stroke rate sd held: the exact solution of
     zd = sd - a0 |sd| z (stable at any a0 |sd| dt)."""
     a0 = C[A0]
@@ -72,7 +72,7 @@ def observe_z(C, z, sd, dt):
 
 
 @kernel(inline="always")
-def inverse_voltage(C, force, sd, z):
+def inverse_voltage(C: F1, force: Float, sd: Float, z: Float) -> Float:
     """Voltage for a demanded damper force (inverse LuGre): v = (f* - sa z - s1 zd - s2 sd) /
     (s0 z + sb sd), clamped to [0, V_max]; 0 where f* sd <= 0 (the damper cannot give it)."""
     vmax = C[V_MAX]
@@ -90,7 +90,7 @@ def inverse_voltage(C, force, sd, z):
 
 
 @kernel(inline="always")
-def forward_force(C, v, sd, z):
+def forward_force(C: F1, v: Float, sd: Float, z: Float) -> Float:
     """The ECU model's LuGre force (eq. 12) for voltage v: the inverse map's own check."""
     zdot = sd - C[A0] * abs(sd) * z
     return (C[SIGMA_A] + C[SIGMA_0] * v) * z + C[SIGMA_1] * zdot + (C[SIGMA_2] + C[SIGMA_B] * v) * sd
@@ -142,7 +142,7 @@ def _corner(law, C, state, i, disp, vel, acc, sd, dt, table):
 
 
 @kernel
-def update(law, C, state, inputs, dt, table, out):
+def update(law: Int, C: F1, state: F1, inputs: F2, dt: Float, table: F2, out: F1) -> None:
     """Voltages of the four corners (out) for one controller period dt; inputs (4, 4)."""
     uses = USES[law]
     for i in range(N_CORNERS):
@@ -159,14 +159,14 @@ def update(law, C, state, inputs, dt, table, out):
 
 
 @kernel
-def update_batch(law, C, state, inputs, dt, table, out):
+def update_batch(law: Int, C: F2, state: F2, inputs: F3, dt: Float, table: F2, out: F2) -> None:
     """update() for every scenario of a batch: C (B, N_C), state (B, N_STATE), inputs (B, 4, 4)."""
     for b in range(C.shape[0]):
         update(law, C[b], state[b], inputs[b], dt, table, out[b])
 
 
 @kernel
-def fuzzy_surface_many(table, e, de, out):
+def fuzzy_surface_many(table: F2, e: F1, de: F1, out: F1) -> None:
     """fuzzy_surface over 1-D arrays (tests, tools)."""
     for k in range(e.shape[0]):
         out[k] = fuzzy_surface(table, e[k], de[k])

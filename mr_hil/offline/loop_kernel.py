@@ -14,12 +14,12 @@ import numpy as np
 
 from mr_hil.controller import law_kernel as lk
 from mr_hil.dbc import Q_COMMAND, Q_MAX, Q_MIN, Q_OFFSET, Q_RAW_HI, Q_RAW_LO, Q_SCALE
-from mr_hil.jit import kernel
+from mr_hil.jit import Bool, F1, F2, F3, Float, I1, Int, kernel
 from mr_hil.plant import kernel as pk
 
 
 @kernel(inline="always")
-def quantize(q, value):
+def quantize(q: F1, value: Float) -> Float:
     """What a value becomes after the DBC codec's encode and decode (mr_hil.canbus.codec), from
     its row q of dbc.contract.Contract.quantization()."""
     if value < q[Q_MIN]:
@@ -38,8 +38,9 @@ def work_space() -> tuple:
 
 
 @kernel
-def closed_loop(S, roads, law, C, law_state, table, every, n_steps, dt, v0, quant, use_quant, b0, b1,
-                states, volts, zr, substeps, step_w, y, sens, inputs, command, v, cur):
+def closed_loop(S: F2, roads: F2, law: Int, C: F2, law_state: F2, table: F2, every: Int, n_steps: Int, dt: Float,
+                v0: F2, quant: F3, use_quant: Bool, b0: Int, b1: Int, states: F3, volts: F3, zr: F3, substeps: I1,
+                step_w: F2, y: F1, sens: F2, inputs: F2, command: F1, v: F1, cur: I1) -> None:
     """Scenarios b0..b1-1: n_steps plant steps each, the law every `every` steps (see module doc).
 
     states[b, 0] holds each scenario's initial state; v0 (B, 4) the voltage before the first

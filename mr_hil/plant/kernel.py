@@ -28,7 +28,7 @@ import math
 
 import numpy as np
 
-from mr_hil.jit import kernel
+from mr_hil.jit import F1, F2, F3, Float, I1, I2, Int, kernel
 
 N_DOF, N_CORNERS = 7, 4
 N_STATES = 2 * N_DOF + N_CORNERS
@@ -181,7 +181,7 @@ def work_space() -> np.ndarray:
 
 
 @kernel
-def step(S, roads, y, v, k, dt, cur, zr0, zr1, w):
+def step(S: F1, roads: F2, y: F1, v: F1, k: Int, dt: Float, cur: I1, zr0: F1, zr1: F1, w: F2) -> Int:
     """Advance y from t_k = k dt to t_k+1 with voltage v held. Returns the substeps taken.
 
     zr0 holds the road at t_k (the previous step's zr1); zr1 receives the road at t_k+1. Where
@@ -208,7 +208,7 @@ def step(S, roads, y, v, k, dt, cur, zr0, zr1, w):
 
 
 @kernel(inline="always")
-def hold_voltage(S, command, v):
+def hold_voltage(S: F1, command: F1, v: F1) -> None:
     """The damper driver saturates its input to [0, V_max] (MR dampers; passive ones ignore it)."""
     for i in range(N_CORNERS):
         c = command[i]
@@ -231,7 +231,7 @@ def _sense(S, y, dy, out):
 
 
 @kernel
-def sensors(S, y, zr, v, out, w):
+def sensors(S: F1, y: F1, zr: F1, v: F1, out: F2, w: F2) -> None:
     """What the plant's sensors measure for state y, road zr and held voltage v, into out (5, 4).
 
     Rows: body displacement, velocity and acceleration at the body point above each wheel,
@@ -243,13 +243,14 @@ def sensors(S, y, zr, v, out, w):
 
 
 @kernel
-def start(S, roads, t, cur, zr0):
+def start(S: F1, roads: F2, t: Float, cur: I1, zr0: F1) -> None:
     """The road at a run's first sample t (later samples come from step())."""
     road_heights(S, roads, t, cur, zr0)
 
 
 @kernel
-def advance(S, roads, y, v, k0, n_steps, dt, cur, states, volts, zr_out, w):
+def advance(S: F1, roads: F2, y: F1, v: F1, k0: Int, n_steps: Int, dt: Float, cur: I1, states: F2, volts: F2,
+            zr_out: F2, w: F2) -> Int:
     """n_steps steps of one scenario from step k0 with v held, recording as it goes.
 
     states[k] is the state at t_k, volts[k] the voltage held from t_k, zr_out[k] the road at
@@ -265,14 +266,15 @@ def advance(S, roads, y, v, k0, n_steps, dt, cur, states, volts, zr_out, w):
 
 
 @kernel
-def advance_batch(S, roads, y, v, cur, k0, n_steps, dt, b0, b1, states, volts, zr_out, substeps, w):
+def advance_batch(S: F2, roads: F2, y: F2, v: F2, cur: I2, k0: Int, n_steps: Int, dt: Float, b0: Int, b1: Int,
+                  states: F3, volts: F3, zr_out: F3, substeps: I1, w: F2) -> None:
     """advance() for scenarios b0..b1-1 of a batch (one thread's share, with its own work space w)."""
     for b in range(b0, b1):
         substeps[b] += advance(S[b], roads, y[b], v[b], k0, n_steps, dt, cur[b], states[b], volts[b], zr_out[b], w)
 
 
 @kernel
-def accelerations(S, states, volts, zr, out, w):
+def accelerations(S: F1, states: F2, volts: F2, zr: F2, out: F2, w: F2) -> None:
     """Per sample of one scenario: the accelerations (7) alone, into out (N, 7) (what tuning needs)."""
     dy, force = w[0], w[4]
     for k in range(states.shape[0]):
@@ -282,7 +284,7 @@ def accelerations(S, states, volts, zr, out, w):
 
 
 @kernel
-def derived(S, states, volts, zr, out, w, sens):
+def derived(S: F1, states: F2, volts: F2, zr: F2, out: F2, w: F2, sens: F2) -> None:
     """Per sample of one scenario: accelerations (7), damper forces (4), the five sensor rows
     (4 each) and the dynamic tyre loads kt (zr - x) (4), into out (N, 35).
 

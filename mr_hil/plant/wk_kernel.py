@@ -3,11 +3,11 @@ compiled, for the ISO 2631-1 Wk weighting without importing scipy.signal at run 
 
 from __future__ import annotations
 
-from mr_hil.jit import kernel
+from mr_hil.jit import F2, kernel
 
 
 @kernel
-def sos_filter(sos, x, out):
+def sos_filter(sos: F2, x: F2, out: F2) -> None:
     """Filter every column of x (n, m) along axis 0 with sections sos (k, 6) [b0 b1 b2 1 a1 a2]."""
     n_sections = sos.shape[0]
     for col in range(x.shape[1]):

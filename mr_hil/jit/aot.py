@@ -1,0 +1,130 @@
+"""The kernels compiled ahead of time: one extension module, built by numba.pycc from the @kernels.
+
+What is exported: every @kernel whose parameters are annotated with their types (jit.F1, jit.Int,
+...), under jit.symbol(fn). A kernel that is not inline="always" must be annotated (the build
+refuses otherwise, naming it), so every kernel Python calls is in the module; inline helpers need
+annotations only if Python calls them too (without, they run as Python when the module serves).
+The exported functions are compiled from the same Python functions as the JIT's, with the same
+options: the kernels they call are numba's own dispatchers (inlined or linked in), error model
+numpy, no fastmath, no reference counting, and the GIL released as with nogil=True. No CPU-specific
+instructions (pycc's generic target), so the module runs wherever the cache folder is shared.
+
+The module lands in jit.CACHE_DIR, the folder keyed by the kernels' source and the numba, numpy and
+Python versions, so an edit or an upgrade can only miss it. It is written to a temporary folder and
+moved into place in one rename: a process starting meanwhile finds the whole module or none.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import importlib
+import os
+import shutil
+import sys
+import tempfile
+import time
+import warnings
+from pathlib import Path
+
+from . import (AOT, AOT_NAME, AOT_PATH, CACHE_DIR, JIT_DISABLED, KERNEL_MODULES, KERNELS, OPTIONS, _source_key,
+               argument_types, symbol)
+
+
+class BuildError(RuntimeError):
+    """The module cannot be built here (the reason in one line)."""
+
+
+def kernel_module_names() -> list[str]:
+    """The importable names of jit.KERNEL_MODULES (plant/kernel.py -> mr_hil.plant.kernel)."""
+    return ["mr_hil." + m.removesuffix(".py").replace("/", ".") for m in KERNEL_MODULES]
+
+
+def exports() -> list[tuple[str, object, str]]:
+    """(symbol, Python function, numba signature) of every annotated kernel, in definition order.
+
+    Imports the kernel modules (by name: jit lies below them and knows them only as KERNEL_MODULES).
+    """
+    for name in kernel_module_names():
+        importlib.import_module(name)
+    out, unannotated = [], []
+    for fn, options in KERNELS:
+        types = argument_types(fn)
+        if types is None:
+            if options.get("inline") != "always":
+                unannotated.append(f"{fn.__module__}.{fn.__name__}")
+            continue
+        args, result = types
+        out.append((symbol(fn), fn, f"{result}({', '.join(args)})"))
+    if unannotated:
+        raise BuildError(f"kernels without type annotations on their parameters: {', '.join(unannotated)} "
+                         "(each parameter and the result need one of jit.TYPES, e.g. `S: F1, k: Int) -> None`)")
+    return out
+
+
+@contextlib.contextmanager
+def _project_flags():
+    """pycc compiles an exported function with numba's default flags; give it @kernel's options."""
+    from numba.core.compiler import Flags  # lazy: numba, only when building
+    from numba.pycc import compiler  # lazy: numba, only when building
+
+    class KernelFlags(Flags):
+        def __init__(self, *args, **kwargs):
+            super().__init__(*args, **kwargs)
+            self.error_model = OPTIONS["error_model"]
+            self.release_gil = OPTIONS["nogil"]
+            self.nrt = OPTIONS["_nrt"]
+            if OPTIONS["fastmath"]:
+                raise BuildError("fastmath kernels are not built ahead of time")
+
+    saved = compiler.Flags
+    compiler.Flags = KernelFlags
+    try:
+        yield
+    finally:
+        compiler.Flags = saved
+
+
+def build(force: bool = False, log=print) -> Path:
+    """Build the module for the current source into jit.AOT_PATH (unless it is there); its path."""
+    if AOT_PATH.is_file() and not force:
+        log(f"up to date: {AOT_PATH}")
+        return AOT_PATH
+    if JIT_DISABLED:
+        raise BuildError("NUMBA_DISABLE_JIT is set: nothing can be compiled (unset it to build)")
+    if AOT is not None:  # its kernels are bound to the module's functions: nothing left to compile from
+        raise BuildError("this process runs the ahead-of-time module; build with MR_HIL_AOT=0")
+    key = _source_key()
+    started = time.perf_counter()
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # numba.pycc's pending deprecation, said once in the docs instead
+        from numba.pycc import CC  # lazy: numba and its AOT compiler, only when building
+
+    entries = exports()
+    log(f"compiling {len(entries)} kernels ahead of time into {AOT_PATH} (about 30 s) ...")
+    CACHE_DIR.mkdir(parents=True, exist_ok=True)
+    with tempfile.TemporaryDirectory(prefix="aot-", dir=CACHE_DIR) as tmp:
+        cc = CC(AOT_NAME)
+        cc.output_dir = tmp
+        cc.use_nrt = OPTIONS["_nrt"]
+        for name, fn, signature in entries:
+            cc.export(name, signature)(fn)
+        try:
+            with _project_flags(), contextlib.redirect_stdout(sys.stderr):
+                cc.compile()
+        except Exception as exc:  # a C compiler or linker missing, most often
+            raise BuildError(f"numba.pycc could not build the module: {exc} (the JIT keeps serving)") from exc
+        if _source_key() != key:
+            raise BuildError("the kernels' source changed during the build; run it again")
+        os.replace(Path(tmp) / cc.output_file, AOT_PATH)
+    log(f"built in {time.perf_counter() - started:.0f} s: {AOT_PATH}")
+    return AOT_PATH
+
+
+def clear(root: Path) -> list[Path]:
+    """Remove every ahead-of-time module under the cache root (all source versions); what was removed."""
+    removed = sorted(root.glob(f"numba-*/{AOT_NAME}*"))
+    for path in removed:
+        path.unlink()
+    for tmp in root.glob("numba-*/aot-*"):  # a build that was killed
+        shutil.rmtree(tmp, ignore_errors=True)
+    return removed

@@ -1,0 +1,193 @@
+"""The kernels compiled ahead of time (jit/aot.py): the JIT's results bit for bit, never stale, no numba.
+
+The module is built once per source version into the test cache (about 30 s the first time, like
+the JIT's own first compile), then each check runs in a fresh process: with the module (the
+default), with MR_HIL_AOT=0 (the JIT), or with NUMBA_DISABLE_JIT=1 (Python).
+"""
+
+import json
+import os
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from mr_hil import jit
+from mr_hil.jit import aot
+
+REPO = Path(jit.__file__).resolve().parents[2]
+
+# What every mode computes: fingerprints of offline runs (plant alone, passive and MR), of closed
+# loops (three laws, one with the DBC's quantization), of a law alone over random inputs, of the
+# derived columns and the Wk-weighted metrics; and which heavy modules the process imported.
+PROBE = r"""
+import hashlib, json, sys
+import numpy as np
+from mr_hil import jit
+from mr_hil.controller.config import load_calibration
+from mr_hil.controller.laws import make_law
+from mr_hil.offline.closed_loop import run_law
+from mr_hil.plant.params import load_parameters
+from mr_hil.plant.roads import make_road
+from mr_hil.plant.simulate import simulate
+
+DURATION = float(sys.argv[1])
+p, cal = load_parameters(), load_calibration()
+out = {}
+for damper, v in (("passive", 0.0), ("mr", 0.76)):
+    run = simulate(p, make_road("bump2"), damper=damper, voltage_v=v, duration_s=DURATION)
+    out[damper] = run.fingerprint()
+    cols = run.columns(0)
+    raw = b"".join(np.ascontiguousarray(c).tobytes() for c in cols.values())
+    out[damper + "-columns"] = hashlib.sha256(raw).hexdigest()
+    out[damper + "-metrics"] = repr(sorted(run.metrics(0).items()))
+contract = None
+if len(sys.argv) > 2:
+    from mr_hil.dbc.contract import Contract
+    contract = Contract()
+for law in ("fuzzy", "skyhook", "pid"):
+    out[law] = run_law(p, make_road("bump1"), law, cal, duration_s=DURATION)[0].fingerprint()
+quantized = run_law(p, make_road("bump1"), "fuzzy", cal, duration_s=DURATION, contract=contract)[0]
+out["fuzzy-quantized"] = quantized.fingerprint()
+law, volts = make_law("sh-add", cal), np.zeros(4)
+rng, h = np.random.default_rng(1), hashlib.sha256()
+for _ in range(200):
+    law.update_corners(0.002, rng.normal(size=(4, 4)), volts)
+    h.update(volts.tobytes())
+out["law"] = h.hexdigest()
+out["aot"] = jit.AOT is not None
+out["heavy"] = sorted({m.split(".")[0] for m in sys.modules} & {"numba", "llvmlite", "scipy"})
+print(json.dumps(out))
+"""
+
+
+@pytest.fixture(scope="module")
+def built():
+    """The module of the current source, in the tests' cache (built here when it is not there)."""
+    if jit.AOT is None and not jit.AOT_PATH.is_file():
+        aot.build(log=lambda *a: None)
+    assert jit.AOT_PATH.is_file()
+    return jit.AOT_PATH
+
+
+def _env(**extra) -> dict:
+    env = {k: v for k, v in os.environ.items() if k not in ("MR_HIL_AOT", "NUMBA_DISABLE_JIT")}
+    env.update({"MR_HIL_CACHE_DIR": str(jit.cache_root()), "PYTHONPATH": str(REPO), **extra})
+    return env
+
+
+def _probe(duration_s: float, *extra_args: str, **env) -> dict:
+    done = subprocess.run([sys.executable, "-c", PROBE, str(duration_s), *extra_args], capture_output=True, text=True,
+                          env=_env(**env), timeout=600)
+    assert done.returncode == 0, done.stderr
+    return json.loads(done.stdout.splitlines()[-1])
+
+
+def test_the_module_gives_the_jits_results_bit_for_bit_without_numba_or_scipy(built):
+    with_aot = _probe(2.0, "quantized")
+    with_jit = _probe(2.0, "quantized", MR_HIL_AOT="0")
+    assert with_aot.pop("aot") and not with_jit.pop("aot")
+    assert with_aot.pop("heavy") == [], "the start with the module imports neither numba nor scipy"
+    assert "numba" in with_jit.pop("heavy")
+    assert with_aot == with_jit
+
+
+def test_without_jit_everything_still_runs_as_python(built):
+    """NUMBA_DISABLE_JIT=1: the module is not loaded and the same functions run as Python (the same
+    numbers: IEEE arithmetic in the same order, no fastmath)."""
+    python = _probe(0.05, NUMBA_DISABLE_JIT="1")
+    compiled = _probe(0.05)
+    assert not python.pop("aot") and compiled.pop("aot")
+    python.pop("heavy"), compiled.pop("heavy")
+    assert python == compiled
+
+
+def test_plant_emulator_starts_without_numba_scipy_or_pandas(built, tmp_path):
+    """The hot start, whole: `plant-emulator --road bump1` writes its CSV and summary without them."""
+    code = ("import sys; from mr_hil.cli.plant_emulator import main; rc = main(['--road', 'bump1', '--out', 'r']); "
+            "print(sorted({m.split('.')[0] for m in sys.modules} & {'numba', 'llvmlite', 'scipy', 'pandas'}))")
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120, cwd=tmp_path,
+                          env=_env())
+    assert done.returncode == 0, done.stderr
+    assert done.stdout.splitlines()[-1] == "[]"
+    assert (tmp_path / "r" / "timeseries.csv").stat().st_size > 0
+
+
+def _starts(tmp_path: Path, cache_root: Path) -> dict:
+    code = "import json, sys; from mr_hil import jit; print(json.dumps([jit.AOT is not None, 'numba' in sys.modules]))"
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120, cwd=tmp_path,
+                          env=_env(MR_HIL_CACHE_DIR=str(cache_root), PYTHONPATH=str(tmp_path)))
+    assert done.returncode == 0, done.stderr
+    return json.loads(done.stdout)
+
+
+def test_a_module_built_for_another_source_is_never_loaded(built, tmp_path):
+    """A copy of the package finds the module; an edit of a kernel (a new key) does not, and runs the JIT."""
+    shutil.copytree(REPO / "mr_hil", tmp_path / "mr_hil", ignore=shutil.ignore_patterns("__pycache__"))
+    assert _starts(tmp_path, jit.cache_root()) == [True, False]
+    kernel = tmp_path / "mr_hil" / "plant" / "kernel.py"
+    kernel.write_text(kernel.read_text(encoding="utf-8") + "\n# an edit\n", encoding="utf-8")
+    assert _starts(tmp_path, jit.cache_root()) == [False, True]
+
+
+def test_a_module_under_another_key_folder_is_not_used(built, tmp_path):
+    """Staleness is the folder: the same file in another source version's folder is not found."""
+    stale = tmp_path / "numba-0123456789abcdef" / built.name
+    stale.parent.mkdir()
+    shutil.copy(built, stale)
+    assert _starts(REPO, tmp_path) == [False, True]
+    assert aot.clear(tmp_path) == [stale] and not stale.exists()
+
+
+def test_every_kernel_that_python_calls_is_annotated_and_exported():
+    entries = aot.exports()
+    names = {name for name, _, _ in entries}
+    for fn, options in jit.KERNELS:
+        if options.get("inline") != "always":
+            assert jit.symbol(fn) in names, f"{fn.__module__}.{fn.__name__} is not exported"
+    assert {"plant_kernel__step", "plant_kernel__advance", "controller_law_kernel__update",
+            "offline_loop_kernel__closed_loop", "plant_wk_kernel__sos_filter", "plant_kernel__hold_voltage",
+            "offline_loop_kernel__quantize"} <= names
+    step = {n: s for n, _, s in entries}["plant_kernel__step"]
+    assert step == "i8(f8[::1], f8[:, ::1], f8[::1], f8[::1], i8, f8, i8[::1], f8[::1], f8[::1], f8[:, ::1])"
+
+
+def test_a_kernel_without_annotations_is_refused_by_the_build(monkeypatch):
+    def unannotated(S, k):
+        return k
+
+    monkeypatch.setattr(jit, "KERNELS", [*jit.KERNELS, (unannotated, dict(jit.OPTIONS))])
+    monkeypatch.setattr(aot, "KERNELS", jit.KERNELS)
+    with pytest.raises(aot.BuildError, match="unannotated"):
+        aot.exports()
+
+    def half(S: jit.F1, k):
+        return k
+
+    with pytest.raises(ValueError, match="no type annotation on k, return"):
+        jit.argument_types(half)
+
+
+def _python_function(name: str):
+    return next(fn for fn, _ in jit.KERNELS if fn.__name__ == name and fn.__module__ == "mr_hil.plant.kernel")
+
+
+def test_the_argument_check_refuses_what_the_compiled_code_cannot_take():
+    """numba's unboxing checks an array's element size only: the check stands before every call."""
+    calls = []
+    start = jit.checked(_python_function("start"), lambda *a: calls.append(a))
+    S, roads, cur, zr0 = np.zeros(47), np.zeros((3, 5)), np.zeros(2, dtype=np.int64), np.zeros(4)
+    start(S, roads, 0.0, cur, zr0)
+    start(S, roads, 0, cur, zr0)  # an int where a float goes: converted exactly, as numba would
+    assert len(calls) == 2
+    for wrong, message in (((S, roads.ravel(), 0.0, cur, zr0), "roads is float64, 1-D"),
+                           ((S, roads, 0.0, cur.astype(float), zr0), "cur is float64"),
+                           ((S, roads, 0.0, cur, np.zeros(8)[::2]), "zr0 is float64, 1-D, strided"),
+                           ((S, roads, "0", cur, zr0), "t is str"),
+                           ((list(S), roads, 0.0, cur, zr0), "S is list")):
+        with pytest.raises(TypeError, match=message):
+            start(*wrong)
+    assert len(calls) == 2
