@@ -217,7 +217,10 @@ class RunResult:
             return
         import pyarrow as pa  # lazy: pyarrow costs 0.1 s to import; runs that write no file do not need it
 
-        table = pa.table({name: np.ascontiguousarray(col, dtype=float) for name, col in self.columns(b).items()})
+        cols = {name: np.ascontiguousarray(col, dtype=float) for name, col in self.columns(b).items()}
+        # From buffers: pa.table and pa.array first ask if a column is pandas's, importing pandas (0.3 s)
+        table = pa.Table.from_arrays([pa.Array.from_buffers(pa.float64(), len(c), [None, pa.py_buffer(c)])
+                                      for c in cols.values()], names=list(cols))
         if kind == "parquet":
             import pyarrow.parquet as pq
 
