@@ -206,6 +206,54 @@ def startup(quick: bool, tmp: Path):
     return rows
 
 
+def ecu_ready_s(env: dict, repeat: int, out: Path) -> float:
+    """Best time from starting `controller` to its 'waiting for the plant' line: bus open, kernels
+    loaded, ready for its first tick."""
+    port, times, said = free_port(), [], []
+    for _ in range(repeat):
+        t0 = time.perf_counter()
+        p = subprocess.Popen([sys.executable, "-m", "mr_hil.cli.controller", "--bus", "virtual", "--port", str(port),
+                              "--law", "fuzzy", "--once", "--wait", "30", "--out", str(out)], stdout=subprocess.PIPE,
+                             stderr=subprocess.STDOUT, text=True, env=env, cwd=ROOT)
+        try:
+            for line in p.stdout:
+                said.append(line)
+                if "waiting for the plant" in line:
+                    times.append(time.perf_counter() - t0)
+                    break
+        finally:
+            p.kill()
+            p.communicate()
+    if len(times) < repeat:
+        raise RuntimeError("the controller did not say it was waiting for the plant:\n" + "".join(said))
+    return min(times)
+
+
+def aot_startup(quick: bool, tmp: Path):
+    """Start-up with the kernels compiled ahead of time (docs/guide/startup.md) against the JIT's
+    cache (MR_HIL_AOT=0), both warm: the offline bump1 run, the kernels alone, the ECU's readiness."""
+    subprocess.run([sys.executable, "-m", "mr_hil.cli.kernels", "--build"], env=ENV, cwd=ROOT, check=True,
+                   capture_output=True)  # nothing to do when it is built; the JIT's cache fills on the way
+    jit_env, repeat = dict(ENV, MR_HIL_AOT="0"), 3 if quick else 7
+    bump1 = [str(Path(sys.executable).parent / "plant-emulator"), "--road", "bump1", "--out", str(tmp / "b1"),
+             "--quiet"]
+    command_time(bump1, 1, jit_env)  # the JIT's cache filled for the CLI's own signatures
+    t_py = command_time([sys.executable, "-c", "pass"], repeat)
+    t_aot, t_jit = command_time(bump1, repeat), command_time(bump1, repeat, jit_env)
+    load = ("import time; t = time.perf_counter(); from mr_hil import jit; from mr_hil.plant import simulate; "
+            "jit.warm(simulate.warm); print(time.perf_counter() - t, jit.AOT is not None)")
+    k_aot, k_jit = (best_of(lambda: subprocess.run([sys.executable, "-c", load], env=e, cwd=ROOT, check=True,
+                                                   capture_output=True), repeat) for e in (ENV, jit_env))
+    e_aot, e_jit = ecu_ready_s(ENV, repeat, tmp / "ecu"), ecu_ready_s(jit_env, repeat, tmp / "ecu")
+    return [Row("`plant-emulator --road bump1`, whole process: kernels compiled ahead of time vs the JIT's cache",
+                t_aot, "s", t_jit, "s (JIT, cached)", t_aot / t_jit, "<= 0.25 s", t_aot <= 0.25,
+                f"python -c pass {t_py:.3f} s"),
+            Row("a process with the plant's kernels ready (import, load, warm): ahead of time vs the JIT's cache",
+                k_aot, "s", k_jit, "s (JIT, cached)", k_aot / k_jit, "reported", True, f"python -c pass {t_py:.3f} s"),
+            Row("`controller --law fuzzy` ready for its first tick (bus open, kernels loaded): ahead of time vs JIT",
+                e_aot, "s", e_jit, "s (JIT, cached)", e_aot / e_jit, "<= 0.3 s", e_aot <= 0.3)]
+
+
 # 4, 5, 6: processes on the virtual bus -------------------------------------------------------
 def start(*args):
     return subprocess.Popen([sys.executable, "-m", *map(str, args)], stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
@@ -414,6 +462,7 @@ def mdf4_cost(quick: bool, tmp: Path):
 
 
 CASES = [("fuzzy", fuzzy), ("integrator", integrator), ("offline", offline_loop), ("startup", startup),
+         ("aot", aot_startup),
          ("codec", codec), ("rerun", rerun_cost), ("controller-1khz", controller_1khz), ("lockstep", lockstep),
          ("mdf4", mdf4_cost)]
 
@@ -430,7 +479,8 @@ def main(argv=None) -> int:
     with tempfile.TemporaryDirectory() as tmp:
         for name, fn in cases:
             progress.message(f"{name} ...")
-            params = (args.quick, Path(tmp)) if fn in (controller_1khz, lockstep, startup, mdf4_cost) else (args.quick,)
+            with_tmp = (controller_1khz, lockstep, startup, aot_startup, mdf4_cost)
+            params = (args.quick, Path(tmp)) if fn in with_tmp else (args.quick,)
             rows += fn(*params)
             progress.advance(1, f"{name} done")
         progress.finish()
