@@ -124,6 +124,7 @@ def _load_aot():
     return module
 
 
+os.environ["NUMBA_CACHE_DIR"] = str(CACHE_DIR)  # child processes that import numba before this module
 AOT = _load_aot()
 _numba = None  # the numba module, once the JIT is in use
 
@@ -148,7 +149,6 @@ def _start_numba():
             _compile_event(ev.is_start, ev.is_end)
 
     numba_config.CACHE_DIR = str(CACHE_DIR)
-    os.environ["NUMBA_CACHE_DIR"] = str(CACHE_DIR)  # child processes that import numba before this module
     numba_event.register("numba:compile", CompileWatcher())
     _numba = numba
 
@@ -288,6 +288,7 @@ def warm(calls, who: str = "mr-suspension-hil") -> float:
     calls()
     spent = compile_seconds() - before
     if spent > 0:
-        print(f"{who}: kernels compiled in {spent:.1f} s (later runs load them from the cache)", file=sys.stderr,
-              flush=True)
+        print(f"{who}: kernels compiled in {spent:.1f} s (later runs load them from the cache; "
+              "`python -m mr_hil.cli.kernels --build` compiles them ahead of time, for starts 0.6 s faster)",
+              file=sys.stderr, flush=True)
     return time.perf_counter() - started

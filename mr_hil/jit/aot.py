@@ -103,16 +103,20 @@ def build(force: bool = False, log=print) -> Path:
     log(f"compiling {len(entries)} kernels ahead of time into {AOT_PATH} (about 30 s) ...")
     CACHE_DIR.mkdir(parents=True, exist_ok=True)
     with tempfile.TemporaryDirectory(prefix="aot-", dir=CACHE_DIR) as tmp:
-        cc = CC(AOT_NAME)
-        cc.output_dir = tmp
-        cc.use_nrt = OPTIONS["_nrt"]
-        for name, fn, signature in entries:
-            cc.export(name, signature)(fn)
         try:
+            cc = CC(AOT_NAME)  # looks for the C compiler that links the module
+            cc.output_dir = tmp
+            cc.use_nrt = OPTIONS["_nrt"]
+            for name, fn, signature in entries:
+                cc.export(name, signature)(fn)
             with _project_flags(), contextlib.redirect_stdout(sys.stderr):
                 cc.compile()
-        except Exception as exc:  # a C compiler or linker missing, most often
-            raise BuildError(f"numba.pycc could not build the module: {exc} (the JIT keeps serving)") from exc
+        except BuildError:
+            raise
+        except Exception as exc:  # no C compiler or linker, most often
+            first = (str(exc).strip().split(". ")[0].splitlines() or [type(exc).__name__])[0]
+            raise BuildError(f"numba.pycc could not build the module: {first} (it needs a C compiler, cc: "
+                             "apt-get install gcc; the JIT keeps serving)") from exc
         if _source_key() != key:
             raise BuildError("the kernels' source changed during the build; run it again")
         os.replace(Path(tmp) / cc.output_file, AOT_PATH)

@@ -155,6 +155,15 @@ def test_every_kernel_that_python_calls_is_annotated_and_exported():
     assert step == "i8(f8[::1], f8[:, ::1], f8[::1], f8[::1], i8, f8, i8[::1], f8[::1], f8[::1], f8[:, ::1])"
 
 
+def test_without_a_c_compiler_the_build_says_so_and_the_jit_serves(tmp_path):
+    done = subprocess.run([sys.executable, "-m", "mr_hil.cli.kernels", "--build"], capture_output=True, text=True,
+                          timeout=300, env=_env(MR_HIL_CACHE_DIR=str(tmp_path), CC="/bin/false"))
+    assert done.returncode == 1, done.stderr
+    said = done.stderr.strip().splitlines()
+    assert len(said) == 1 and "needs a C compiler" in said[0] and "the JIT keeps serving" in said[0], said
+    assert not list(tmp_path.glob("numba-*/mr_hil_aot*")) and not list(tmp_path.glob("numba-*/aot-*"))
+
+
 def test_a_kernel_without_annotations_is_refused_by_the_build(monkeypatch):
     def unannotated(S, k):
         return k
