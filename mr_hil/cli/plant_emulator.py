@@ -317,7 +317,6 @@ def run_law_offline(args: argparse.Namespace, params, road, rerun: RerunOptions)
     # lazy: numba (kernels), cantools (--quantize's contract) and skfuzzy (the fuzzy table) cost about a second
     from mr_hil.controller.config import CalibrationError, load_calibration
     from mr_hil.controller.laws import LawError, calibration_sections
-    from mr_hil.dbc.contract import Contract
     from mr_hil.node.life import SetupError, interrupt_on_sigterm
     from mr_hil.offline.closed_loop import law_health, run_law
 
@@ -325,7 +324,11 @@ def run_law_offline(args: argparse.Namespace, params, road, rerun: RerunOptions)
     try:
         cal = load_calibration(args.calibration, overrides=dict(args.calibration_overrides or ()),
                                extra=calibration_sections(args.law))
-        contract = Contract(args.dbc) if args.quantize else None
+        contract = None
+        if args.quantize:
+            from mr_hil.dbc.contract import Contract  # lazy: cantools and python-can (0.4 s), only to quantize
+
+            contract = Contract(args.dbc)
     except (CalibrationError, LawError, ValueError) as exc:
         raise SetupError(str(exc)) from None
     out_dir = Path(args.out or f"results/{road.name}-{Path(args.law.rpartition(':')[2]).stem or 'law'}")

@@ -105,10 +105,13 @@ def test_without_jit_everything_still_runs_as_python(built):
     assert python == compiled
 
 
-def test_plant_emulator_starts_without_numba_scipy_or_pandas(built, tmp_path):
-    """The hot start, whole: `plant-emulator --road bump1` writes its CSV and summary without them."""
-    code = ("import sys; from mr_hil.cli.plant_emulator import main; rc = main(['--road', 'bump1', '--out', 'r']); "
-            "print(sorted({m.split('.')[0] for m in sys.modules} & {'numba', 'llvmlite', 'scipy', 'pandas'}))")
+@pytest.mark.parametrize("law", [[], ["--law", "fuzzy"]], ids=["plant", "law"])
+def test_plant_emulator_starts_without_numba_scipy_or_pandas(built, tmp_path, law):
+    """The hot start, whole: `plant-emulator --road bump1` (and under a law) writes its CSV and
+    summary without them (nor cantools, which imports python-can, which imports asammdf and pandas)."""
+    heavy = {"numba", "llvmlite", "scipy", "pandas", "cantools"}
+    code = (f"import sys; from mr_hil.cli.plant_emulator import main; main(['--road', 'bump1', '--out', 'r', *{law}]); "
+            f"print(sorted({{m.split('.')[0] for m in sys.modules}} & {heavy}))")
     done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120, cwd=tmp_path,
                           env=_env())
     assert done.returncode == 0, done.stderr
