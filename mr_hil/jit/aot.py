@@ -48,6 +48,10 @@ def exports() -> list[tuple[str, object, str]]:
         importlib.import_module(name)
     out, unannotated = [], []
     for fn, options in KERNELS:
+        odd = {k: v for k, v in options.items() if k != "inline" and OPTIONS.get(k) != v}
+        if odd:  # the build compiles with OPTIONS: another option would give other machine code than the JIT's
+            raise BuildError(f"kernel {fn.__module__}.{fn.__name__}: options {odd} are not built ahead of time "
+                             f"(only inline= may differ from jit.OPTIONS)")
         types = argument_types(fn)
         if types is None:
             if options.get("inline") != "always":
@@ -73,8 +77,7 @@ def _project_flags():
             self.error_model = OPTIONS["error_model"]
             self.release_gil = OPTIONS["nogil"]
             self.nrt = OPTIONS["_nrt"]
-            if OPTIONS["fastmath"]:
-                raise BuildError("fastmath kernels are not built ahead of time")
+            self.fastmath = OPTIONS["fastmath"]
 
     saved = compiler.Flags
     compiler.Flags = KernelFlags

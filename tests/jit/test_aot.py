@@ -176,6 +176,14 @@ def test_a_kernel_without_annotations_is_refused_by_the_build(monkeypatch):
     with pytest.raises(aot.BuildError, match="unannotated"):
         aot.exports()
 
+    def fast(S: jit.F1) -> None:
+        pass
+
+    monkeypatch.setattr(jit, "KERNELS", [*jit.KERNELS, (fast, {**jit.OPTIONS, "fastmath": True})])
+    monkeypatch.setattr(aot, "KERNELS", jit.KERNELS)
+    with pytest.raises(aot.BuildError, match="fastmath"):
+        aot.exports()
+
     def half(S: jit.F1, k):
         return k
 
