@@ -154,8 +154,9 @@ def test_every_kernel_that_python_calls_is_annotated_and_exported():
     assert {"plant_kernel__step", "plant_kernel__advance", "controller_law_kernel__update",
             "offline_loop_kernel__closed_loop", "plant_wk_kernel__sos_filter", "plant_kernel__hold_voltage",
             "offline_loop_kernel__quantize"} <= names
-    step = {n: s for n, _, s in entries}["plant_kernel__step"]
-    assert step == "i8(f8[::1], f8[:, ::1], f8[::1], f8[::1], i8, f8, i8[::1], f8[::1], f8[::1], f8[:, ::1])"
+    signatures = {n: s for n, _, s in entries}
+    assert signatures["plant_wk_kernel__sos_filter"] == "none(f8[:, ::1], f8[:, ::1], f8[:, ::1])"
+    assert signatures["offline_loop_kernel__quantize"] == "f8(f8[::1], f8)"
 
 
 def test_without_a_c_compiler_the_build_says_so_and_the_jit_serves(tmp_path):
