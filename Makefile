@@ -5,7 +5,7 @@ VENV ?= .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed-stamp
 
-.PHONY: demo test docs report bench bench-quick soak screenshots setup clean
+.PHONY: demo test docs report bench bench-quick soak screenshots setup clean kernels
 
 setup: $(STAMP)
 
@@ -15,13 +15,18 @@ $(STAMP): pyproject.toml
 	$(BIN)/python -m pip install --quiet -e '.[test,report,mdf,fmi,docs]'
 	@touch $(STAMP)
 
+# The kernels compiled ahead of time for fast starts (docs/guide/startup.md): built once per source
+# version, in seconds when built already; without a C compiler the JIT serves (said in one line).
+kernels: $(STAMP)
+	@$(BIN)/python -m mr_hil.cli.kernels --build || echo "kernels: not built ahead of time; the JIT serves"
+
 # The main job: controller and plant as two processes on the host-local virtual bus, on a UDP
 # port of their own (a free one unless PORT=N is given), so two benches on one host never meet.
 DEMO_OUT ?= results/demo
 # SCHED_FIFO for both loops where the OS allows it (skipped quietly where not): on a shared machine it
 # is what keeps a real-time run clean (docs/guide/bench.md, 'The verdict'); `make demo RT=` runs without it.
 RT ?= --rt-priority 10
-demo: $(STAMP)
+demo: $(STAMP) kernels
 	@mkdir -p $(DEMO_OUT)
 	@port=$${PORT:-$$($(BIN)/python -m mr_hil.cli.bus --free-port)} || exit 2; \
 	$(BIN)/controller --bus virtual --port $$port --law fuzzy --once --out $(DEMO_OUT) --can-log $(DEMO_OUT)/bus.blf \
@@ -37,24 +42,24 @@ demo: $(STAMP)
 screenshots: $(STAMP)
 	$(BIN)/python -m mr_hil.cli.screenshots --out docs/viewer
 
-test: $(STAMP)
+test: $(STAMP) kernels
 	$(BIN)/python -m pytest
 
 # The user guide as a static site in site/ (offline; --strict: a broken link or anchor stops it).
 docs: $(STAMP)
 	NO_MKDOCS_2_WARNING=1 $(BIN)/mkdocs build --strict --site-dir site
 
-bench: $(STAMP)
+bench: $(STAMP) kernels
 	$(BIN)/python -m bench
 
 # 30 minutes of plant + ECU in real time with recordings and CAN logs: memory, files, timing over time.
 soak: $(STAMP)
 	$(BIN)/python -m bench.soak --out results/soak
 
-bench-quick: $(STAMP)
+bench-quick: $(STAMP) kernels
 	$(BIN)/python -m bench --quick --out results/bench-quick.json
 
-report: $(STAMP)
+report: $(STAMP) kernels
 	$(BIN)/hil-report --out report
 
 clean:

@@ -38,6 +38,7 @@ nav:
   - Faults and bad input: guide/faults.md
   - "Interoperability: MDF4": guide/mdf4.md
   - "Interoperability: the plant as an FMU": guide/fmu-plant.md
+  - "Fast starts: kernels compiled ahead of time": guide/startup.md
   - Benchmarks: guide/benchmarks.md
   - Reference: guide/reference.md
   - Design: design.md
