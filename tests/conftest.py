@@ -1,5 +1,6 @@
 import os
 import signal
+import sys
 
 import pytest
 
@@ -53,3 +54,22 @@ def compiled_kernels():
 def pytest_addoption(parser):
     parser.addoption("--regen-replay", action="store_true",
                      help="record a new lockstep run and rewrite the process-replay references (tests/node/replay/)")
+
+
+# A pythonfmu FMU run in this process (tests/fmi, tests/controller/test_fmu_law.py: FMPy loads its
+# library, which embeds this interpreter) leaves it to crash at exit in scipy's libgfortran finalizer,
+# after every result is written (pythonfmu 0.7; exit status 139 instead of the suite's own). Once the
+# results are out, the suite ends without running the interpreter's finalizers.
+_EXIT = {}
+
+
+def pytest_sessionfinish(session, exitstatus):
+    _EXIT["status"] = int(exitstatus)
+
+
+@pytest.hookimpl(trylast=True)
+def pytest_unconfigure(config):
+    if "status" in _EXIT and any(name.split(".")[0] == "pythonfmu" for name in list(sys.modules)):
+        sys.stdout.flush()
+        sys.stderr.flush()
+        os._exit(_EXIT["status"])

@@ -21,6 +21,8 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+
+from mr_hil import jit
 from fmpy import extract, read_model_description
 
 from mr_hil.plant.params import load_parameters
@@ -90,7 +92,9 @@ def test_a_native_master_runs_instances_interleaved_and_again_after_a_free(hoste
     assert got["one"] != got["two"]
 
 
-@pytest.mark.xfail(strict=True, reason="pythonfmu 0.7 with scipy loaded: abort in libgfortran's finalizer at exit")
+@pytest.mark.xfail(jit.AOT is None, strict=True, reason="pythonfmu 0.7 with scipy loaded (numba's JIT imports it): "
+                   "abort in libgfortran's finalizer at exit; with the kernels built ahead of time (make kernels) "
+                   "nothing imports scipy and the master exits cleanly")
 def test_the_native_master_exits_cleanly(hosted):
     assert hosted.returncode == 0, hosted.stderr[-500:]
 

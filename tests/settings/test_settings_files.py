@@ -23,7 +23,7 @@ def edited(tmp_path, text, old, new, name="f.toml"):
     ("mass_kg = 1100.0", "mas_kg = 1100.0", "[body] mas_kg: unknown key; did you mean [body] mass_kg?"),
     ("[geometry]\n", "[geometry]\nmass_kg = 900.0\n", "[geometry] mass_kg: unknown key; did you mean [body] mass_kg?"),
     ("[lugre]", "[lugr]", "[lugr]: unknown section; did you mean [lugre]?"),
-    ("[vehicle]", "[chassis]", "[chassis]: unknown section; allowed: [body], [geometry], [corners], [lugre], [vehicle]"),
+    ("[vehicle]", "[chassis]", "[chassis]: unknown section; allowed: [body], [geometry], [corners], [lugre], [vehicle], [tyre]"),
     ("[body]", "wheel_mass_kg = 30.0\n[body]", "wheel_mass_kg: unknown key outside any section; did you mean "
                                                "[corners] wheel_mass_kg?"),
 ])
