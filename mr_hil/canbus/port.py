@@ -68,6 +68,9 @@ class BusPort:
         self.own_ids = {contract[n].frame_id: n for n in contract.sends(node)}
         self.known_ids = set(contract.by_id)
         self._sent = {frame_id: deque(maxlen=ECHO_WINDOW) for frame_id in self.own_ids}
+        # Frames handed to the bus (and logged), by message: counted after both, so that a stop
+        # (SIGTERM raises anywhere) between the packing and the log cannot count a frame the log lacks.
+        self.sent: Counter = Counter()
         self.echoes = 0  # own frames that came back
         self.foreign = 0  # ids outside the contract (other nodes' traffic, a flood)
         self.impostors: Counter = Counter()  # frames with this node's ids that it did not send, by message
@@ -89,6 +92,9 @@ class BusPort:
         if self.can_log is not None:
             msg.timestamp, msg.is_rx = time.time(), False
             self.can_log(msg)
+        name = self.own_ids.get(frame_id)
+        if name is not None:
+            self.sent[name] += 1
 
     # -- in ---------------------------------------------------------------------------------
     def drain(self, now: float, timeout: float = 0.0, until=None) -> bool:
@@ -147,7 +153,7 @@ class BusPort:
 
     def statistics(self) -> dict:
         p = self.parser
-        return {"frames_sent": dict(self.packer.sent), "frames_received": dict(p.accepted),
+        return {"frames_sent": dict(self.sent), "frames_received": dict(p.accepted),
                 "frames_rejected": dict(p.rejected), "frames_lost": dict(p.lost), "frames_ignored": p.ignored,
                 "frames_foreign": self.foreign, "own_echoes": self.echoes,
                 "frames_with_our_ids_not_sent_by_us": dict(self.impostors)}
