@@ -12,7 +12,7 @@ setup: $(STAMP)
 $(STAMP): pyproject.toml
 	@test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
 	$(BIN)/python -m pip install --quiet --upgrade pip
-	$(BIN)/python -m pip install --quiet -e '.[test,report,mdf,fmi,docs]'
+	$(BIN)/python -m pip install --quiet -e '.[test,report,mdf,fmi,diag,docs]'
 	@touch $(STAMP)
 
 # The kernels compiled ahead of time for fast starts (docs/guide/startup.md): built once per source
