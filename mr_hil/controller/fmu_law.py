@@ -278,6 +278,25 @@ class _Instance:
         except Exception:  # at exit, the library may be gone already
             pass
 
+    def start(self, parameters: dict) -> None:
+        """(Re)initializes the instance with the calibration's parameters set."""
+        if self.started:
+            self.slave.reset()
+        for name, value in parameters.items():
+            kind, ref, _ = self.desc.parameters[name]
+            self.setter(kind)([ref], [value])
+        self.initialize()
+        self.started = True
+
+    def step(self, t: float, h: float) -> None:
+        """One doStep from t: the inputs (and time) in, the outputs out, through the preset buffers."""
+        self.set_reals(self._in, len(self.desc.input_refs))
+        if self._time is not None:
+            self.t_value[0] = t
+            self.set_reals(self._time, 1)
+        self.do_step(t, h)
+        self.get_reals(self._out, len(self.desc.output_refs))
+
 
 class _Fmi2(_Instance):
     """FMI 2.0 co-simulation (FMPy's FMU2Slave)."""
@@ -288,26 +307,23 @@ class _Fmi2(_Instance):
 
         return FMU2Slave, fmi2Real
 
-    def start(self, parameters: dict) -> None:
+    def setter(self, kind: str):
         s = self.slave
-        if self.started:
-            s.reset()
-        for name, value in parameters.items():
-            kind, ref, _ = self.desc.parameters[name]
-            {float: s.setReal, int: s.setInteger, bool: s.setBoolean}[PARAMETER_TYPES[kind]]([ref], [value])
-        s.setupExperiment(startTime=0.0)
-        s.enterInitializationMode()
-        s.exitInitializationMode()
-        self.started = True
+        return {float: s.setReal, int: s.setInteger, bool: s.setBoolean}[PARAMETER_TYPES[kind]]
 
-    def step(self, t: float, h: float) -> None:
-        s = self.slave
-        s.fmi2SetReal(s.component, self._in[0], len(self.desc.input_refs), self._in[1])
-        if self._time is not None:
-            self.t_value[0] = t
-            s.fmi2SetReal(s.component, self._time[0], 1, self._time[1])
-        s.fmi2DoStep(s.component, t, h, 1)
-        s.fmi2GetReal(s.component, self._out[0], len(self.desc.output_refs), self._out[1])
+    def initialize(self) -> None:
+        self.slave.setupExperiment(startTime=0.0)
+        self.slave.enterInitializationMode()
+        self.slave.exitInitializationMode()
+
+    def set_reals(self, buffers, n: int) -> None:
+        self.slave.fmi2SetReal(self.slave.component, buffers[0], n, buffers[1])
+
+    def get_reals(self, buffers, n: int) -> None:
+        self.slave.fmi2GetReal(self.slave.component, buffers[0], n, buffers[1])
+
+    def do_step(self, t: float, h: float) -> None:
+        self.slave.fmi2DoStep(self.slave.component, t, h, 1)
 
 
 class _Fmi3(_Instance):
@@ -319,25 +335,20 @@ class _Fmi3(_Instance):
 
         return FMU3Slave, fmi3Float64
 
-    def start(self, parameters: dict) -> None:
+    def setter(self, kind: str):
         s = self.slave
-        if self.started:
-            s.reset()
-        for name, value in parameters.items():
-            kind, ref, _ = self.desc.parameters[name]
-            setter = {float: s.setFloat64, int: s.setInt64 if kind == "Int64" else s.setInt32,
-                      bool: s.setBoolean}[PARAMETER_TYPES[kind]]
-            setter([ref], [value])
-        s.enterInitializationMode(startTime=0.0)
-        s.exitInitializationMode()
-        self.started = True
+        return {float: s.setFloat64, int: s.setInt64 if kind == "Int64" else s.setInt32,
+                bool: s.setBoolean}[PARAMETER_TYPES[kind]]
 
-    def step(self, t: float, h: float) -> None:
-        s = self.slave
-        n_in, n_out = len(self.desc.input_refs), len(self.desc.output_refs)
-        s.fmi3SetFloat64(s.component, self._in[0], n_in, self._in[1], n_in)
-        if self._time is not None:
-            self.t_value[0] = t
-            s.fmi3SetFloat64(s.component, self._time[0], 1, self._time[1], 1)
-        s.doStep(t, h)
-        s.fmi3GetFloat64(s.component, self._out[0], n_out, self._out[1], n_out)
+    def initialize(self) -> None:
+        self.slave.enterInitializationMode(startTime=0.0)
+        self.slave.exitInitializationMode()
+
+    def set_reals(self, buffers, n: int) -> None:
+        self.slave.fmi3SetFloat64(self.slave.component, buffers[0], n, buffers[1], n)
+
+    def get_reals(self, buffers, n: int) -> None:
+        self.slave.fmi3GetFloat64(self.slave.component, buffers[0], n, buffers[1], n)
+
+    def do_step(self, t: float, h: float) -> None:
+        self.slave.doStep(t, h)

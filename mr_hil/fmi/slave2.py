@@ -8,10 +8,7 @@ validation says so); to_xml adds both.
 
 from __future__ import annotations
 
-
 from xml.etree.ElementTree import Element, SubElement
-
-import numpy as np
 
 from pythonfmu import Fmi2Causality, Fmi2Initial, Fmi2Slave, Fmi2Variability
 from pythonfmu.default_experiment import DefaultExperiment
@@ -19,10 +16,11 @@ from pythonfmu.variables import Boolean, Integer, Real, String
 
 from mr_hil import __version__
 
-from .car import Car
-from .bundle import MODEL_NAME, leave_host_path, read_manifest
+from .slave import Dialect, load_car, outputs_at_once, register_car
 
-TYPES = {"real": Real, "integer": Integer, "boolean": Boolean, "string": String}
+FMI2 = Dialect(Fmi2Causality, Fmi2Variability, Fmi2Initial,
+               {"real": Real, "integer": Integer, "boolean": Boolean, "string": String}, DefaultExperiment,
+               unit_argument=False)
 
 
 class CarSlave2(Fmi2Slave):
@@ -34,39 +32,12 @@ class CarSlave2(Fmi2Slave):
 
     def __init__(self, **kwargs):
         super().__init__(**kwargs)
-        leave_host_path(self.resources)
-        manifest = read_manifest(self.resources)
-        self.modelName = MODEL_NAME
-        self.description = manifest["description"]
-        self.default_experiment = DefaultExperiment(**manifest["experiment"])
-        self.car = Car(manifest["table"])
-        for v in self.car.table:
-            self.register_variable(self._variable(v), nested=False)
-        self._position = np.full(len(self.vars), -1)  # value reference -> position in car.outputs_now()
-        by_name = {var.name: vr for vr, var in self.vars.items()}
-        self._position[[by_name[v.name] for v in self.car.real_outputs]] = np.arange(len(self.car.real_outputs))
-
-    def _variable(self, v):
-        car = self.car
-        if v.causality == "parameter":
-            extra = dict(causality=Fmi2Causality.parameter, variability=Fmi2Variability.fixed,
-                         initial=Fmi2Initial.exact, getter=lambda: car.values[v.name],
-                         setter=lambda x: car.values.__setitem__(v.name, x))
-        elif v.causality == "input":
-            extra = dict(causality=Fmi2Causality.input, variability=Fmi2Variability.continuous,
-                         getter=lambda: car.input_value(v.role), setter=lambda x: car.set_input(v.role, x))
-        else:
-            extra = dict(causality=Fmi2Causality.output, initial=Fmi2Initial.calculated,
-                         variability=Fmi2Variability.continuous if v.type == "real" else Fmi2Variability.discrete,
-                         getter=lambda: car.output(v.role))
-        return TYPES[v.type](v.name, description=v.description, **extra)
+        self.car, _ = load_car(self, FMI2)
+        self._position = register_car(self, self.car, FMI2)
 
     def get_real(self, vrs):
-        """All outputs at once when a master asks for outputs only (it does, after every step)."""
-        positions = self._position[vrs]
-        if len(positions) and positions.min() >= 0:
-            return self.car.outputs_now()[positions].tolist()
-        return super().get_real(vrs)
+        values = outputs_at_once(self.car, self._position, vrs)
+        return super().get_real(vrs) if values is None else values
 
     def setup_experiment(self, start_time, stop_time=None, tolerance=None):
         self.car.t0, self.car.stop_time = start_time, stop_time
