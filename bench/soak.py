@@ -4,7 +4,8 @@ with both rerun recordings and both CAN logs, watched from outside.
 Not a test: it takes `--minutes` (default 30) of wall clock. Every `--sample` seconds it records
 each process's memory (RSS, with its children: the rerun recorder), the files' sizes; at the end
 the plant's timing minute by minute (summary.json's loop.by_minute), the stale episodes and the
-verdicts. Writes DIR/soak.json and prints the table the guide shows (docs/guide/benchmarks.md).
+verdicts, with the time the hypervisor took from the machine's CPUs (steal) and the load average
+beside them: on a virtual machine a late step that no priority prevents is stolen time. Writes DIR/soak.json and prints the table the guide shows (docs/guide/benchmarks.md).
 Exit 0 when both runs are clean with no stale episode, else 1.
 """
 
@@ -57,22 +58,35 @@ def sizes_mb(out: Path) -> dict:
     return {f.name: round(f.stat().st_size / 1e6, 3) for f in sorted(out.glob("*")) if f.suffix in (".rrd", ".blf")}
 
 
-def sample(procs: dict, out: Path, started: float) -> dict:
+def steal_ms() -> float:
+    """CPU time the hypervisor took from this machine's CPUs so far, all CPUs, in ms (/proc/stat's
+    steal column; 0 where there is none). A SCHED_FIFO loop cannot keep time through it: a vCPU
+    that the host does not run runs nothing, so it is the floor of a late step, logged beside them."""
+    try:
+        with open("/proc/stat") as f:
+            fields = f.readline().split()
+        return int(fields[8]) * 1000.0 / os.sysconf("SC_CLK_TCK")
+    except (OSError, IndexError, ValueError):
+        return 0.0
+
+
+def sample(procs: dict, out: Path, started: float, steal0: float) -> dict:
     return {"t_s": round(time.monotonic() - started, 1),
             **{f"{name}_rss_mb": round(rss_mb(psutil.Process(p.pid)), 1) for name, p in procs.items()},
-            "files_mb": sizes_mb(out)}
+            "files_mb": sizes_mb(out), "steal_ms": round(steal_ms() - steal0, 1), "load1": os.getloadavg()[0]}
 
 
 def watch(procs: dict, out: Path, every_s: float) -> list[dict]:
-    started, samples, said = time.monotonic(), [], -1
+    started, samples, said, steal0 = time.monotonic(), [], -1, steal_ms()
     while procs["plant"].poll() is None:
-        samples.append(sample(procs, out, started))
+        samples.append(sample(procs, out, started, steal0))
         minute = int(samples[-1]["t_s"] // 60)
         if minute != said:
             said = minute
             s = samples[-1]
             print(f"  {s['t_s']:7.0f} s: plant {s['plant_rss_mb']:.0f} MB, ECU {s['controller_rss_mb']:.0f} MB, "
-                  f"files {sum(s['files_mb'].values()):.1f} MB", flush=True)
+                  f"files {sum(s['files_mb'].values()):.1f} MB, steal {s['steal_ms']:.0f} ms, load {s['load1']:.2f}",
+                  flush=True)
         time.sleep(every_s)  # sampling from outside the loops: the period is ours, not the run's
     return samples
 
@@ -85,14 +99,18 @@ def report(out: Path, samples: list[dict]) -> tuple[dict, bool]:
               "stale_episodes": ecu["stale_episodes"], "samples": samples, "by_minute": minutes,
               "final_files_mb": sizes_mb(out)}
     ok = plant["verdict"]["clean"] and ecu["verdict"]["clean"] and not any(ecu["stale_episodes"].values())
-    print("\n| minute | plant RSS MB | ECU RSS MB | recordings + logs MB | late steps | step lateness p99 / max us |")
-    print("|---|---|---|---|---|---|")
+    print("\n| minute | plant RSS MB | ECU RSS MB | recordings + logs MB | late steps | step lateness p99 / max us "
+          "| fail-safe steps | steal ms | load |")
+    print("|---|---|---|---|---|---|---|---|---|")
+    steal_before = 0.0
     for m in minutes:
         at = [s for s in samples if s["t_s"] <= 60 * (m["minute"] + 1)] or samples[:1]
         s = at[-1]
         lat = m["step_lateness_us"]
         print(f"| {m['minute']} | {s['plant_rss_mb']:.0f} | {s['controller_rss_mb']:.0f} | "
-              f"{sum(s['files_mb'].values()):.1f} | {m['late_steps']} | {lat['p99']:.0f} / {lat['max']:.0f} |")
+              f"{sum(s['files_mb'].values()):.1f} | {m['late_steps']} | {lat['p99']:.0f} / {lat['max']:.0f} | "
+              f"{m.get('failsafe_steps', 0)} | {s['steal_ms'] - steal_before:.0f} | {s['load1']:.2f} |")
+        steal_before = s["steal_ms"]
     print(f"\nplant: {result['plant_verdict']}\ncontroller: {result['controller_verdict']}")
     print(f"stale episodes {result['stale_episodes']}; files at the end {result['final_files_mb']} MB")
     return result, ok
