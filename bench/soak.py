@@ -23,6 +23,7 @@ from pathlib import Path
 import psutil
 
 from mr_hil.canbus.bus import free_port
+from mr_hil.node.life import steal_ms
 
 BIN = Path(sys.executable).parent
 ENV = dict(os.environ, CI="true", PYTHONUNBUFFERED="1")  # CI: rerun sends no usage data
@@ -58,26 +59,14 @@ def sizes_mb(out: Path) -> dict:
     return {f.name: round(f.stat().st_size / 1e6, 3) for f in sorted(out.glob("*")) if f.suffix in (".rrd", ".blf")}
 
 
-def steal_ms() -> float:
-    """CPU time the hypervisor took from this machine's CPUs so far, all CPUs, in ms (/proc/stat's
-    steal column; 0 where there is none). A SCHED_FIFO loop cannot keep time through it: a vCPU
-    that the host does not run runs nothing, so it is the floor of a late step, logged beside them."""
-    try:
-        with open("/proc/stat") as f:
-            fields = f.readline().split()
-        return int(fields[8]) * 1000.0 / os.sysconf("SC_CLK_TCK")
-    except (OSError, IndexError, ValueError):
-        return 0.0
-
-
 def sample(procs: dict, out: Path, started: float, steal0: float) -> dict:
     return {"t_s": round(time.monotonic() - started, 1),
             **{f"{name}_rss_mb": round(rss_mb(psutil.Process(p.pid)), 1) for name, p in procs.items()},
-            "files_mb": sizes_mb(out), "steal_ms": round(steal_ms() - steal0, 1), "load1": os.getloadavg()[0]}
+            "files_mb": sizes_mb(out), "steal_ms": round((steal_ms() or 0.0) - steal0, 1), "load1": os.getloadavg()[0]}
 
 
 def watch(procs: dict, out: Path, every_s: float) -> list[dict]:
-    started, samples, said, steal0 = time.monotonic(), [], -1, steal_ms()
+    started, samples, said, steal0 = time.monotonic(), [], -1, steal_ms() or 0.0
     while procs["plant"].poll() is None:
         samples.append(sample(procs, out, started, steal0))
         minute = int(samples[-1]["t_s"] // 60)

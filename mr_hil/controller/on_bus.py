@@ -18,7 +18,9 @@ from mr_hil.node.life import (
     exit_code,
     freeze_gc,
     law_failed,
+    realtime_hint,
     say_unless,
+    steal_ms,
     verdict,
 )
 from mr_hil.node.process import NodeProcess
@@ -69,8 +71,11 @@ def run_controller(run: ControllerRun) -> int:
         say(f"controller: {run.law} at {rate:g} Hz on the {process.bench}; bus load {100 * load.fraction:.1f} % "
             f"of {process.contract.bitrate / 1e3:g} kbit/s; waiting for the plant (Ctrl-C to stop)")
         stream = ControllerStream(run.rerun, process.bench, RunContext(law=run.law, bus=run.node.bus.interface))
+        steal0 = steal_ms()
         stats = run_ecu(ecu, rate_hz=rate, once=run.once, after=EventLines(ecu, say, stream.after(ecu)),
                         wait_s=run.wait_s)
+        steal1 = steal_ms()
+    stats["steal_ms"] = None if steal0 is None or steal1 is None else round(steal1 - steal0, 1)
     stats["authenticated"] = run.node.key_file is not None
     judged = judge(stats, process.bench)
     stats.update({"tool": "controller", "version": __version__, "law": law.describe(), "bus": process.bench,
@@ -156,7 +161,8 @@ def judge(stats: dict, bench: str = "bench") -> dict:
     ticks, over = fixed["ticks_while_running"], fixed["overruns_while_running"]
     if ticks and over > OVERRUN_SHARE_LIMIT * ticks:
         reasons.append(f"{over} of {ticks} fixed-rate ticks of the run overran (limit {100 * OVERRUN_SHARE_LIMIT:g} %)")
-    return verdict(reasons)
+    stalled = ticks and (episodes or over > OVERRUN_SHARE_LIMIT * ticks)  # in real time: what a stalled machine causes
+    return verdict(reasons, hint=realtime_hint(stats.get("steal_ms")) if stalled else "")
 
 
 class ControllerStream:

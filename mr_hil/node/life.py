@@ -10,6 +10,7 @@ node.process.NodeProcess.
 from __future__ import annotations
 
 import gc
+import os
 import signal
 from dataclasses import dataclass
 
@@ -56,6 +57,26 @@ class NodeSettings:
     bus_load_limit_pct: float = 100 * BUS_LOAD_LIMIT
     rt_priority: int | None = None
     cpu: int | None = None
+
+
+def steal_ms(stat: str = "/proc/stat") -> float | None:
+    """The CPU time the hypervisor has taken from this machine's CPUs since boot, all CPUs, in ms
+    (/proc/stat's steal column); None where the OS does not say. On a virtual machine a vCPU the
+    host does not run runs nothing, whatever the loop's priority: a real-time run's verdict gives
+    the steal during the run beside its late steps, so a user can tell the machine from the bench."""
+    try:
+        with open(stat, encoding="ascii") as f:
+            return int(f.readline().split()[8]) * 1000.0 / os.sysconf("SC_CLK_TCK")
+    except (OSError, IndexError, ValueError):
+        return None
+
+
+def realtime_hint(steal: float | None) -> str:
+    """What to try when a real-time run is degraded; names the hypervisor's share when it took any."""
+    if steal:
+        return (f"; the hypervisor took {steal:.0f} ms of this machine's CPU time during the run (steal), which no "
+                "priority prevents: on a loaded or shared machine try --lockstep")
+    return "; on a loaded machine try --lockstep"
 
 
 SECOND_NODE_HINT = "; give each bench its own port (python -m mr_hil.cli.bus --free-port)"  # for BenchInvalid

@@ -20,7 +20,9 @@ from mr_hil.node.life import (
     SetupError,
     exit_code,
     freeze_gc,
+    realtime_hint,
     say_unless,
+    steal_ms,
     verdict,
 )
 from mr_hil.node.loop import CatchUp, Follow, Loop, RingStats, SkipMissed
@@ -106,10 +108,12 @@ def run_on_bus(run: BusRun, params, road) -> int:
         tuning = node.start()
         say(f"plant-emulator: {road.name} for {duration:g} s, {'lockstep' if run.lockstep else 'real time'}, on the {node.bench}; bus load "
             f"{100 * load.fraction:.1f} %; waiting for the controller (Ctrl-C to stop)")
-        started = time.perf_counter()
+        started, steal0 = time.perf_counter(), steal_ms()
         outcome = drive(run, frames, stepper, streamer, every, node.bench, say)
     if outcome.node is not None:
         outcome.loop = {**loop_statistics(outcome.node, outcome.runner, time.perf_counter() - started), **outcome.loop}
+        steal1 = steal_ms()
+        outcome.loop["steal_ms"] = None if steal0 is None or steal1 is None else round(steal1 - steal0, 1)
         outcome.node.finish()
     result = stepper.result(stepper.completed)
     if outcome.no_peer:
@@ -255,7 +259,7 @@ def judge(loop: dict, frames: PlantFrames, invalid: str | None = None, invalid_h
         if missed:
             reasons.append("ticks without a command (fail-safe) " + ", ".join(f"{c} {n}" for c, n in missed.items()))
     reasons += controller_reasons(frames, lockstep=loop.get("mode") == "lockstep")
-    return verdict(reasons, hint="; on a loaded machine try --lockstep" if loop.get("mode") == "realtime" else "",
+    return verdict(reasons, hint=realtime_hint(loop.get("steal_ms")) if loop.get("mode") == "realtime" else "",
                    interrupted=bool(loop.get("interrupted")))
 
 

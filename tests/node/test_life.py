@@ -20,6 +20,7 @@ from mr_hil.node.life import (
     interrupt_on_sigterm,
     verdict,
 )
+from mr_hil.node import life
 from mr_hil.node.process import NodeProcess
 
 
@@ -70,3 +71,21 @@ def test_one_verdict_shape_and_one_exit_code_mapping():
                                                                                    EXIT_INVALID]
     assert exit_code(degraded, interrupted=True) == EXIT_CLEAN  # Ctrl-C is a clean stop
     assert exit_code(invalid, interrupted=True) == EXIT_INVALID
+
+
+def test_steal_is_read_from_the_proc_stat_steal_column(tmp_path):
+    """The eighth number of /proc/stat's cpu line is steal, in clock ticks: a wrong column would give
+    user or idle time (large, and growing on any machine) instead."""
+    stat = tmp_path / "stat"
+    stat.write_text("cpu  1887121 21 184733 2121303 4911 0 5076 4317 0 0\ncpu0 1 2 3 4 5 6 7 8 0 0\n")
+    assert life.steal_ms(str(stat)) == pytest.approx(4317 * 1000.0 / os.sysconf("SC_CLK_TCK"))
+    stat.write_text("cpu  1 2 3\n")  # an old kernel without the column
+    assert life.steal_ms(str(stat)) is None
+    assert life.steal_ms(str(tmp_path / "absent")) is None
+    here = life.steal_ms()
+    assert here is None or here >= 0
+
+
+def test_a_degraded_real_time_verdict_names_the_hypervisors_share_when_it_took_any():
+    assert life.realtime_hint(None) == life.realtime_hint(0.0) == "; on a loaded machine try --lockstep"
+    assert "the hypervisor took 42 ms" in life.realtime_hint(41.6) and life.realtime_hint(41.6).endswith("--lockstep")
