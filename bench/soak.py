@@ -2,7 +2,7 @@
 with both rerun recordings and both CAN logs, watched from outside.
 
 Not a test: it takes `--minutes` (default 30) of wall clock. Every `--sample` seconds it records
-each process's memory (RSS, with its children: the rerun recorder), the files' sizes; at the end
+each process's memory (RSS, and its child's apart: the rerun recorder), the files' sizes; at the end
 the plant's timing minute by minute (summary.json's loop.by_minute), the stale episodes and the
 verdicts, with the time the hypervisor took from the machine's CPUs (steal) and the load average
 beside them: on a virtual machine a late step that no priority prevents is stolen time. Writes DIR/soak.json and prints the table the guide shows (docs/guide/benchmarks.md).
@@ -40,19 +40,23 @@ def commands(out: Path, minutes: float, port: int, rt: list[str]) -> dict[str, l
     }
 
 
-def rss_mb(proc: psutil.Process) -> float:
-    """The process's resident memory with its children's (the recorder), in MB; 0 once gone."""
+def rss_mb(proc: psutil.Process) -> tuple[float, float]:
+    """The process's resident memory and its children's (the rerun recorder), in MB; 0 once gone."""
     try:
-        procs = [proc, *proc.children(recursive=True)]
+        children = proc.children(recursive=True)
     except psutil.Error:
-        return 0.0
-    total = 0
-    for p in procs:
+        return 0.0, 0.0
+    own, theirs = 0, 0
+    for p in [proc, *children]:
         try:
-            total += p.memory_info().rss
+            rss = p.memory_info().rss
         except psutil.Error:
-            pass
-    return total / 1e6
+            continue
+        if p is proc:
+            own = rss
+        else:
+            theirs += rss
+    return own / 1e6, theirs / 1e6
 
 
 def sizes_mb(out: Path) -> dict:
@@ -61,7 +65,8 @@ def sizes_mb(out: Path) -> dict:
 
 def sample(procs: dict, out: Path, started: float, steal0: float) -> dict:
     return {"t_s": round(time.monotonic() - started, 1),
-            **{f"{name}_rss_mb": round(rss_mb(psutil.Process(p.pid)), 1) for name, p in procs.items()},
+            **{f"{name}_{part}_mb": round(mb, 1) for name, p in procs.items()
+               for part, mb in zip(("rss", "recorder"), rss_mb(psutil.Process(p.pid)))},
             "files_mb": sizes_mb(out), "steal_ms": round((steal_ms() or 0.0) - steal0, 1), "load1": os.getloadavg()[0]}
 
 
@@ -73,7 +78,8 @@ def watch(procs: dict, out: Path, every_s: float) -> list[dict]:
         if minute != said:
             said = minute
             s = samples[-1]
-            print(f"  {s['t_s']:7.0f} s: plant {s['plant_rss_mb']:.0f} MB, ECU {s['controller_rss_mb']:.0f} MB, "
+            print(f"  {s['t_s']:7.0f} s: plant {s['plant_rss_mb']:.0f} + recorder {s['plant_recorder_mb']:.0f} MB, "
+                  f"ECU {s['controller_rss_mb']:.0f} + recorder {s['controller_recorder_mb']:.0f} MB, "
                   f"files {sum(s['files_mb'].values()):.1f} MB, steal {s['steal_ms']:.0f} ms, load {s['load1']:.2f}",
                   flush=True)
         time.sleep(every_s)  # sampling from outside the loops: the period is ours, not the run's
@@ -88,7 +94,7 @@ def report(out: Path, samples: list[dict]) -> tuple[dict, bool]:
               "stale_episodes": ecu["stale_episodes"], "samples": samples, "by_minute": minutes,
               "final_files_mb": sizes_mb(out)}
     ok = plant["verdict"]["clean"] and ecu["verdict"]["clean"] and not any(ecu["stale_episodes"].values())
-    print("\n| minute | plant RSS MB | ECU RSS MB | recordings + logs MB | late steps | step lateness p99 / max us "
+    print("\n| minute | plant RSS MB (+ its recorder) | ECU RSS MB (+ its recorder) | recordings + logs MB | late steps | step lateness p99 / max us "
           "| fail-safe steps | steal ms | load |")
     print("|---|---|---|---|---|---|---|---|---|")
     steal_before = 0.0
@@ -96,7 +102,8 @@ def report(out: Path, samples: list[dict]) -> tuple[dict, bool]:
         at = [s for s in samples if s["t_s"] <= 60 * (m["minute"] + 1)] or samples[:1]
         s = at[-1]
         lat = m["step_lateness_us"]
-        print(f"| {m['minute']} | {s['plant_rss_mb']:.0f} | {s['controller_rss_mb']:.0f} | "
+        print(f"| {m['minute']} | {s['plant_rss_mb']:.0f} (+ {s['plant_recorder_mb']:.0f}) | "
+              f"{s['controller_rss_mb']:.0f} (+ {s['controller_recorder_mb']:.0f}) | "
               f"{sum(s['files_mb'].values()):.1f} | {m['late_steps']} | {lat['p99']:.0f} / {lat['max']:.0f} | "
               f"{m.get('failsafe_steps', 0)} | {s['steal_ms'] - steal_before:.0f} | {s['load1']:.2f} |")
         steal_before = s["steal_ms"]
