@@ -74,6 +74,7 @@ class BusPort:
         self.echoes = 0  # own frames that came back
         self.foreign = 0  # ids outside the contract (other nodes' traffic, a flood)
         self.impostors: Counter = Counter()  # frames with this node's ids that it did not send, by message
+        self.taps: dict = {}  # frame id outside the contract -> callable(msg): a protocol of the node's own (XCP)
 
     # -- out --------------------------------------------------------------------------------
     def send(self, name: str, values: dict) -> int:
@@ -115,6 +116,10 @@ class BusPort:
         if msg.is_error_frame or msg.is_remote_frame:
             return False
         if frame_id not in self.known_ids:
+            tap = self.taps.get(frame_id)
+            if tap is not None:
+                tap(msg)
+                return False
             self.foreign += 1
             return False
         own = frame_id in self.own_ids

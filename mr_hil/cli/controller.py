@@ -72,8 +72,34 @@ def build_parser() -> argparse.ArgumentParser:
                     help="refuse to start above this bus load, worst-case stuffing (default 50)")
     options.add_bus_arguments(ap, "; default: python-can's configuration if it names an interface, else virtual")
     add_process_arguments(ap)
+    add_xcp_arguments(ap)
     options.add_rerun_arguments(ap)
     return ap
+
+
+XCP_IDS = "0x7F0,0x7F1"  # mr_hil.controller.xcp_ecu.DEFAULT_IDS (not imported: --help must not wait)
+
+
+def xcp_ids(text: str) -> tuple[int, int]:
+    """--xcp-ids MASTER,SLAVE: two different 11-bit CAN ids (0x hex or decimal)."""
+    try:
+        master, slave = (int(x, 0) for x in text.split(","))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r}: expected MASTER,SLAVE, e.g. {XCP_IDS}") from None
+    if not (0 <= master <= 0x7FF and 0 <= slave <= 0x7FF) or master == slave:
+        raise argparse.ArgumentTypeError(f"{text!r}: two different 11-bit ids (0..0x7FF)")
+    return master, slave
+
+
+def add_xcp_arguments(ap: argparse.ArgumentParser) -> None:
+    """XCP on CAN: measurement and calibration by a master (pyxcp, CANape); off unless asked for."""
+    ap.add_argument("--xcp", action="store_true",
+                    help="serve XCP on CAN (memory read and write of the law's calibration and of the measurements, "
+                         "DAQ at the control tick) for a master such as pyxcp; writes the A2L file "
+                         "(docs/guide/xcp.md). Off by default: it opens calibration to anyone on the bus")
+    ap.add_argument("--xcp-ids", type=xcp_ids, default=None, metavar="MASTER,SLAVE",
+                    help=f"with --xcp: CAN ids master->slave (CMD) and slave->master (RES, DAQ); default {XCP_IDS}")
+    ap.add_argument("--a2l", metavar="FILE", default=None, help="with --xcp: where the A2L goes (default DIR/ecu.a2l)")
 
 
 def add_law_arguments(ap: argparse.ArgumentParser) -> None:
@@ -118,7 +144,9 @@ def main(argv: list[str] | None = None) -> int:
         ap.error(f"--rate {args.rate:g} Hz is above the supported {MAX_RATE_HZ:g} Hz")
     if args.wait is not None and not args.once:
         ap.error("--wait applies with --once (without it the controller serves plants until Ctrl-C or SIGTERM)")
-    options.check_outputs(ap, {"--out": args.out}, {"--can-log": args.can_log, "--save": args.save})
+    if not args.xcp and (args.xcp_ids is not None or args.a2l is not None):
+        ap.error(f"{'--xcp-ids' if args.xcp_ids is not None else '--a2l'} applies with --xcp")
+    options.check_outputs(ap, {"--out": args.out}, {"--can-log": args.can_log, "--save": args.save, "--a2l": args.a2l})
     # lazy: cantools, python-can and numba cost about a second; --help must not wait
     from mr_hil.controller.on_bus import ControllerRun, run_controller
     from mr_hil.node.life import SetupError
@@ -127,7 +155,9 @@ def main(argv: list[str] | None = None) -> int:
                         calibration=args.calibration,
                         overrides=dict(args.overrides or ()), once=args.once,
                         wait_s=ONCE_WAIT_S if args.wait is None else args.wait, out_dir=Path(args.out),
-                        quiet=args.quiet, rerun=rerun)
+                        quiet=args.quiet, rerun=rerun,
+                        xcp=(args.xcp_ids or xcp_ids(XCP_IDS)) if args.xcp else None,
+                        a2l=Path(args.a2l) if args.a2l else None)
     try:
         return run_controller(run)
     except SetupError as exc:

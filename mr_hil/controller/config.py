@@ -94,6 +94,13 @@ DAMPER_KEYS = {"sigma_a": "sigma_a_n_per_m", "sigma_0": "sigma_0_n_per_m_v", "si
                "sigma_2": "sigma_2_n_s_per_m", "sigma_b": "sigma_b_n_s_per_m_v", "a0": "a0_per_m"}  # [damper_model]
 
 
+def with_key(cal: Calibration, key: str, value) -> Calibration:
+    """`cal` with one key of the file changed ("pid.p_v_per_m", "pid.voltage_map"), unchecked: the
+    caller checked it (XCP against its A2L limits). KeyError for a key that is no Calibration field."""
+    field = {dotted: name for name, dotted in CALIBRATION_KEYS.items()}[key]
+    return cal.replace(**{field: value})
+
+
 def load_calibration(path: str | Path | None = None, overrides: dict | None = None,
                      extra: dict | None = None) -> Calibration:
     """Load and validate a calibration file (default: the shipped one).

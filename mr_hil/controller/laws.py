@@ -32,7 +32,7 @@ from mr_hil.settings import closest
 
 from . import fmu_law
 from . import law_kernel as lk
-from .config import CALIBRATION_KEYS, Calibration, load_calibration
+from .config import CALIBRATION_KEYS, Calibration, load_calibration, with_key
 from .fuzzy import surface_table
 
 N_CORNERS = 4
@@ -138,6 +138,12 @@ class CompiledLaw(Law):
     def update_corners(self, dt_s: float, inputs: np.ndarray, out: np.ndarray) -> None:
         """The ECU's per-tick path: inputs (4, 4) [input, corner] -> out (4,), no allocation."""
         lk.update(self.kernel_id, self.cal_vector[0], self.state[0], inputs, dt_s, self.table, out)
+
+    def set_calibration(self, key: str, value) -> None:
+        """One key of the calibration ("pid.p_v_per_m") changed from the next update on: the ECU's XCP
+        writes (mr_hil.controller.xcp_ecu) and the offline run's changes at a tick (run_law's changes)."""
+        self.cal = with_key(self.cal, key, value)
+        self.cal_vector[:] = calibration_vector(self.cal, self.batch)
 
     def gains(self):
         """Its section's keys of the calibration file and their values."""

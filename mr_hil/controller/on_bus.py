@@ -24,10 +24,12 @@ from mr_hil.node.life import (
 from mr_hil.node.process import NodeProcess
 from mr_hil.recording import rerun_log
 from mr_hil.recording.options import RerunOptions, RunContext
+from mr_hil.xcp.a2l import CanIds
 
 from .config import CalibrationError, load_calibration
 from .laws import LawError, calibration_sections, make_law, warm
 from .runtime import ECU, NO_PLANT, ONCE_WAIT_S, run_ecu
+from .xcp_ecu import EcuXcp, XcpSetupError
 
 OVERRUN_SHARE_LIMIT = 0.01  # a run is degraded when more of its fixed-rate ticks overran
 
@@ -46,6 +48,8 @@ class ControllerRun:
     out_dir: Path = Path("results/controller")
     quiet: bool = False
     rerun: RerunOptions = field(default_factory=RerunOptions)
+    xcp: tuple[int, int] | None = None  # XCP on CAN (master -> slave, slave -> master ids); None: off
+    a2l: Path | None = None  # with xcp: where the A2L goes (default out_dir/ecu.a2l)
 
 
 def run_controller(run: ControllerRun) -> int:
@@ -64,6 +68,8 @@ def run_controller(run: ControllerRun) -> int:
         run.out_dir.mkdir(parents=True, exist_ok=True)
         say = say_unless(run.quiet)
         ecu = ECU(process.contract, law, cal, rate, port=port)
+        if run.xcp is not None:
+            ecu.xcp = start_xcp(ecu, run, rate, say)
         rt = process.start()
         freeze_gc()
         say(f"controller: {run.law} at {rate:g} Hz on the {process.bench}; bus load {100 * load.fraction:.1f} % "
@@ -85,6 +91,19 @@ def run_controller(run: ControllerRun) -> int:
     if judged.get("no_peer"):
         return EXIT_NO_PEER
     return exit_code(judged, interrupted=stats["stopped_by"] == "interrupted")
+
+
+def start_xcp(ecu: ECU, run: ControllerRun, rate: float, say) -> EcuXcp:
+    """The ECU's XCP slave, its A2L written before the first tick (SetupError when it cannot serve)."""
+    path = run.a2l or run.out_dir / "ecu.a2l"
+    try:
+        slave = EcuXcp(ecu, CanIds(*run.xcp), path, time.perf_counter, rate)
+    except (XcpSetupError, OSError) as exc:
+        raise SetupError(f"--xcp: {exc}") from None
+    say(f"controller: XCP on CAN, master->slave 0x{run.xcp[0]:X}, slave->master 0x{run.xcp[1]:X}; "
+        f"{len(slave.memory.characteristics)} characteristics, {len(slave.memory.measurements)} measurements "
+        f"in {path}")
+    return slave
 
 
 class EventLines:

@@ -98,6 +98,7 @@ class ECU:
         self._invalid_since: int | None = None  # the tick a second controller was first seen
         self._invalid_why: str | None = None
         self.done = False
+        self.xcp = None  # controller.xcp_ecu.EcuXcp with --xcp: served at each tick boundary, sampled after write
 
     # -- read --------------------------------------------------------------------------------
     def is_marker(self, name: str, values: dict) -> bool:
@@ -194,6 +195,8 @@ class ECU:
 
     def update(self, now: float) -> None:
         """Voltages for this tick (fail-safe per corner where the inputs are not usable)."""
+        if self.xcp is not None:
+            self.xcp.serve(now)  # XCP commands answered, accepted calibration applied: before the law runs
         usable = np.array([self._usable(i, now) for i in range(4)])
         for i in range(4):  # corner i's law inputs from its BodySensor frame (NaN where not usable)
             self.inputs[:, i] = [self.parser.values[BODY[i]][s] for s in SENSOR_SIGNALS] if usable[i] else math.nan
@@ -224,6 +227,11 @@ class ECU:
 
     # -- write --------------------------------------------------------------------------------
     def write(self, now: float) -> None:
+        self.send_commands()
+        if self.xcp is not None:
+            self.xcp.event(now)  # the DAQ event channel: this tick's measurements, after its commands
+
+    def send_commands(self) -> None:
         auth = self.port.packer.authenticator
         if auth is not None and not auth.ready:  # authenticated commands need the plant's freshness (SecOcSync)
             if self.ticks % self.status_every == 0:
@@ -249,6 +257,8 @@ class ECU:
     def on_timeout(self, now: float) -> None:
         """Lockstep, no marker for a while: nothing is sent (the plant holds); see if it is gone."""
         self._plant_state(now)
+        if self.xcp is not None:
+            self.xcp.serve(now)  # a master is answered while the plant holds
 
     def statistics(self, origin: float = 0.0) -> dict:
         """Counters and events (event times in s since `origin`, on the caller's clock)."""
@@ -262,6 +272,7 @@ class ECU:
             "secoc_synced": self.secoc_synced,
             "invalid": self.invalid,
             "events": [{"t_s": round(t - origin, 6), "event": e} for t, e in self.events],
+            **({"xcp": self.xcp.statistics()} if self.xcp is not None else {}),
         }
 
 

@@ -31,12 +31,16 @@ def run_law(
     duration_s: float | None = None,
     dt_s: float = DEFAULT_DT_S,
     contract=None,
+    changes: dict[int, dict] | None = None,
 ) -> tuple[RunResult, Law]:
     """Run MR dampers under a law over one road or a batch (one scenario per road), each scenario
     at its car's speed (CarParameters.speed_kmh).
 
     With a contract (dbc.contract.Contract), sensors and commands go through the DBC quantization
     (encode, decode) as they would on the bus, so the run equals a lockstep run over CAN.
+    `changes` {tick: {key: value}} changes calibration keys ("pid.p_v_per_m") of a built-in law from
+    the law update `tick` on (0: the first), as an XCP write in the ECU does; the law then runs tick by
+    tick (the same kernels, so the same numbers).
     """
     roads = [roads] if isinstance(roads, Road) else list(roads)
     every = control_every(rate_hz, dt_s)
@@ -49,7 +53,7 @@ def run_law(
     run = Stepper(params, roads, damper="mr", duration_s=duration_s, dt_s=dt_s, speed_kmh=speed_kmh)
     # without a contract the kernel reads no table (use_quant False)
     quant = contract.quantization() if contract is not None else np.zeros((len(CORNERS), Q_COMMAND + 1, Q_COLUMNS))
-    if isinstance(law, CompiledLaw):
+    if isinstance(law, CompiledLaw) and not changes:
         v0 = np.full((run.batch, 4), cal.failsafe_voltage_v, dtype=float)
 
         def work(b0, b1):
@@ -60,7 +64,7 @@ def run_law(
         in_threads(work, run.batch)
         run.completed = run.n_steps
         return run.window(0, run.n_steps + 1, substeps=int(run.substeps.sum())), law
-    return _python_loop(run, law, every, quant if contract is not None else None), law
+    return _python_loop(run, law, every, quant if contract is not None else None, changes or {}), law
 
 
 def law_health(law: Law, b: int = 0) -> dict:
@@ -70,13 +74,16 @@ def law_health(law: Law, b: int = 0) -> dict:
             "failsafe_ticks": dict(zip(CORNERS, map(int, law.failsafe_ticks[b])))}
 
 
-def _python_loop(run: Stepper, law: Law, every: int, quant) -> RunResult:
-    """A law in Python: sensors -> law.update -> hold, then the kernel for `every` steps."""
+def _python_loop(run: Stepper, law: Law, every: int, quant, changes: dict) -> RunResult:
+    """A law in Python (or a built-in law with calibration changes): sensors -> law.update -> hold, then
+    the kernel for `every` steps."""
     period = every * run.dt_s
     run.set_voltage(law.cal.failsafe_voltage_v)
     k = 0
     try:
         for k in range(0, run.n_steps, every):
+            for key, value in changes.get(k // every, {}).items():
+                law.set_calibration(key, value)
             m = run.sensors(k)
             if quant is not None:
                 m = {key: _quantize(quant, j, m[key]) for j, key in enumerate(LAW_INPUTS)}

@@ -1,0 +1,55 @@
+"""XCP 1.x protocol constants (ASAM MCD-1 XCP, Part 2 Protocol Layer): command codes, packet ids,
+error codes, and the bits of the responses the slave builds."""
+
+# Packet identifiers, slave -> master
+RES, ERR, EV, SERV = 0xFF, 0xFE, 0xFD, 0xFC
+MAX_DAQ_PID = 0xFB  # PIDs 0x00..0xFB are DAQ packets (absolute ODT numbers)
+
+# Commands (the set this slave serves)
+CONNECT, DISCONNECT, GET_STATUS, SYNCH, GET_COMM_MODE_INFO, GET_ID = 0xFF, 0xFE, 0xFD, 0xFC, 0xFB, 0xFA
+SET_MTA, UPLOAD, SHORT_UPLOAD, DOWNLOAD = 0xF6, 0xF5, 0xF4, 0xF0
+SET_CAL_PAGE, GET_CAL_PAGE = 0xEB, 0xEA
+CLEAR_DAQ_LIST, SET_DAQ_PTR, WRITE_DAQ, SET_DAQ_LIST_MODE = 0xE3, 0xE2, 0xE1, 0xE0
+START_STOP_DAQ_LIST, START_STOP_SYNCH, GET_DAQ_CLOCK = 0xDE, 0xDD, 0xDC
+GET_DAQ_PROCESSOR_INFO, GET_DAQ_RESOLUTION_INFO, GET_DAQ_EVENT_INFO = 0xDA, 0xD9, 0xD7
+FREE_DAQ, ALLOC_DAQ, ALLOC_ODT, ALLOC_ODT_ENTRY = 0xD6, 0xD5, 0xD4, 0xD3
+
+# Error codes (ERR packet, byte 1)
+ERR_CMD_SYNCH = 0x00
+ERR_DAQ_ACTIVE = 0x11
+ERR_CMD_UNKNOWN = 0x20
+ERR_CMD_SYNTAX = 0x21
+ERR_OUT_OF_RANGE = 0x22
+ERR_WRITE_PROTECTED = 0x23
+ERR_ACCESS_DENIED = 0x24
+ERR_PAGE_NOT_VALID = 0x26
+ERR_MODE_NOT_VALID = 0x27
+ERR_SEQUENCE = 0x29
+ERR_DAQ_CONFIG = 0x2A
+ERR_MEMORY_OVERFLOW = 0x30
+
+# CONNECT: RESOURCE and COMM_MODE_BASIC bits
+RESOURCE_CAL_PAG, RESOURCE_DAQ = 0x01, 0x04
+COMM_MODE_SLAVE_BLOCK, COMM_MODE_OPTIONAL = 0x40, 0x80  # byte order Intel (bit 0 = 0), byte granularity
+# GET_STATUS: CURRENT_SESSION_STATUS bit
+SESSION_DAQ_RUNNING = 0x40
+# GET_DAQ_PROCESSOR_INFO: DAQ_PROPERTIES bits
+DAQ_CONFIG_DYNAMIC, DAQ_PRESCALER, DAQ_TIMESTAMP = 0x01, 0x02, 0x10
+# SET_DAQ_LIST_MODE: mode bits
+MODE_DIRECTION_STIM, MODE_TIMESTAMP, MODE_PID_OFF = 0x02, 0x10, 0x20
+# GET_DAQ_RESOLUTION_INFO: TIMESTAMP_MODE = unit << 4 | fixed (0x08) | size
+TIMESTAMP_UNIT_1US, TIMESTAMP_FIXED, TIMESTAMP_SIZE_4 = 3, 0x08, 4
+# GET_DAQ_EVENT_INFO: DAQ_EVENT_PROPERTIES (DAQ direction, consistency on event channel) and time unit
+EVENT_DAQ, EVENT_CONSISTENCY_EVENT = 0x04, 0x80
+EVENT_TIME_UNIT_100US = 5
+
+# GET_ID request types
+ID_ASCII, ID_A2L_NAME, ID_A2L_PATH, ID_A2L_URL, ID_A2L_FILE = 0, 1, 2, 3, 4
+
+
+class XcpError(Exception):
+    """A command that gets an ERR packet with this code."""
+
+    def __init__(self, code: int, why: str = ""):
+        super().__init__(why or f"XCP error 0x{code:02X}")
+        self.code = code
