@@ -145,6 +145,30 @@ class Bench:
             proc.kill()
 
 
+def xcp_master(port: int, ids=(0x7F0, 0x7F1), policy=None, timeout_s: float = 5.0):
+    """A pyxcp master on the host-local bus (python-can udp_multicast, hop limit 0) for the ECU's
+    XCP slave on `ids` (master -> slave, slave -> master); pyxcp's own configuration classes."""
+    from pyxcp.config import General, Transport  # lazy: pyxcp is the diag extra
+    from pyxcp.master import Master  # lazy: as above
+    from traitlets.config import Config  # lazy: as above
+
+    c = Config()
+    c.General.disable_error_handling = True  # an ERR packet raises XcpResponseError (no retry strategies)
+    c.Transport.layer = "CAN"
+    c.Transport.timeout = timeout_s
+    c.Transport.Can.interface = "udp_multicast"
+    c.Transport.Can.channel = "239.74.163.2"
+    c.Transport.Can.can_id_master, c.Transport.Can.can_id_slave = ids
+    c.Transport.Can.Udp_Multicast.port = port
+    c.Transport.Can.Udp_Multicast.hop_limit = 0
+
+    class Settings:
+        general = General(config=c)
+        transport = Transport(config=c)
+
+    return Master("can", config=Settings, policy=policy)
+
+
 class Listener:
     """A third node on the bus: records every frame with its arrival time."""
 
