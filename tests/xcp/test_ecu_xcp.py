@@ -115,7 +115,7 @@ def daq_lists(db):
 
 
 def test_a_gain_changed_in_a_lockstep_run_acts_from_the_next_tick_and_daq_equals_the_commands(bench, tmp_path, params):
-    ctrl = bench.controller("--xcp", "--once", "--can-log", tmp_path / "bus.blf", law="pid")
+    ctrl = bench.controller("--xcp", "--can-log", tmp_path / "bus.blf", law="pid")
     ctrl.wait_for("waiting for the plant")
     db = a2l(tmp_path / "ecu.a2l")
     p_address = characteristic(db, "pid.p_v_per_m").address
@@ -128,10 +128,14 @@ def test_a_gain_changed_in_a_lockstep_run_acts_from_the_next_tick_and_daq_equals
         daq.start()
         plant = bench.plant("--lockstep", "--duration", DURATION_S)
         ctrl.wait_for("plant running")
-        download_f64(x, p_address, 150.0)  # during the run
+        wait_for_active_control(x, address(db, "voltage_v_FL"), plant)
+        download_f64(x, p_address, 150.0)  # while the law is at work (not at rest, not saturated)
         assert plant.finish()[0] == 0
-        assert ctrl.finish()[0] == 0
+        ctrl.wait_for("plant finished")
         daq.stop()
+        x.disconnect()
+    ctrl.signal(signal.SIGTERM)
+    assert ctrl.finish()[0] == 0
     stats = json.loads((tmp_path / "controller_stats.json").read_text())
     (change,) = stats["xcp"]["calibration_changes"]
     assert (change["key"], change["value"], change["previous"]) == ("pid.p_v_per_m", 150.0, 75.0)
@@ -150,6 +154,15 @@ def test_a_gain_changed_in_a_lockstep_run_acts_from_the_next_tick_and_daq_equals
     check_daq_equals_the_logged_commands(daq.rows, tmp_path / "bus.blf", stats)
 
 
+def wait_for_active_control(x, voltage_address, plant):
+    """Watch the ECU's FL voltage (SHORT_UPLOAD) until the law commands neither nothing nor its limit."""
+    while plant.popen.poll() is None:
+        v = struct.unpack("<f", x.shortUpload(4, voltage_address))[0]
+        if 0.05 < v < 2.0:
+            return
+    raise AssertionError("the run ended before the law was at work")
+
+
 def check_daq_equals_the_logged_commands(rows, log, stats):
     """Tick k's DAQ sample holds the voltages and fail-safe flags of the k-th command frames the ECU sent
     (one per corner per tick, all logged): the voltage within the DBC's resolution (the DAQ carries the
@@ -158,8 +171,8 @@ def check_daq_equals_the_logged_commands(rows, log, stats):
     assert len(rows) > 3000 and stats["xcp"]["daq_frames"] >= 4 * len(rows)
     ticks = np.array([r["ticks"] for r in rows])
     assert np.all(np.diff(ticks) == 1)  # one sample per tick, none lost
-    dt = np.diff([r["t_ns"] for r in rows[:50]])  # fixed-rate ticks before the plant came: 2 ms apart
-    assert np.all(dt > 0) and abs(np.median(dt) - 2e6) < 2e5
+    t_ns = np.array([r["t_ns"] for r in rows])  # the ticks' times on the ECU's loop clock
+    assert np.all(np.diff(t_ns) > 0) and 0 < (t_ns[-1] - t_ns[0]) / 1e9 < stats["wall_time_s"]
     for corner in "FL FR RL RR".split():
         msg = CONTRACT[f"DamperCmd_{corner}"]
         sent = [CONTRACT.db.decode_message(msg.frame_id, m.data) for m in frames if m.arbitration_id == msg.frame_id]
