@@ -173,7 +173,7 @@ class EcuXcp:
         self.counters[:] = (ecu.ticks, ecu.overruns, ecu.law_faults)
         self.flags[:] = ecu.failsafe_mask
         self.floats[-1] = (self.clock() - now) * 1e6
-        for packet in self.slave.event(0, int(round((now - self.origin) * 1e6))):
+        for packet in self.slave.event(0, round((now - self.origin) * 1e6)):
             self.port.send_frame(self.ids.slave, packet)
             self.daq_frames += 1
 

@@ -31,16 +31,13 @@ def run_law(
     duration_s: float | None = None,
     dt_s: float = DEFAULT_DT_S,
     contract=None,
-    changes: dict[int, dict] | None = None,
 ) -> tuple[RunResult, Law]:
     """Run MR dampers under a law over one road or a batch (one scenario per road), each scenario
     at its car's speed (CarParameters.speed_kmh).
 
     With a contract (dbc.contract.Contract), sensors and commands go through the DBC quantization
     (encode, decode) as they would on the bus, so the run equals a lockstep run over CAN.
-    `changes` {tick: {key: value}} changes calibration keys ("pid.p_v_per_m") of a built-in law from
-    the law update `tick` on (0: the first), as an XCP write in the ECU does; the law then runs tick by
-    tick (the same kernels, so the same numbers).
+    A calibration change at a tick (what an XCP write does in the ECU): law=CalibrationChanges(...).
     """
     roads = [roads] if isinstance(roads, Road) else list(roads)
     every = control_every(rate_hz, dt_s)
@@ -53,7 +50,7 @@ def run_law(
     run = Stepper(params, roads, damper="mr", duration_s=duration_s, dt_s=dt_s, speed_kmh=speed_kmh)
     # without a contract the kernel reads no table (use_quant False)
     quant = contract.quantization() if contract is not None else np.zeros((len(CORNERS), Q_COMMAND + 1, Q_COLUMNS))
-    if isinstance(law, CompiledLaw) and not changes:
+    if isinstance(law, CompiledLaw):
         v0 = np.full((run.batch, 4), cal.failsafe_voltage_v, dtype=float)
 
         def work(b0, b1):
@@ -64,7 +61,28 @@ def run_law(
         in_threads(work, run.batch)
         run.completed = run.n_steps
         return run.window(0, run.n_steps + 1, substeps=int(run.substeps.sum())), law
-    return _python_loop(run, law, every, quant if contract is not None else None, changes or {}), law
+    return _python_loop(run, law, every, quant if contract is not None else None), law
+
+
+class CalibrationChanges(Law):
+    """A built-in law whose calibration keys change from a law update on, as an XCP write in the ECU
+    does: {tick: {"pid.p_v_per_m": 150.0}} (tick 0: the first update). run_law runs it tick by tick,
+    through the same kernels (CompiledLaw.update, CompiledLaw.set_calibration): the same numbers."""
+
+    def __init__(self, law: CompiledLaw, changes: dict[int, dict]):
+        self.law, self.changes = law, changes
+        self.name, self.uses = law.name, law.uses
+        super().__init__(law.cal, law.batch)
+
+    def reset(self) -> None:
+        self.tick = 0
+        self.law.reset()
+
+    def update(self, dt_s: float, m: dict) -> np.ndarray:
+        for key, value in self.changes.get(self.tick, {}).items():
+            self.law.set_calibration(key, value)
+        self.tick += 1
+        return self.law.update(dt_s, m)
 
 
 def law_health(law: Law, b: int = 0) -> dict:
@@ -74,16 +92,13 @@ def law_health(law: Law, b: int = 0) -> dict:
             "failsafe_ticks": dict(zip(CORNERS, map(int, law.failsafe_ticks[b])))}
 
 
-def _python_loop(run: Stepper, law: Law, every: int, quant, changes: dict) -> RunResult:
-    """A law in Python (or a built-in law with calibration changes): sensors -> law.update -> hold, then
-    the kernel for `every` steps."""
+def _python_loop(run: Stepper, law: Law, every: int, quant) -> RunResult:
+    """A law in Python: sensors -> law.update -> hold, then the kernel for `every` steps."""
     period = every * run.dt_s
     run.set_voltage(law.cal.failsafe_voltage_v)
     k = 0
     try:
         for k in range(0, run.n_steps, every):
-            for key, value in changes.get(k // every, {}).items():
-                law.set_calibration(key, value)
             m = run.sensors(k)
             if quant is not None:
                 m = {key: _quantize(quant, j, m[key]) for j, key in enumerate(LAW_INPUTS)}

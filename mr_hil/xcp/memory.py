@@ -108,7 +108,7 @@ class MemoryMap:
 
     def write(self, ext: int, address: int, data: bytes) -> None:
         """A DOWNLOAD into the calibration area (see the module doc)."""
-        area, offset = self.area_of(ext, address, len(data))
+        area, _ = self.area_of(ext, address, len(data))
         if area is not self.calibration:
             raise XcpError(ERR_WRITE_PROTECTED, "measurements are read-only")
         end = address + len(data)

@@ -7,7 +7,8 @@ import pytest
 
 from mr_hil.cli.plant_emulator import main
 from mr_hil.controller.config import load_calibration
-from mr_hil.offline.closed_loop import run_law
+from mr_hil.controller.laws import make_law
+from mr_hil.offline.closed_loop import CalibrationChanges, run_law
 from mr_hil.paper import tuning
 from mr_hil.paper.frequency import sine_dwell
 from mr_hil.plant.roads import make_road
@@ -60,3 +61,18 @@ def test_sine_dwell_of_the_passive_car_matches_its_transfer_function(params, mod
         w = 2 * np.pi * f
         H = np.linalg.solve(model.K - w**2 * model.M + 1j * w * model.C_passive, model.B_road @ np.ones(4))
         assert g == pytest.approx(abs(H[4]), rel=0.01), f
+
+
+def test_a_calibration_change_at_a_tick_runs_the_same_kernels_from_that_tick_on(params):
+    """CalibrationChanges (what an XCP write does in the ECU, offline): no change is the compiled run bit
+    for bit; a change of P at tick n leaves the states before tick n's update as they were."""
+    cal, road = load_calibration(), make_road("bump1", duration_s=1.0)
+    plain, _ = run_law(params, road, "pid", cal, duration_s=1.0)
+    same, _ = run_law(params, road, CalibrationChanges(make_law("pid", cal), {}), cal, duration_s=1.0)
+    assert same.fingerprint() == plain.fingerprint()
+    law = CalibrationChanges(make_law("pid", cal), {200: {"pid.p_v_per_m": 150.0}})
+    changed, _ = run_law(params, road, law, cal, duration_s=1.0)
+    every = control_every(500.0, plain.dt_s)
+    first = np.flatnonzero(np.any(changed.states[0] != plain.states[0], axis=1))[0]
+    assert first == 200 * every + 1  # the state after tick 200's update: its voltage took the new P
+    assert law.law.cal.pid_p == 150.0 and law.law.cal_vector[0, 3] == 150.0

@@ -10,18 +10,19 @@ import struct
 
 import can
 import numpy as np
+import pya2l
 import pytest
 from harness import xcp_master
+from pya2l import model
+from pyxcp.daq_stim import DaqList, DaqOnlinePolicy
+from pyxcp.types import XcpGetIdType, XcpResponseError
 
 from mr_hil.controller.config import SCHEMA, load_calibration
+from mr_hil.controller.laws import make_law
+from mr_hil.dbc import CORNERS
 from mr_hil.dbc.contract import Contract
-from mr_hil.offline.closed_loop import run_law
+from mr_hil.offline.closed_loop import CalibrationChanges, run_law
 from mr_hil.plant.roads import make_road
-
-pya2l = pytest.importorskip("pya2l")  # the diag extra
-from pya2l import model  # noqa: E402
-from pyxcp.daq_stim import DaqList, DaqOnlinePolicy  # noqa: E402
-from pyxcp.types import XcpGetIdType, XcpResponseError  # noqa: E402
 
 CAL = load_calibration()
 CONTRACT = Contract()
@@ -107,7 +108,7 @@ class Collect(DaqOnlinePolicy):
 
 
 def daq_lists(db):
-    names = ["ticks"] + [f"voltage_v_{c}" for c in "FL FR RL RR".split()] + [f"failsafe_{c}" for c in "FL FR RL RR".split()]
+    names = ["ticks"] + [f"voltage_v_{c}" for c in CORNERS] + [f"failsafe_{c}" for c in CORNERS]
     kinds = {"ULONG": "U32", "FLOAT32_IEEE": "F32", "UBYTE": "U8"}
     ms = {m.name: m for m in db.query(model.Measurement)}
     return [DaqList(name="tick", event_num=0, stim=False, enable_timestamps=True, priority=0, prescaler=1,
@@ -144,8 +145,8 @@ def test_a_gain_changed_in_a_lockstep_run_acts_from_the_next_tick_and_daq_equals
     summary = json.loads((tmp_path / "summary.json").read_text())
 
     def offline(changes):
-        run, _ = run_law(params, make_road("bump1"), "pid", CAL, contract=CONTRACT, duration_s=float(DURATION_S),
-                         changes=changes)
+        law = CalibrationChanges(make_law("pid", CAL), changes)
+        run, _ = run_law(params, make_road("bump1"), law, CAL, contract=CONTRACT, duration_s=float(DURATION_S))
         return run.fingerprint()
 
     assert summary["states_sha256"] == offline({n: {"pid.p_v_per_m": 150.0}})  # bit for bit
@@ -173,7 +174,7 @@ def check_daq_equals_the_logged_commands(rows, log, stats):
     assert np.all(np.diff(ticks) == 1)  # one sample per tick, none lost
     t_ns = np.array([r["t_ns"] for r in rows])  # the ticks' times on the ECU's loop clock
     assert np.all(np.diff(t_ns) > 0) and 0 < (t_ns[-1] - t_ns[0]) / 1e9 < stats["wall_time_s"]
-    for corner in "FL FR RL RR".split():
+    for corner in CORNERS:
         msg = CONTRACT[f"DamperCmd_{corner}"]
         sent = [CONTRACT.db.decode_message(msg.frame_id, m.data) for m in frames if m.arbitration_id == msg.frame_id]
         logged = np.array([sent[k - 1]["Voltage"] for k in ticks])
