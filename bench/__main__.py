@@ -495,10 +495,68 @@ def fmu(quick: bool, tmp: Path):
     return rows
 
 
+def xcp_cost(quick: bool, tmp: Path):
+    """The ECU's tick (lockstep, as the controller times it) with a pyxcp master connected and DAQ of every
+    measurement of its A2L running at the tick, against a run of the same ECU without XCP."""
+    duration = 2 if quick else 10
+    plant_args = ["--road", "bump1", "--lockstep", "--duration", duration]
+    _, without = pair(tmp / "xcp0", 500, plant_args, ["--law", "pid"])
+    with_xcp, daq_samples, odts = xcp_run(tmp / "xcp1", plant_args)
+    a, b = without["loops"]["lockstep"]["timing"]["step"], with_xcp["loops"]["lockstep"]["timing"]["step"]
+    return [Row("ECU lockstep tick with XCP DAQ of all 32 measurements (pyxcp master): compute p50", b["p50_us"], "us",
+                a["p50_us"], "us without XCP", b["p50_us"] / a["p50_us"], "<= 1000 us (half the 2 ms period)",
+                b["p50_us"] <= 1000,
+                f"p99 {b['p99_us']:.0f} us against {a['p99_us']:.0f} us; {odts} DAQ frames per tick (a classic CAN "
+                f"frame carries 7 bytes), {daq_samples} samples decoded by pyxcp")]
+
+
+def xcp_run(out: Path, plant_args) -> tuple[dict, int, int]:
+    """controller --xcp and a lockstep plant, a pyxcp master running DAQ through the run; the ECU's stats,
+    the samples pyxcp decoded, the ODTs (frames) per sample."""
+    import logging
+
+    import pya2l  # lazy: the diag extra, only for this case
+    from pya2l import model  # lazy: as above
+    from pyxcp.daq_stim import DaqList, DaqOnlinePolicy  # lazy: as above
+
+    sys.path.insert(0, str(ROOT / "tests"))
+    from harness import xcp_master  # the tests' pyxcp configuration for the host-local bus
+
+    class Count(DaqOnlinePolicy):
+        samples = 0
+
+        def on_daq_list(self, daq_list, timestamp0, timestamp1, payload):
+            Count.samples += 1
+
+    port = free_port()
+    ctrl = start("mr_hil.cli.controller", "--bus", "virtual", "--port", port, "--once", "--out", out, "--law", "pid",
+                 "--xcp", "--bus-load-limit", 75)
+    while "waiting for the plant" not in (line := ctrl.stdout.readline()):
+        if not line:
+            raise RuntimeError("controller --xcp ended before it was ready")
+    db = pya2l.import_a2l(str(out / "ecu.a2l"), in_memory=True, progress_bar=False, remove_existing=True,
+                          loglevel="ERROR")
+    kinds = {"ULONG": "U32", "FLOAT32_IEEE": "F32", "UBYTE": "U8"}
+    daq = Count([DaqList(name="all", event_num=0, stim=False, enable_timestamps=True, priority=0, prescaler=1,
+                         measurements=[(m.name, m.ecu_address.address, 0, kinds[m.datatype])
+                                       for m in db.query(model.Measurement)])], logger=logging.getLogger("bench"))
+    daq.pid_off = False  # pyxcp 0.29 leaves it unset when given a logger
+    with xcp_master(port, policy=daq) as x:  # leaving it closes the transport only: the ECU has gone (--once)
+        x.connect()
+        daq.setup()
+        daq.start()
+        plant = start("mr_hil.cli.plant_emulator", "--bus", "virtual", "--port", port, "--out", out, "--quiet",
+                      "--bus-load-limit", 75, *plant_args)
+        plant.communicate(timeout=600)
+        ctrl.communicate(timeout=120)
+    odts = len(daq.daq_lists[0].measurements_opt)
+    return json.loads((out / "controller_stats.json").read_text()), Count.samples, odts
+
+
 CASES = [("fuzzy", fuzzy), ("integrator", integrator), ("offline", offline_loop), ("startup", startup),
          ("aot", aot_startup),
          ("codec", codec), ("rerun", rerun_cost), ("controller-1khz", controller_1khz), ("lockstep", lockstep),
-         ("mdf4", mdf4_cost), ("fmu", fmu)]
+         ("mdf4", mdf4_cost), ("fmu", fmu), ("xcp", xcp_cost)]
 
 
 def main(argv=None) -> int:
@@ -513,7 +571,7 @@ def main(argv=None) -> int:
     with tempfile.TemporaryDirectory() as tmp:
         for name, fn in cases:
             progress.message(f"{name} ...")
-            with_tmp = (controller_1khz, lockstep, startup, aot_startup, mdf4_cost, fmu)
+            with_tmp = (controller_1khz, lockstep, startup, aot_startup, mdf4_cost, fmu, xcp_cost)
             params = (args.quick, Path(tmp)) if fn in with_tmp else (args.quick,)
             rows += fn(*params)
             progress.advance(1, f"{name} done")
