@@ -7,6 +7,8 @@ import json
 import logging
 import signal
 import struct
+import subprocess
+import sys
 
 import can
 import numpy as np
@@ -183,3 +185,20 @@ def check_daq_equals_the_logged_commands(rows, log, stats):
         assert [int(sent[k - 1]["FailSafe"]) for k in ticks] == [r[f"failsafe_{corner}"] for r in rows]
     running = [r for r in rows if not r["failsafe_FL"]]
     assert len(running) >= 2500 and len({round(r["voltage_v_FL"], 3) for r in running}) > 100  # the law at work
+
+
+@pytest.mark.parametrize("args, message", [
+    (["--xcp-ids", "0x7F0"], "--xcp-ids: '0x7F0': expected MASTER,SLAVE"),
+    (["--xcp-ids", "0x7F0,0x7F0"], "two different 11-bit ids"),
+    (["--a2l", "x.a2l"], "--a2l applies with --xcp"),
+    (["--xcp", "--xcp-ids", "0x100,0x7F1"], "--xcp: --xcp-ids: 0x100 is the contract's DamperCmd_FL"),
+    (["--xcp", "--law", "pid", "--set", "pid.p_v_per_m=2000"],
+     "calibration pid.p_v_per_m = 2000 is outside the XCP range [0, 1000]"),
+])
+def test_xcp_usage_errors_exit_2_with_one_line(args, message, tmp_path):
+    from mr_hil.canbus.bus import free_port
+
+    done = subprocess.run([sys.executable, "-m", "mr_hil.cli.controller", "--bus", "virtual", "--port", str(free_port()),
+                           "--out", str(tmp_path), *args], capture_output=True, text=True, timeout=300)
+    assert done.returncode == 2, done.stderr
+    assert message in done.stderr and len(done.stderr.strip().splitlines()) == 1, done.stderr
