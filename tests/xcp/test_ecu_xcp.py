@@ -72,6 +72,9 @@ def test_pyxcp_reads_the_a2l_and_a_gain_and_a_write_out_of_range_changes_nothing
         p = chars["pid.p_v_per_m"]
         assert (p.lowerLimit, p.upperLimit, p.phys_unit.unit, p.type) == (0.0, 1000.0, "V/m", "VALUE")
         assert "law pid" in p.longIdentifier
+        xcp = db.parse_ifdata(db.query(model.Module).one().if_data)[0]["XCP"][0]  # by the A2L's own A2ML
+        assert xcp["XCP_ON_CAN"][1] == {"CAN_ID_MASTER": 0x7F0, "CAN_ID_SLAVE": 0x7F1, "BAUDRATE": CONTRACT.bitrate}
+        assert xcp["DAQ"][0] == "DYNAMIC" and xcp["DAQ"][-1]["EVENT"] == [["tick", "tick", 0, "DAQ", 255, 20, 5, 0]]
         fn = db.query(model.Function).one()
         assert fn.name == "pid" and set(fn.def_characteristic.identifier) == set(chars)
         for key, want in (("pid.p_v_per_m", CAL.pid_p), ("pid.i_v_per_m_s", CAL.pid_i), ("pid.d_v_s_per_m", CAL.pid_d)):
