@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import logging
 import os
 import subprocess
 import sys
@@ -513,14 +514,12 @@ def xcp_cost(quick: bool, tmp: Path):
 def xcp_run(out: Path, plant_args) -> tuple[dict, int, int]:
     """controller --xcp and a lockstep plant, a pyxcp master running DAQ through the run; the ECU's stats,
     the samples pyxcp decoded, the ODTs (frames) per sample."""
-    import logging
-
     import pya2l  # lazy: the diag extra, only for this case
     from pya2l import model  # lazy: as above
     from pyxcp.daq_stim import DaqList, DaqOnlinePolicy  # lazy: as above
 
     sys.path.insert(0, str(ROOT / "tests"))
-    from harness import xcp_master  # the tests' pyxcp configuration for the host-local bus
+    from harness import xcp_master  # lazy: tests/ is on the path for this case only (the tests' pyxcp set-up)
 
     class Count(DaqOnlinePolicy):
         samples = 0
