@@ -20,6 +20,7 @@ pays one dictionary look-up per foreign frame.
 
 from __future__ import annotations
 
+import math
 from collections import deque
 from pathlib import Path
 
@@ -35,6 +36,7 @@ from mr_hil.xcp.slave import Slave
 from .config import CALIBRATION_KEYS, SCHEMA, VOLTAGE_MAPS
 from .laws import CompiledLaw
 
+MAX_COMMANDS_PER_TICK = 8  # a flood of commands waits for later ticks: XCP never holds up the loop
 DEFAULT_IDS = CanIds(master=0x7F0, slave=0x7F1)  # outside the contract's ids; low priority on the wire
 EVENT_NAME = "tick"
 # A characteristic per key of a built-in law's section: unit, lower and upper limit, what it is. The
@@ -141,15 +143,17 @@ class EcuXcp:
             self.port.can_log(msg)
 
     def _refused(self, why: dict) -> None:
-        entry = {"key": why["name"], "value": why["value"], "lower": why["lower"], "upper": why["upper"],
-                 "tick": self.ecu.ticks}
+        value = why["value"]
+        entry = {"key": why["name"], "value": value if math.isfinite(value) else repr(value),  # JSON has no NaN
+                 "lower": why["lower"], "upper": why["upper"], "tick": self.ecu.ticks}
         self.rejected.append(entry)
         if self.on_rejected is not None:
             self.on_rejected(entry)
 
     def serve(self, now: float) -> None:
-        """At a tick boundary: answer the commands that came, then apply the accepted writes."""
-        while self.inbox:
+        """At a tick boundary: answer the commands that came (MAX_COMMANDS_PER_TICK at most; a master sends
+        one and waits for its answer), then apply the accepted writes."""
+        for _ in range(min(len(self.inbox), MAX_COMMANDS_PER_TICK)):
             for packet in self.slave.command(self.inbox.popleft()):
                 self.port.send_frame(self.ids.slave, packet)
         for v, raw in self.memory.take_accepted():
