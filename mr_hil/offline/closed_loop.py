@@ -37,6 +37,7 @@ def run_law(
 
     With a contract (dbc.contract.Contract), sensors and commands go through the DBC quantization
     (encode, decode) as they would on the bus, so the run equals a lockstep run over CAN.
+    A calibration change at a tick (what an XCP write does in the ECU): law=CalibrationChanges(...).
     """
     roads = [roads] if isinstance(roads, Road) else list(roads)
     every = control_every(rate_hz, dt_s)
@@ -61,6 +62,27 @@ def run_law(
         run.completed = run.n_steps
         return run.window(0, run.n_steps + 1, substeps=int(run.substeps.sum())), law
     return _python_loop(run, law, every, quant if contract is not None else None), law
+
+
+class CalibrationChanges(Law):
+    """A built-in law whose calibration keys change from a law update on, as an XCP write in the ECU
+    does: {tick: {"pid.p_v_per_m": 150.0}} (tick 0: the first update). run_law runs it tick by tick,
+    through the same kernels (CompiledLaw.update, CompiledLaw.set_calibration): the same numbers."""
+
+    def __init__(self, law: CompiledLaw, changes: dict[int, dict]):
+        self.law, self.changes = law, changes
+        self.name, self.uses = law.name, law.uses
+        super().__init__(law.cal, law.batch)
+
+    def reset(self) -> None:
+        self.tick = 0
+        self.law.reset()
+
+    def update(self, dt_s: float, m: dict) -> np.ndarray:
+        for key, value in self.changes.get(self.tick, {}).items():
+            self.law.set_calibration(key, value)
+        self.tick += 1
+        return self.law.update(dt_s, m)
 
 
 def law_health(law: Law, b: int = 0) -> dict:
