@@ -95,8 +95,9 @@ def _check_port(port: int, option: str = "--port") -> int:
     return port
 
 
-def bus_config(options: BusOptions, bitrate: int | None = None) -> dict:
-    """The keyword arguments for can.Bus that the options resolve to (opens nothing).
+def bus_config(options: BusOptions, bitrate: int | None = None, fd: bool = False) -> dict:
+    """The keyword arguments for can.Bus that the options resolve to (opens nothing); `fd`: a CAN FD
+    contract (python-can's fd=True: a udp_multicast bus then carries FD frames).
 
     Always complete (`ignore_config` is set): what this returns is exactly what is opened.
     The key "source" says where it came from (virtual, config, option) and is not for can.Bus.
@@ -113,7 +114,7 @@ def bus_config(options: BusOptions, bitrate: int | None = None) -> dict:
             cfg.update({k: v for k, v in (("channel", options.channel), ("port", options.port)) if v is not None})
             cfg["source"] = CONFIG
             if cfg["interface"] == MULTICAST:
-                cfg.update(hop_limit=hop_limit, fd=False)
+                cfg.update(hop_limit=hop_limit, fd=fd)
                 if cfg.get("channel") is not None:
                     _multicast_group(str(cfg["channel"]), "python-can's configured channel")
             return cfg
@@ -124,7 +125,7 @@ def bus_config(options: BusOptions, bitrate: int | None = None) -> dict:
     if interface == VIRTUAL:
         group = _multicast_group(options.channel or VIRTUAL_GROUP, "--channel", ipv4_only=True)
         return {"interface": MULTICAST, "channel": group, "port": _check_port(options.port or VIRTUAL_PORT),
-                "hop_limit": hop_limit, "fd": False, "source": VIRTUAL}
+                "hop_limit": hop_limit, "fd": fd, "source": VIRTUAL}
     if interface not in can.VALID_INTERFACES:
         raise BusError(f"--bus {interface!r} is not a python-can interface; allowed: virtual, config, "
                        + ", ".join(sorted(can.VALID_INTERFACES)))
@@ -134,9 +135,12 @@ def bus_config(options: BusOptions, bitrate: int | None = None) -> dict:
     if interface == MULTICAST:
         if options.channel is not None:
             _multicast_group(options.channel, "--channel")
-        kwargs.update(hop_limit=hop_limit, port=_check_port(options.port or VIRTUAL_PORT), fd=False)
-    elif bitrate and interface != "virtual":
-        kwargs["bitrate"] = bitrate
+        kwargs.update(hop_limit=hop_limit, port=_check_port(options.port or VIRTUAL_PORT), fd=fd)
+    else:
+        if bitrate and interface != "virtual":
+            kwargs["bitrate"] = bitrate
+        if fd:
+            kwargs["fd"] = True
     return kwargs
 
 
@@ -169,11 +173,11 @@ def socket_hop_limit(sock: socket.socket) -> int:
     return raw[0] if len(raw) == 1 else struct.unpack("@i", raw)[0]
 
 
-def open_bus(options: BusOptions, bitrate: int | None = None):
-    """Open the bus the options name (a can.BusABC)."""
+def open_bus(options: BusOptions, bitrate: int | None = None, fd: bool = False):
+    """Open the bus the options name (a can.BusABC); `fd`: for CAN FD frames."""
     import can  # lazy: python-can costs 0.1 s (see python_can_config)
 
-    cfg = bus_config(options, bitrate)
+    cfg = bus_config(options, bitrate, fd)
     source = cfg.pop("source")
     what = "the bus of python-can's configuration" if source == CONFIG else f"--bus {options.interface or VIRTUAL}"
     try:

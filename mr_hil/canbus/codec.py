@@ -11,6 +11,10 @@ final XOR, over the DataId low byte, the DataId high byte and payload bytes 1..D
 E2E_P01Protect computes through Crc_CalculateCRC8); the 4-bit counter (CounterOffset 8, the
 low nibble of byte 1) counts 0..14 and wraps to 0 (15 is never sent, and refused).
 docs/contract.md states every rule; tests/canbus/test_contract_doc.py checks its worked example.
+
+A message's E2E profile is its DBC attribute E2EProfile: absent or 1 is Profile 1 as above; 4 is
+AUTOSAR E2E Profile 4 for longer (CAN FD) payloads, see E2EProfile4. A CAN FD message (cantools'
+is_fd: VFrameFormat StandardCAN_FD) may carry up to 64 bytes.
 """
 
 from __future__ import annotations
@@ -28,6 +32,10 @@ from mr_hil.canbus import REJECT_REASONS
 CRC_SIGNAL = "Crc"
 COUNTER_SIGNAL = "AliveCounter"
 FRESHNESS_SIGNAL, MAC_SIGNAL = "SecOcFreshness", "SecOcMac"  # see mr_hil/canbus/secoc.py
+E2E_PROFILE_ATTRIBUTE = "E2EProfile"  # a message's E2E profile (1 when absent)
+E2E_LENGTH_SIGNAL, E2E_DATA_ID_SIGNAL = "E2ELength", "E2EDataId"  # Profile 4's header fields besides counter and CRC
+FD_DATA_BITRATE = 2_000_000  # a CAN FD contract's data-phase bit rate unless its DBC says (BaudrateCANFD)
+FD_LENGTHS = (0, 1, 2, 3, 4, 5, 6, 7, 8, 12, 16, 20, 24, 32, 48, 64)  # the payload lengths a CAN FD frame can have
 SYNC_MESSAGE = "SecOcSync"
 INTERLEAVE_WINDOW, INTERLEAVE_LIMIT = 32, 16  # a second sender of a message: see Parser.interleaved
 NOT_FROM_THE_SENDER = ("counter", "mac", "replayed", "stale")  # rejects that used no fresh counter value
@@ -72,6 +80,96 @@ def crc8_e2e_p01(data_id: int, data: bytes | bytearray) -> int:
     return crc
 
 
+def _crc32p4_of_byte(byte: int) -> int:
+    for _ in range(8):
+        byte = (byte >> 1) ^ 0xC8DF352F if byte & 1 else byte >> 1  # 0xF4ACFB13, bits reflected
+    return byte
+
+
+_CRC32P4_TABLE = [_crc32p4_of_byte(byte) for byte in range(256)]
+
+
+def crc32_p4(data: bytes | bytearray, previous: int = 0) -> int:
+    """CRC-32P4 as AUTOSAR's Crc_CalculateCRC32P4: poly 0xF4ACFB13 reflected, init and xor-out
+    0xFFFFFFFF (check value 0x1697D06A for b'123456789'); `previous` continues an earlier result
+    (the call with IsFirstCall false)."""
+    crc = previous ^ 0xFFFFFFFF
+    for byte in data:
+        crc = _CRC32P4_TABLE[(crc ^ byte) & 0xFF] ^ (crc >> 8)
+    return crc ^ 0xFFFFFFFF
+
+
+class E2EProfile1:
+    """Profile 1 (variant 1A): CRC-8 byte (Crc), 4-bit AliveCounter inside the little-endian layout."""
+
+    number, counter_modulo, header_signals = 1, COUNTER_MODULO, ()
+
+    def __init__(self, codec: MessageCodec, signals: dict):
+        crc, counter = signals[CRC_SIGNAL], signals[COUNTER_SIGNAL]
+        if crc.length != 8 or crc.start % 8:
+            raise ContractError(f"message {codec.name}: {CRC_SIGNAL} must be one whole byte (E2E Profile 1)")
+        if counter.length != 4 or counter.start % 4:
+            raise ContractError(f"message {codec.name}: {COUNTER_SIGNAL} must be a 4-bit nibble (E2E Profile 1)")
+        self.crc_byte, self.counter_shift = crc.start // 8, counter.start
+
+    def protect(self, codec: MessageCodec, payload: bytearray, counter: int) -> None:
+        payload[self.crc_byte] = codec.crc(payload)  # the counter is in the layout already
+
+    def ok(self, codec: MessageCodec, data: bytes | bytearray) -> bool:
+        return data[self.crc_byte] == codec.crc(data)
+
+
+class E2EProfile4:
+    """AUTOSAR E2E Profile 4: a 12-byte header at byte `offset` (the Crc signal's byte - 8), every
+    field big-endian: E2ELength (16 bits: the protected length in bytes), AliveCounter (16 bits,
+    0..0xFFFF then 0), E2EDataId (32 bits: the message's DataId), Crc (32 bits: CRC-32P4 over bytes
+    0..offset+7 and offset+12..length-1, what E2E_P04Protect computes). The receiver checks length,
+    DataId and CRC (a frame failing any is rejected as `crc`); the counter as every profile's."""
+
+    number, counter_modulo, header_signals = 4, 1 << 16, (E2E_LENGTH_SIGNAL, COUNTER_SIGNAL, E2E_DATA_ID_SIGNAL,
+                                                          CRC_SIGNAL)
+
+    def __init__(self, codec: MessageCodec, signals: dict):
+        self.offset = signals[CRC_SIGNAL].start // 8 - 8  # a big-endian signal's start is its first byte's MSB
+        expected = {E2E_LENGTH_SIGNAL: (0, 16), COUNTER_SIGNAL: (2, 16), E2E_DATA_ID_SIGNAL: (4, 32), CRC_SIGNAL: (8, 32)}
+        for name, (at, bits) in expected.items():
+            s = signals.get(name)
+            if self.offset < 0 or s is None or s.length != bits or s.start != 8 * (self.offset + at) + 7 \
+                    or s.byte_order != "big_endian":
+                raise ContractError(f"message {codec.name}: E2E Profile 4 needs the big-endian header "
+                                    "E2ELength 16 | AliveCounter 16 | E2EDataId 32 | Crc 32 bits, in this order")
+        self.crc_byte = self.offset + 8
+        if codec.authentic_length < self.offset + 12:
+            raise ContractError(f"message {codec.name}: the E2E Profile 4 header does not fit the frame")
+
+    def crc(self, codec: MessageCodec, payload: bytes | bytearray) -> int:
+        at, end = self.crc_byte, codec.authentic_length
+        return crc32_p4(payload[at + 4 : end], crc32_p4(payload[:at]))
+
+    def header(self, codec: MessageCodec, counter: int) -> bytes:
+        return codec.authentic_length.to_bytes(2, "big") + counter.to_bytes(2, "big") + codec.data_id.to_bytes(4, "big")
+
+    def protect(self, codec: MessageCodec, payload: bytearray, counter: int) -> None:
+        o = self.offset
+        payload[o : o + 8] = self.header(codec, counter)
+        payload[o + 8 : o + 12] = self.crc(codec, payload).to_bytes(4, "big")
+
+    def ok(self, codec: MessageCodec, data: bytes | bytearray) -> bool:
+        o = self.offset
+        return (data[o : o + 8] == self.header(codec, int.from_bytes(data[o + 2 : o + 4], "big"))
+                and int.from_bytes(data[o + 8 : o + 12], "big") == self.crc(codec, data))
+
+    def values(self, data: bytes | bytearray) -> dict:
+        o = self.offset
+        return {E2E_LENGTH_SIGNAL: int.from_bytes(data[o : o + 2], "big"),
+                COUNTER_SIGNAL: int.from_bytes(data[o + 2 : o + 4], "big"),
+                E2E_DATA_ID_SIGNAL: int.from_bytes(data[o + 4 : o + 8], "big"),
+                CRC_SIGNAL: int.from_bytes(data[o + 8 : o + 12], "big")}
+
+
+E2E_PROFILES = {1: E2EProfile1, 4: E2EProfile4}
+
+
 @dataclass(frozen=True)
 class SignalCodec:
     name: str
@@ -83,6 +181,7 @@ class SignalCodec:
     minimum: float | None
     maximum: float | None
     unit: str
+    byte_order: str = "little_endian"
 
     @property
     def mask(self) -> int:
@@ -108,60 +207,85 @@ class MessageCodec:
         self.length = message.length
         self.senders = tuple(message.senders)
         self.cycle_time_s = (message.cycle_time or 0) / 1000.0
+        self.is_fd = bool(message.is_fd)  # a CAN FD frame (VFrameFormat StandardCAN_FD): up to 64 bytes
+        if self.length not in (FD_LENGTHS if self.is_fd else range(9)):
+            raise ContractError(f"message {self.name}: {self.length} bytes is not a {'CAN FD' if self.is_fd else 'classic CAN'}"
+                                f" payload length ({', '.join(map(str, FD_LENGTHS)) if self.is_fd else '0..8'})")
         attrs = message.dbc.attributes if message.dbc else {}
         if "DataId" not in attrs:
             raise ContractError(f"message {self.name}: no DataId attribute (needed for its CRC)")
         self.data_id = int(attrs["DataId"].value)
+        profile = int(attrs[E2E_PROFILE_ATTRIBUTE].value) if E2E_PROFILE_ATTRIBUTE in attrs else 1
+        if profile not in E2E_PROFILES:
+            raise ContractError(f"message {self.name}: {E2E_PROFILE_ATTRIBUTE} {profile} is not a supported E2E profile "
+                                f"({', '.join(map(str, E2E_PROFILES))})")
+        header = E2E_PROFILES[profile].header_signals  # big-endian fields the profile writes itself
         signals = {}
         for s in message.signals:
-            if s.byte_order != "little_endian":
+            if s.byte_order != "little_endian" and s.name not in header:
                 raise ContractError(f"message {self.name} signal {s.name}: only Intel (little-endian) byte order is supported")
             signals[s.name] = SignalCodec(s.name, s.start, s.length, s.is_signed, float(s.scale), float(s.offset),
                                           None if s.minimum is None else float(s.minimum),
-                                          None if s.maximum is None else float(s.maximum), s.unit or "")
+                                          None if s.maximum is None else float(s.maximum), s.unit or "", s.byte_order)
         for required in (CRC_SIGNAL, COUNTER_SIGNAL):
             if required not in signals:
                 raise ContractError(f"message {self.name}: missing signal {required}")
-        crc = signals[CRC_SIGNAL]
-        if crc.length != 8 or crc.start % 8:
-            raise ContractError(f"message {self.name}: {CRC_SIGNAL} must be one whole byte (E2E Profile 1)")
-        self.crc_byte = crc.start // 8
         self.counter = signals[COUNTER_SIGNAL]
-        if self.counter.length != 4 or self.counter.start % 4:
-            raise ContractError(f"message {self.name}: {COUNTER_SIGNAL} must be a 4-bit nibble (E2E Profile 1)")
-        self.counter_modulo = COUNTER_MODULO
         self.signals = signals
-        # Authenticated (SecOC) message: authentic PDU | 1 byte truncated freshness | 3 bytes MAC.
+        # Authenticated (SecOC) message: authentic PDU | truncated freshness | truncated MAC, their
+        # lengths those of the signals (whole bytes; classic: 1 and 3, "24Bit-CMAC-8Bit-FV").
         self.secured = FRESHNESS_SIGNAL in signals or MAC_SIGNAL in signals
         self.authentic_length = self.length
+        self.freshness_bytes, self.mac_bytes = 1, 3  # SecOC's classic profile unless the signals say otherwise
         if self.secured:
             fv, mac = signals.get(FRESHNESS_SIGNAL), signals.get(MAC_SIGNAL)
-            if fv is None or mac is None or fv.length != 8 or fv.start % 8 or mac.length != 24 \
-                    or mac.start != fv.start + 8 or mac.start + 24 != 8 * self.length:
+            if fv is None or mac is None or fv.length % 8 or not 8 <= fv.length <= 64 or fv.start % 8 \
+                    or mac.length % 8 or not 24 <= mac.length <= 128 or mac.start != fv.start + fv.length \
+                    or mac.start + mac.length != 8 * self.length:
                 raise ContractError(f"message {self.name}: an authenticated message ends in {FRESHNESS_SIGNAL} "
-                                    f"(one byte) and {MAC_SIGNAL} (the last three bytes)")
+                                    f"(1 to 8 whole bytes) and {MAC_SIGNAL} (3 to 16 bytes, the last of the frame)")
             self.authentic_length = fv.start // 8
-        overhead = (CRC_SIGNAL, COUNTER_SIGNAL, FRESHNESS_SIGNAL, MAC_SIGNAL)
+            self.freshness_bytes, self.mac_bytes = fv.length // 8, mac.length // 8
+        self.e2e = E2E_PROFILES[profile](self, signals)
+        self.counter_modulo = self.e2e.counter_modulo
+        self.crc_byte = self.e2e.crc_byte
+        overhead = (CRC_SIGNAL, COUNTER_SIGNAL, FRESHNESS_SIGNAL, MAC_SIGNAL, *header)
         self.data_signals = tuple(s for n, s in signals.items() if n not in overhead)
         # The same layout as flat tuples for the per-frame paths (a loop over attributes of
         # dataclasses costs as much as the bit work): encode, decode and the range check.
         self._encode_plan = tuple((s.name, s.start, s.mask, s.scale, s.offset, *s.bounds, *s.raw_range)
                                   for s in self.data_signals)
         self._decode_plan = tuple((n, s.start, s.mask, (1 << (s.length - 1)) if s.signed else 0, 1 << s.length,
-                                   s.scale, s.offset) for n, s in signals.items())
+                                   s.scale, s.offset) for n, s in signals.items() if n not in header)
         self._range_plan = tuple((s.name, s.bounds[0] - 1e-9 * abs(s.scale), s.bounds[1] + 1e-9 * abs(s.scale))
                                  for s in self.data_signals)
-        self._counter_shift = self.counter.start
+        self._counter_shift = self.counter.start if profile == 1 else None  # Profile 1: the counter is in the layout
 
     def crc(self, payload: bytes | bytearray) -> int:
-        """E2E Profile 1 CRC of a payload (its CRC byte skipped; of a secured frame, the authentic PDU)."""
+        """The E2E CRC of a payload (of a secured frame, of its authentic PDU): Profile 1's CRC-8 with
+        its CRC byte skipped, or Profile 4's CRC-32P4 (E2EProfile4.crc)."""
+        if self.e2e.number != 1:
+            return self.e2e.crc(self, payload)
         end, at = self.authentic_length, self.crc_byte
         return crc8_e2e_p01(self.data_id, payload[1:end] if at == 0 else bytes(payload[:at]) + bytes(payload[at + 1 : end]))
+
+    def e2e_ok(self, data: bytes | bytearray) -> bool:
+        """The frame's E2E protection holds (CRC; Profile 4 also its length and DataId fields)."""
+        return self.e2e.ok(self, data)
+
+    def reprotect(self, data: bytes | bytearray) -> bytes:
+        """`data` (a payload altered on purpose: fault injection) with its E2E protection made valid
+        again for the counter it carries."""
+        buf = bytearray(data)
+        counter = int(self.e2e.values(buf)[COUNTER_SIGNAL]) if self.e2e.number != 1 else 0
+        self.e2e.protect(self, buf, counter)
+        return bytes(buf)
 
     def encode(self, values: dict, counter: int) -> bytes:
         """Physical values -> payload with counter and CRC (of a secured message: the authentic
         PDU, which the Authenticator completes). Out-of-range values saturate."""
-        word = (counter % self.counter_modulo) << self._counter_shift
+        counter %= self.counter_modulo
+        word = 0 if self._counter_shift is None else counter << self._counter_shift
         isfinite = math.isfinite
         for name, start, mask, scale, offset, lo_v, hi_v, lo, hi in self._encode_plan:
             try:
@@ -177,8 +301,8 @@ class MessageCodec:
             raw = round((value - offset) / scale)
             raw = lo if raw < lo else hi if raw > hi else raw  # rounding at the range edge
             word |= (raw & mask) << start
-        payload = bytearray(word.to_bytes(8, "little")[: self.authentic_length])
-        payload[self.crc_byte] = self.crc(payload)
+        payload = bytearray(word.to_bytes(max(8, self.length), "little")[: self.authentic_length])
+        self.e2e.protect(self, payload, counter)
         return bytes(payload)
 
     def decode_unchecked(self, data: bytes | bytearray) -> dict:
@@ -190,6 +314,8 @@ class MessageCodec:
             if raw & sign:
                 raw -= full
             out[name] = raw * scale + offset
+        if self._counter_shift is None:  # the profile's own header (big-endian fields)
+            out.update(self.e2e.values(data))
         return out
 
     def out_of_range(self, values: dict) -> str | None:
@@ -212,8 +338,9 @@ class Contract:
     def sends(self, node: str) -> tuple[str, ...]:
         return tuple(m.name for m in self.db.messages if node in m.senders)
 
-    def __init__(self, path: str | Path, required: dict[str, tuple[str, ...]] | None = None):
-        """Load `path`; `required` names the messages and signals a user of the contract needs."""
+    def __init__(self, path: str | Path, required=None):
+        """Load `path`; `required` names the messages and signals a user of the contract needs
+        (a dict, or a function of the DBC's {message: set of its signal names} that returns one)."""
         source = Path(str(path))
         self.path = str(source)
         try:
@@ -222,6 +349,8 @@ class Contract:
             raise ContractError(f"{source}: no such DBC file") from None
         except Exception as exc:  # cantools raises several parse error types
             raise ContractError(f"{source}: not a valid DBC file: {exc}") from None
+        if callable(required):
+            required = required({m.name: {s.name for s in m.signals} for m in self.db.messages})
         missing = []
         for msg_name, sig_names in (required or {}).items():
             try:
@@ -241,7 +370,10 @@ class Contract:
         attrs = self.db.dbc.attributes if self.db.dbc else {}
         if "Baudrate" not in attrs:
             raise ContractError(f"{source}: no Baudrate attribute (the bus bitrate)")
-        self.bitrate = int(attrs["Baudrate"].value)
+        self.bitrate = int(attrs["Baudrate"].value)  # of a CAN FD bus: the arbitration phase's
+        self.is_fd = any(c.is_fd for c in self.codecs.values())
+        # CAN FD's data phase (bit-rate switch): the DBC's BaudrateCANFD, else 2 Mbit/s
+        self.data_bitrate = int(attrs["BaudrateCANFD"].value) if "BaudrateCANFD" in attrs else FD_DATA_BITRATE
         for c in self.codecs.values():
             if c.cycle_time_s <= 0:
                 raise ContractError(f"{source}: message {c.name} has no GenMsgCycleTime")
@@ -359,8 +491,8 @@ class Parser:
             raise FrameRejected("unknown_id", f"frame id 0x{frame_id:X} is not in the contract")
         if len(data) != codec.length:
             raise FrameRejected("length", f"{codec.name}: {len(data)} bytes, expected {codec.length}")
-        if data[codec.crc_byte] != codec.crc(data):
-            raise FrameRejected("crc", f"{codec.name}: CRC mismatch")
+        if not codec.e2e_ok(data):
+            raise FrameRejected("crc", f"{codec.name}: CRC mismatch (E2E Profile {codec.e2e.number})")
         freshness = self.authenticator.verify(codec, data) if codec.secured else None
         values = codec.decode_unchecked(data)
         wrong = codec.out_of_range(values)
@@ -368,10 +500,11 @@ class Parser:
             raise FrameRejected("range", wrong)
         counter = int(values.pop(COUNTER_SIGNAL))
         values.pop(CRC_SIGNAL)
-        for name in (FRESHNESS_SIGNAL, MAC_SIGNAL):
+        for name in (FRESHNESS_SIGNAL, MAC_SIGNAL, *codec.e2e.header_signals):
             values.pop(name, None)
         if counter >= codec.counter_modulo:
-            raise FrameRejected("counter", f"{codec.name}: alive counter {counter} is outside 0..14 (E2E Profile 1)")
+            raise FrameRejected("counter", f"{codec.name}: alive counter {counter} is outside "
+                                           f"0..{codec.counter_modulo - 1} (E2E Profile {codec.e2e.number})")
         last = self._last_counter.get(codec.name)
         if last is not None:
             step = (counter - last) % codec.counter_modulo

@@ -67,6 +67,7 @@ class BusPort:
         self.parser = parser or Parser(contract, accept=contract.receives(node))
         self.own_ids = {contract[n].frame_id: n for n in contract.sends(node)}
         self.known_ids = set(contract.by_id)
+        self._fd = {c.frame_id for c in contract.codecs.values() if c.is_fd}  # sent as CAN FD with bit-rate switch
         self._sent = {frame_id: deque(maxlen=ECHO_WINDOW) for frame_id in self.own_ids}
         # Frames handed to the bus (and logged), by message: counted after both, so that a stop
         # (SIGTERM raises anywhere) between the packing and the log cannot count a frame the log lacks.
@@ -84,7 +85,8 @@ class BusPort:
 
     def send_frame(self, frame_id: int, data: bytes) -> None:
         """Send a frame already packed (or altered: fault injection)."""
-        msg = self._Message(arbitration_id=frame_id, data=data, is_extended_id=False)
+        fd = frame_id in self._fd
+        msg = self._Message(arbitration_id=frame_id, data=data, is_extended_id=False, is_fd=fd, bitrate_switch=fd)
         self.bus.send(msg)
         sent = self._sent.get(frame_id)
         if sent is not None:

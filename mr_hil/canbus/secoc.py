@@ -24,6 +24,13 @@ in short:
   accepted (a delayed frame, or a sender two resets behind) is `stale`; else `mac` (forged,
   another key, another run, or a replay older than that memory).
 
+The lengths of the truncated freshness and MAC are those of the message's SecOcFreshness and
+SecOcMac signals in the DBC (mr_hil.canbus.codec.MessageCodec.freshness_bytes, mac_bytes). The CAN
+FD contract (mr_hil/dbc/suspension_fd_secoc.dbc) sends 4 bytes of freshness, the 32 low bits of the
+complete value (reset counter | message counter), and a 64-bit MAC: with 32 bits transmitted, the
+receiver needs no guess; the one candidate is fresh when it is newer than the last accepted and of
+the current or previous reset period, else `stale` if its MAC verifies.
+
 Nothing here reads a clock; the plant decides when to send SecOcSync.
 """
 
@@ -42,7 +49,8 @@ from cryptography.hazmat.primitives.ciphers import algorithms
 from .codec import FrameRejected
 
 KEY_BYTES = 16  # AES-128
-MAC_BYTES = 3  # truncated MAC: 24 bits
+MAC_BYTES = 3  # the classic contract's truncated MAC: 24 bits (a message's own: codec.mac_bytes)
+FULL_FRESHNESS_BYTES = 4  # transmitted freshness that carries reset and message counter whole
 RESET_COUNTER_MAX = 0xFFFF
 MESSAGE_COUNTER_MAX = 0xFFFF
 REMEMBERED = 16384  # accepted frames kept per message (33 s at 500 Hz), to name a replay as such
@@ -114,11 +122,11 @@ class Authenticator:
         self._rx: dict[str, _ReceiverState] = {}
 
     # -- the MAC ------------------------------------------------------------------------------
-    def mac(self, data_id: int, pdu: bytes, freshness: int) -> bytes:
-        """The truncated MAC: the first 3 bytes of AES-CMAC(DataId | PDU | freshness)."""
+    def mac(self, data_id: int, pdu: bytes, freshness: int, length: int = MAC_BYTES) -> bytes:
+        """The truncated MAC: the first `length` bytes of AES-CMAC(DataId | PDU | freshness)."""
         c = self._cmac.copy()
         c.update(data_id.to_bytes(2, "big") + bytes(pdu) + freshness.to_bytes(8, "big"))
-        return c.finalize()[:MAC_BYTES]
+        return c.finalize()[:length]
 
     def _freshness(self, reset: int, message: int) -> int:
         return (self.trip << 32) | (reset << 16) | message
@@ -152,7 +160,8 @@ class Authenticator:
             self._message_counter.clear()  # message counters start again with each reset
 
     def secure(self, codec, pdu: bytes) -> bytes:
-        """The secured frame: PDU | 8 low bits of the message counter | truncated MAC."""
+        """The secured frame: PDU | low bits of the freshness value (codec.freshness_bytes of them; one
+        byte: the message counter's 8 low bits) | truncated MAC (codec.mac_bytes)."""
         if not self.ready:
             raise FreshnessUnavailable(f"{codec.name}: no SecOcSync received yet, cannot authenticate")
         n = self._message_counter.get(codec.name, 0)
@@ -160,15 +169,17 @@ class Authenticator:
             raise FreshnessUnavailable(f"{codec.name}: message counter exhausted until the next SecOcSync")
         self._message_counter[codec.name] = n + 1
         fv = self._freshness(self.reset, n)
-        return bytes(pdu) + bytes([n & 0xFF]) + self.mac(codec.data_id, pdu, fv)
+        sent = codec.freshness_bytes
+        return (bytes(pdu) + (fv & ((1 << 8 * sent) - 1)).to_bytes(sent, "big")
+                + self.mac(codec.data_id, pdu, fv, codec.mac_bytes))
 
     # -- receiver (plant) -----------------------------------------------------------------------
-    def _fresh_candidates(self, state: _ReceiverState, low: int):
-        """Fresh complete freshness values whose 8 low bits are `low`, in the order to try."""
+    def _fresh_candidates(self, state: _ReceiverState, low: int, mask: int = 0xFF):
+        """Fresh complete freshness values whose low bits (`mask`) are `low`, in the order to try."""
         if state.latest is not None:
             reset, message = state.latest >> 16 & 0xFFFF, state.latest & 0xFFFF
             if reset >= self.reset - 1:
-                nxt = message + 1 + ((low - message - 1) & 0xFF)  # the next message counter ending in `low`
+                nxt = message + 1 + ((low - message - 1) & mask)  # the next message counter ending in `low`
                 if nxt <= MESSAGE_COUNTER_MAX:
                     yield self._freshness(reset, nxt)
         for reset in (self.reset, self.reset - 1):  # a sender that adopted a newer reset period
@@ -176,14 +187,23 @@ class Authenticator:
             if fv is not None and (state.latest is None or fv > state.latest):
                 yield fv
 
-    def _old_candidates(self, state: _ReceiverState, low: int):
+    def _old_candidates(self, state: _ReceiverState, low: int, mask: int = 0xFF):
         if state.latest is not None:
             reset, message = state.latest >> 16 & 0xFFFF, state.latest & 0xFFFF
-            prev = message - ((message - low) & 0xFF)  # the last message counter ending in `low`, <= latest
+            prev = message - ((message - low) & mask)  # the last message counter ending in `low`, <= latest
             if prev >= 0:
                 yield self._freshness(reset, prev)
         for reset in range(self.reset - 2, max(0, self.reset - 4), -1):  # a sender that missed resets
             yield self._freshness(reset, low)
+
+    def _full_candidates(self, state: _ReceiverState, low: int) -> tuple[list[int], list[int]]:
+        """(fresh, old) candidates when reset and message counter came whole: the one value they
+        make, fresh if newer than the last accepted and of the current or previous reset period."""
+        fv = (self.trip << 32) | low
+        reset = low >> 16
+        if reset >= max(1, self.reset - 1) and reset <= self.reset and (state.latest is None or fv > state.latest):
+            return [fv], []
+        return [], [fv]
 
     def verify(self, codec, frame: bytes) -> int:
         """The complete freshness value of an authentic, fresh frame, else FrameRejected by reason.
@@ -192,17 +212,22 @@ class Authenticator:
         """
         if self.trip is None:
             raise FrameRejected("mac", f"{codec.name}: no trip started (start_trip), nothing can be verified")
-        n = codec.authentic_length
-        pdu, low, tag = frame[:n], frame[n], bytes(frame[n + 1 : n + 1 + MAC_BYTES])
+        n, sent, length = codec.authentic_length, codec.freshness_bytes, codec.mac_bytes
+        pdu, low, tag = frame[:n], int.from_bytes(frame[n : n + sent], "big"), bytes(frame[n + sent : n + sent + length])
         state = self._rx.setdefault(codec.name, _ReceiverState())
-        for fv in self._fresh_candidates(state, low):
-            if self.mac(codec.data_id, pdu, fv) == tag:
+        if sent >= FULL_FRESHNESS_BYTES:
+            fresh, old = self._full_candidates(state, low & 0xFFFFFFFF)
+        else:  # the message counter's low 8 * sent bits
+            mask = (1 << 8 * sent) - 1
+            fresh, old = self._fresh_candidates(state, low, mask), self._old_candidates(state, low, mask)
+        for fv in fresh:
+            if self.mac(codec.data_id, pdu, fv, length) == tag:
                 return fv
         if bytes(frame) in state.accepted:  # a copy of an accepted frame (its MAC was verified then)
             fv = state.accepted[bytes(frame)]
             raise FrameRejected("replayed", f"{codec.name}: freshness {fv:#x} was accepted before (a replay)")
-        for fv in self._old_candidates(state, low):
-            if self.mac(codec.data_id, pdu, fv) == tag:
+        for fv in old:
+            if self.mac(codec.data_id, pdu, fv, length) == tag:
                 raise FrameRejected("stale", f"{codec.name}: freshness {fv:#x} is older than the last accepted")
         raise FrameRejected("mac", f"{codec.name}: MAC does not verify (forged, another key or another run)")
 

@@ -26,9 +26,6 @@ import numpy as np
 
 from mr_hil.canbus.port import BenchInvalid, BusPort
 from mr_hil.dbc import (
-    BODY,
-    COMMAND_SIGNAL,
-    COMMANDS,
     CONTROLLER_STATUS,
     CORNERS,
     LAW_INPUTS,
@@ -62,6 +59,10 @@ class ECU:
                  stale_cycles: int = 3):
         self.contract, self.law, self.cal, self.port = contract, law, cal, port
         self.parser = port.parser
+        self.map = contract.signal_map  # which frame and signal carries what (classic or CAN FD)
+        # per command frame: (name, ((corner, voltage, echo, fail-safe signal), ...))
+        self._commands = tuple((name, tuple((i, *self.map.command_signals[i]) for i in self.map.corners_of(name)))
+                               for name in self.map.command_messages)
         self.period = 1.0 / rate_hz
         # Stale after `stale_cycles` sensor periods without a new frame, counted in ticks.
         self.stale_ticks = max(1, math.ceil(stale_cycles * contract.sensor_cycle_s * rate_hz - 1e-9))
@@ -119,7 +120,7 @@ class ECU:
         """Stop when the bench holds a second controller or a second plant. With authenticated
         commands a second sender of commands cannot drive the dampers (the plant rejects them)."""
         secured = self.port.packer.authenticator is not None
-        why = self.port.intruder(BODY + (STATUS,), impostors_fatal=not secured)
+        why = self.port.intruder(self.map.sensors + (STATUS,), impostors_fatal=not secured)
         if why is not None:
             who = "controller" if why.startswith("frames with this node's ids") else "plant"
             if who == "controller":
@@ -171,7 +172,7 @@ class ECU:
 
     # -- update -------------------------------------------------------------------------------
     def _usable(self, i: int, now: float) -> bool:
-        seq = self.parser.seq[BODY[i]]
+        seq = self.parser.seq[self.map.sensors[i]]
         fresh = seq != self.seen[i]
         self.good_in_row[i] += seq - self.seen[i]  # (0 when nothing new came)
         self.seen[i] = seq
@@ -196,7 +197,8 @@ class ECU:
         """Voltages for this tick (fail-safe per corner where the inputs are not usable)."""
         usable = np.array([self._usable(i, now) for i in range(4)])
         for i in range(4):  # corner i's law inputs from its BodySensor frame (NaN where not usable)
-            self.inputs[:, i] = [self.parser.values[BODY[i]][s] for s in SENSOR_SIGNALS] if usable[i] else math.nan
+            self.inputs[:, i] = [self.parser.values[self.map.sensors[i]][s] for s in SENSOR_SIGNALS] if usable[i] \
+                else math.nan
         v = self.voltages
         try:
             if isinstance(self.law, CompiledLaw):
@@ -230,10 +232,14 @@ class ECU:
                 self.send_status()  # first; a plant without a key, which sends none, sees an ECU that commands nothing
             return
         self.secoc_synced |= auth is not None
-        for i, name in enumerate(COMMANDS):
-            counter = self.parser.values.get(BODY[i], {}).get("AliveCounter", 0)
-            self.port.send(name, {COMMAND_SIGNAL: float(self.voltages[i]), "SensorCounterEcho": int(counter),
-                                  "FailSafe": int(self.failsafe_mask[i])})
+        values, sensors = self.parser.values, self.map.sensors
+        for name, corners in self._commands:
+            frame = {}
+            for i, voltage, echo, failsafe in corners:
+                frame[voltage] = float(self.voltages[i])
+                frame[echo] = int(values.get(sensors[i], {}).get("AliveCounter", 0))
+                frame[failsafe] = int(self.failsafe_mask[i])
+            self.port.send(name, frame)
         if self.ticks % self.status_every == 0:
             self.send_status()
 

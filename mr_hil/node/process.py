@@ -11,7 +11,7 @@ from mr_hil.canbus.busload import BusLoad, check_bus_load
 from mr_hil.canbus.codec import ContractError, Packer, Parser
 from mr_hil.canbus.port import BusPort, open_can_log
 from mr_hil.canbus.secoc import Authenticator, load_key
-from mr_hil.dbc.contract import SECURED_DBC, Contract
+from mr_hil.dbc.contract import Contract, secured_variant
 
 from .life import NodeSettings, SetupError, interrupt_on_sigterm
 from .loop import realtime_tuning
@@ -53,7 +53,7 @@ class NodeProcess:
             parser = Parser(contract, accept=contract.receives(node), authenticator=self.auth)
         except ContractError as exc:
             if self.auth is not None and not any(codec.secured for codec in contract.codecs.values()):
-                raise SetupError(f"{exc}; the authenticated contract is {SECURED_DBC.name}") from None
+                raise SetupError(f"{exc}; the authenticated contract is {secured_variant(contract)}") from None
             raise SetupError(str(exc)) from None
         return Packer(contract, authenticator=self.auth), parser
 
@@ -65,7 +65,7 @@ class NodeProcess:
         except ValueError as exc:
             raise SetupError(f"--can-log {exc}") from None
         try:
-            self.bus = open_bus(self.settings.bus, self.contract.bitrate)
+            self.bus = open_bus(self.settings.bus, self.contract.bitrate, fd=self.contract.is_fd)
         except BusError as exc:
             raise SetupError(str(exc)) from None
         self.port = BusPort(self.bus, self.contract, self.settings.node, packer=packer, parser=parser,

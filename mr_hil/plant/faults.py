@@ -125,14 +125,12 @@ class FaultInjector:
         return data, delay
 
     def _out_of_range(self, codec, data: bytes) -> bytes:
-        """Set one data signal to its extreme raw value (beyond the DBC range), CRC recomputed."""
+        """Set one data signal to its extreme raw value (beyond the DBC range), E2E CRC recomputed."""
         signal = codec.data_signals[int(self.rng.integers(len(codec.data_signals)))]
         word = int.from_bytes(data, "little")
         raw = (1 << (signal.length - 1)) - 1 if signal.signed else signal.mask  # the largest raw value
         word = (word & ~(signal.mask << signal.start)) | (raw << signal.start)
-        buf = bytearray(word.to_bytes(8, "little")[: codec.length])
-        buf[codec.crc_byte] = codec.crc(buf)
-        return bytes(buf)
+        return codec.reprotect(word.to_bytes(len(data), "little"))
 
     def flood_frames(self, dt_s: float) -> list[tuple[int, bytes]]:
         """Unrelated frames to send in this step (at the requested average rate)."""

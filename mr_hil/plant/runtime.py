@@ -23,14 +23,8 @@ import numpy as np
 
 from mr_hil.canbus.port import BenchInvalid, BusPort
 from mr_hil.dbc import (
-    BODY,
-    COMMAND_INDEX,
-    COMMAND_SIGNAL,
-    COMMANDS,
     CONTROLLER_STATUS,
     CORNERS,
-    DEFLECTION_MESSAGE,
-    DEFLECTION_SIGNALS,
     RUN_INFO,
     SENSOR_SIGNALS,
     STATUS,
@@ -113,6 +107,7 @@ class PlantFrames:
 
     def __init__(self, port: BusPort, run: PlantRun, *, failsafe_voltage_v: float, faults=None, authenticator=None):
         self.port, self.contract = port, port.contract  # a dbc.contract.Contract
+        self.map = port.contract.signal_map  # which frame and signal carries what (classic or CAN FD)
         self.auth = authenticator  # mr_hil.canbus.secoc.Authenticator with a key: the plant is the freshness master
         if self.auth is not None:
             self.auth.start_trip(run.run_id)
@@ -143,14 +138,20 @@ class PlantFrames:
         return self.port.parser
 
     def command_voltage(self) -> np.ndarray:
-        values = self.parser.values
-        return np.array([values[n][COMMAND_SIGNAL] if n in values else self.failsafe_voltage_v for n in COMMANDS])
+        values, m = self.parser.values, self.map
+        return np.array([values[n][signals[0]] if n in values else self.failsafe_voltage_v
+                         for n, signals in zip(m.commands, m.command_signals)])
 
     def send_sensors(self, rows: np.ndarray, sim_time_s: float = 0.0, now: float = 0.0, *, faults: bool = True) -> None:
-        """The four BodySensor frames from the kernel's sensor rows (5, 4); faults applied here,
-        unless faults=False (the announcements before and after a run stay clean)."""
-        for i, name in enumerate(BODY):  # row j of the kernel's sensor rows is SENSOR_SIGNALS[j]
-            frame_id, data = self.port.packer.pack(name, {s: float(rows[j, i]) for j, s in enumerate(SENSOR_SIGNALS)})
+        """The four BodySensor frames from the kernel's sensor rows (5, 4) (with the deflection
+        where the map puts it in the corner's frame); faults applied here, unless faults=False (the
+        announcements before and after a run stay clean)."""
+        for i, name in enumerate(self.map.sensors):  # row j of the kernel's sensor rows is SENSOR_SIGNALS[j]
+            values = {s: float(rows[j, i]) for j, s in enumerate(SENSOR_SIGNALS)}
+            deflection = self.map.deflection_in_sensor_frame(i)
+            if deflection is not None:
+                values[deflection] = float(rows[DEFLECTION, i])
+            frame_id, data = self.port.packer.pack(name, values)
             self.sensor_counters[i], self.sensor_intact[i] = self.port.packer.last_counter(name), True
             if faults and self.faults is not None:
                 packed = data
@@ -176,8 +177,11 @@ class PlantFrames:
             for frame_id, data in self.faults.flood_frames(dt_s):
                 self.port.send_frame(frame_id, data)
 
-    def send_deflection(self, rows: np.ndarray) -> None:
-        self.port.send(DEFLECTION_MESSAGE, {s: float(rows[DEFLECTION, i]) for i, s in enumerate(DEFLECTION_SIGNALS)})
+    def send_deflection(self, rows: np.ndarray, due=lambda name: True) -> None:
+        """The deflection frames of their own (classic: SuspensionDeflection) that are `due`."""
+        for name, corners in self.map.deflection_frames.items():
+            if due(name):
+                self.port.send(name, {s: float(rows[DEFLECTION, i]) for i, s in corners})
 
     def send_status(self, run_state: str, sim_time_s: float) -> None:
         mask = sum(1 << i for i in range(4) if self.failsafe[i])
@@ -193,11 +197,11 @@ class PlantFrames:
             self.port.send(SYNC, self.auth.sync_values())
 
     def sync_schedule(self, schedule_names: tuple[str, ...]) -> tuple[str, ...]:
-        return schedule_names + ((SYNC,) if self.auth is not None else ())
+        return schedule_names + tuple(self.map.deflection_frames) + ((SYNC,) if self.auth is not None else ())
 
     def check_bench(self) -> None:
         """Stop the run when the bench holds a second plant or a second controller."""
-        why = self.port.intruder(COMMANDS)
+        why = self.port.intruder(self.map.command_messages)
         if why is not None:
             who = "plant" if why.startswith("frames with this node's ids") else "controller"
             raise BenchInvalid(f"a second {who} is on this bench ({why})")
@@ -241,7 +245,7 @@ class Announce:
         # Found: all four dampers commanded, after the ECU has had a few announcement rounds
         # (so it has synced the alive counters and seen RunInfo before the first run frame).
         parser = self.frames.parser
-        commanded = all(parser.valid(n, now, self.stale_cycles) for n in COMMANDS)
+        commanded = all(parser.valid(n, now, self.stale_cycles) for n in self.frames.map.command_messages)
         if self.rounds >= ANNOUNCE_ROUNDS and commanded:
             self.done = True
             return
@@ -252,10 +256,11 @@ class Announce:
     def check_authentic(self, now: float) -> None:
         """Stop with CommandsNotAuthentic when a sender's commands are all rejected as not authentic."""
         parser = self.frames.parser
-        if any(parser.accepted[n] for n in COMMANDS) or now - self.started < NOT_AUTHENTIC_S:
+        commands = self.frames.map.command_messages
+        if any(parser.accepted[n] for n in commands) or now - self.started < NOT_AUTHENTIC_S:
             return
         if parser.rejected["length"] >= NOT_AUTHENTIC_FRAMES:  # a key on one side only, or another --dbc
-            length = self.frames.contract[COMMANDS[0]].length
+            length = self.frames.contract[commands[0]].length
             raise CommandsNotAuthentic(
                 f"{parser.rejected['length']} frames of the wrong length rejected (damper commands here are {length} "
                 f"bytes), none accepted in {now - self.started:.1f} s: --key on one side only, or another --dbc? "
@@ -270,7 +275,7 @@ class Announce:
                 "neither)")
         rejected = {k: parser.rejected[k] for k in AUTH_REJECTS if parser.rejected[k]}
         if sum(rejected.values()) >= NOT_AUTHENTIC_FRAMES:
-            secured = [self.frames.contract[n] for n in COMMANDS if self.frames.contract[n].secured]
+            secured = [self.frames.contract[n] for n in commands if self.frames.contract[n].secured]
             raise CommandsNotAuthentic(
                 f"{sum(rejected.values())} damper commands rejected as not authentic "
                 f"({', '.join(f'{k} {v}' for k, v in rejected.items())}) on "
@@ -297,8 +302,8 @@ class RealTimePlant:
     def __init__(self, frames: PlantFrames, stepper: Stepper, *, stale_cycles: int = 3):
         self.frames, self.stepper, self.stale_cycles = frames, stepper, stale_cycles
         dt = stepper.dt_s
-        self.schedule = Schedule(frames.contract, frames.sync_schedule((BODY[0], STATUS, DEFLECTION_MESSAGE, RUN_INFO)),
-                                 dt)
+        self.sensors = frames.map.sensors[0]
+        self.schedule = Schedule(frames.contract, frames.sync_schedule((self.sensors, STATUS, RUN_INFO)), dt)
         n = stepper.n_steps
         self.age = np.full((n + 1, 4), np.inf)  # command age per step
         self.failsafe = np.ones((n + 1, 4), dtype=bool)
@@ -326,12 +331,13 @@ class RealTimePlant:
     def update(self, now: float) -> None:
         f, st, k = self.frames, self.stepper, self.k
         parser = f.parser
-        fresh = np.array([parser.valid(n, now, self.stale_cycles) for n in COMMANDS])
-        self.age[k] = [parser.age(n, now) for n in COMMANDS]
+        commands = f.map.commands
+        fresh = np.array([parser.valid(n, now, self.stale_cycles) for n in commands])
+        self.age[k] = [parser.age(n, now) for n in commands]
         f.set_failsafe(~fresh, st.time(k), "stale command")
         self.failsafe[k] = f.failsafe
         st.set_voltage(np.where(fresh, f.command_voltage(), f.failsafe_voltage_v))
-        self.rows = st.sensor_rows(k) if self.schedule.due(BODY[0], k) else None
+        self.rows = st.sensor_rows(k) if self.schedule.due(self.sensors, k) else None
         st.step(k)
 
     def write(self, now: float) -> None:
@@ -340,8 +346,7 @@ class RealTimePlant:
         f.flood(st.dt_s)
         if self.rows is not None:
             f.send_sensors(self.rows, st.time(k), now)
-            if self.schedule.due(DEFLECTION_MESSAGE, k):
-                f.send_deflection(self.rows)
+            f.send_deflection(self.rows, lambda name: self.schedule.due(name, k))
         if self.schedule.due(STATUS, k):
             f.send_status("running", st.time(k))
         if self.schedule.due(RUN_INFO, k):
@@ -370,7 +375,7 @@ class LockstepPlant:
         self.unmatched_allowed = startup_markers + UNMATCHED_MARGIN  # grows by one with every missed tick
         self.unmatched = np.zeros(4, dtype=int)
         tick_s = control_every * stepper.dt_s
-        self.schedule = Schedule(frames.contract, frames.sync_schedule((DEFLECTION_MESSAGE, RUN_INFO)), tick_s)
+        self.schedule = Schedule(frames.contract, frames.sync_schedule((RUN_INFO,)), tick_s)
         self.failsafe = np.zeros((stepper.n_steps + 1, 4), dtype=bool)
         frames.failsafe = np.zeros(4, dtype=bool)
         frames.report = ControllerReport()
@@ -391,21 +396,20 @@ class LockstepPlant:
         f.drain(now, timeout=timeout, until=self._take_command)
         f.check_bench()
         if np.any(self._answers > 1):  # the ECU answers a marker with one command per corner
-            raise BenchInvalid(f"a second controller is on this bench ("
-                               f"{', '.join(c for c, n in zip(COMMANDS, self._answers) if n > 1)} answered one tick "
-                               f"marker more than once)")
+            twice = ", ".join(f.map.command_label(i) for i, n in enumerate(self._answers) if n > 1)
+            raise BenchInvalid(f"a second controller is on this bench ({twice} answered one tick marker more than once)")
         if np.any(self.unmatched > self.unmatched_allowed):
-            raise BenchInvalid("a second controller is on this bench (" + ", ".join(
-                f"{c} {n} commands" for c, n in zip(COMMANDS, self.unmatched) if n > self.unmatched_allowed)
-                + " that answered no tick marker of this run)")
+            extra = ", ".join(f"{f.map.command_label(i)} {n} commands" for i, n in enumerate(self.unmatched)
+                              if n > self.unmatched_allowed)
+            raise BenchInvalid(f"a second controller is on this bench ({extra} that answered no tick marker of this run)")
         return bool(self._answered().all())
 
     def _take_command(self, name: str, values: dict) -> bool:
         """Sort a command that came during this tick: an answer to this tick's sensors, or a late
         answer to an earlier marker (an ECU still working through the markers of the start-up)."""
-        i = COMMAND_INDEX.get(name)
-        if i is not None:
-            if int(values["SensorCounterEcho"]) == self.frames.sensor_counters[i]:
+        m = self.frames.map
+        for i in m.corners_of(name):
+            if int(values[m.command_signals[i][1]]) == self.frames.sensor_counters[i]:
                 self._answers[i] += 1
             else:
                 self._others[i] += 1
@@ -462,8 +466,7 @@ class LockstepPlant:
         self._answers[:], self._others[:] = 0, 0
         f.send_sensors(rows, st.time(self.k))
         f.flood(self.every * st.dt_s)
-        if self.schedule.due(DEFLECTION_MESSAGE, self.tick):
-            f.send_deflection(rows)
+        f.send_deflection(rows, lambda name: self.schedule.due(name, self.tick))
         if self.tick and self.schedule.due(RUN_INFO, self.tick):
             f.send_run_info()
         if f.auth is not None and self.schedule.due(SYNC, self.tick):
