@@ -119,6 +119,7 @@ class Campaign:
     mode: str
     rate_hz: float | None
     cases: tuple[Case, ...]
+    dbc: str | None = None  # the bus contract of every case (None: the shipped classic one)
 
 
 
@@ -141,7 +142,7 @@ POSITIVE = Number(0.0, strict=True, what="a positive number", out_of_range="{lab
 TEXT = Text()
 TOP = Table({"campaign": Key(None, None), "case": Key(None, None)}, unknown="unknown top-level key {key!r}; {hint}")
 HEAD = Table({"name": Key(TEXT), "mode": Key(Choice(MODES), MODES[0]), "law": Key(TEXT, None),
-              "rate_hz": Key(POSITIVE, None)})
+              "rate_hz": Key(POSITIVE, None), "dbc": Key(TEXT, None)})
 CASE = Table({
     "name": Key(TEXT), "road": Key(TEXT), "speed_kmh": Key(POSITIVE, None), "duration_s": Key(POSITIVE, None),
     "seed": Key(Whole(), None), "law": Key(TEXT, None), "mode": Key(Choice(MODES), None),
@@ -314,7 +315,22 @@ def _case(table, index: int, campaign: dict, base: Path, metrics: tuple[str, ...
                 v["seed"], v["fault"], v["params"], v["calibration"], expect, run_duration_s)
 
 
-def _rate(rate: float | None, on_bus: bool) -> float | None:
+def _dbc(dbc: str | None, base: Path) -> str | None:
+    """The campaign's contract file, relative to the campaign file (or the shipped one of that name), checked."""
+    from mr_hil.canbus.codec import ContractError  # lazy: cantools (0.2 s); hil-test --help must not wait
+    from mr_hil.dbc.contract import DEFAULT_DBC, Contract
+
+    if dbc is None:
+        return None
+    path = base / dbc if (base / dbc).exists() or not (DEFAULT_DBC.parent / dbc).exists() else DEFAULT_DBC.parent / dbc
+    try:
+        Contract(path)
+    except ContractError as exc:
+        raise CampaignError(f"[campaign]: dbc = {dbc!r}: {exc}") from None
+    return str(path.resolve())
+
+
+def _rate(rate: float | None, on_bus: bool, dbc: str | None = None) -> float | None:
     # lazy: the plant's step and the contract need numpy and cantools; hil-test --help must not wait
     from mr_hil.canbus.busload import check_bus_load
     from mr_hil.dbc.contract import Contract
@@ -327,7 +343,7 @@ def _rate(rate: float | None, on_bus: bool) -> float | None:
     try:
         control_every(rate)
         if on_bus:  # the controller refuses a rate whose commands overload the bus
-            check_bus_load(Contract().bus_load(rate))
+            check_bus_load(Contract(dbc).bus_load(rate))
     except ValueError as exc:
         raise CampaignError(f"[campaign]: rate_hz = {rate:g}: {exc}") from None
     return rate
@@ -360,8 +376,9 @@ def _campaign(data: dict, path: Path, mode_override: str | None) -> Campaign:
     _check_names_unique(cases)
     if mode_override is not None:
         cases = [in_mode(c, mode_override) for c in cases]
-    rate = _rate(head["rate_hz"], any(c.mode != "offline" for c in cases if c.unfit is None))
-    return Campaign(head["name"], path, mode_override or head["mode"], rate, tuple(cases))
+    dbc = _dbc(head["dbc"], path.parent)
+    rate = _rate(head["rate_hz"], any(c.mode != "offline" for c in cases if c.unfit is None), dbc)
+    return Campaign(head["name"], path, mode_override or head["mode"], rate, tuple(cases), dbc)
 
 
 def in_mode(case: Case, mode: str) -> Case:

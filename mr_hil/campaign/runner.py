@@ -244,6 +244,10 @@ class CaseRunner:
         return ["--bus", b.interface or "virtual"] + _options(("--channel", b.channel), ("--port", b.port),
                                                              ("--hop-limit", b.hop_limit or None))
 
+    def dbc_arguments(self) -> list[str]:
+        """The campaign's contract (dbc = "..."), for both processes and the quantized offline runs."""
+        return ["--dbc", self.campaign.dbc] if self.campaign.dbc else []
+
     def plant_arguments(self, case: Case, out: Path) -> list[str]:
         argv = ["--road", case.road, "--out", str(out)]
         argv += _options(("--speed", case.speed_kmh), ("--duration", case.duration_s), ("--seed", case.seed),
@@ -252,7 +256,7 @@ class CaseRunner:
 
     def offline_arguments(self, case: Case, law: str, out: Path) -> list[str]:
         """plant-emulator with the law in the same process, quantized as on the bus."""
-        argv = self.plant_arguments(case, out) + ["--law", law, "--quantize", "--quiet"]
+        argv = self.plant_arguments(case, out) + ["--law", law, "--quantize", "--quiet"] + self.dbc_arguments()
         argv += ["--rate", repr(self.campaign.rate_hz)] if self.campaign.rate_hz else []
         return argv + _sets("--set-calibration", calibration_for(law, case.calibration))
 
@@ -317,7 +321,7 @@ class CaseRunner:
         return True
 
     def run_on_bus(self, case: Case, result: CaseResult) -> bool:
-        folder, bus, rate = result.folder, self.bus_arguments(), self.campaign.rate_hz
+        folder, bus, rate = result.folder, self.bus_arguments() + self.dbc_arguments(), self.campaign.rate_hz
         lockstep = case.mode == "lockstep"
         plant_argv = self.plant_arguments(case, folder) + bus + (["--lockstep"] if lockstep else [])
         plant_argv += _options(("--rate", rate if lockstep else None), ("--fault", case.fault),
