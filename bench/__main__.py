@@ -32,7 +32,8 @@ from mr_hil.controller.fuzzy import build_skfuzzy_system, surface_table
 from mr_hil.controller.laws import make_law
 from mr_hil.controller.runtime import ECU
 from mr_hil.dbc import BODY, COMMANDS
-from mr_hil.dbc.contract import Contract
+from mr_hil.canbus.secoc import Authenticator
+from mr_hil.dbc.contract import FD_DBC, FD_SECURED_DBC, SECURED_DBC, Contract
 from mr_hil.offline.closed_loop import run_law
 from mr_hil.plant.params import load_parameters
 from mr_hil.plant.reference import radau_reference, rk3_reference
@@ -399,6 +400,50 @@ def codec(quick: bool):
                 "ours includes the CRC-8 and counter work cantools does not do")]
 
 
+def _authenticated_tick(contract: Contract, repeat: int, n: int) -> float:
+    """Seconds to pack (ECU, with the MAC) and parse (plant, MAC verified) one tick's damper commands."""
+    plant, ecu = Authenticator(bytes(range(16))), Authenticator(bytes(range(16)))
+    plant.start_trip(0x0A1B2C3D)
+    ecu.on_sync(plant.sync_values())
+    names = contract.signal_map.command_messages
+    values = {name: {s.name: _inside(s) for s in contract[name].data_signals} for name in names}
+    packer = Packer(contract, authenticator=ecu)
+    parser = Parser(contract, accept=contract.receives("PLANT"), authenticator=plant)
+
+    def tick():
+        for name in names:
+            if parser.parse(*packer.pack(name, values[name])) is None:
+                raise RuntimeError(f"{name}: an authenticated command was rejected: {dict(parser.rejected)}")
+
+    return best_of(lambda: [tick() for _ in range(n)], repeat) / n
+
+
+def canfd(quick: bool):
+    """The CAN FD contract against the classic one: bus load (worst-case stuffing, the DBCs' bit rates)
+    and the cost of one tick's authenticated damper commands."""
+    classic, fd = Contract(), Contract(FD_DBC)
+    classic_auth, fd_auth = Contract(SECURED_DBC).bus_load(500.0), Contract(FD_SECURED_DBC).bus_load()
+    slow = Contract(FD_SECURED_DBC).bus_load(bitrate=500_000, data_bitrate=2_000_000)
+    rows = [Row("CAN FD bus load, 500 Hz (suspension_fd.dbc, 1 Mbit/s arbitration, 2 Mbit/s data)",
+                100 * fd.bus_load().fraction, "%", 100 * classic.bus_load().fraction, "% (classic, 1 Mbit/s)",
+                classic.bus_load().fraction / fd.bus_load().fraction, "<= classic, <= 50 %",
+                fd.bus_load().fraction <= min(classic.bus_load().fraction, 0.5),
+                "worst-case stuffing; the deflections ride in the corner frames, the four commands in one frame"),
+            Row("CAN FD bus load, authenticated commands at 500 Hz (64-bit MAC)", 100 * fd_auth.fraction, "%",
+                100 * classic_auth.fraction, "% (classic 24-bit MAC)", classic_auth.fraction / fd_auth.fraction,
+                "<= 50 %", fd_auth.fraction <= 0.5,
+                f"classic at 500 Hz is over the 50 % limit (its DBC sends 250 Hz); FD at 500 kbit/s / 2 Mbit/s "
+                f"would be {100 * slow.fraction:.1f} %")]
+    n, repeat = (200, 2) if quick else (2000, 3)
+    t_fd = _authenticated_tick(Contract(FD_SECURED_DBC), repeat, n)
+    t_classic = _authenticated_tick(Contract(SECURED_DBC), repeat, n)
+    rows.append(Row("authenticated commands of one tick: pack + parse, CAN FD (1 frame, 64-bit MAC)", t_fd * 1e6,
+                    "us", t_classic * 1e6, "us (classic: 4 frames, 24-bit MAC)", t_classic / t_fd, "faster than classic",
+                    t_fd < t_classic, "E2E Profile 4 and the MAC once for the four corners; the receiver verifies "
+                                      "the MAC of the one freshness value it is sent"))
+    return rows
+
+
 def rerun_cost(quick: bool):
     """Per-tick cost of the controller's rerun logging on the loop thread, with and without (in process)."""
     class Inbox:
@@ -498,7 +543,7 @@ def fmu(quick: bool, tmp: Path):
 CASES = [("fuzzy", fuzzy), ("integrator", integrator), ("offline", offline_loop), ("startup", startup),
          ("aot", aot_startup),
          ("codec", codec), ("rerun", rerun_cost), ("controller-1khz", controller_1khz), ("lockstep", lockstep),
-         ("mdf4", mdf4_cost), ("fmu", fmu)]
+         ("mdf4", mdf4_cost), ("fmu", fmu), ("canfd", canfd)]
 
 
 def main(argv=None) -> int:

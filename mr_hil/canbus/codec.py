@@ -87,6 +87,11 @@ def _crc32p4_of_byte(byte: int) -> int:
 
 
 _CRC32P4_TABLE = [_crc32p4_of_byte(byte) for byte in range(256)]
+# Slicing-by-8 (8 bytes a step, as Intel's "slicing-by-8"): table k is the CRC of a byte followed by k zero bytes.
+_CRC32P4_SLICES = [_CRC32P4_TABLE]
+for _ in range(7):
+    _CRC32P4_SLICES.append([(c >> 8) ^ _CRC32P4_TABLE[c & 0xFF] for c in _CRC32P4_SLICES[-1]])
+_T0, _T1, _T2, _T3, _T4, _T5, _T6, _T7 = _CRC32P4_SLICES
 
 
 def crc32_p4(data: bytes | bytearray, previous: int = 0) -> int:
@@ -94,8 +99,14 @@ def crc32_p4(data: bytes | bytearray, previous: int = 0) -> int:
     0xFFFFFFFF (check value 0x1697D06A for b'123456789'); `previous` continues an earlier result
     (the call with IsFirstCall false)."""
     crc = previous ^ 0xFFFFFFFF
-    for byte in data:
-        crc = _CRC32P4_TABLE[(crc ^ byte) & 0xFF] ^ (crc >> 8)
+    n = len(data) & ~7
+    for i in range(0, n, 8):
+        lo = crc ^ int.from_bytes(data[i : i + 4], "little")
+        hi = int.from_bytes(data[i + 4 : i + 8], "little")
+        crc = (_T7[lo & 0xFF] ^ _T6[(lo >> 8) & 0xFF] ^ _T5[(lo >> 16) & 0xFF] ^ _T4[lo >> 24]
+               ^ _T3[hi & 0xFF] ^ _T2[(hi >> 8) & 0xFF] ^ _T1[(hi >> 16) & 0xFF] ^ _T0[hi >> 24])
+    for byte in data[n:]:
+        crc = _T0[(crc ^ byte) & 0xFF] ^ (crc >> 8)
     return crc ^ 0xFFFFFFFF
 
 
