@@ -25,6 +25,7 @@ from bench.table import fmt
 from mr_hil.canbus.bus import free_port
 from mr_hil.canbus.codec import Packer, Parser
 from mr_hil.canbus.port import BusPort, open_can_log
+from mr_hil.canbus.secoc import Authenticator
 from mr_hil.cli.progress import Progress
 from mr_hil.controller import law_kernel as lk
 from mr_hil.controller.config import load_calibration
@@ -32,7 +33,6 @@ from mr_hil.controller.fuzzy import build_skfuzzy_system, surface_table
 from mr_hil.controller.laws import make_law
 from mr_hil.controller.runtime import ECU
 from mr_hil.dbc import BODY, COMMANDS
-from mr_hil.canbus.secoc import Authenticator
 from mr_hil.dbc.contract import FD_DBC, FD_SECURED_DBC, SECURED_DBC, Contract
 from mr_hil.offline.closed_loop import run_law
 from mr_hil.plant.params import load_parameters

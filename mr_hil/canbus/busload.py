@@ -95,8 +95,8 @@ class BusLoad:
             t = r.frame_time_s(self.bitrate, self.data_bitrate)
             lines.append(start + (f"{r.bits:>5}{r.data_bits:>6}{t * 1e6:>7.1f}{100 * t / r.cycle_time_s:>8.2f}" if fd
                                   else f"{r.bits:>6}{r.bits_per_s / 1e3:>9.1f}"))
-        total = (f"total {100 * self.fraction:.1f} % of the time at {self.rates}" if fd else
-                 f"total {self.bits_per_s / 1e3:.1f} kbit/s of {self.bitrate / 1e3:g} kbit/s = {100 * self.fraction:.1f} %")
+        total = (f"total {100 * self.fraction:.1f} % of the time at {self.rates}" if fd else f"total "
+                 f"{self.bits_per_s / 1e3:.1f} kbit/s of {self.bitrate / 1e3:g} kbit/s = {100 * self.fraction:.1f} %")
         lines.append(f"{total} (worst-case stuffing; limit {100 * BUS_LOAD_LIMIT:g} %)")
         return "\n".join(lines)
 

@@ -27,8 +27,6 @@ from pathlib import Path
 
 import cantools
 
-from mr_hil.canbus import REJECT_REASONS
-
 CRC_SIGNAL = "Crc"
 COUNTER_SIGNAL = "AliveCounter"
 FRESHNESS_SIGNAL, MAC_SIGNAL = "SecOcFreshness", "SecOcMac"  # see mr_hil/canbus/secoc.py
@@ -87,26 +85,15 @@ def _crc32p4_of_byte(byte: int) -> int:
 
 
 _CRC32P4_TABLE = [_crc32p4_of_byte(byte) for byte in range(256)]
-# Slicing-by-8 (8 bytes a step, as Intel's "slicing-by-8"): table k is the CRC of a byte followed by k zero bytes.
-_CRC32P4_SLICES = [_CRC32P4_TABLE]
-for _ in range(7):
-    _CRC32P4_SLICES.append([(c >> 8) ^ _CRC32P4_TABLE[c & 0xFF] for c in _CRC32P4_SLICES[-1]])
-_T0, _T1, _T2, _T3, _T4, _T5, _T6, _T7 = _CRC32P4_SLICES
 
 
 def crc32_p4(data: bytes | bytearray, previous: int = 0) -> int:
     """CRC-32P4 as AUTOSAR's Crc_CalculateCRC32P4: poly 0xF4ACFB13 reflected, init and xor-out
     0xFFFFFFFF (check value 0x1697D06A for b'123456789'); `previous` continues an earlier result
-    (the call with IsFirstCall false)."""
-    crc = previous ^ 0xFFFFFFFF
-    n = len(data) & ~7
-    for i in range(0, n, 8):
-        lo = crc ^ int.from_bytes(data[i : i + 4], "little")
-        hi = int.from_bytes(data[i + 4 : i + 8], "little")
-        crc = (_T7[lo & 0xFF] ^ _T6[(lo >> 8) & 0xFF] ^ _T5[(lo >> 16) & 0xFF] ^ _T4[lo >> 24]
-               ^ _T3[hi & 0xFF] ^ _T2[(hi >> 8) & 0xFF] ^ _T1[(hi >> 16) & 0xFF] ^ _T0[hi >> 24])
-    for byte in data[n:]:
-        crc = _T0[(crc ^ byte) & 0xFF] ^ (crc >> 8)
+    (the call with IsFirstCall false). (Slicing-by-8 gains under 10 % in Python: not worth it.)"""
+    crc, table = previous ^ 0xFFFFFFFF, _CRC32P4_TABLE
+    for byte in data:
+        crc = table[(crc ^ byte) & 0xFF] ^ (crc >> 8)
     return crc ^ 0xFFFFFFFF
 
 
@@ -142,7 +129,8 @@ class E2EProfile4:
 
     def __init__(self, codec: MessageCodec, signals: dict):
         self.offset = signals[CRC_SIGNAL].start // 8 - 8  # a big-endian signal's start is its first byte's MSB
-        expected = {E2E_LENGTH_SIGNAL: (0, 16), COUNTER_SIGNAL: (2, 16), E2E_DATA_ID_SIGNAL: (4, 32), CRC_SIGNAL: (8, 32)}
+        expected = {E2E_LENGTH_SIGNAL: (0, 16), COUNTER_SIGNAL: (2, 16), E2E_DATA_ID_SIGNAL: (4, 32),
+                    CRC_SIGNAL: (8, 32)}
         for name, (at, bits) in expected.items():
             s = signals.get(name)
             if self.offset < 0 or s is None or s.length != bits or s.start != 8 * (self.offset + at) + 7 \
@@ -220,8 +208,8 @@ class MessageCodec:
         self.cycle_time_s = (message.cycle_time or 0) / 1000.0
         self.is_fd = bool(message.is_fd)  # a CAN FD frame (VFrameFormat StandardCAN_FD): up to 64 bytes
         if self.length not in (FD_LENGTHS if self.is_fd else range(9)):
-            raise ContractError(f"message {self.name}: {self.length} bytes is not a {'CAN FD' if self.is_fd else 'classic CAN'}"
-                                f" payload length ({', '.join(map(str, FD_LENGTHS)) if self.is_fd else '0..8'})")
+            kind, lengths = ("CAN FD", ", ".join(map(str, FD_LENGTHS))) if self.is_fd else ("classic CAN", "0..8")
+            raise ContractError(f"message {self.name}: {self.length} bytes is not a {kind} payload length ({lengths})")
         attrs = message.dbc.attributes if message.dbc else {}
         if "DataId" not in attrs:
             raise ContractError(f"message {self.name}: no DataId attribute (needed for its CRC)")

@@ -213,7 +213,8 @@ class Authenticator:
         if self.trip is None:
             raise FrameRejected("mac", f"{codec.name}: no trip started (start_trip), nothing can be verified")
         n, sent, length = codec.authentic_length, codec.freshness_bytes, codec.mac_bytes
-        pdu, low, tag = frame[:n], int.from_bytes(frame[n : n + sent], "big"), bytes(frame[n + sent : n + sent + length])
+        pdu, low = frame[:n], int.from_bytes(frame[n : n + sent], "big")
+        tag = bytes(frame[n + sent : n + sent + length])
         state = self._rx.setdefault(codec.name, _ReceiverState())
         if sent >= FULL_FRESHNESS_BYTES:
             fresh, old = self._full_candidates(state, low & 0xFFFFFFFF)

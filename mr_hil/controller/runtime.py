@@ -25,15 +25,7 @@ import time
 import numpy as np
 
 from mr_hil.canbus.port import BenchInvalid, BusPort
-from mr_hil.dbc import (
-    CONTROLLER_STATUS,
-    CORNERS,
-    LAW_INPUTS,
-    RUN_INFO,
-    RUN_STATES,
-    SENSOR_SIGNALS,
-    STATUS,
-)
+from mr_hil.dbc import CONTROLLER_STATUS, CORNERS, LAW_INPUTS, RUN_INFO, RUN_STATES, SENSOR_SIGNALS, STATUS
 from mr_hil.dbc.contract import Contract
 from mr_hil.node.loop import Follow, Loop, SkipMissed
 

@@ -16,14 +16,7 @@ from mr_hil.canbus.busload import BusLoad, bus_load
 from mr_hil.canbus.codec import Contract as CanContract
 from mr_hil.canbus.codec import ContractError
 
-from . import (
-    CORNERS,
-    Q_COLUMNS,
-    Q_COMMAND,
-    RUN_STATES,
-    SENSOR_SIGNALS,
-    STATUS,
-)
+from . import CORNERS, Q_COLUMNS, Q_COMMAND, RUN_STATES, SENSOR_SIGNALS, STATUS
 from .signals import SignalMap
 
 DEFAULT_DBC = resources.files("mr_hil.dbc") / "suspension.dbc"

@@ -19,10 +19,10 @@ from functools import cached_property
 
 from . import (
     BODY,
-    CORNERS,
     COMMAND_SIGNAL,
     COMMANDS,
     CONTROLLER_STATUS,
+    CORNERS,
     DEFLECTION_MESSAGE,
     DEFLECTION_SIGNALS,
     REQUIRED_SIGNALS,

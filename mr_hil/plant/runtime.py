@@ -22,14 +22,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from mr_hil.canbus.port import BenchInvalid, BusPort
-from mr_hil.dbc import (
-    CONTROLLER_STATUS,
-    CORNERS,
-    RUN_INFO,
-    SENSOR_SIGNALS,
-    STATUS,
-    SYNC,
-)
+from mr_hil.dbc import CONTROLLER_STATUS, CORNERS, RUN_INFO, SENSOR_SIGNALS, STATUS, SYNC
 
 from .kernel import DEFLECTION
 from .simulate import Stepper

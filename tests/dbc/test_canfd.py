@@ -123,7 +123,8 @@ def test_authenticated_fd_command_carries_32_bit_freshness_and_64_bit_mac():
     assert (codec.length, codec.authentic_length, codec.freshness_bytes, codec.mac_bytes) == (48, 36, 4, 8)
     plant, ecu = Authenticator(KEY), Authenticator(KEY)
     plant.start_trip(RUN_ID)
-    ecu_rx, plant_rx = Parser(contract, contract.receives("ECU"), ecu), Parser(contract, contract.receives("PLANT"), plant)
+    ecu_rx = Parser(contract, contract.receives("ECU"), ecu)
+    plant_rx = Parser(contract, contract.receives("PLANT"), plant)
     plant_tx = Packer(contract)
     assert ecu_rx.parse(*plant_tx.pack("SecOcSync", plant.sync_values())) is not None
     sender = Packer(contract, authenticator=ecu)
