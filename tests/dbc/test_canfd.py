@@ -214,3 +214,19 @@ def test_a_sensor_row_reaches_the_law_input_and_a_command_the_plant_over_fd():
     assert frames.command_voltage() == pytest.approx(ecu.voltages, abs=5e-4)
     echoes = [frames.parser.values["DamperCmd"][f"SensorCounterEcho_{c}"] for c in CORNERS]
     assert echoes == list(frames.sensor_counters)
+
+
+def test_a_range_fault_on_any_fd_sensor_signal_is_rejected():
+    """Every sensor signal's DBC range is narrower than its raw range (the sender saturates at the
+    range), so --fault range, which writes a raw extreme and a valid CRC, is always caught."""
+    from mr_hil.plant.faults import FaultInjector, parse_faults
+
+    contract = Contract(FD_DBC)
+    packer, parser = Packer(contract), Parser(contract)
+    injector = FaultInjector(parse_faults("range=1"), seed=2)
+    for _ in range(100):
+        frame_id, data = packer.pack("BodySensor_RR", SENSORS)
+        bad, _ = injector.sensor_frame(contract["BodySensor_RR"], data, 0.0)
+        assert e2e.p04.e2e_p04_check(bytearray(bad), contract["BodySensor_RR"].data_id, length=20)
+        assert parser.parse(frame_id, bad) is None
+    assert parser.rejected == {"range": 100}
