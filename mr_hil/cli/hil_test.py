@@ -43,6 +43,10 @@ port your ECU listens on).
 bus: without bus options each case runs on a free port of the host-local virtual bus; with them
 (--bus, --channel, --port, --hop-limit) every case runs on that bus.
 
+contract: [campaign] dbc = "FILE" runs every case over that DBC (relative to the campaign file, or a
+shipped one by name: "suspension_fd.dbc" is the CAN FD contract); both processes and the quantized
+offline runs take it (--dbc).
+
 outputs in DIR (default results/<campaign file name>):
   junit.xml        one testcase per case; a failure names the metric, the limit, the measured value
   report.md        a table of every case and, per case, its checks and a figure
