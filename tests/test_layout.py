@@ -18,14 +18,15 @@ MAY_IMPORT = {
     "node": {"canbus", "dbc"},
     "recording": {"dbc", "node"},
     "plant": {"jit", "settings", "canbus", "dbc", "node", "recording"},
-    "controller": {"jit", "settings", "canbus", "dbc", "node", "recording"},
+    "diag": set(),
+    "controller": {"jit", "settings", "canbus", "dbc", "node", "recording", "diag"},
     "offline": {"jit", "dbc", "plant", "controller"},
     "fmi": {"jit", "settings", "dbc", "plant"},
-    "campaign": {"jit", "settings", "canbus", "dbc", "node", "plant", "controller", "offline", "recording"},
+    "campaign": {"jit", "settings", "canbus", "dbc", "node", "plant", "controller", "offline", "recording", "diag"},
     "sweep": {"jit", "settings", "dbc", "plant", "controller", "offline"},
     "paper": {"jit", "settings", "dbc", "plant", "controller", "offline", "sweep"},
     "cli": {"jit", "settings", "canbus", "dbc", "node", "recording", "plant", "controller", "offline", "campaign",
-            "sweep", "paper", "fmi"},
+            "sweep", "paper", "fmi", "diag"},
 }
 LIMIT_LINES, LIMIT_PARAMETERS = 60, 8
 

@@ -340,6 +340,10 @@ class Parser:
         n = sum(steps)
         return n if n >= INTERLEAVE_LIMIT else 0
 
+    def rejected_since_valid(self, name: str) -> int:
+        """Frames of `name` rejected since its last accepted one (a repeat or a forgery not counted)."""
+        return self._rejected_since[name]
+
     def age(self, name: str, now: float) -> float:
         """Seconds since the latest accepted frame of `name` (infinite if none came)."""
         return now - self.received_at.get(name, -math.inf)

@@ -74,6 +74,7 @@ class BusPort:
         self.echoes = 0  # own frames that came back
         self.foreign = 0  # ids outside the contract (other nodes' traffic, a flood)
         self.impostors: Counter = Counter()  # frames with this node's ids that it did not send, by message
+        self.taps: dict = {}  # ids outside the contract -> tap(msg), True when taken (ISO-TP: diag.transport)
 
     # -- out --------------------------------------------------------------------------------
     def send(self, name: str, values: dict) -> int:
@@ -115,7 +116,12 @@ class BusPort:
         if msg.is_error_frame or msg.is_remote_frame:
             return False
         if frame_id not in self.known_ids:
-            self.foreign += 1
+            tap = self.taps.get(frame_id)
+            if tap is None:
+                self.foreign += 1
+                return False
+            if tap(msg) and self.can_log is not None:  # False: the echo of a frame the tap's owner sent
+                self.can_log(msg)
             return False
         own = frame_id in self.own_ids
         if own and self._is_echo(frame_id, bytes(msg.data)):

@@ -11,6 +11,8 @@ from pathlib import Path
 
 from mr_hil import __version__
 
+from mr_hil.diag.transport import DEFAULT_REQUEST_ID, DEFAULT_RESPONSE_ID
+
 from . import options
 
 MAX_RATE_HZ = 1000.0
@@ -72,8 +74,33 @@ def build_parser() -> argparse.ArgumentParser:
                     help="refuse to start above this bus load, worst-case stuffing (default 50)")
     options.add_bus_arguments(ap, "; default: python-can's configuration if it names an interface, else virtual")
     add_process_arguments(ap)
+    add_diagnostic_arguments(ap)
     options.add_rerun_arguments(ap)
     return ap
+
+
+def can_ids(text: str) -> tuple[int, int]:
+    """--uds-ids REQUEST,RESPONSE: two different 11-bit CAN ids (hex with 0x, or decimal)."""
+    try:
+        ids = tuple(int(part, 0) for part in text.split(","))
+    except ValueError:
+        ids = ()
+    if len(ids) != 2 or not all(0 <= i <= 0x7FF for i in ids) or ids[0] == ids[1]:
+        raise argparse.ArgumentTypeError(f"{text!r}: expected two different 11-bit CAN ids REQUEST,RESPONSE, "
+                                         f"e.g. 0x{DEFAULT_REQUEST_ID:X},0x{DEFAULT_RESPONSE_ID:X}")
+    return ids
+
+
+def add_diagnostic_arguments(ap: argparse.ArgumentParser) -> None:
+    """UDS diagnostics (off unless asked for)."""
+    ap.add_argument("--uds", action="store_true",
+                    help="serve UDS diagnostics (ISO 14229) over ISO-TP: DTCs, data identifiers, the damper "
+                         "self-test (docs/guide/diagnostics.md); with --once the ECU stays up past the plant's end "
+                         "while a tester holds the extended session")
+    ap.add_argument("--uds-ids", type=can_ids, default=None,
+                    metavar="REQUEST,RESPONSE",
+                    help=f"with --uds: the ISO-TP CAN ids of the tester's requests and the ECU's responses "
+                         f"(default 0x{DEFAULT_REQUEST_ID:X},0x{DEFAULT_RESPONSE_ID:X}; outside the contract's ids)")
 
 
 def add_law_arguments(ap: argparse.ArgumentParser) -> None:
@@ -118,8 +145,11 @@ def main(argv: list[str] | None = None) -> int:
         ap.error(f"--rate {args.rate:g} Hz is above the supported {MAX_RATE_HZ:g} Hz")
     if args.wait is not None and not args.once:
         ap.error("--wait applies with --once (without it the controller serves plants until Ctrl-C or SIGTERM)")
+    if args.uds_ids is not None and not args.uds:
+        ap.error("--uds-ids applies with --uds (diagnostics are off without it)")
     options.check_outputs(ap, {"--out": args.out}, {"--can-log": args.can_log, "--save": args.save})
     # lazy: cantools, python-can and numba cost about a second; --help must not wait
+    from mr_hil.controller.diagnostics import UdsOptions
     from mr_hil.controller.on_bus import ControllerRun, run_controller
     from mr_hil.node.life import SetupError
 
@@ -127,7 +157,7 @@ def main(argv: list[str] | None = None) -> int:
                         calibration=args.calibration,
                         overrides=dict(args.overrides or ()), once=args.once,
                         wait_s=ONCE_WAIT_S if args.wait is None else args.wait, out_dir=Path(args.out),
-                        quiet=args.quiet, rerun=rerun)
+                        quiet=args.quiet, rerun=rerun, uds=UdsOptions(*(args.uds_ids or ())) if args.uds else None)
     try:
         return run_controller(run)
     except SetupError as exc:

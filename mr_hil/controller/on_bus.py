@@ -26,6 +26,7 @@ from mr_hil.recording import rerun_log
 from mr_hil.recording.options import RerunOptions, RunContext
 
 from .config import CalibrationError, load_calibration
+from .diagnostics import EcuDiagnostics, UdsOptions
 from .laws import LawError, calibration_sections, make_law, warm
 from .runtime import ECU, NO_PLANT, ONCE_WAIT_S, run_ecu
 
@@ -46,6 +47,7 @@ class ControllerRun:
     out_dir: Path = Path("results/controller")
     quiet: bool = False
     rerun: RerunOptions = field(default_factory=RerunOptions)
+    uds: UdsOptions | None = None  # --uds: diagnostics over ISO-TP (off by default)
 
 
 def run_controller(run: ControllerRun) -> int:
@@ -64,6 +66,13 @@ def run_controller(run: ControllerRun) -> int:
         run.out_dir.mkdir(parents=True, exist_ok=True)
         say = say_unless(run.quiet)
         ecu = ECU(process.contract, law, cal, rate, port=port)
+        if run.uds is not None:
+            try:
+                ecu.diag = EcuDiagnostics(ecu, run.uds)
+            except ValueError as exc:
+                raise SetupError(str(exc)) from None
+            say(f"controller: UDS diagnostics on ISO-TP, requests 0x{run.uds.request_id:X}, responses "
+                f"0x{run.uds.response_id:X}")
         rt = process.start()
         freeze_gc()
         say(f"controller: {run.law} at {rate:g} Hz on the {process.bench}; bus load {100 * load.fraction:.1f} % "
@@ -72,6 +81,8 @@ def run_controller(run: ControllerRun) -> int:
         stats = run_ecu(ecu, rate_hz=rate, once=run.once, after=EventLines(ecu, say, stream.after(ecu)),
                         wait_s=run.wait_s)
     stats["authenticated"] = run.node.key_file is not None
+    if ecu.diag is not None:
+        stats["diagnostics"] = ecu.diag.statistics()
     judged = judge(stats, process.bench)
     stats.update({"tool": "controller", "version": __version__, "law": law.describe(), "bus": process.bench,
                   "dbc": process.contract.path, "calibration": cal.source, "realtime": rt, "verdict": judged,

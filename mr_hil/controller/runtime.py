@@ -98,6 +98,7 @@ class ECU:
         self._invalid_since: int | None = None  # the tick a second controller was first seen
         self._invalid_why: str | None = None
         self.done = False
+        self.diag = None  # controller.diagnostics.EcuDiagnostics with --uds: monitors each tick, served at its end
 
     # -- read --------------------------------------------------------------------------------
     def is_marker(self, name: str, values: dict) -> bool:
@@ -195,6 +196,7 @@ class ECU:
     def update(self, now: float) -> None:
         """Voltages for this tick (fail-safe per corner where the inputs are not usable)."""
         usable = np.array([self._usable(i, now) for i in range(4)])
+        data_ok = usable.copy()  # the inputs' own state, whatever the law does (the diagnostics' monitors)
         for i in range(4):  # corner i's law inputs from its BodySensor frame (NaN where not usable)
             self.inputs[:, i] = [self.parser.values[BODY[i]][s] for s in SENSOR_SIGNALS] if usable[i] else math.nan
         v = self.voltages
@@ -218,12 +220,19 @@ class ECU:
             self.internal_fault = True
         v[~usable] = self.cal.failsafe_voltage_v
         self.failsafe_mask = ~usable
+        if self.diag is not None:
+            self.diag.on_update(now, data_ok)
         if self.run_state == "running":  # before the plant runs (and after) fail-safe is the rule, not a fault
             self.failsafe_ticks += self.failsafe_mask
         self.ticks += 1
 
     # -- write --------------------------------------------------------------------------------
     def write(self, now: float) -> None:
+        self.send_commands(now)
+        if self.diag is not None:  # at the tick boundary, after the commands: a request never delays them
+            self.diag.serve(now)
+
+    def send_commands(self, now: float) -> None:
         auth = self.port.packer.authenticator
         if auth is not None and not auth.ready:  # authenticated commands need the plant's freshness (SecOcSync)
             if self.ticks % self.status_every == 0:
@@ -249,6 +258,8 @@ class ECU:
     def on_timeout(self, now: float) -> None:
         """Lockstep, no marker for a while: nothing is sent (the plant holds); see if it is gone."""
         self._plant_state(now)
+        if self.diag is not None:
+            self.diag.serve(now)
 
     def statistics(self, origin: float = 0.0) -> dict:
         """Counters and events (event times in s since `origin`, on the caller's clock)."""
@@ -286,7 +297,7 @@ class ECULoops:
             now = clock()
             if max_ticks is not None and ecu.ticks >= max_ticks:
                 ecu.done, self.stopped_by = True, "max ticks"
-            elif once and ecu.run_state in ("finished", "fault"):
+            elif once and ecu.run_state in ("finished", "fault") and not (ecu.diag and ecu.diag.awake):
                 ecu.done, self.stopped_by = True, f"plant {ecu.run_state}"
             elif once and ecu.parser.seq[STATUS] and ecu.parser.age(STATUS, now) > ONCE_GONE_S:
                 ecu.done, self.stopped_by = True, f"plant gone (no status for {ONCE_GONE_S:g} s)"
