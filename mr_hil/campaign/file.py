@@ -6,6 +6,8 @@
     law = "pid"                    # the cases' ECU: a built-in name, MODULE:CLASS, FILE.py:CLASS, fmu:FILE.fmu, or
                                    # "external" (an ECU already on the bus; hil-test starts only the plant)
     rate_hz = 500                  # optional: the ECU's rate (and the lockstep tick)
+    uds_request_id = 0x7E0         # optional: the ECU's ISO-TP ids for DTC expectations (these are the defaults)
+    uds_response_id = 0x7E8
 
     [[case]]
     name = "pid beats passive on bump1"   # required, unique
@@ -31,6 +33,10 @@
     health = "controller.failsafe_ticks.FL"   # or a health figure of a process's file (campaign/health.py)
     max = 50
 
+    [[case.expect]]
+    dtc = "C1201-87"               # or a DTC the ECU reports over UDS at the end of the case ("*": any DTC)
+    status = "confirmed"           # confirmed | pending | failed | failed-since-clear | absent
+
 A case passes when its runs' verdicts (the plant's summary.json and the ECU's controller_stats.json
 "verdict": law faults, fail-safe ticks, rejected frames, late steps, overruns) are no worse than
 its `verdict` and every expectation holds. hil-test --mode M runs every case in M instead of its own
@@ -50,6 +56,8 @@ from dataclasses import dataclass, replace
 from pathlib import Path
 
 from mr_hil.campaign import health
+from mr_hil.diag.dtc import CONFIRMED, FAILED_SINCE_CLEAR, PENDING, TEST_FAILED, dtc_number
+from mr_hil.diag.transport import DEFAULT_REQUEST_ID, DEFAULT_RESPONSE_ID
 from mr_hil.controller.config import CalibrationError, load_calibration
 from mr_hil.plant.faults import parse_faults
 from mr_hil.settings import Invalid, closest, read_toml
@@ -61,6 +69,10 @@ VERDICTS = ("clean", "degraded")  # what a case accepts: a clean run only, or a 
 EXTERNAL = "external"  # an ECU already on the bus, not started by hil-test
 PASSIVE = "passive"  # the passive car (viscous dampers), the usual reference
 MAX_RATE_HZ = 1000.0  # the controller's own limit
+ANY_DTC = "*"
+# A DTC expectation's status: the status bits (ISO 14229-1) it needs; "absent": none of these bits set
+DTC_STATUS = {"confirmed": CONFIRMED, "pending": PENDING, "failed": TEST_FAILED, "failed-since-clear": FAILED_SINCE_CLEAR,
+              "absent": CONFIRMED | PENDING | TEST_FAILED | FAILED_SINCE_CLEAR}
 
 
 class CampaignError(ValueError):
@@ -74,14 +86,23 @@ class Expectation:
     max: float | None
     relative_to: str | None  # None, PASSIVE, or a law spec (paths resolved)
     health: bool = False  # `metric` names a health figure of a process's file, not a metric
+    status: str | None = None  # a DTC expectation: `metric` is the DTC ("C1201-87" or "*"), this its status
+
+    @property
+    def dtc(self) -> bool:
+        return self.status is not None
 
     @property
     def quantity(self) -> str:
         """What is compared: "peak_heave_m" or "peak_heave_m / passive"."""
+        if self.dtc:
+            return f"DTC {'(any)' if self.metric == ANY_DTC else self.metric}"
         return self.metric if self.relative_to is None else f"{self.metric} / {law_label(self.relative_to)}"
 
     @property
     def limits(self) -> str:
+        if self.dtc:
+            return f"status {self.status}"
         return ", ".join(f"{name} {value:g}" for name, value in (("min", self.min), ("max", self.max))
                          if value is not None)
 
@@ -106,6 +127,11 @@ class Case:
     unfit: str | None = None  # why it is not run in hil-test --mode (it cannot run in that mode)
 
     @property
+    def diagnostics(self) -> bool:
+        """It expects DTCs: the ECU serves UDS and hil-test reads them at the end of the case."""
+        return any(e.dtc for e in self.expect)
+
+    @property
     def references(self) -> tuple[str, ...]:
         """The reference runs its expectations need (PASSIVE always first: the report shows it)."""
         refs = [PASSIVE] + [e.relative_to for e in self.expect if e.relative_to not in (None, PASSIVE)]
@@ -119,6 +145,7 @@ class Campaign:
     mode: str
     rate_hz: float | None
     cases: tuple[Case, ...]
+    uds_ids: tuple[int, int] = (DEFAULT_REQUEST_ID, DEFAULT_RESPONSE_ID)  # the ECU's ISO-TP request, response ids
 
 
 
@@ -141,7 +168,8 @@ POSITIVE = Number(0.0, strict=True, what="a positive number", out_of_range="{lab
 TEXT = Text()
 TOP = Table({"campaign": Key(None, None), "case": Key(None, None)}, unknown="unknown top-level key {key!r}; {hint}")
 HEAD = Table({"name": Key(TEXT), "mode": Key(Choice(MODES), MODES[0]), "law": Key(TEXT, None),
-              "rate_hz": Key(POSITIVE, None)})
+              "rate_hz": Key(POSITIVE, None), "uds_request_id": Key(Whole(), DEFAULT_REQUEST_ID),
+              "uds_response_id": Key(Whole(), DEFAULT_RESPONSE_ID)})
 CASE = Table({
     "name": Key(TEXT), "road": Key(TEXT), "speed_kmh": Key(POSITIVE, None), "duration_s": Key(POSITIVE, None),
     "seed": Key(Whole(), None), "law": Key(TEXT, None), "mode": Key(Choice(MODES), None),
@@ -151,7 +179,24 @@ CASE = Table({
     "expect": Key(None, []),
 })
 EXPECT = Table({"metric": Key(TEXT, None), "health": Key(TEXT, None), "min": Key(FINITE, None),
-                "max": Key(FINITE, None), "relative_to": Key(TEXT, None)})
+                "max": Key(FINITE, None), "relative_to": Key(TEXT, None), "dtc": Key(TEXT, None),
+                "status": Key(Choice(tuple(DTC_STATUS)), None)})
+
+
+def _dtc_expectation(e: dict, here: str) -> Expectation:
+    if e["metric"] is not None or e["health"] is not None:
+        raise CampaignError(f"{here}: dtc, metric or health: one per expectation")
+    if any(e[k] is not None for k in ("min", "max", "relative_to")):
+        raise CampaignError(f"{here}: dtc {e['dtc']!r} takes a status, not min, max or relative_to")
+    if e["status"] is None:
+        raise CampaignError(f"{here}: dtc {e['dtc']!r} needs a status: {', '.join(DTC_STATUS)}")
+    code = e["dtc"].strip().upper()
+    if code != ANY_DTC:
+        try:
+            dtc_number(code)
+        except ValueError as exc:
+            raise CampaignError(f"{here}: {exc}, or \"{ANY_DTC}\" for any DTC") from None
+    return Expectation(code, None, None, None, status=e["status"])
 
 
 def _health_expectation(e: dict, here: str) -> Expectation:
@@ -207,6 +252,10 @@ def _expectations(raw, where: str, base: Path, metrics: tuple[str, ...]) -> tupl
 
 def _expectation(table: dict, here: str, base: Path, metrics: tuple[str, ...]) -> Expectation:
     e = EXPECT.read(table, here, CampaignError)
+    if e["dtc"] is not None:
+        return _dtc_expectation(e, here)
+    if e["status"] is not None:
+        raise CampaignError(f"{here}: status applies to a dtc expectation (dtc = \"C1201-87\", status = \"confirmed\")")
     metric, low, high, ref = e["metric"], e["min"], e["max"], e["relative_to"]
     if (metric is None) == (e["health"] is None):
         raise CampaignError(f"{here}: metric or health, not both (a metric of summary.json, or a health figure)"
@@ -244,8 +293,10 @@ def _check_fault(fault: str | None, where: str) -> None:
         raise CampaignError(f"{where}: fault = {fault!r}: {exc}") from None
 
 
-def mode_conflict(law: str, fault: str | None, mode: str) -> str | None:
+def mode_conflict(law: str, fault: str | None, mode: str, diagnostics: bool = False) -> str | None:
     """Why a case with this law and fault (checked) cannot run in `mode`; None where it can."""
+    if diagnostics and mode == "offline":
+        return "dtc expectations read the ECU's DTCs over UDS on the bus; mode 'offline' has no bus"
     if law == EXTERNAL and mode == "offline":
         return "law = 'external' needs a bus; mode 'offline' runs the law in this process"
     if fault is not None and mode == "offline":
@@ -309,6 +360,9 @@ def _case(table, index: int, campaign: dict, base: Path, metrics: tuple[str, ...
         raise CampaignError(f"{where}: {conflict}")
     road, run_duration_s = _road(v, where, base, v["params"])
     expect = _expectations(v["expect"], where, base, metrics)
+    conflict = mode_conflict(law, v["fault"], mode, any(e.dtc for e in expect))
+    if conflict:
+        raise CampaignError(f"{where}: {conflict}")
     _check_calibration(v["calibration"], law, expect, where)
     return Case(index, name, folder_name(name), road, law, mode, v["verdict"], v["speed_kmh"], v["duration_s"],
                 v["seed"], v["fault"], v["params"], v["calibration"], expect, run_duration_s)
@@ -361,12 +415,16 @@ def _campaign(data: dict, path: Path, mode_override: str | None) -> Campaign:
     if mode_override is not None:
         cases = [in_mode(c, mode_override) for c in cases]
     rate = _rate(head["rate_hz"], any(c.mode != "offline" for c in cases if c.unfit is None))
-    return Campaign(head["name"], path, mode_override or head["mode"], rate, tuple(cases))
+    uds = (head["uds_request_id"], head["uds_response_id"])
+    if not all(0 <= i <= 0x7FF for i in uds) or uds[0] == uds[1]:
+        raise CampaignError(f"[campaign]: uds_request_id, uds_response_id = 0x{uds[0]:X}, 0x{uds[1]:X}: must be two "
+                            "different 11-bit CAN ids (0x000..0x7FF)")
+    return Campaign(head["name"], path, mode_override or head["mode"], rate, tuple(cases), uds)
 
 
 def in_mode(case: Case, mode: str) -> Case:
     """The case run in `mode` (hil-test --mode), or left out with the reason it cannot be."""
-    conflict = mode_conflict(case.law, case.fault, mode)
+    conflict = mode_conflict(case.law, case.fault, mode, case.diagnostics)
     return replace(case, unfit=f"not run in --mode {mode}: {conflict}") if conflict else replace(case, mode=mode)
 
 

@@ -13,6 +13,12 @@ for bit). Each case's files go to DIR/<case>/, the references' to DIR/<case>/ref
 A case's first check is its runs' health: the worst of the plant's and the ECU's own verdicts
 (summary.json and controller_stats.json "verdict"; a run without one counts as clean) against the
 verdict the case accepts ("clean" unless it says "degraded").
+
+A case with DTC expectations (`dtc = "C1201-87"`, `status = "confirmed"`) runs the ECU with `--uds`
+(an external ECU must serve UDS itself, on the campaign's uds ids); hil-test is the tester
+(udsoncan, mr_hil.diag.tester): it holds the extended session while the run goes on (so the ECU
+stays up past the plant's end), reads every DTC by status mask 0xFF when the plant has exited,
+and hands the session back.
 """
 
 from __future__ import annotations
@@ -31,12 +37,26 @@ from contextlib import redirect_stderr, redirect_stdout
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 
-from mr_hil.canbus.bus import BusError, BusOptions, bus_config, describe, free_port
+from mr_hil.canbus.bus import BusError, BusOptions, bus_config, describe, free_port, open_bus
 from mr_hil.controller.config import SCHEMA
+from mr_hil.diag.dtc import status_words
 from mr_hil.settings import flatten
 
 from . import health as figures
-from .file import EXTERNAL, MODES, PASSIVE, VERDICTS, Campaign, CampaignError, Case, Expectation, folder_name, law_label
+from .file import (
+    ANY_DTC,
+    DTC_STATUS,
+    EXTERNAL,
+    MODES,
+    PASSIVE,
+    VERDICTS,
+    Campaign,
+    CampaignError,
+    Case,
+    Expectation,
+    folder_name,
+    law_label,
+)
 from .processes import Children, log_tail
 from .report import WORDS, plot_case, status_counts, write_junit, write_report
 
@@ -97,6 +117,8 @@ class CaseResult:
     summary: dict | None = None  # the case's summary.json
     references: dict = field(default_factory=dict)  # relative_to -> (folder, summary)
     figure: Path | None = None
+    dtcs: dict | None = None  # DTC code -> status byte, read from the ECU over UDS at the end (DTC expectations)
+    dtc_error: str | None = None  # why they could not be read
 
     def fail(self, error: str) -> bool:
         """The case could not run (False, for the runner to return)."""
@@ -109,6 +131,7 @@ class CaseResult:
                 "status": self.status, "error": self.error, "wall_s": round(self.wall_s, 3),
                 "checks": [k.to_json() for k in self.checks], "commands": self.commands,
                 "exit_status": self.exit_status, "verdicts": self.verdicts, "health": self.health,
+                "dtcs": self.dtcs, "dtc_error": self.dtc_error,
                 "references": {ref: str(folder) for ref, (folder, _) in self.references.items()}}
 
 
@@ -197,6 +220,24 @@ def judge_figure(e: Expectation, files: dict) -> Check:
     return Check(e, value, value, None, not (low or high), f"{e.metric} = {_format(value, limit)}, {verdict}")
 
 
+def judge_dtc(e: Expectation, dtcs: dict | None, error: str | None) -> Check:
+    """A DTC expectation's verdict on the DTCs read from the ECU (code -> status byte)."""
+    if dtcs is None:
+        return Check(e, None, None, None, False, f"{e.quantity}: not read ({error or 'no UDS answer'}); "
+                                                 f"expected {e.limits}")
+    bits = DTC_STATUS[e.status]
+    found = dtcs if e.metric == ANY_DTC else {e.metric: dtcs.get(e.metric, 0)}
+    having = {code: s for code, s in found.items() if s & bits}
+    passed = not having if e.status == "absent" else bool(having)
+    if e.metric == ANY_DTC:
+        shown = ", ".join(f"{code} 0x{s:02X}" for code, s in having.items()) or "none"
+        text = f"{e.quantity}: {'with' if e.status != 'absent' else 'failed, pending or confirmed'}: {shown}"
+        return Check(e, shown, None, None, passed, f"{text}; expected {e.limits}")
+    status = found[e.metric]
+    shown = f"0x{status:02X} ({', '.join(status_words(status)) or 'no bit set'})" if e.metric in dtcs else "not reported"
+    return Check(e, shown, None, None, passed, f"{e.quantity} = {shown}; expected {e.limits}")
+
+
 def verdict_word(verdict: dict | None) -> str:
     """A process's verdict (node.life.verdict) as one word; a run without one (offline) is clean."""
     if not verdict:
@@ -236,11 +277,14 @@ class CaseRunner:
         self.python = [sys.executable, "-m"]
 
     # -- what to run -----------------------------------------------------------------------------
-    def bus_arguments(self) -> list[str]:
-        """The bus of the cases: the options given, else a free port of the host-local bus per case."""
+    def case_bus(self) -> BusOptions:
+        """The bus of a case: the options given, else a free port of the host-local bus per case."""
         b = self.options.bus
         if not given(b) and not external(self.campaign.cases):
             b = replace(b, port=free_port())
+        return b
+
+    def bus_arguments(self, b: BusOptions) -> list[str]:
         return ["--bus", b.interface or "virtual"] + _options(("--channel", b.channel), ("--port", b.port),
                                                              ("--hop-limit", b.hop_limit or None))
 
@@ -272,7 +316,8 @@ class CaseRunner:
             if ok:
                 self.read_verdicts(result)
                 result.checks = [judge_health(case.verdict, result.health, result.verdicts)]
-                result.checks += [judge_figure(e, result.files) if e.health else
+                result.checks += [judge_dtc(e, result.dtcs, result.dtc_error) if e.dtc else
+                                  judge_figure(e, result.files) if e.health else
                                   judge(e, result.summary["metrics"],
                                         result.references[e.relative_to][1]["metrics"] if e.relative_to else None)
                                   for e in case.expect]
@@ -317,7 +362,8 @@ class CaseRunner:
         return True
 
     def run_on_bus(self, case: Case, result: CaseResult) -> bool:
-        folder, bus, rate = result.folder, self.bus_arguments(), self.campaign.rate_hz
+        folder, case_bus, rate = result.folder, self.case_bus(), self.campaign.rate_hz
+        bus = self.bus_arguments(case_bus)
         lockstep = case.mode == "lockstep"
         plant_argv = self.plant_arguments(case, folder) + bus + (["--lockstep"] if lockstep else [])
         plant_argv += _options(("--rate", rate if lockstep else None), ("--fault", case.fault),
@@ -326,12 +372,14 @@ class CaseRunner:
         if case.law != EXTERNAL:
             argv = ["--law", case.law, "--once", "--out", str(folder)] + bus + _options(("--wait", self.options.wait_s))
             argv += (["--rate", repr(rate)] if rate else []) + _sets("--set", case.calibration)
+            argv += ["--uds", "--uds-ids", "0x{:X},0x{:X}".format(*self.campaign.uds_ids)] if case.diagnostics else []
             result.commands["controller"] = shlex.join([as_typed("controller"), *argv])
             controller = self.children.start([*self.python, "mr_hil.cli.controller", *argv], folder / "controller.log")
         result.commands["plant-emulator"] = shlex.join([as_typed("plant-emulator"), *plant_argv])
         plant = self.children.start([*self.python, "mr_hil.cli.plant_emulator", *plant_argv], folder / "plant.log")
         timeout = 300.0 + 10.0 * case.run_duration_s  # start-up on a loaded machine, then the run
-        code = result.exit_status["plant-emulator"] = plant.wait(timeout)
+        code = result.exit_status["plant-emulator"] = \
+            self.read_dtcs(plant, timeout, case_bus, result) if case.diagnostics else plant.wait(timeout)
         if code is None:
             return result.fail(f"plant-emulator did not finish within {timeout:g} s")
         if controller is not None:
@@ -348,6 +396,31 @@ class CaseRunner:
         if controller is not None and result.exit_status["controller"] not in RAN_OK:
             return result.fail(f"controller exited with {result.exit_status['controller']}: {log_tail(controller.log)}")
         return True
+
+    def read_dtcs(self, plant, timeout: float, bus: BusOptions, result: CaseResult) -> int | None:
+        """The tester's part of a case (DTC expectations): hold the ECU's extended session until the
+        plant exits, then read every DTC (into result.dtcs) and hand the session back; the plant's status."""
+        from mr_hil.diag.tester import Tester  # lazy: udsoncan and can-isotp load only for DTC expectations
+
+        request, response = self.campaign.uds_ids
+        can_bus = open_bus(resolved(bus))
+        try:
+            tester = Tester(can_bus, request, response)
+            end, code = time.monotonic() + timeout, None
+            while code is None and time.monotonic() < end:
+                tester.keep_session()  # each request waits at most for the ECU's answer (P2)
+                code = plant.wait(1.0)
+            if code is not None:
+                if tester.in_session or tester.keep_session():
+                    result.dtcs = tester.dtcs()
+                else:
+                    result.dtc_error = (f"the ECU did not answer UDS on 0x{request:X} (its responses on 0x{response:X})"
+                                        " by the plant's end")
+                tester.release()
+            tester.close()
+        finally:
+            can_bus.shutdown()
+        return code
 
     def read_verdicts(self, result: CaseResult) -> None:
         """The processes' verdicts (lines and words) from the files they wrote."""
