@@ -5,7 +5,8 @@ junit.xml follows the common JUnit XML schema (Jenkins, GitLab, GitHub test repo
 message names the metric, the limit and the measured value; a case that could not run is an
 <error>; a case not run (interrupted, left out with --case, or unable to run in --mode) is
 <skipped>. A case's first check is its run verdict (clean, degraded, invalid) against the one it
-accepts; report.md shows it in the table.
+accepts; report.md shows it in the table. A case with DTC expectations also lists the DTCs read
+from the ECU over UDS (code, status byte, its bits) in its <system-out> and its report.md section.
 """
 
 from __future__ import annotations
@@ -16,6 +17,7 @@ import xml.etree.ElementTree as ET
 from pathlib import Path
 
 from mr_hil.dbc import CORNERS
+from mr_hil.diag.dtc import status_words
 
 from .file import PASSIVE, folder_name, law_label
 
@@ -49,11 +51,20 @@ def write_junit(campaign, results, path: Path, wall_s: float) -> None:
             ET.SubElement(case, "skipped", message=r.error or "not run (left out with --case)")
         out = [f"mode: {r.case.mode}"] + ([k.text for k in r.checks if k.passed] if r.status == "passed" else [])
         out += [f"{name}: {line}" for name, line in r.verdicts.items()]
+        out += [f"DTC {line}" for line in dtc_lines(r)]
         out += [f"files: {r.folder}"] if r.status != "not run" else []
         if out:
             ET.SubElement(case, "system-out").text = "\n".join(out)
     ET.indent(suites)
     ET.ElementTree(suites).write(path, encoding="utf-8", xml_declaration=True)
+
+
+def dtc_lines(r) -> list[str]:
+    """The DTCs read from the ECU at the end of a case: "C1201-87 0x2E (testFailedThisOperationCycle, ...)"."""
+    if r.dtcs is None:
+        return [f"not read: {r.dtc_error}"] if r.dtc_error else []
+    return [f"{code} 0x{s:02X} ({', '.join(status_words(s)) or 'no bit set'})" for code, s in sorted(r.dtcs.items())] \
+        or ["none reported"]
 
 
 def _now() -> str:
@@ -109,6 +120,10 @@ def write_report(campaign, results, path: Path, wall_s: float) -> None:
                     measured += f" ({k.value:.6g} vs {k.reference:.6g} {law_label(e.relative_to)})"
                 body.append(f"| `{_cell(e.quantity)}` | {measured} | {e.limits} | {'pass' if k.passed else '**FAIL**'} |")
             body.append("")
+        if r.dtcs is not None or r.dtc_error:
+            body += ["DTCs read from the ECU at the end of the case (UDS ReadDTCInformation, status mask 0xFF):", ""]
+            body += [f"- `{line.partition(' ')[0]}` {line.partition(' ')[2]}" if r.dtcs else f"- {line}"
+                     for line in dtc_lines(r)] + [""]
         if r.figure is not None:
             body += [f"![{_cell(r.case.name)}]({_link(r.figure, base)})", ""]
         files = sorted(p.name for p in r.folder.iterdir() if p.is_file()) if r.folder.is_dir() else []

@@ -37,7 +37,7 @@ from contextlib import redirect_stderr, redirect_stdout
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 
-from mr_hil.canbus.bus import BusError, BusOptions, bus_config, describe, free_port, open_bus
+from mr_hil.canbus.bus import BusError, BusOptions, bus_config, describe, free_port
 from mr_hil.controller.config import SCHEMA
 from mr_hil.diag.dtc import status_words
 from mr_hil.settings import flatten
@@ -58,6 +58,7 @@ from .file import (
     law_label,
 )
 from .processes import Children, log_tail
+from .tester import CaseTester
 from .report import WORDS, plot_case, status_counts, write_junit, write_report
 
 EXIT_PASSED, EXIT_FAILED, EXIT_INVALID, EXIT_INTERRUPTED = 0, 1, 2, 130
@@ -234,7 +235,8 @@ def judge_dtc(e: Expectation, dtcs: dict | None, error: str | None) -> Check:
         text = f"{e.quantity}: {'with' if e.status != 'absent' else 'failed, pending or confirmed'}: {shown}"
         return Check(e, shown, None, None, passed, f"{text}; expected {e.limits}")
     status = found[e.metric]
-    shown = f"0x{status:02X} ({', '.join(status_words(status)) or 'no bit set'})" if e.metric in dtcs else "not reported"
+    shown = f"0x{status:02X} ({', '.join(status_words(status)) or 'no bit set'})" if e.metric in dtcs else \
+        "not reported (no status bit set)"
     return Check(e, shown, None, None, passed, f"{e.quantity} = {shown}; expected {e.limits}")
 
 
@@ -376,10 +378,8 @@ class CaseRunner:
             result.commands["controller"] = shlex.join([as_typed("controller"), *argv])
             controller = self.children.start([*self.python, "mr_hil.cli.controller", *argv], folder / "controller.log")
         result.commands["plant-emulator"] = shlex.join([as_typed("plant-emulator"), *plant_argv])
-        plant = self.children.start([*self.python, "mr_hil.cli.plant_emulator", *plant_argv], folder / "plant.log")
-        timeout = 300.0 + 10.0 * case.run_duration_s  # start-up on a loaded machine, then the run
-        code = result.exit_status["plant-emulator"] = \
-            self.read_dtcs(plant, timeout, case_bus, result) if case.diagnostics else plant.wait(timeout)
+        code = result.exit_status["plant-emulator"] = self.run_plant(case, plant_argv, case_bus, result)
+        timeout = plant_timeout(case)
         if code is None:
             return result.fail(f"plant-emulator did not finish within {timeout:g} s")
         if controller is not None:
@@ -392,34 +392,26 @@ class CaseRunner:
         if code not in RAN_OK:
             hint = " (is your ECU running on this bus? it must serve one run per case)" \
                 if case.law == EXTERNAL and code == 1 else ""
-            return result.fail(f"plant-emulator exited with {code}: {log_tail(plant.log)}{hint}")
+            return result.fail(f"plant-emulator exited with {code}: {log_tail(folder / 'plant.log')}{hint}")
         if controller is not None and result.exit_status["controller"] not in RAN_OK:
             return result.fail(f"controller exited with {result.exit_status['controller']}: {log_tail(controller.log)}")
         return True
 
-    def read_dtcs(self, plant, timeout: float, bus: BusOptions, result: CaseResult) -> int | None:
-        """The tester's part of a case (DTC expectations): hold the ECU's extended session until the
-        plant exits, then read every DTC (into result.dtcs) and hand the session back; the plant's status."""
-        from mr_hil.diag.tester import Tester  # lazy: udsoncan and can-isotp load only for DTC expectations
-
-        request, response = self.campaign.uds_ids
-        can_bus = open_bus(resolved(bus))
+    def run_plant(self, case: Case, argv: list[str], bus: BusOptions, result: CaseResult) -> int | None:
+        """The plant of a case to its end (its exit status; None when it did not finish in time), with
+        the ECU's DTCs read at the end over UDS where the case expects DTCs (campaign.tester)."""
+        log = result.folder / "plant.log"
+        if not case.diagnostics:
+            return self.children.start([*self.python, "mr_hil.cli.plant_emulator", *argv], log).wait(plant_timeout(case))
+        tester = CaseTester(resolved(bus), self.campaign.uds_ids)
         try:
-            tester = Tester(can_bus, request, response)
-            end, code = time.monotonic() + timeout, None
-            while code is None and time.monotonic() < end:
-                tester.keep_session()  # each request waits at most for the ECU's answer (P2)
-                code = plant.wait(1.0)
-            if code is not None:
-                if tester.in_session or tester.keep_session():
-                    result.dtcs = tester.dtcs()
-                else:
-                    result.dtc_error = (f"the ECU did not answer UDS on 0x{request:X} (its responses on 0x{response:X})"
-                                        " by the plant's end")
-                tester.release()
-            tester.close()
+            if case.law == EXTERNAL and not tester.prepare():
+                result.dtc_error = tester.error
+            plant = self.children.start([*self.python, "mr_hil.cli.plant_emulator", *argv], log)
+            code = tester.hold(plant, plant_timeout(case))
+            result.dtcs, result.dtc_error = tester.dtcs, result.dtc_error or tester.error
         finally:
-            can_bus.shutdown()
+            tester.close()
         return code
 
     def read_verdicts(self, result: CaseResult) -> None:
@@ -447,6 +439,10 @@ class CaseRunner:
                 return result.fail(f"the {label} reference run exited with {code}: {log_tail(folder / 'plant.log')}")
             result.references[ref] = (folder, read_summary(folder))
         return True
+
+
+def plant_timeout(case: Case) -> float:
+    return 300.0 + 10.0 * case.run_duration_s  # start-up on a loaded machine, then the run
 
 
 def read_summary(folder: Path) -> dict:

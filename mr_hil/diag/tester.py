@@ -8,6 +8,8 @@ DTCs by status mask, and hands the session back (the default session) when done.
 
 from __future__ import annotations
 
+import logging
+
 from .dtc import dtc_code
 from .transport import PADDING
 
@@ -28,8 +30,10 @@ class Tester:
         address = isotp.Address(isotp.AddressingMode.Normal_11bits, txid=request_id, rxid=response_id)
         stack = isotp.CanStack(bus, address=address, params={"tx_padding": PADDING, "tx_data_min_length": 8})
         config = dict(udsoncan.configs.default_client_config)
-        config.update(request_timeout=2 * timeout_s, p2_timeout=timeout_s, p2_star_timeout=5 * timeout_s)
+        config.update(request_timeout=2 * timeout_s, p2_timeout=timeout_s, p2_star_timeout=5 * timeout_s,
+                      logger_name=__name__)
         self.client = Client(PythonIsoTpConnection(stack), config=config)
+        self.client.logger.setLevel(logging.CRITICAL)  # an ECU not up yet is expected: the caller says what failed
         self.errors = (udsoncan.exceptions.TimeoutException, udsoncan.exceptions.NegativeResponseException,
                        udsoncan.exceptions.InvalidResponseException, udsoncan.exceptions.UnexpectedResponseException)
         self.ids = (request_id, response_id)
