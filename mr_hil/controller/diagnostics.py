@@ -101,7 +101,8 @@ class EcuDiagnostics:
         self._last_state = None
         self._status_seq = 0
         self._sent = [0] * 4  # DamperCmd frames sent up to the last PlantStatus, per corner
-        self.serve_s = 0.0  # time spent serving (all ticks)
+        self.serve_s = 0.0  # time spent serving requests (ISO-TP and UDS), all ticks
+        self.serves = 0  # serve() calls that had ISO-TP work
 
     def _state(self) -> bytes:
         e = self.ecu
@@ -146,8 +147,11 @@ class EcuDiagnostics:
 
     def serve(self, now: float) -> None:
         """At the tick boundary: ISO-TP in, each complete request answered, ISO-TP out; never waits."""
-        started = time.perf_counter()
         link = self.link
+        if not link.has_work:  # nothing in or out: only the session's timer (can-isotp's pass costs 20 us)
+            self.server.tick(now)
+            return
+        started = time.perf_counter()
         link.process()
         for request in link.requests():
             response = self.server.handle(request, now)
@@ -156,12 +160,13 @@ class EcuDiagnostics:
         link.process()
         self.server.tick(now)
         self.serve_s += time.perf_counter() - started
+        self.serves += 1
 
     def statistics(self) -> dict:
         return {"request_id": f"0x{self.link.request_id:X}", "response_id": f"0x{self.link.response_id:X}",
                 "requests": dict(self.server.requests), "negative_responses": dict(self.server.negative),
                 "isotp_frames_in": self.link.frames_in, "isotp_frames_out": self.link.frames_out,
-                "isotp_errors": list(self.link.errors), "serve_s": self.serve_s,
+                "isotp_errors": list(self.link.errors), "serve_s": self.serve_s, "serves": self.serves,
                 "dtcs": self.store.snapshot(), "self_test": self.self_test.summary()}
 
 

@@ -114,6 +114,8 @@ class ECU:
         """node.loop.Follow's ready(): drain (up to `timeout`) until a tick marker came."""
         marker = self.port.drain(now, timeout=timeout, until=self.is_marker)
         self._plant_state(now)
+        if not marker and self.diag is not None:  # idle between ticks: a request need not wait for the next one
+            self.diag.serve(now)
         return marker
 
     def check_bench(self, now: float) -> None:

@@ -31,7 +31,7 @@ class Tester:
         stack = isotp.CanStack(bus, address=address, params={"tx_padding": PADDING, "tx_data_min_length": 8})
         config = dict(udsoncan.configs.default_client_config)
         config.update(request_timeout=2 * timeout_s, p2_timeout=timeout_s, p2_star_timeout=5 * timeout_s,
-                      logger_name=__name__)
+                      use_server_timing=False, logger_name=__name__)  # our own P2: a loaded host answers late
         self.client = Client(PythonIsoTpConnection(stack), config=config)
         self.client.logger.setLevel(logging.CRITICAL)  # an ECU not up yet is expected: the caller says what failed
         self.errors = (udsoncan.exceptions.TimeoutException, udsoncan.exceptions.NegativeResponseException,

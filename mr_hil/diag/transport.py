@@ -80,6 +80,11 @@ class IsoTpLink:
         self.stack.send(payload)
 
     @property
+    def has_work(self) -> bool:
+        """Frames wait to be processed or a transfer is under way."""
+        return bool(self._inbox) or self.busy or self.stack.available()
+
+    @property
     def busy(self) -> bool:
         """A response is still going out (or a request coming in)."""
         return self.stack.transmitting() or self.stack.is_rx_active()

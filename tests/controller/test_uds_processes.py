@@ -36,7 +36,7 @@ class U32(udsoncan.DidCodec):
         return 4
 
 
-CONFIG = dict(udsoncan.configs.default_client_config, data_identifiers={
+CONFIG = dict(udsoncan.configs.default_client_config, use_server_timing=False, p2_timeout=1.0, data_identifiers={
     DID_SOFTWARE_VERSION: udsoncan.AsciiCodec(16), DID_CALIBRATION_ID: udsoncan.AsciiCodec(8),
     DID_ACTIVE_LAW: udsoncan.AsciiCodec(16), DID_ACTIVE_SESSION: "B", DID_SIM_TIME: U32})
 
