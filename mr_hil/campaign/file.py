@@ -56,9 +56,9 @@ from dataclasses import dataclass, replace
 from pathlib import Path
 
 from mr_hil.campaign import health
+from mr_hil.controller.config import CalibrationError, load_calibration
 from mr_hil.diag.dtc import CONFIRMED, FAILED_SINCE_CLEAR, PENDING, TEST_FAILED, dtc_number
 from mr_hil.diag.transport import DEFAULT_REQUEST_ID, DEFAULT_RESPONSE_ID
-from mr_hil.controller.config import CalibrationError, load_calibration
 from mr_hil.plant.faults import parse_faults
 from mr_hil.settings import Invalid, closest, read_toml
 from mr_hil.settings.kinds import Choice, DottedTable, Number, Text, Whole

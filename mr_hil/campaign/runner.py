@@ -58,8 +58,8 @@ from .file import (
     law_label,
 )
 from .processes import Children, log_tail
-from .tester import CaseTester
 from .report import WORDS, plot_case, status_counts, write_junit, write_report
+from .tester import CaseTester
 
 EXIT_PASSED, EXIT_FAILED, EXIT_INVALID, EXIT_INTERRUPTED = 0, 1, 2, 130
 RAN_OK = (0, 3)  # the exit status of a clean or a degraded run (a fault case is degraded by design)

@@ -10,7 +10,6 @@ import sys
 from pathlib import Path
 
 from mr_hil import __version__
-
 from mr_hil.diag.transport import DEFAULT_REQUEST_ID, DEFAULT_RESPONSE_ID
 
 from . import options

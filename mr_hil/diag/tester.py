@@ -21,11 +21,10 @@ class Tester:
     """A udsoncan client for the ECU at (request_id, response_id) on `bus` (a python-can bus it does not own)."""
 
     def __init__(self, bus, request_id: int, response_id: int, timeout_s: float = 1.0):
-        # lazy: udsoncan and can-isotp are an optional extra (diag), loaded only when a case reads DTCs
-        import isotp
-        import udsoncan
-        from udsoncan.client import Client
-        from udsoncan.connections import PythonIsoTpConnection
+        import isotp  # lazy: udsoncan and can-isotp are an optional extra (diag), loaded only for a tester
+        import udsoncan  # lazy: as above
+        from udsoncan.client import Client  # lazy: as above
+        from udsoncan.connections import PythonIsoTpConnection  # lazy: as above
 
         address = isotp.Address(isotp.AddressingMode.Normal_11bits, txid=request_id, rxid=response_id)
         stack = isotp.CanStack(bus, address=address, params={"tx_padding": PADDING, "tx_data_min_length": 8})

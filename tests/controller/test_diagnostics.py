@@ -8,13 +8,7 @@ from harness import FakeBus
 from mr_hil.canbus.codec import Packer
 from mr_hil.canbus.port import BusPort
 from mr_hil.controller.config import load_calibration
-from mr_hil.controller.diagnostics import (
-    NOT_ACKNOWLEDGED,
-    SENSORS_INVALID,
-    SENSORS_MISSING,
-    EcuDiagnostics,
-    UdsOptions,
-)
+from mr_hil.controller.diagnostics import NOT_ACKNOWLEDGED, SENSORS_INVALID, SENSORS_MISSING, EcuDiagnostics, UdsOptions
 from mr_hil.controller.laws import make_law
 from mr_hil.controller.runtime import ECU
 from mr_hil.dbc import CORNERS

@@ -7,7 +7,6 @@ from mr_hil.diag.dtc import (
     CLEARED,
     CONFIRMED,
     FAILED_SINCE_CLEAR,
-    NOT_COMPLETED_SINCE_CLEAR,
     NOT_COMPLETED_THIS_CYCLE,
     PENDING,
     TEST_FAILED,
