@@ -103,6 +103,7 @@ class EcuDiagnostics:
         self._sent = [0] * 4  # DamperCmd frames sent up to the last PlantStatus, per corner
         self.serve_s = 0.0  # time spent serving requests (ISO-TP and UDS), all ticks
         self.serves = 0  # serve() calls that had ISO-TP work
+        self.serve_max_s = 0.0
 
     def _state(self) -> bytes:
         e = self.ecu
@@ -159,7 +160,9 @@ class EcuDiagnostics:
                 link.send(response)
         link.process()
         self.server.tick(now)
-        self.serve_s += time.perf_counter() - started
+        took = time.perf_counter() - started
+        self.serve_s += took
+        self.serve_max_s = max(self.serve_max_s, took)
         self.serves += 1
 
     def statistics(self) -> dict:
@@ -167,6 +170,7 @@ class EcuDiagnostics:
                 "requests": dict(self.server.requests), "negative_responses": dict(self.server.negative),
                 "isotp_frames_in": self.link.frames_in, "isotp_frames_out": self.link.frames_out,
                 "isotp_errors": list(self.link.errors), "serve_s": self.serve_s, "serves": self.serves,
+                "serve_max_s": self.serve_max_s,
                 "dtcs": self.store.snapshot(), "self_test": self.self_test.summary()}
 
 

@@ -1,0 +1,73 @@
+"""Not a test (run by hand): the ECU's tick compute time with and without UDS and a tester.
+
+    PYTHONPATH=. .venv/bin/python tests/controller/measure_uds_tick.py [realtime|lockstep] [REPEATS]
+
+Each configuration runs `controller --once` and a plant on iso8608-C for 6 s on a port of its own
+and prints the ECU's step time (read + update + write, which includes serving UDS) from
+controller_stats.json: `plain` without --uds; `uds` with --uds, no tester; `tester` a tester
+polling at 10 Hz (DTCs by mask 0xFF and a DID every 100 ms, TesterPresent every second);
+`hammer` a tester sending requests back to back.
+"""
+
+import json
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+sys.path[:0] = [str(Path(__file__).parent), str(Path(__file__).parents[1])]
+import udsoncan  # noqa: E402
+from harness import Bench  # noqa: E402
+from test_uds_processes import DID_SOFTWARE_VERSION, uds_tester  # noqa: E402
+
+LATE = (udsoncan.exceptions.TimeoutException, udsoncan.exceptions.UnexpectedResponseException)
+
+
+def poll(client, plant, pause_s):
+    n, last_present = 0, time.monotonic()
+    while plant.popen.poll() is None:
+        try:
+            client.get_dtc_by_status_mask(0xFF)
+            client.read_data_by_identifier([DID_SOFTWARE_VERSION])
+            n += 2
+            if time.monotonic() - last_present > 1.0:
+                client.tester_present()
+                n, last_present = n + 1, time.monotonic()
+        except LATE:
+            pass
+        time.sleep(pause_s)
+    return n
+
+
+def one(config, mode):
+    out = Path(tempfile.mkdtemp())
+    bench = Bench(out)
+    try:
+        ctrl = bench.controller("--once", *(["--uds"] if config != "plain" else []), law="fuzzy")
+        ctrl.wait_for("waiting for the plant")
+        plant = bench.plant("--duration", "6", *(["--lockstep"] if mode == "lockstep" else []), road="iso8608-C")
+        if config in ("tester", "hammer"):
+            with uds_tester(bench.port) as client:
+                client.change_session(3)
+                poll(client, plant, 0.1 if config == "tester" else 0.0)
+                client.change_session(1)
+        plant.finish()
+        ctrl.finish()
+        stats = json.loads((out / "controller_stats.json").read_text())
+    finally:
+        bench.kill_all()
+    loop = stats["loops"]["lockstep" if mode == "lockstep" else "fixed_rate"]
+    step, diag = loop["timing"]["step"], stats.get("diagnostics", {})
+    return {"config": config, "mode": mode, "ticks": loop["ticks"], "step_p50_us": round(step["p50_us"]),
+            "step_p99_us": round(step["p99_us"]), "step_max_us": round(step["max_us"]),
+            "overruns": stats["loops"]["fixed_rate"]["overruns"], "requests": sum(diag.get("requests", {}).values()),
+            "serve_us_per_request": round(1e6 * diag["serve_s"] / max(1, diag["serves"])) if diag else None,
+            "serve_max_us": round(1e6 * diag["serve_max_s"]) if diag else None,
+            "gc": stats.get("gc")}
+
+
+if __name__ == "__main__":
+    mode = sys.argv[1] if len(sys.argv) > 1 else "realtime"
+    for _ in range(int(sys.argv[2]) if len(sys.argv) > 2 else 1):
+        for config in ("plain", "uds", "tester", "hammer"):
+            print(json.dumps(one(config, mode)), flush=True)
