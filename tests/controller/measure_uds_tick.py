@@ -1,6 +1,10 @@
 """Not a test (run by hand): the ECU's tick compute time with and without UDS and a tester.
 
     PYTHONPATH=. .venv/bin/python tests/controller/measure_uds_tick.py [realtime|lockstep] [REPEATS]
+    PYTHONPATH=. .venv/bin/python tests/controller/measure_uds_tick.py serve
+
+`serve`: the CPU and wall time of serving one request in the ECU's tick, in this process, the
+responses sent on a host-local bus of its own (FF, FC and CFs as on the bench).
 
 Each configuration runs `controller --once` and a plant on iso8608-C for 6 s on a port of its own
 and prints the ECU's step time (read + update + write, which includes serving UDS) from
@@ -66,8 +70,40 @@ def one(config, mode):
             "gc": stats.get("gc")}
 
 
+def serve_cost(n=1000):
+    import can
+    from test_diagnostics import Bench as EcuBench
+    from test_diagnostics import isotp_single_frame
+
+    from mr_hil.canbus.bus import BusOptions, free_port, open_bus
+    from mr_hil.dbc.contract import Contract
+
+    bench = EcuBench(Contract())
+    bench.ecu.port.bus = bus = open_bus(BusOptions(interface="virtual", port=free_port()))
+    diag = bench.ecu.diag
+    flow_control = can.Message(arbitration_id=0x7E0, data=b"\x30\x00\x00" + b"\xCC" * 5, is_extended_id=False)
+    for label, request in (("TesterPresent", b"\x3E\x00"), ("DTCs by mask 0xFF", b"\x19\x02\xFF"),
+                           ("DID F189", b"\x22\xF1\x89")):
+        wall = cpu = worst = 0.0
+        for i in range(n):
+            diag.link.take(isotp_single_frame(request))
+            while True:
+                t0, c0 = time.perf_counter(), time.process_time()
+                diag.serve(i * 0.002)
+                took = time.perf_counter() - t0
+                wall, cpu, worst = wall + took, cpu + time.process_time() - c0, max(worst, took)
+                if not diag.link.busy:
+                    break
+                diag.link.take(flow_control)  # the tester's flow control: the consecutive frames next
+        print(f"{label}: cpu {1e6 * cpu / n:.0f} us, wall {1e6 * wall / n:.0f} us (max {1e6 * worst:.0f} us) per request")
+    bus.shutdown()
+
+
 if __name__ == "__main__":
     mode = sys.argv[1] if len(sys.argv) > 1 else "realtime"
+    if mode == "serve":
+        serve_cost()
+        sys.exit(0)
     for _ in range(int(sys.argv[2]) if len(sys.argv) > 2 else 1):
         for config in ("plain", "uds", "tester", "hammer"):
             print(json.dumps(one(config, mode)), flush=True)
