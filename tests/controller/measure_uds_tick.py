@@ -10,7 +10,9 @@ Each configuration runs `controller --once` and a plant on iso8608-C for 6 s on 
 and prints the ECU's step time (read + update + write, which includes serving UDS) from
 controller_stats.json: `plain` without --uds; `uds` with --uds, no tester; `tester` a tester
 polling at 10 Hz (DTCs by mask 0xFF and a DID every 100 ms, TesterPresent every second);
-`hammer` a tester sending requests back to back.
+`listener` no --uds, a python-can bus reading every frame (a third node, as candump);
+`present` a tester sending only TesterPresent every second; `hammer` a tester sending requests
+back to back.
 """
 
 import json
@@ -21,16 +23,21 @@ from pathlib import Path
 
 sys.path[:0] = [str(Path(__file__).parent), str(Path(__file__).parents[1])]
 import udsoncan  # noqa: E402
-from harness import Bench  # noqa: E402
+from harness import Bench, Listener  # noqa: E402
 from test_uds_processes import DID_SOFTWARE_VERSION, uds_tester  # noqa: E402
 
 LATE = (udsoncan.exceptions.TimeoutException, udsoncan.exceptions.UnexpectedResponseException)
 
 
-def poll(client, plant, pause_s):
+def poll(client, plant, pause_s, reads=True):
     n, last_present = 0, time.monotonic()
     while plant.popen.poll() is None:
         try:
+            if not reads:
+                client.tester_present()
+                n += 1
+                time.sleep(1.0)
+                continue
             client.get_dtc_by_status_mask(0xFF)
             client.read_data_by_identifier([DID_SOFTWARE_VERSION])
             n += 2
@@ -47,13 +54,18 @@ def one(config, mode):
     out = Path(tempfile.mkdtemp())
     bench = Bench(out)
     try:
-        ctrl = bench.controller("--once", *(["--uds"] if config != "plain" else []), law="fuzzy")
+        ctrl = bench.controller("--once", *(["--uds"] if config not in ("plain", "listener") else []), law="fuzzy")
         ctrl.wait_for("waiting for the plant")
         plant = bench.plant("--duration", "6", *(["--lockstep"] if mode == "lockstep" else []), road="iso8608-C")
-        if config in ("tester", "hammer"):
+        if config == "listener":
+            listener = Listener(bench.port)
+            while plant.popen.poll() is None:
+                listener.poll(0.5)
+            listener.close()
+        if config in ("present", "tester", "hammer"):
             with uds_tester(bench.port) as client:
                 client.change_session(3)
-                poll(client, plant, 0.1 if config == "tester" else 0.0)
+                poll(client, plant, 0.1 if config == "tester" else 0.0, reads=config != "present")
                 client.change_session(1)
         plant.finish()
         ctrl.finish()
@@ -105,5 +117,5 @@ if __name__ == "__main__":
         serve_cost()
         sys.exit(0)
     for _ in range(int(sys.argv[2]) if len(sys.argv) > 2 else 1):
-        for config in ("plain", "uds", "tester", "hammer"):
+        for config in ("plain", "listener", "uds", "present", "tester", "hammer"):
             print(json.dumps(one(config, mode)), flush=True)
