@@ -29,6 +29,7 @@ from mr_hil.recording.options import RerunOptions, RunContext
 from mr_hil.xcp.a2l import CanIds
 
 from .config import CalibrationError, load_calibration
+from .diagnostics import EcuDiagnostics, UdsOptions
 from .laws import LawError, calibration_sections, make_law, warm
 from .runtime import ECU, NO_PLANT, ONCE_WAIT_S, run_ecu
 from .xcp_ecu import EcuXcp, XcpSetupError
@@ -52,6 +53,7 @@ class ControllerRun:
     rerun: RerunOptions = field(default_factory=RerunOptions)
     xcp: tuple[int, int] | None = None  # XCP on CAN (master -> slave, slave -> master ids); None: off
     a2l: Path | None = None  # with xcp: where the A2L goes (default out_dir/ecu.a2l)
+    uds: UdsOptions | None = None  # --uds: diagnostics over ISO-TP (off by default)
 
 
 def run_controller(run: ControllerRun) -> int:
@@ -72,6 +74,14 @@ def run_controller(run: ControllerRun) -> int:
         ecu = ECU(process.contract, law, cal, rate, port=port)
         if run.xcp is not None:
             ecu.xcp = start_xcp(ecu, run, rate, say)
+        if run.uds is not None:
+            try:
+                ecu.diag = EcuDiagnostics(ecu, run.uds)
+            except ValueError as exc:
+                raise SetupError(str(exc)) from None
+            say(f"controller: UDS diagnostics on ISO-TP, requests 0x{run.uds.request_id:X}, responses "
+                f"0x{run.uds.response_id:X}")
+        calibration_dtc(ecu)
         rt = process.start()
         freeze_gc()
         say(f"controller: {run.law} at {rate:g} Hz on the {process.bench}; bus load {100 * load.fraction:.1f} % "
@@ -83,6 +93,8 @@ def run_controller(run: ControllerRun) -> int:
         steal1 = steal_ms()
     stats["steal_ms"] = None if steal0 is None or steal1 is None else round(steal1 - steal0, 1)
     stats["authenticated"] = run.node.key_file is not None
+    if ecu.diag is not None:
+        stats["diagnostics"] = ecu.diag.statistics()
     judged = judge(stats, process.bench)
     stats.update({"tool": "controller", "version": __version__, "law": law.describe(), "bus": process.bench,
                   "dbc": process.contract.path, "calibration": cal.source, "realtime": rt, "verdict": judged,
@@ -109,6 +121,15 @@ def start_xcp(ecu: ECU, run: ControllerRun, rate: float, say) -> EcuXcp:
         f"{len(slave.memory.characteristics)} characteristics, {len(slave.memory.measurements)} measurements "
         f"in {path}")
     return slave
+
+
+def calibration_dtc(ecu) -> None:
+    """With XCP and UDS both on: an XCP calibration write refused as out of range fails the
+    calibration DTC; one that takes effect passes its test."""
+    if ecu.xcp is not None and ecu.diag is not None:
+        store = ecu.diag.store
+        ecu.xcp.on_rejected = lambda entry: store.report_calibration_rejected(entry["key"], entry["value"])
+        ecu.xcp.on_accepted = store.report_calibration_accepted
 
 
 class EventLines:

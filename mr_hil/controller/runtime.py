@@ -92,6 +92,7 @@ class ECU:
         self._invalid_why: str | None = None
         self.done = False
         self.xcp = None  # controller.xcp_ecu.EcuXcp with --xcp: served at each tick boundary, sampled after write
+        self.diag = None  # controller.diagnostics.EcuDiagnostics with --uds: monitors each tick, served at its end
 
     # -- read --------------------------------------------------------------------------------
     def is_marker(self, name: str, values: dict) -> bool:
@@ -107,6 +108,8 @@ class ECU:
         """node.loop.Follow's ready(): drain (up to `timeout`) until a tick marker came."""
         marker = self.port.drain(now, timeout=timeout, until=self.is_marker)
         self._plant_state(now)
+        if not marker and self.diag is not None:  # idle between ticks: a request need not wait for the next one
+            self.diag.serve(now)
         return marker
 
     def check_bench(self, now: float) -> None:
@@ -191,6 +194,7 @@ class ECU:
         if self.xcp is not None:
             self.xcp.serve(now)  # XCP commands answered, accepted calibration applied: before the law runs
         usable = np.array([self._usable(i, now) for i in range(4)])
+        data_ok = usable.copy()  # the inputs' own state, whatever the law does (the diagnostics' monitors)
         for i in range(4):  # corner i's law inputs from its BodySensor frame (NaN where not usable)
             self.inputs[:, i] = [self.parser.values[self.map.sensors[i]][s] for s in SENSOR_SIGNALS] if usable[i] \
                 else math.nan
@@ -215,17 +219,21 @@ class ECU:
             self.internal_fault = True
         v[~usable] = self.cal.failsafe_voltage_v
         self.failsafe_mask = ~usable
+        if self.diag is not None:
+            self.diag.on_update(now, data_ok)
         if self.run_state == "running":  # before the plant runs (and after) fail-safe is the rule, not a fault
             self.failsafe_ticks += self.failsafe_mask
         self.ticks += 1
 
     # -- write --------------------------------------------------------------------------------
     def write(self, now: float) -> None:
-        self.send_commands()
+        self.send_commands(now)
         if self.xcp is not None:
             self.xcp.event(now)  # the DAQ event channel: this tick's measurements, after its commands
+        if self.diag is not None:  # at the tick boundary, after the commands: a request never delays them
+            self.diag.serve(now)
 
-    def send_commands(self) -> None:
+    def send_commands(self, now: float) -> None:
         auth = self.port.packer.authenticator
         if auth is not None and not auth.ready:  # authenticated commands need the plant's freshness (SecOcSync)
             if self.ticks % self.status_every == 0:
@@ -257,6 +265,8 @@ class ECU:
         self._plant_state(now)
         if self.xcp is not None:
             self.xcp.serve(now)  # a master is answered while the plant holds
+        if self.diag is not None:
+            self.diag.serve(now)
 
     def statistics(self, origin: float = 0.0) -> dict:
         """Counters and events (event times in s since `origin`, on the caller's clock)."""
@@ -295,7 +305,7 @@ class ECULoops:
             now = clock()
             if max_ticks is not None and ecu.ticks >= max_ticks:
                 ecu.done, self.stopped_by = True, "max ticks"
-            elif once and ecu.run_state in ("finished", "fault"):
+            elif once and ecu.run_state in ("finished", "fault") and not (ecu.diag and ecu.diag.awake):
                 ecu.done, self.stopped_by = True, f"plant {ecu.run_state}"
             elif once and ecu.parser.seq[STATUS] and ecu.parser.age(STATUS, now) > ONCE_GONE_S:
                 ecu.done, self.stopped_by = True, f"plant gone (no status for {ONCE_GONE_S:g} s)"

@@ -127,8 +127,9 @@ class EcuXcp:
         self.changes: list[dict] = []  # calibration changes: key, value, previous, tick, sim_time_s, run_id
         self.rejected: list[dict] = []  # refused writes: key, value, lower, upper, tick
         self.on_rejected = None  # called with each refused write's dict (for a diagnostic trouble code)
+        self.on_accepted = None  # called with the key of each change that took effect
         self.port.taps[ids.master] = self._received
-        self.port.taps[ids.slave] = lambda msg: None  # our own frames, echoed by a multicast bus
+        self.port.taps[ids.slave] = lambda msg: False  # our own frames, echoed by a multicast bus: not logged again
 
     @staticmethod
     def _events(rate_hz: float) -> list[tuple[str, int]]:
@@ -137,10 +138,9 @@ class EcuXcp:
     def _current(self, v: Variable):
         return getattr(self.ecu.law.cal, next(f for f, d in CALIBRATION_KEYS.items() if d == v.name))
 
-    def _received(self, msg) -> None:
+    def _received(self, msg) -> bool:
         self.inbox.append(bytes(msg.data))
-        if self.port.can_log is not None:
-            self.port.can_log(msg)
+        return True  # taken: the port logs it
 
     def _refused(self, why: dict) -> None:
         value = why["value"]
@@ -162,6 +162,8 @@ class EcuXcp:
             self.ecu.law.set_calibration(v.name, value)
             self.changes.append({"key": v.name, "value": value, "previous": previous, "tick": self.ecu.ticks,
                                  "sim_time_s": self.ecu.sim_time(now), "run_id": self.ecu.run_id})
+            if self.on_accepted is not None:
+                self.on_accepted(v.name)
 
     def event(self, now: float) -> None:
         """After the tick's commands: the measurements of this tick, and its DAQ packets."""

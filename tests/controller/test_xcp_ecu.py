@@ -102,3 +102,31 @@ def test_the_measurements_are_the_ticks_state_and_commands_beyond_the_bound_wait
     assert len(answers(bus)) == MAX_COMMANDS_PER_TICK
     tick(ecu, bus, 0.012)
     assert len(answers(bus)) == 3
+
+
+def test_with_uds_too_a_refused_calibration_write_fails_the_calibration_dtc(tmp_path):
+    """controller --xcp --uds: the XCP refusal reaches the DTC store (C1300-56 failed and confirmed),
+    and a write that takes effect afterwards passes the test again (testFailed cleared, confirmed kept)."""
+    from mr_hil.controller.diagnostics import CALIBRATION_REJECTED, EcuDiagnostics, UdsOptions
+    from mr_hil.controller.on_bus import calibration_dtc
+    from mr_hil.diag.dtc import CONFIRMED, TEST_FAILED
+
+    ecu, bus = ecu_with_xcp(tmp_path)
+    ecu.diag = EcuDiagnostics(ecu, UdsOptions())
+    calibration_dtc(ecu)
+    status = lambda: ecu.diag.store.status[CALIBRATION_REJECTED]  # noqa: E731
+    assert not status() & TEST_FAILED
+    p_address = ecu.xcp.memory.by_name["pid.p_v_per_m"].address
+    command(bus, p.CONNECT, 0)
+    tick(ecu, bus, 0.0)
+    for value, t in ((-1.0, 0.002), (150.0, 0.004)):
+        data = struct.pack("<d", value)
+        for cto in ((p.SET_MTA, 0, 0, 0, *struct.pack("<I", p_address)), (p.DOWNLOAD, 6, *data[:6]),
+                    (p.DOWNLOAD, 2, *data[6:])):
+            command(bus, *cto)
+        tick(ecu, bus, t)
+        if value < 0:
+            assert status() & TEST_FAILED and status() & CONFIRMED
+            assert ecu.diag.store.calibration_rejected == [("pid.p_v_per_m", -1.0)]
+    assert ecu.law.cal.pid_p == 150.0
+    assert not status() & TEST_FAILED and status() & CONFIRMED
