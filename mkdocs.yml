@@ -30,6 +30,9 @@ nav:
   - "Fidelity: the sine-dwell spikes": guide/fidelity.md
   - "Interoperability: a controller FMU as the law": guide/fmu-law.md
   - Your own ECU: guide/ecu.md
+  - "A production-like ECU: CAN FD": guide/canfd.md
+  - "A production-like ECU: XCP measurement and calibration": guide/xcp.md
+  - "A production-like ECU: UDS diagnostics": guide/diagnostics.md
   - The bus contract: contract.md
   - Test campaigns: guide/campaigns.md
   - Sweeps: guide/sweeps.md

@@ -382,7 +382,7 @@ class CaseRunner:
             result.commands["controller"] = shlex.join([as_typed("controller"), *argv])
             controller = self.children.start([*self.python, "mr_hil.cli.controller", *argv], folder / "controller.log")
         result.commands["plant-emulator"] = shlex.join([as_typed("plant-emulator"), *plant_argv])
-        code = result.exit_status["plant-emulator"] = self.run_plant(case, plant_argv, case_bus, result)
+        code = result.exit_status["plant-emulator"] = self.run_plant(case, plant_argv, case_bus, result, controller)
         timeout = plant_timeout(case)
         if code is None:
             return result.fail(f"plant-emulator did not finish within {timeout:g} s")
@@ -401,7 +401,7 @@ class CaseRunner:
             return result.fail(f"controller exited with {result.exit_status['controller']}: {log_tail(controller.log)}")
         return True
 
-    def run_plant(self, case: Case, argv: list[str], bus: BusOptions, result: CaseResult) -> int | None:
+    def run_plant(self, case: Case, argv: list[str], bus: BusOptions, result: CaseResult, controller=None) -> int | None:
         """The plant of a case to its end (its exit status; None when it did not finish in time), with
         the ECU's DTCs read at the end over UDS where the case expects DTCs (campaign.tester)."""
         log = result.folder / "plant.log"
@@ -409,7 +409,8 @@ class CaseRunner:
             return self.children.start([*self.python, "mr_hil.cli.plant_emulator", *argv], log).wait(plant_timeout(case))
         tester = CaseTester(resolved(bus), self.campaign.uds_ids)
         try:
-            if case.law == EXTERNAL and not tester.prepare():
+            alive = (lambda: controller.popen.poll() is None) if controller is not None else (lambda: True)
+            if not tester.prepare(clear=case.law == EXTERNAL, alive=alive):
                 result.dtc_error = tester.error
             plant = self.children.start([*self.python, "mr_hil.cli.plant_emulator", *argv], log)
             code = tester.hold(plant, plant_timeout(case))

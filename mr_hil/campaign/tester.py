@@ -1,10 +1,11 @@
 """hil-test as the ECU's diagnostic tester in a case with DTC expectations: udsoncan over ISO-TP
 (mr_hil.diag.tester) on the case's bus.
 
-An ECU hil-test starts (`controller --once --uds`) is new for each case; a user's ECU
-(law = "external") has DTCs from before, so its session is opened and its DTCs cleared before the
-plant starts. While the run goes on the tester holds the extended session (TesterPresent), which
-keeps the ECU up past the plant's end; then it reads every DTC by status mask 0xFF and hands the
+The tester opens the ECU's extended session before the plant starts (an ECU that hil-test
+started, `controller --once --uds`, may still be loading: it is waited for), and a user's ECU
+(law = "external"), which has DTCs from before, gets them cleared then. While the run goes on the
+tester holds the session (TesterPresent), which keeps the ECU up past the plant's end (opened any
+later, a short run could be over, and a `--once` ECU gone, before the first answer); then it reads every DTC by status mask 0xFF and hands the
 session back (the default session: `--once` lets the ECU stop).
 """
 
@@ -14,7 +15,7 @@ import time
 
 from mr_hil.canbus.bus import BusOptions, open_bus
 
-PREPARE_S = 30.0  # an external ECU must answer UDS within this
+PREPARE_S = 60.0  # the ECU must answer UDS within this (one hil-test started may be loading on a busy machine)
 
 
 class CaseTester:
@@ -34,14 +35,16 @@ class CaseTester:
     def _no_answer(self, when: str) -> str:
         return f"the ECU did not answer UDS on 0x{self.ids[0]:X} (responses on 0x{self.ids[1]:X}) {when}"
 
-    def prepare(self) -> bool:
-        """An ECU already on the bus: its extended session, and its DTCs cleared before the run."""
+    def prepare(self, clear: bool, alive=lambda: True) -> bool:
+        """Before the run: the ECU's extended session (waiting for the ECU while `alive()`), and with
+        `clear` its DTCs cleared (a user's ECU keeps them from earlier runs)."""
         end = time.monotonic() + PREPARE_S
         while not self.tester.keep_session():
-            if time.monotonic() > end:
-                self.error = self._no_answer(f"within {PREPARE_S:g} s")
+            if time.monotonic() > end or not alive():
+                self.error = self._no_answer(f"within {PREPARE_S:g} s" if alive() else "before it exited")
                 return False
-        self.tester.client.clear_dtc(0xFFFFFF)
+        if clear:
+            self.tester.client.clear_dtc(0xFFFFFF)
         return True
 
     def hold(self, plant, timeout_s: float) -> int | None:
