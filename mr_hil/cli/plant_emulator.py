@@ -323,7 +323,7 @@ def export_fmu(ap, args) -> int:
                          sine_frequency_hz=args.sine_frequency)  # checked now, built again by the FMU
         path = write_fmu(args.export_fmu, fmi=args.fmi or 2, params_path=args.params, overrides=overrides,
                          settings=settings, duration_s=args.duration or road.default_duration_s, dbc=args.dbc)
-    except (ParameterError, RoadError) as exc:
+    except (ParameterError, RoadError, ValueError) as exc:
         ap.error(str(exc))
     if not args.quiet:
         print(f"plant-emulator: wrote {path} (FMI {args.fmi or 2}.0 co-simulation; see docs/guide/fmu-plant.md)")

@@ -151,8 +151,13 @@ def variables(values: dict, settings: RoadSettings, units: dict[tuple[str, str],
 def dbc_units(dbc_path=None) -> dict[tuple[str, str], str]:
     """(message, signal) -> unit of every signal in the contract (cantools reads the DBC)."""
     from mr_hil.dbc.contract import Contract  # lazy: cantools (0.2 s), at export time only
+    from mr_hil.dbc.signals import SignalMap  # lazy: with the contract
 
     contract = Contract(dbc_path)
+    if contract.signal_map != SignalMap():
+        raise ValueError(f"--dbc {dbc_path}: the FMU's variables are named after the classic contract's signals "
+                         "(DamperCmd_FL.Voltage, ...); this contract lays them out otherwise (CAN FD?): export "
+                         "without --dbc, or with a DBC of the classic layout")
     names = [*COMMANDS, *BODY, DEFLECTION_MESSAGE]
     return {(m, s): codec.unit for m in names for s, codec in contract[m].signals.items()}
 

@@ -10,6 +10,7 @@ from fmpy import read_model_description
 from mr_hil.cli.plant_emulator import main
 from mr_hil.fmi.variables import default_table, markdown_table
 
+FD_DBC = Path(__file__).resolve().parents[2] / "mr_hil" / "dbc" / "suspension_fd.dbc"
 GUIDE = Path(__file__).resolve().parents[2] / "docs" / "guide" / "fmu-plant.md"
 
 
@@ -55,6 +56,7 @@ def test_a_csv_road_is_named_by_its_full_path(tmp_path, monkeypatch):
     (["--dt", "0.001"], "the following arguments are required: --road"),
     (["--export-fmu", "car.fmu", "--road", "external", "--seed", "2"], "--seed does not apply to --road external"),
     (["--export-fmu", "car.fmu", "--save", "x.rrd"], "--export-fmu records nothing"),
+    (["--export-fmu", "car.fmu", "--dbc", str(FD_DBC)], "variables are named after the classic contract's signals"),
 ])
 def test_usage_errors_are_one_line_and_exit_2(tmp_path, monkeypatch, capsys, argv, message):
     monkeypatch.chdir(tmp_path)
