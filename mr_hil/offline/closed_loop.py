@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from mr_hil.controller import law_kernel as lkl
 from mr_hil.controller.config import Calibration, load_calibration
 from mr_hil.controller.laws import CompiledLaw, Law, make_law
 from mr_hil.dbc import CORNERS, LAW_INPUTS, Q_COLUMNS, Q_COMMAND
@@ -50,17 +51,46 @@ def run_law(
     # without a contract the kernel reads no table (use_quant False)
     quant = contract.quantization() if contract is not None else np.zeros((len(CORNERS), Q_COMMAND + 1, Q_COLUMNS))
     if isinstance(law, CompiledLaw):
-        v0 = np.full((run.batch, 4), cal.failsafe_voltage_v, dtype=float)
-
-        def work(b0, b1):
-            lk.closed_loop(run.S, run.table, law.kernel_id, law.cal_vector, law.state, law.table, every, run.n_steps,
-                           dt_s, v0, quant, contract is not None, b0, b1, run.states, run.volts, run.road_z,
-                           run.substeps, *lk.work_space())
-
-        in_threads(work, run.batch)
-        run.completed = run.n_steps
-        return run.window(0, run.n_steps + 1, substeps=int(run.substeps.sum())), law
+        return run_compiled(run, [law], every, contract), law
     return _python_loop(run, law, every, quant if contract is not None else None), law
+
+
+def run_compiled(run: Stepper, laws: list[CompiledLaw], every: int, contract=None) -> RunResult:
+    """Built-in laws over the Stepper's batch in the compiled loop, blocks of lanes over threads.
+
+    `laws`: one law for the whole batch (its state and calibration rows per scenario), or one
+    one-scenario law per scenario (a mixed batch). Each scenario starts at its law's fail-safe
+    voltage. Every scenario gives, bit for bit, what it gives alone (docs/guide/batch.md)."""
+    if len(laws) == 1 and laws[0].batch == run.batch:
+        law = laws[0]
+        ids, C, state, table = np.full(run.batch, law.kernel_id), law.cal_vector, law.state, law.table
+    else:
+        if len(laws) != run.batch or any(law.batch != 1 for law in laws):
+            raise ValueError(f"{len(laws)} laws for {run.batch} scenarios: give one law for the batch or one each")
+        ids = np.array([law.kernel_id for law in laws])
+        C, state = np.vstack([law.cal_vector for law in laws]), np.vstack([law.state for law in laws])
+        table = next((law.table for law in laws if law.kernel_id == lkl.FUZZY), laws[0].table)
+    v0 = np.repeat(C[:, lkl.FAILSAFE_V : lkl.FAILSAFE_V + 1], 4, axis=1)
+    # without a contract the kernel reads no table (use_quant False)
+    quant = contract.quantization() if contract is not None else np.zeros((len(CORNERS), Q_COMMAND + 1, Q_COLUMNS))
+    lanes, batch = lk.pk.LANES, run.batch
+
+    def edge(s):  # a thread's share ends on a whole block
+        return batch if s >= batch else min(batch, lanes * round(s / lanes))
+
+    def work(s0, s1):
+        b0, b1 = edge(s0), edge(s1)
+        if b1 > b0:
+            lk.closed_loop(run.S, run.table, ids, C, state, table, every, run.n_steps, run.dt_s, v0, quant,
+                           contract is not None, b0, b1, run.states, run.volts, run.road_z, run.substeps,
+                           *lk.work_space())
+
+    in_threads(work, batch)
+    if len(laws) > 1:  # the laws' own state rows: where each scenario left it
+        for b, law in enumerate(laws):
+            law.state[0] = state[b]
+    run.completed = run.n_steps
+    return run.window(0, run.n_steps + 1, substeps=int(run.substeps.sum()))
 
 
 def law_health(law: Law, b: int = 0) -> dict:

@@ -32,44 +32,82 @@ def quantize(q: F1, value: Float) -> Float:
 
 
 def work_space() -> tuple:
-    """Scratch for one thread of closed_loop (its last arguments, in order)."""
-    return (pk.work_space(), np.zeros(pk.N_STATES), np.zeros((pk.N_SENSORS, pk.N_CORNERS)), np.zeros((4, pk.N_CORNERS)),
-            np.zeros(pk.N_CORNERS), np.zeros(pk.N_CORNERS), np.zeros(2, dtype=np.int64))
+    """Scratch for one thread of closed_loop (its last arguments, in order): a block's arrays, the law's
+    inputs and command."""
+    return (*pk.block_space(), np.zeros((4, pk.N_CORNERS)), np.zeros(pk.N_CORNERS))
+
+
+@kernel(inline="always")
+def _load_block(S, roads, v0, states, zr, first, nl, w, iw):
+    """Scenarios first..first+nl-1 into a block's lanes: constants, initial state and voltage, the road at t_0."""
+    L = pk.LANES
+    for lane in range(L):
+        b = first + min(lane, nl - 1)  # spare lanes repeat the last scenario (no NaN, no subnormal slow path)
+        for j in range(pk.N_S):
+            w[pk.at(pk.R_S * L, j, L, lane)] = S[b, j]
+        for j in range(pk.N_STATES):
+            w[pk.at(pk.R_Y * L, j, L, lane)] = states[b, 0, j]
+        for i in range(pk.N_CORNERS):
+            w[pk.at(pk.R_V * L, i, L, lane)] = pk.driver_voltage(S[b], 0, 1, 0, v0[b, i])
+        for r in range(pk.N_IROWS):
+            iw[pk.at(0, r, L, lane)] = 0
+        pk.road_lane(w, pk.R_S * L, roads, 0.0, iw, pk.I_CUR * L, w, pk.R_ZR0 * L, L, lane)
+    for lane in range(nl):
+        for i in range(pk.N_CORNERS):
+            zr[first + lane, 0, i] = w[pk.at(pk.R_ZR0 * L, i, L, lane)]
+
+
+@kernel(inline="always")
+def _control(laws, C, law_state, table, period, quant, use_quant, first, nl, w, inputs, command):
+    """The law of each lane on its sensors (block_sense first), its command held (R_V)."""
+    L = pk.LANES
+    for lane in range(nl):
+        b = first + lane
+        for j in range(4):
+            for i in range(pk.N_CORNERS):
+                x = w[pk.at(pk.R_SENS * L, j * pk.N_CORNERS + i, L, lane)]
+                inputs[j, i] = quantize(quant[i, j], x) if use_quant else x
+        lk.update(laws[b], C[b], law_state[b], inputs, period, table, command)
+        for i in range(pk.N_CORNERS):
+            c = quantize(quant[i, Q_COMMAND], command[i]) if use_quant else command[i]
+            w[pk.at(pk.R_V * L, i, L, lane)] = pk.driver_voltage(w, pk.R_S * L, L, lane, c)
 
 
 @kernel
-def closed_loop(S: F2, roads: F2, law: Int, C: F2, law_state: F2, table: F2, every: Int, n_steps: Int, dt: Float,
+def closed_loop(S: F2, roads: F2, laws: I1, C: F2, law_state: F2, table: F2, every: Int, n_steps: Int, dt: Float,
                 v0: F2, quant: F3, use_quant: Bool, b0: Int, b1: Int, states: F3, volts: F3, zr: F3, substeps: I1,
-                step_w: F2, y: F1, sens: F2, inputs: F2, command: F1, v: F1, cur: I1) -> None:
-    """Scenarios b0..b1-1: n_steps plant steps each, the law every `every` steps (see module doc).
+                w: F1, iw: I1, inputs: F2, command: F1) -> None:
+    """Scenarios b0..b1-1, in blocks of pk.LANES: n_steps plant steps each, the law every `every`
+    steps (see module doc). One scenario alone is a block of one lane: the same code.
 
-    states[b, 0] holds each scenario's initial state; v0 (B, 4) the voltage before the first
-    update; the last seven arguments are this thread's work_space().
+    states[b, 0] holds each scenario's initial state; laws (B,) each one's law id; v0 (B, 4) the
+    voltage before the first update; the last four arguments are this thread's work_space().
     """
     period = every * dt
-    for b in range(b0, b1):
-        s = S[b]
-        pk.copy(states[b, 0], y)
-        cur[0] = cur[1] = 0
-        pk.hold_voltage(s, v0[b], v)
-        pk.start(s, roads, 0.0, cur, zr[b, 0])
-        taken = 0
+    L = pk.LANES
+    for first in range(b0, b1, L):
+        nl = min(L, b1 - first)
+        _load_block(S, roads, v0, states, zr, first, nl, w, iw)
         countdown = 0
         for k in range(n_steps):
             if countdown == 0:
                 countdown = every
-                pk.sensors(s, y, zr[b, k], v, sens, step_w)
-                for j in range(4):
-                    for i in range(pk.N_CORNERS):
-                        inputs[j, i] = quantize(quant[i, j], sens[j, i]) if use_quant else sens[j, i]
-                lk.update(law, C[b], law_state[b], inputs, period, table, command)
-                if use_quant:
-                    for i in range(pk.N_CORNERS):
-                        command[i] = quantize(quant[i, Q_COMMAND], command[i])
-                pk.hold_voltage(s, command, v)
+                pk.block_sense(w, nl)
+                _control(laws, C, law_state, table, period, quant, use_quant, first, nl, w, inputs, command)
             countdown -= 1
-            pk.copy(v, volts[b, k])
-            taken += pk.step(s, roads, y, v, k, dt, cur, zr[b, k], zr[b, k + 1], step_w)
-            pk.copy(y, states[b, k + 1])
-        pk.copy(v, volts[b, n_steps])
-        substeps[b] += taken
+            for lane in range(nl):
+                for i in range(pk.N_CORNERS):
+                    volts[first + lane, k, i] = w[pk.at(pk.R_V * L, i, L, lane)]
+            pk.block_step(roads, w, iw, k, dt, nl)
+            for lane in range(nl):
+                for j in range(pk.N_STATES):
+                    states[first + lane, k + 1, j] = w[pk.at(pk.R_Y * L, j, L, lane)]
+                for i in range(pk.N_CORNERS):
+                    zr[first + lane, k + 1, i] = w[pk.at(pk.R_ZR1 * L, i, L, lane)]
+            for i in range(pk.N_CORNERS):
+                for lane in range(L):
+                    w[pk.at(pk.R_ZR0 * L, i, L, lane)] = w[pk.at(pk.R_ZR1 * L, i, L, lane)]
+        for lane in range(nl):
+            for i in range(pk.N_CORNERS):
+                volts[first + lane, n_steps, i] = w[pk.at(pk.R_V * L, i, L, lane)]
+            substeps[first + lane] += iw[pk.at(pk.I_TAKEN * L, 0, L, lane)]

@@ -77,21 +77,30 @@ def copy(src, dst):
 
 
 @kernel(inline="always")
-def _locate(xp, lo, n, x, cur, which):
-    """Segment j of xp[lo:lo+n] with xp[j] <= x < xp[j+1] (np.interp's choice), from a cursor
-    (O(1) for nondecreasing x). -1 before the first point, -2 at or after the last."""
+def at(o, row, st, lane):
+    """Index of element `row` of a lane in a flat array: o + row st + lane (see "Lanes" above).
+
+    Unsigned, so numba adds no negative-index fix-up: with it LLVM cannot bound the addresses and
+    vectorizes nothing across lanes."""
+    return np.uint64(o + row * st + lane)
+
+
+@kernel(inline="always")
+def _locate(xp, lo, n, x, cur, c):
+    """Segment j of xp[lo:lo+n] with xp[j] <= x < xp[j+1] (np.interp's choice), from the cursor
+    cur[c] (O(1) for nondecreasing x). -1 before the first point, -2 at or after the last."""
     if x < xp[lo]:
         return -1
     if x >= xp[lo + n - 1]:
         return -2
-    j = cur[which]
+    j = cur[c]
     if j < lo or j >= lo + n - 1:
         j = lo
     while j > lo and xp[j] > x:
         j -= 1
     while xp[j + 1] <= x:
         j += 1
-    cur[which] = j
+    cur[c] = j
     return j
 
 
@@ -109,19 +118,25 @@ def _lerp(xp, fp, lo, n, x, j):
 
 
 @kernel(inline="always")
-def road_heights(S, roads, t, cur, zr):
-    """Road height under each corner at time t into zr (4,); cur (2,) holds the search cursors
-    (front and rear axle). Flat before the road's first point, held after its last."""
-    lo, n = int(S[SPAN_START]), int(S[SPAN_LEN])
+def road_lane(S, so, roads, t, cur, co, zr, zo, st, lane):
+    """Road height under each corner of a lane at time t into zr; cur holds its two search
+    cursors (front and rear axle). Flat before the road's first point, held after its last."""
+    lo, n = int(S[at(so, SPAN_START, st, lane)]), int(S[at(so, SPAN_LEN, st, lane)])
     x, left, right = roads[0], roads[1], roads[2]
-    front = S[SPEED] * t
-    j = _locate(x, lo, n, front, cur, 0)
-    zr[0] = _lerp(x, left, lo, n, front, j)
-    zr[1] = _lerp(x, right, lo, n, front, j)
-    rear = front if S[IN_PHASE] != 0.0 else front - S[WHEELBASE]
-    j = _locate(x, lo, n, rear, cur, 1)
-    zr[2] = _lerp(x, left, lo, n, rear, j)
-    zr[3] = _lerp(x, right, lo, n, rear, j)
+    front = S[at(so, SPEED, st, lane)] * t
+    j = _locate(x, lo, n, front, cur, at(co, 0, st, lane))
+    zr[at(zo, 0, st, lane)] = _lerp(x, left, lo, n, front, j)
+    zr[at(zo, 1, st, lane)] = _lerp(x, right, lo, n, front, j)
+    rear = front if S[at(so, IN_PHASE, st, lane)] != 0.0 else front - S[at(so, WHEELBASE, st, lane)]
+    j = _locate(x, lo, n, rear, cur, at(co, 1, st, lane))
+    zr[at(zo, 2, st, lane)] = _lerp(x, left, lo, n, rear, j)
+    zr[at(zo, 3, st, lane)] = _lerp(x, right, lo, n, rear, j)
+
+
+@kernel(inline="always")
+def road_heights(S, roads, t, cur, zr):
+    """road_lane for one scenario: S (N_S,), cur (2,), zr (4,)."""
+    road_lane(S, 0, roads, t, cur, 0, zr, 0, 1, 0)
 
 
 @kernel(inline="always")
@@ -140,62 +155,132 @@ def tyre_force(kt, static, unilateral, x, zr):
 
 
 @kernel(inline="always")
-def rate(S, y, zr, v, dy, force):
-    """dy = dY/dt for state y, road zr (4,) and held voltage v (4,); damper forces into force (4,).
+def rate_lane(S, so, y, yo, zr, zo, v, vo, dy, do, force, fo, st, lane):
+    """dy = dY/dt of a lane for state y, road zr (4) and held voltage v (4); damper forces into
+    force (4). Returns max |sd| over the corners (the substep rule needs it).
 
-    Returns max |sd| over the corners (the substep rule needs it).
-    """
-    mr = S[MR] != 0.0
+    Branch-free in effect: the MR flag selects one of two values (LLVM turns it into a select), so
+    a block of lanes with passive and MR dampers still runs as one vector loop."""
+    mr = S[at(so, MR, st, lane)] != 0.0
     heave_f = 0.0
     pitch_m = 0.0
     roll_m = 0.0
     max_abs_sd = 0.0
+    yh, yp, yr = y[at(yo, HEAVE, st, lane)], y[at(yo, PITCH, st, lane)], y[at(yo, ROLL, st, lane)]
+    vh = y[at(yo, N_DOF + HEAVE, st, lane)]
+    vp = y[at(yo, N_DOF + PITCH, st, lane)]
+    vr = y[at(yo, N_DOF + ROLL, st, lane)]
     for i in range(N_CORNERS):
-        p = S[PITCH_LEVER + i]
-        r = S[ROLL_LEVER + i]
-        s = y[HEAVE] + p * y[PITCH] + r * y[ROLL] - y[i]
-        sd = y[N_DOF + HEAVE] + p * y[N_DOF + PITCH] + r * y[N_DOF + ROLL] - y[N_DOF + i]
+        p = S[at(so, PITCH_LEVER + i, st, lane)]
+        r = S[at(so, ROLL_LEVER + i, st, lane)]
+        x, xd = y[at(yo, i, st, lane)], y[at(yo, N_DOF + i, st, lane)]
+        s = yh + p * yp + r * yr - x
+        sd = vh + p * vp + r * vr - xd
         abs_sd = abs(sd)
         if abs_sd > max_abs_sd:
             max_abs_sd = abs_sd
         if mr:
-            z = y[2 * N_DOF + i]
-            zd = sd - S[A0] * abs_sd * z
-            f = (S[SIGMA_A] + S[SIGMA_0] * v[i]) * z + S[SIGMA_1] * zd + (S[SIGMA_2] + S[SIGMA_B] * v[i]) * sd
-            dy[2 * N_DOF + i] = zd
+            z = y[at(yo, 2 * N_DOF + i, st, lane)]
+            vi = v[at(vo, i, st, lane)]
+            zd = sd - S[at(so, A0, st, lane)] * abs_sd * z
+            f = ((S[at(so, SIGMA_A, st, lane)] + S[at(so, SIGMA_0, st, lane)] * vi) * z
+                 + S[at(so, SIGMA_1, st, lane)] * zd + (S[at(so, SIGMA_2, st, lane)] + S[at(so, SIGMA_B, st, lane)] * vi) * sd)
         else:
-            f = S[PASSIVE_C + i] * sd
-            dy[2 * N_DOF + i] = 0.0
-        force[i] = f
-        suspension = S[SPRING_K + i] * s + f
-        dy[i] = y[N_DOF + i]
-        tyre = tyre_force(S[TYRE_K + i], S[STATIC_LOAD + i], S[UNILATERAL], y[i], zr[i])
-        dy[N_DOF + i] = (suspension + tyre) * S[INV_MASS + i]
+            f = S[at(so, PASSIVE_C + i, st, lane)] * sd
+            zd = 0.0
+        dy[at(do, 2 * N_DOF + i, st, lane)] = zd
+        force[at(fo, i, st, lane)] = f
+        suspension = S[at(so, SPRING_K + i, st, lane)] * s + f
+        dy[at(do, i, st, lane)] = xd
+        tyre = tyre_force(S[at(so, TYRE_K + i, st, lane)], S[at(so, STATIC_LOAD + i, st, lane)],
+                          S[at(so, UNILATERAL, st, lane)], x, zr[at(zo, i, st, lane)])
+        dy[at(do, N_DOF + i, st, lane)] = (suspension + tyre) * S[at(so, INV_MASS + i, st, lane)]
         heave_f += suspension
         pitch_m += p * suspension
         roll_m += r * suspension
     for k in range(HEAVE, N_DOF):
-        dy[k] = y[N_DOF + k]
-    dy[N_DOF + HEAVE] = -heave_f * S[INV_MASS + HEAVE]
-    dy[N_DOF + PITCH] = -pitch_m * S[INV_MASS + PITCH]
-    dy[N_DOF + ROLL] = -roll_m * S[INV_MASS + ROLL]
+        dy[at(do, k, st, lane)] = y[at(yo, N_DOF + k, st, lane)]
+    dy[at(do, N_DOF + HEAVE, st, lane)] = -heave_f * S[at(so, INV_MASS + HEAVE, st, lane)]
+    dy[at(do, N_DOF + PITCH, st, lane)] = -pitch_m * S[at(so, INV_MASS + PITCH, st, lane)]
+    dy[at(do, N_DOF + ROLL, st, lane)] = -roll_m * S[at(so, INV_MASS + ROLL, st, lane)]
     return max_abs_sd
 
 
 @kernel(inline="always")
-def _rk3(S, roads, y, v, k1, t0, h, t1, cur, w):
-    """One Kutta RK3 step from t0 to t1 = t0 + h, given k1 = f(t0, y); leaves the road at t1 in w[3]."""
-    k2, k3, ytmp, zr, force = w[0], w[1], w[2], w[3], w[4]
+def rate(S, y, zr, v, dy, force):
+    """rate_lane for one scenario: S (N_S,), y and dy (18,), zr, v and force (4,)."""
+    return rate_lane(S, 0, y, 0, zr, 0, v, 0, dy, 0, force, 0, 1, 0)
+
+
+# Kutta's RK3, one state element at a time (the scalar step and the block's vector loops share them).
+@kernel(inline="always")
+def rk3_half(y, k1, h):
+    """The state for the second stage: y + h/2 k1."""
+    return y + (0.5 * h) * k1
+
+
+@kernel(inline="always")
+def rk3_second(y, k1, k2, h):
+    """The state for the third stage: y + h (2 k2 - k1)."""
+    return y + h * (2.0 * k2 - k1)
+
+
+@kernel(inline="always")
+def rk3_final(y, k1, k2, k3, h):
+    """The state after the step: y + h/6 (k1 + 4 k2 + k3)."""
+    return y + (h / 6.0) * (k1 + 4.0 * k2 + k3)
+
+
+@kernel(inline="always")
+def substeps_lane(S, so, st, lane, max_abs_sd, dt):
+    """Substeps of a lane's step: 1, or more where its LuGre state is stiff (a0 |sd| dt beyond
+    MAX_LUGRE_RATE_STEP), from this lane's own stroke rate only."""
+    if S[at(so, MR, st, lane)] != 0.0:
+        return max(1, int(math.ceil(S[at(so, A0, st, lane)] * max_abs_sd * dt / MAX_LUGRE_RATE_STEP)))
+    return 1
+
+
+@kernel(inline="always")
+def _rk3(S, so, roads, y, yo, v, vo, k1, k1o, t0, h, t1, cur, co, k2, k2o, k3, k3o, yt, yto, zr, zro, force, fo, st,
+         lane):
+    """One Kutta RK3 step of a lane from t0 to t1 = t0 + h, given k1 = f(t0, y); leaves the road at t1 in zr."""
     for j in range(N_STATES):
-        ytmp[j] = y[j] + (0.5 * h) * k1[j]
-    road_heights(S, roads, t0 + 0.5 * h, cur, zr)
-    rate(S, ytmp, zr, v, k2, force)
+        yt[at(yto, j, st, lane)] = rk3_half(y[at(yo, j, st, lane)], k1[at(k1o, j, st, lane)], h)
+    road_lane(S, so, roads, t0 + 0.5 * h, cur, co, zr, zro, st, lane)
+    rate_lane(S, so, yt, yto, zr, zro, v, vo, k2, k2o, force, fo, st, lane)
     for j in range(N_STATES):
-        ytmp[j] = y[j] + h * (2.0 * k2[j] - k1[j])
-    road_heights(S, roads, t1, cur, zr)
-    rate(S, ytmp, zr, v, k3, force)
+        yt[at(yto, j, st, lane)] = rk3_second(y[at(yo, j, st, lane)], k1[at(k1o, j, st, lane)],
+                                              k2[at(k2o, j, st, lane)], h)
+    road_lane(S, so, roads, t1, cur, co, zr, zro, st, lane)
+    rate_lane(S, so, yt, yto, zr, zro, v, vo, k3, k3o, force, fo, st, lane)
     for j in range(N_STATES):
-        y[j] = y[j] + (h / 6.0) * (k1[j] + 4.0 * k2[j] + k3[j])
+        y[at(yo, j, st, lane)] = rk3_final(y[at(yo, j, st, lane)], k1[at(k1o, j, st, lane)], k2[at(k2o, j, st, lane)],
+                                           k3[at(k3o, j, st, lane)], h)
+
+
+@kernel(inline="always")
+def step_lane(S, so, roads, y, yo, v, vo, k, dt, cur, co, zr0, z0o, zr1, z1o, k1, k1o, k2, k2o, k3, k3o, yt, yto,
+              zr, zro, force, fo, st, lane):
+    """Advance a lane from t_k = k dt to t_k+1 with its voltage held; returns the substeps taken.
+
+    zr0 holds the road at t_k, zr1 receives the road at t_k+1; k1 .. force are scratch. Where the
+    LuGre state is stiff the step is split into equal substeps (substeps_lane), so a lane
+    integrates exactly as the same scenario does alone."""
+    t0, t1 = k * dt, (k + 1) * dt
+    n = substeps_lane(S, so, st, lane, rate_lane(S, so, y, yo, zr0, z0o, v, vo, k1, k1o, force, fo, st, lane), dt)
+    if n == 1:
+        _rk3(S, so, roads, y, yo, v, vo, k1, k1o, t0, dt, t1, cur, co, k2, k2o, k3, k3o, yt, yto, zr, zro, force, fo,
+             st, lane)
+    else:
+        h = dt / n
+        for j in range(n):
+            if j:  # zr: the road at the end of the previous substep
+                rate_lane(S, so, y, yo, zr, zro, v, vo, k1, k1o, force, fo, st, lane)
+            _rk3(S, so, roads, y, yo, v, vo, k1, k1o, t0 + j * h, h, t1 if j == n - 1 else t0 + (j + 1) * h, cur, co,
+                 k2, k2o, k3, k3o, yt, yto, zr, zro, force, fo, st, lane)
+    for i in range(N_CORNERS):
+        zr1[at(z1o, i, st, lane)] = zr[at(zro, i, st, lane)]
+    return n
 
 
 def work_space() -> np.ndarray:
@@ -207,50 +292,153 @@ def work_space() -> np.ndarray:
 def step(S: F1, roads: F2, y: F1, v: F1, k: Int, dt: Float, cur: I1, zr0: F1, zr1: F1, w: F2) -> Int:
     """Advance y from t_k = k dt to t_k+1 with voltage v held. Returns the substeps taken.
 
-    zr0 holds the road at t_k (the previous step's zr1); zr1 receives the road at t_k+1. Where
-    the LuGre state is stiff (a0 |sd| dt beyond MAX_LUGRE_RATE_STEP) the step is split into
-    equal substeps, chosen from this scenario's own stroke rate only, so a scenario in a batch
-    integrates exactly as it does alone. w: work_space().
+    zr0 holds the road at t_k (the previous step's zr1); zr1 receives the road at t_k+1
+    (step_lane, one scenario). w: work_space().
     """
-    k1, zr, force = w[5], w[3], w[4]
-    t0, t1 = k * dt, (k + 1) * dt
-    max_abs_sd = rate(S, y, zr0, v, k1, force)
-    n = 1
-    if S[MR] != 0.0:
-        n = max(1, int(math.ceil(S[A0] * max_abs_sd * dt / MAX_LUGRE_RATE_STEP)))
-    if n == 1:
-        _rk3(S, roads, y, v, k1, t0, dt, t1, cur, w)
-    else:
-        h = dt / n
-        for j in range(n):
-            if j:
-                rate(S, y, zr, v, k1, force)  # zr: the road at the end of the previous substep
-            _rk3(S, roads, y, v, k1, t0 + j * h, h, t1 if j == n - 1 else t0 + (j + 1) * h, cur, w)
-    copy(zr, zr1)
-    return n
+    return step_lane(S, 0, roads, y, 0, v, 0, k, dt, cur, 0, zr0, 0, zr1, 0, w[5], 0, w[0], 0, w[1], 0, w[2], 0,
+                     w[3], 0, w[4], 0, 1, 0)
+
+
+# -- Blocks of lanes ------------------------------------------------------------------------------
+# A block holds LANES scenarios side by side, structure of arrays: element `row` of lane l of a
+# block region R is w[(R + row) LANES + l]. One flat array per block, with constant strides,
+# so LLVM proves the lanes independent and runs each lane loop as vector instructions.
+LANES = 8
+R_S = 0  # the scenario vectors, N_S rows
+R_Y = R_S + N_S  # the state
+R_K1 = R_Y + N_STATES
+R_K2 = R_K1 + N_STATES
+R_K3 = R_K2 + N_STATES
+R_YT = R_K3 + N_STATES  # the stage state
+R_ZR0 = R_YT + N_STATES  # the road at t_k
+R_ZRM = R_ZR0 + N_CORNERS  # at t_k + dt/2 (in a substepped step: the road at the substep's end)
+R_ZR1 = R_ZRM + N_CORNERS  # at t_k+1
+R_V = R_ZR1 + N_CORNERS  # the voltage held
+R_F = R_V + N_CORNERS  # damper forces
+R_SENS = R_F + N_CORNERS  # the sensors, N_SENSORS x N_CORNERS rows (row r, corner i: r N_CORNERS + i)
+N_ROWS = R_SENS + N_SENSORS * N_CORNERS
+# Rows of the block's integer array: road cursors (2), substeps taken, substeps of this step.
+I_CUR, I_TAKEN, I_N, N_IROWS = 0, 2, 3, 4
+
+
+def block_space() -> tuple[np.ndarray, np.ndarray]:
+    """A block's arrays: the flat float array (N_ROWS x LANES) and the integer one (N_IROWS x LANES)."""
+    return np.zeros(N_ROWS * LANES), np.zeros(N_IROWS * LANES, dtype=np.int64)
+
+
+@kernel
+def block_lane_step(roads: F2, w: F1, iw: I1, k: Int, dt: Float, lane: Int) -> None:
+    """step_lane for one lane of a block (a step in which some lane needs substeps)."""
+    L = LANES
+    iw[at(I_TAKEN * L, 0, L, lane)] += step_lane(
+        w, R_S * L, roads, w, R_Y * L, w, R_V * L, k, dt, iw, I_CUR * L, w, R_ZR0 * L, w, R_ZR1 * L,
+        w, R_K1 * L, w, R_K2 * L, w, R_K3 * L, w, R_YT * L, w, R_ZRM * L, w, R_F * L, L, lane)
+
+
+@kernel
+def block_step(roads: F2, w: F1, iw: I1, k: Int, dt: Float, nl: Int) -> None:
+    """Lanes 0..nl-1 of a block from t_k to t_k+1, each with its voltage held (R_V). The road at
+    t_k is in R_ZR0; the road at t_k+1 lands in R_ZR1; iw's I_TAKEN row counts the substeps.
+
+    The stages run as vector loops across lanes, the road's cursor search in a loop of its own.
+    A lane that needs substeps then takes its step again from its own state through step_lane
+    (the single run's function), so its numbers are those it has alone."""
+    L = LANES
+    stiff = 0
+    for lane in range(nl):
+        sd = rate_lane(w, R_S * L, w, R_Y * L, w, R_ZR0 * L, w, R_V * L, w, R_K1 * L, w, R_F * L, L, lane)
+        n = substeps_lane(w, R_S * L, L, lane, sd, dt)
+        iw[at(I_N * L, 0, L, lane)] = n
+        stiff += n
+    t0, t1 = k * dt, (k + 1) * dt  # as step_lane's, and t0 + 0.5 h as _rk3's with h = dt
+    for j in range(N_STATES):
+        for lane in range(nl):
+            w[at(R_YT * L, j, L, lane)] = rk3_half(w[at(R_Y * L, j, L, lane)], w[at(R_K1 * L, j, L, lane)], dt)
+    for lane in range(nl):
+        road_lane(w, R_S * L, roads, t0 + 0.5 * dt, iw, I_CUR * L, w, R_ZRM * L, L, lane)
+    for lane in range(nl):
+        rate_lane(w, R_S * L, w, R_YT * L, w, R_ZRM * L, w, R_V * L, w, R_K2 * L, w, R_F * L, L, lane)
+    for j in range(N_STATES):
+        for lane in range(nl):
+            w[at(R_YT * L, j, L, lane)] = rk3_second(w[at(R_Y * L, j, L, lane)], w[at(R_K1 * L, j, L, lane)],
+                                                     w[at(R_K2 * L, j, L, lane)], dt)
+    for lane in range(nl):
+        road_lane(w, R_S * L, roads, t1, iw, I_CUR * L, w, R_ZR1 * L, L, lane)
+    for lane in range(nl):
+        rate_lane(w, R_S * L, w, R_YT * L, w, R_ZR1 * L, w, R_V * L, w, R_K3 * L, w, R_F * L, L, lane)
+    if stiff == nl:  # no lane needs substeps (the common case)
+        for j in range(N_STATES):
+            for lane in range(nl):
+                w[at(R_Y * L, j, L, lane)] = rk3_final(w[at(R_Y * L, j, L, lane)], w[at(R_K1 * L, j, L, lane)],
+                                                       w[at(R_K2 * L, j, L, lane)], w[at(R_K3 * L, j, L, lane)], dt)
+        for lane in range(nl):
+            iw[at(I_TAKEN * L, 0, L, lane)] += 1
+        return
+    for lane in range(nl):
+        if iw[at(I_N * L, 0, L, lane)] == 1:
+            for j in range(N_STATES):
+                w[at(R_Y * L, j, L, lane)] = rk3_final(w[at(R_Y * L, j, L, lane)], w[at(R_K1 * L, j, L, lane)],
+                                                       w[at(R_K2 * L, j, L, lane)], w[at(R_K3 * L, j, L, lane)], dt)
+            iw[at(I_TAKEN * L, 0, L, lane)] += 1
+        else:
+            block_lane_step(roads, w, iw, k, dt, lane)
+
+
+@kernel(inline="always")
+def driver_voltage(S, so, st, lane, c):
+    """What the damper driver holds for command c: saturated to [0, V_max] (MR dampers; passive ones ignore it)."""
+    if S[at(so, MR, st, lane)] != 0.0:
+        return min(max(c, 0.0), S[at(so, V_MAX, st, lane)])
+    return c
 
 
 @kernel(inline="always")
 def hold_voltage(S: F1, command: F1, v: F1) -> None:
-    """The damper driver saturates its input to [0, V_max] (MR dampers; passive ones ignore it)."""
+    """driver_voltage for the four corners of one scenario."""
     for i in range(N_CORNERS):
-        c = command[i]
-        if S[MR] != 0.0:
-            c = min(max(c, 0.0), S[V_MAX])
-        v[i] = c
+        v[i] = driver_voltage(S, 0, 1, 0, command[i])
+
+
+@kernel(inline="always")
+def sense_corner(S, so, y, yo, dy, do, st, lane, i):
+    """The sensor rows of corner i of a lane from its state y and rate dy: body displacement,
+    velocity and acceleration at the body point above the wheel, stroke rate, deflection."""
+    p = S[at(so, PITCH_LEVER + i, st, lane)]
+    r = S[at(so, ROLL_LEVER + i, st, lane)]
+    disp = y[at(yo, HEAVE, st, lane)] + p * y[at(yo, PITCH, st, lane)] + r * y[at(yo, ROLL, st, lane)]
+    vel = y[at(yo, N_DOF + HEAVE, st, lane)] + p * y[at(yo, N_DOF + PITCH, st, lane)] + r * y[at(yo, N_DOF + ROLL, st, lane)]
+    acc = (dy[at(do, N_DOF + HEAVE, st, lane)] + p * dy[at(do, N_DOF + PITCH, st, lane)]
+           + r * dy[at(do, N_DOF + ROLL, st, lane)])
+    return disp, vel, acc, vel - y[at(yo, N_DOF + i, st, lane)], disp - y[at(yo, i, st, lane)]
 
 
 @kernel(inline="always")
 def _sense(S, y, dy, out):
-    """Sensor rows (5, 4) from the state y and its rate dy."""
+    """Sensor rows (5, 4) of one scenario from the state y and its rate dy."""
     for i in range(N_CORNERS):
-        p = S[PITCH_LEVER + i]
-        r = S[ROLL_LEVER + i]
-        out[BODY_DISP, i] = y[HEAVE] + p * y[PITCH] + r * y[ROLL]
-        out[BODY_VEL, i] = y[N_DOF + HEAVE] + p * y[N_DOF + PITCH] + r * y[N_DOF + ROLL]
-        out[BODY_ACCEL, i] = dy[N_DOF + HEAVE] + p * dy[N_DOF + PITCH] + r * dy[N_DOF + ROLL]
-        out[DEFLECTION, i] = out[BODY_DISP, i] - y[i]
-        out[DEFLECTION_RATE, i] = out[BODY_VEL, i] - y[N_DOF + i]
+        disp, vel, acc, sd, s = sense_corner(S, 0, y, 0, dy, 0, 1, 0, i)
+        out[BODY_DISP, i] = disp
+        out[BODY_VEL, i] = vel
+        out[BODY_ACCEL, i] = acc
+        out[DEFLECTION_RATE, i] = sd
+        out[DEFLECTION, i] = s
+
+
+@kernel
+def block_sense(w: F1, nl: Int) -> None:
+    """The sensors of lanes 0..nl-1 of a block (state R_Y, road R_ZR0, voltage R_V) into R_SENS;
+    R_K1 and R_F serve as scratch."""
+    L = LANES
+    for lane in range(nl):
+        rate_lane(w, R_S * L, w, R_Y * L, w, R_ZR0 * L, w, R_V * L, w, R_K1 * L, w, R_F * L, L, lane)
+    for i in range(N_CORNERS):
+        for lane in range(nl):
+            disp, vel, acc, sd, s = sense_corner(w, R_S * L, w, R_Y * L, w, R_K1 * L, L, lane, i)
+            w[at(R_SENS * L, BODY_DISP * N_CORNERS + i, L, lane)] = disp
+            w[at(R_SENS * L, BODY_VEL * N_CORNERS + i, L, lane)] = vel
+            w[at(R_SENS * L, BODY_ACCEL * N_CORNERS + i, L, lane)] = acc
+            w[at(R_SENS * L, DEFLECTION_RATE * N_CORNERS + i, L, lane)] = sd
+            w[at(R_SENS * L, DEFLECTION * N_CORNERS + i, L, lane)] = s
 
 
 @kernel
