@@ -68,6 +68,9 @@ Float, Int, Bool = "f8", "i8", "b1"
 F1, F2, F3 = "f8[::1]", "f8[:, ::1]", "f8[:, :, ::1]"
 I1, I2 = "i8[::1]", "i8[:, ::1]"
 TYPES = {"Float": Float, "Int": Int, "Bool": Bool, "F1": F1, "F2": F2, "F3": F3, "I1": I1, "I2": I2, "None": "none"}
+# Lanes of a block in the batch kernels (plant.kernel, controller.law_kernel, offline.loop_kernel):
+# scenarios side by side, structure of arrays, each lane loop one or two vector instructions wide.
+LANES = 8
 AOT_NAME = "mr_hil_aot"  # the extension module's name (its file: mr_hil_aot.cpython-311-....so)
 _STATE = {"compiling_since": None, "depth": 0, "compiled_s": 0.0, "announced": False}
 KERNELS: list = []  # (function, options) of every @kernel, in definition order (the build's list)

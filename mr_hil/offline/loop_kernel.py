@@ -32,14 +32,15 @@ def quantize(q: F1, value: Float) -> Float:
 
 
 def work_space() -> tuple:
-    """Scratch for one thread of closed_loop (its last arguments, in order): a block's arrays, the law's
-    inputs and command."""
-    return (*pk.block_space(), np.zeros((4, pk.N_CORNERS)), np.zeros(pk.N_CORNERS))
+    """Scratch for one thread of closed_loop (its last arguments, in order): a block's plant arrays
+    and its law array."""
+    return (*pk.block_space(), np.zeros(lk.N_ROWS * pk.LANES))
 
 
 @kernel(inline="always")
-def _load_block(S, roads, v0, states, zr, first, nl, w, iw):
-    """Scenarios first..first+nl-1 into a block's lanes: constants, initial state and voltage, the road at t_0."""
+def _load_block(S, roads, C, law_state, v0, states, zr, first, nl, w, iw, lw):
+    """Scenarios first..first+nl-1 into a block's lanes: constants, calibrations, initial state,
+    law state and voltage, the road at t_0."""
     L = pk.LANES
     for lane in range(L):
         b = first + min(lane, nl - 1)  # spare lanes repeat the last scenario (no NaN, no subnormal slow path)
@@ -49,6 +50,10 @@ def _load_block(S, roads, v0, states, zr, first, nl, w, iw):
             w[pk.at(pk.R_Y * L, j, L, lane)] = states[b, 0, j]
         for i in range(pk.N_CORNERS):
             w[pk.at(pk.R_V * L, i, L, lane)] = pk.driver_voltage(S[b], 0, 1, 0, v0[b, i])
+        for j in range(lk.N_C):
+            lw[pk.at(lk.R_C * L, j, L, lane)] = C[b, j]
+        for j in range(lk.N_STATE):
+            lw[pk.at(lk.R_STATE * L, j, L, lane)] = law_state[b, j]
         for r in range(pk.N_IROWS):
             iw[pk.at(0, r, L, lane)] = 0
         pk.road_lane(w, pk.R_S * L, roads, 0.0, iw, pk.I_CUR * L, w, pk.R_ZR0 * L, L, lane)
@@ -58,42 +63,52 @@ def _load_block(S, roads, v0, states, zr, first, nl, w, iw):
 
 
 @kernel(inline="always")
-def _control(laws, C, law_state, table, period, quant, use_quant, first, nl, w, inputs, command):
-    """The law of each lane on its sensors (block_sense first), its command held (R_V)."""
+def _control(laws, table, period, quant, use_quant, first, nl, w, lw):
+    """The law of each lane on its sensors (block_sense first), its command held (R_V). Lanes with
+    the same law (all of them, in run_law) are one call of the vectorised law."""
     L = pk.LANES
-    for lane in range(nl):
-        b = first + lane
-        for j in range(4):
-            for i in range(pk.N_CORNERS):
-                x = w[pk.at(pk.R_SENS * L, j * pk.N_CORNERS + i, L, lane)]
-                inputs[j, i] = quantize(quant[i, j], x) if use_quant else x
-        lk.update(laws[b], C[b], law_state[b], inputs, period, table, command)
+    for j in range(4):
         for i in range(pk.N_CORNERS):
-            c = quantize(quant[i, Q_COMMAND], command[i]) if use_quant else command[i]
+            q = quant[i, j]
+            for lane in range(nl):
+                x = w[pk.at(pk.R_SENS * L, j * pk.N_CORNERS + i, L, lane)]
+                lw[pk.at(lk.R_IN * L, j * pk.N_CORNERS + i, L, lane)] = quantize(q, x) if use_quant else x
+    lane0 = 0
+    while lane0 < nl:
+        end = lane0 + 1
+        while end < nl and laws[first + end] == laws[first + lane0]:
+            end += 1
+        lk.update_lanes(laws[first + lane0], lw, lane0, end, period, table)
+        lane0 = end
+    for i in range(pk.N_CORNERS):
+        q = quant[i, Q_COMMAND]
+        for lane in range(nl):
+            c = lw[pk.at(lk.R_OUT * L, i, L, lane)]
+            c = quantize(q, c) if use_quant else c
             w[pk.at(pk.R_V * L, i, L, lane)] = pk.driver_voltage(w, pk.R_S * L, L, lane, c)
 
 
 @kernel
 def closed_loop(S: F2, roads: F2, laws: I1, C: F2, law_state: F2, table: F2, every: Int, n_steps: Int, dt: Float,
                 v0: F2, quant: F3, use_quant: Bool, b0: Int, b1: Int, states: F3, volts: F3, zr: F3, substeps: I1,
-                w: F1, iw: I1, inputs: F2, command: F1) -> None:
+                w: F1, iw: I1, lw: F1) -> None:
     """Scenarios b0..b1-1, in blocks of pk.LANES: n_steps plant steps each, the law every `every`
     steps (see module doc). One scenario alone is a block of one lane: the same code.
 
     states[b, 0] holds each scenario's initial state; laws (B,) each one's law id; v0 (B, 4) the
-    voltage before the first update; the last four arguments are this thread's work_space().
+    voltage before the first update; the last three arguments are this thread's work_space().
     """
     period = every * dt
     L = pk.LANES
     for first in range(b0, b1, L):
         nl = min(L, b1 - first)
-        _load_block(S, roads, v0, states, zr, first, nl, w, iw)
+        _load_block(S, roads, C, law_state, v0, states, zr, first, nl, w, iw, lw)
         countdown = 0
         for k in range(n_steps):
             if countdown == 0:
                 countdown = every
                 pk.block_sense(w, nl)
-                _control(laws, C, law_state, table, period, quant, use_quant, first, nl, w, inputs, command)
+                _control(laws, table, period, quant, use_quant, first, nl, w, lw)
             countdown -= 1
             for lane in range(nl):
                 for i in range(pk.N_CORNERS):
@@ -111,3 +126,5 @@ def closed_loop(S: F2, roads: F2, laws: I1, C: F2, law_state: F2, table: F2, eve
             for i in range(pk.N_CORNERS):
                 volts[first + lane, n_steps, i] = w[pk.at(pk.R_V * L, i, L, lane)]
             substeps[first + lane] += iw[pk.at(pk.I_TAKEN * L, 0, L, lane)]
+            for j in range(lk.N_STATE):
+                law_state[first + lane, j] = lw[pk.at(lk.R_STATE * L, j, L, lane)]

@@ -32,7 +32,7 @@ import math
 
 import numpy as np
 
-from mr_hil.jit import F1, F2, F3, Float, I1, I2, Int, kernel
+from mr_hil.jit import F1, F2, F3, LANES, Float, I1, I2, Int, kernel
 
 N_DOF, N_CORNERS = 7, 4
 N_STATES = 2 * N_DOF + N_CORNERS
@@ -301,9 +301,8 @@ def step(S: F1, roads: F2, y: F1, v: F1, k: Int, dt: Float, cur: I1, zr0: F1, zr
 
 # -- Blocks of lanes ------------------------------------------------------------------------------
 # A block holds LANES scenarios side by side, structure of arrays: element `row` of lane l of a
-# block region R is w[(R + row) LANES + l]. One flat array per block, with constant strides,
-# so LLVM proves the lanes independent and runs each lane loop as vector instructions.
-LANES = 8
+# block region R is w[(R + row) LANES + l] (jit.LANES). One flat array per block, with constant
+# strides, so LLVM proves the lanes independent and runs each lane loop as vector instructions.
 R_S = 0  # the scenario vectors, N_S rows
 R_Y = R_S + N_S  # the state
 R_K1 = R_Y + N_STATES
