@@ -24,6 +24,14 @@ State y (18) = (x1..x7, xd1..xd7, z1..z4). A scenario's constants live in one ve
 below: car, dampers, speed, road span); roads of a batch are one (3, L) table of distance,
 left and right track heights, each scenario using the span S[SPAN_START], S[SPAN_LEN].
 Time is an input: step k integrates from t_k = k dt; nothing here reads a clock.
+
+Lanes. The equations are written once, as per-lane functions (rate_lane, road_lane, step_lane,
+sense_corner, driver_voltage) that address every array as offset + row * stride + lane (`at`).
+The one-scenario kernels (step, advance, sensors, derived) call them with stride 1 on their 1-D
+arrays; a block of LANES scenarios (block_step, block_sense: the offline closed loop's batches)
+calls them with stride LANES on one flat array, structure of arrays, inside loops over the lanes
+that LLVM vectorizes. Same functions, same operations in the same order: a scenario in a block
+gives, bit for bit, what it gives alone (docs/guide/batch.md).
 """
 
 from __future__ import annotations
@@ -32,7 +40,7 @@ import math
 
 import numpy as np
 
-from mr_hil.jit import F1, F2, F3, LANES, Float, I1, I2, Int, kernel
+from mr_hil.jit import F1, F2, F3, I1, I2, LANES, Float, Int, kernel
 
 N_DOF, N_CORNERS = 7, 4
 N_STATES = 2 * N_DOF + N_CORNERS
