@@ -44,6 +44,7 @@ ROOT = Path(__file__).resolve().parent.parent  # the mr_hil package
 KERNEL_MODULES = (
     "plant/kernel.py",
     "plant/wk_kernel.py",
+    "plant/metrics_kernel.py",
     "controller/law_kernel.py",
     "offline/loop_kernel.py",
 )

@@ -4,6 +4,10 @@ Includes the ISO 2631-1 Wk weighting (ISO 8041 parameters) as an analog filter d
 with the bilinear transform at the run's sample rate (>= 1 kHz keeps it within 0.5 % of the
 analog magnitude below 20 Hz), run by a compiled section cascade (wk_kernel): no scipy at run
 time (importing scipy.signal alone takes over a second).
+
+A run's metrics are one compiled pass over its signals (metrics_kernel, through MetricsPass), fed
+in chunks: peaks, sums, the Wk filter and the lift-off runs in one loop, no temporary array per
+metric (a 30-minute run has 1.8 M samples: numpy's way cost 0.8 GB of temporaries and 0.7 s).
 """
 
 from __future__ import annotations
@@ -15,6 +19,7 @@ import numpy as np
 from mr_hil.dbc import CORNERS
 from mr_hil.settings import flatten
 
+from . import metrics_kernel as mk
 from .model import HEAVE, PITCH, ROLL
 from .wk_kernel import sos_filter
 
@@ -22,6 +27,7 @@ from .wk_kernel import sos_filter
 WK = dict(f1=0.4, f2=100.0, f3=12.5, f4=12.5, q4=0.63, f5=2.37, q5=0.91, f6=3.35, q6=0.91)
 SETTLING_BAND_M = 0.002
 MIN_WK_RATE_HZ = 1000.0
+CHUNK_ROWS = 8192  # rows of signals per call of the compiled pass: a buffer that stays in the cache
 
 
 def wk_sections() -> list[tuple[list[float], list[float]]]:
@@ -82,34 +88,15 @@ def wk_filter(accel, fs_hz: float, axis: int = 0) -> np.ndarray:
     return np.moveaxis(out.reshape(shape), 0, axis)
 
 
-def _rms(x, axis=0):
-    return np.sqrt(np.mean(np.square(x), axis=axis))
-
-
 def settling_time_s(t, heave_m, t_ref_s: float | None, band_m: float = SETTLING_BAND_M):
     """Time after t_ref until |heave| stays within band_m; None if undefined or never settles."""
     if t_ref_s is None:
         return None
-    after = t >= t_ref_s
-    outside = np.nonzero(after & (np.abs(heave_m) > band_m))[0]
-    if outside.size == 0:
-        return 0.0
-    last = outside[-1]
-    if last >= len(t) - 1:
-        return None  # still outside the band at the end of the run
-    return float(t[last + 1] - t_ref_s)
-
-
-def longest_run(mask) -> np.ndarray:
-    """Per column of a (time, corner) boolean array: the most consecutive True samples."""
-    mask = np.asarray(mask, dtype=bool)
-    edges = np.diff(np.pad(mask, ((1, 1), (0, 0))).astype(np.int8), axis=0)  # +1 where a run starts, -1 after it
-    out = np.zeros(mask.shape[1], dtype=np.int64)
-    for i in range(mask.shape[1]):
-        starts, ends = np.flatnonzero(edges[:, i] == 1), np.flatnonzero(edges[:, i] == -1)
-        if starts.size:
-            out[i] = np.max(ends - starts)
-    return out
+    sig = np.zeros((len(t), mk.N_SIG))
+    sig[:, mk.SIG_T], sig[:, mk.SIG_HEAVE] = t, heave_m
+    acc = start()
+    mk.accumulate(sig, wk_sos(MIN_WK_RATE_HZ), float(t_ref_s), float(band_m), acc)
+    return _settling(acc, t_ref_s)
 
 
 class Tyres(NamedTuple):
@@ -119,44 +106,95 @@ class Tyres(NamedTuple):
     speed_m_s: float  # the car's speed: the distance travelled while a wheel is off the road
 
 
+def start() -> np.ndarray:
+    """A fresh accumulator of the compiled pass (metrics_kernel): nothing seen yet."""
+    acc = np.zeros(mk.N_ACC)
+    acc[mk.A_SETTLED_T] = np.nan
+    acc[mk.A_CORNER + mk.C_PEAK_VOLTAGE :: mk.CORNER_STRIDE] = -np.inf  # a voltage's plain maximum
+    return acc
+
+
+def _settling(acc, t_ref_s):
+    if t_ref_s is None:
+        return None
+    if acc[mk.A_ANY_OUTSIDE] == 0.0:
+        return 0.0
+    if acc[mk.A_OUTSIDE_PENDING] == 1.0:
+        return None  # still outside the band at the end of the run
+    return float(acc[mk.A_SETTLED_T] - t_ref_s)
+
+
+_SOS: dict[float, np.ndarray] = {}  # wk_sos by sample rate (never written to)
+
+
+class MetricsPass:
+    """The metrics of one run, its signals added in chunks of rows (time order) in metrics_kernel's
+    layout (SIG_*); fs_hz the sample rate, settle_ref_s where the settling time counts from."""
+
+    def __init__(self, fs_hz: float, settle_ref_s: float | None = None):
+        if fs_hz < 0.999 * MIN_WK_RATE_HZ:
+            raise ValueError(f"Wk weighting needs a sample rate of at least {MIN_WK_RATE_HZ:g} Hz, got {fs_hz:g}")
+        self.fs, self.settle_ref_s = fs_hz, settle_ref_s
+        if fs_hz not in _SOS:  # a sweep's thousand runs share one
+            _SOS[fs_hz] = np.ascontiguousarray(wk_sos(fs_hz))
+        self.sos = _SOS[fs_hz]
+        self.t_ref = np.nan if settle_ref_s is None else float(settle_ref_s)
+        self.acc = start()
+
+    def add(self, sig: np.ndarray) -> None:
+        mk.accumulate(sig, self.sos, self.t_ref, SETTLING_BAND_M, self.acc)
+
+    def result(self, speed_m_s: float) -> dict:
+        """The metrics dict (compute_metrics' form); speed_m_s: the distance travelled while a wheel flies."""
+        acc, dt, n = self.acc, 1.0 / self.fs, self.acc[mk.A_ROWS]
+        rms = lambda i: np.sqrt((acc[i] + acc[i + 1]) / n)  # noqa: E731 - a compensated sum's mean square
+        corner = lambda c: acc[mk.A_CORNER + c :: mk.CORNER_STRIDE][: len(CORNERS)]  # noqa: E731
+        # No contact force: the unilateral tyre's wheel flies (its ratio is -1 exactly); the linear
+        # tyre's would pull the wheel down (below -1). Resolution: one sample.
+        lift_off_s = corner(mk.C_AIRBORNE) * dt
+        per_corner = {
+            "peak_deflection_m": corner(mk.C_PEAK_DEFLECTION),
+            "rms_deflection_m": np.sqrt(corner(mk.C_DEFLECTION2) / n),
+            "rms_dynamic_tyre_load_ratio": np.sqrt(corner(mk.C_RATIO2) / n),
+            "peak_dynamic_tyre_load_ratio": corner(mk.C_PEAK_RATIO),
+            "wheel_lift_off_s": lift_off_s,  # total time without contact force
+            "wheel_lift_off_m": lift_off_s * speed_m_s,  # the distance travelled meanwhile
+            "longest_wheel_lift_off_s": corner(mk.C_LONGEST) * dt,
+            "mean_voltage_v": corner(mk.C_VOLTAGE_SUM) / n,
+            "peak_voltage_v": corner(mk.C_PEAK_VOLTAGE),
+        }
+        return {
+            "peak_heave_m": float(acc[mk.A_PEAK_HEAVE]),
+            "rms_heave_m": float(rms(mk.A_HEAVE2)),
+            "peak_pitch_rad": float(acc[mk.A_PEAK_PITCH]),
+            "peak_roll_rad": float(acc[mk.A_PEAK_ROLL]),
+            "rms_heave_accel_m_s2": float(rms(mk.A_HEAVE_ACC2)),
+            "wk_rms_heave_accel_m_s2": float(rms(mk.A_WK2)),
+            "wk_vdv_heave_m_s1_75": float((acc[mk.A_WK4] + acc[mk.A_WK4 + 1]) * dt) ** 0.25,
+            "settling_time_s": _settling(acc, self.settle_ref_s),
+            "corners": {
+                name: {key: float(values[i]) for key, values in per_corner.items()} for i, name in enumerate(CORNERS)
+            },
+        }
+
+
 def compute_metrics(t, q, qdd, deflection_m, voltage_v, tyres: Tyres, *, settle_ref_s=None, dt_s=None) -> dict:
     """All metrics for one run (arrays have time as axis 0; corners as last axis); dt_s the sample
-    step (default: from t)."""
+    step (default: from t). One compiled pass (MetricsPass), in chunks of CHUNK_ROWS."""
     t = np.asarray(t)
     fs = 1.0 / (dt_s if dt_s is not None else float(np.median(np.diff(t))))
-    heave, pitch, roll = q[:, HEAVE], q[:, PITCH], q[:, ROLL]
-    heave_acc = qdd[:, HEAVE]
-    weighted = wk_filter(heave_acc, fs)
-    dt = 1.0 / fs
-    # No contact force: the unilateral tyre's wheel flies (its ratio is -1 exactly); the linear
-    # tyre's would pull the wheel down (below -1). Resolution: one sample.
-    tyre_load_ratio = np.asarray(tyres.load_ratio)
-    airborne = tyre_load_ratio <= -1.0
-    lift_off_s = np.sum(airborne, axis=0) * dt
-    per_corner = {
-        "peak_deflection_m": np.max(np.abs(deflection_m), axis=0),
-        "rms_deflection_m": _rms(deflection_m),
-        "rms_dynamic_tyre_load_ratio": _rms(tyre_load_ratio),
-        "peak_dynamic_tyre_load_ratio": np.max(np.abs(tyre_load_ratio), axis=0),
-        "wheel_lift_off_s": lift_off_s,  # total time without contact force
-        "wheel_lift_off_m": lift_off_s * tyres.speed_m_s,  # the distance travelled meanwhile
-        "longest_wheel_lift_off_s": longest_run(airborne) * dt,
-        "mean_voltage_v": np.mean(voltage_v, axis=0),
-        "peak_voltage_v": np.max(voltage_v, axis=0),
-    }
-    return {
-        "peak_heave_m": float(np.max(np.abs(heave))),
-        "rms_heave_m": float(_rms(heave)),
-        "peak_pitch_rad": float(np.max(np.abs(pitch))),
-        "peak_roll_rad": float(np.max(np.abs(roll))),
-        "rms_heave_accel_m_s2": float(_rms(heave_acc)),
-        "wk_rms_heave_accel_m_s2": float(_rms(weighted)),
-        "wk_vdv_heave_m_s1_75": float(np.sum(weighted**4) * dt) ** 0.25,
-        "settling_time_s": settling_time_s(t, heave, settle_ref_s),
-        "corners": {
-            name: {key: float(values[i]) for key, values in per_corner.items()} for i, name in enumerate(CORNERS)
-        },
-    }
+    metrics = MetricsPass(fs, settle_ref_s)
+    sig = np.empty((min(CHUNK_ROWS, len(t)), mk.N_SIG))
+    four = lambda first: slice(first, first + len(CORNERS))  # noqa: E731
+    sources = ((mk.SIG_T, t), (mk.SIG_HEAVE, q[:, HEAVE]), (mk.SIG_PITCH, q[:, PITCH]), (mk.SIG_ROLL, q[:, ROLL]),
+               (mk.SIG_HEAVE_ACC, qdd[:, HEAVE]), (four(mk.SIG_DEFLECTION), deflection_m),
+               (four(mk.SIG_LOAD_RATIO), tyres.load_ratio), (four(mk.SIG_VOLTAGE), voltage_v))
+    for r0 in range(0, len(t), CHUNK_ROWS):
+        r1 = min(r0 + CHUNK_ROWS, len(t))
+        for column, values in sources:
+            sig[: r1 - r0, column] = values[r0:r1]
+        metrics.add(sig[: r1 - r0])
+    return metrics.result(tyres.speed_m_s)
 
 
 def flat_metrics(metrics: dict) -> dict:

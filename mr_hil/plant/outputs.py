@@ -6,6 +6,7 @@ from __future__ import annotations
 import json
 import math
 import secrets
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 from mr_hil import __version__
@@ -16,6 +17,10 @@ from mr_hil.recording.options import RerunOptions, RunContext
 
 def summary_dict(run, seed: int | None, timeseries: str, extra: dict | None = None) -> dict:
     road = run.roads[0]
+    with ThreadPoolExecutor(1) as pool:  # the hash on another core while the metrics run (both release the GIL)
+        sha = pool.submit(run.fingerprint)
+        metrics = run.metrics()
+        sha = sha.result()
     out = {
         "tool": "plant-emulator",
         "version": __version__,
@@ -23,15 +28,15 @@ def summary_dict(run, seed: int | None, timeseries: str, extra: dict | None = No
         "road": {"name": road.name, "description": road.description, "seed": seed},
         "damper": run.damper,
         "speed_kmh": float(run.speed_kmh[0]),
-        "duration_s": float(run.t[-1]),
+        "duration_s": float(run.end_s),
         "dt_s": run.dt_s,
-        "integrator": {"method": "rk3 (Kutta), fixed step, compiled kernel", "steps": len(run.t) - 1,
+        "integrator": {"method": "rk3 (Kutta), fixed step, compiled kernel", "steps": run.samples - 1,
                        "substeps": run.substeps},
         "parameters": run.params[0].source,
         "tyre": run.params[0].tyre_model,
         "interrupted": run.interrupted,
-        "states_sha256": run.fingerprint(),
-        "metrics": run.metrics(),
+        "states_sha256": sha,
+        "metrics": metrics,
         "timeseries": timeseries,
     }
     out.update(extra or {})

@@ -21,8 +21,9 @@ import numpy as np
 from mr_hil.dbc import CORNERS, LAW_INPUTS
 
 from . import kernel as pk
+from . import metrics_kernel as mk
 from .mdf4 import write_mf4
-from .metrics import Tyres, compute_metrics
+from .metrics import CHUNK_ROWS, MetricsPass
 from .params import CarParameters, load_parameters
 from .roads import Road, make_road
 
@@ -137,6 +138,15 @@ class RunResult:
     def t(self) -> np.ndarray:
         return (self.first_step + np.arange(self.states.shape[1])) * self.dt_s
 
+    @property
+    def samples(self) -> int:
+        return self.states.shape[1]
+
+    @property
+    def end_s(self) -> float:
+        """t of the last sample (self.t[-1], without building t)."""
+        return (self.first_step + self.states.shape[1] - 1) * self.dt_s
+
     def _view(self, a, lo, hi):
         return a[:, :, lo:hi].transpose(1, 0, 2)
 
@@ -174,13 +184,27 @@ class RunResult:
                 "tyre_dyn": d(pk.D_TYRE)}
 
     def metrics(self, b: int = 0) -> dict:
-        d, p, speed = self.derived, self.params[b], self.speed_kmh[b] / 3.6
+        """Scenario b's metrics (summary.json's), in one compiled pass over chunks of its samples: the
+        derived signals it needs are computed chunk by chunk, unless the time series computed them all."""
+        p, speed = self.params[b], self.speed_kmh[b] / 3.6
         settle = self.roads[b].rear_exit_time_s(speed, p.wheelbase_m)
-        static = self.S[b, pk.STATIC_LOAD : pk.STATIC_LOAD + N_CORNERS]  # the loads the kernel used
-        return compute_metrics(
-            self.t, self.q[:, b], self.qdd[:, b], d["s"][:, b], self.voltage_v[:, b],
-            Tyres(d["tyre_dyn"][:, b] / static, speed), settle_ref_s=settle, dt_s=self.dt_s,
-        )
+        static = np.ascontiguousarray(self.S[b, pk.STATIC_LOAD : pk.STATIC_LOAD + N_CORNERS])  # the kernel's loads
+        states, volts, zr, n = self.states[b], self.volts[b], self.road_z[b], self.states.shape[1]
+        metrics = MetricsPass(1.0 / self.dt_s, settle)
+        rows = min(CHUNK_ROWS, n)
+        sig, buffer = np.empty((rows, mk.N_SIG)), np.empty((rows, pk.N_DERIVED))
+        w, sens = pk.work_space(), np.zeros((pk.N_SENSORS, N_CORNERS))
+        whole = self.__dict__.get("_derived")
+        for r0 in range(0, n, rows):
+            r1 = min(r0 + rows, n)
+            if whole is None:
+                d = buffer[: r1 - r0]
+                pk.derived(self.S[b], states[r0:r1], volts[r0:r1], zr[r0:r1], d, w, sens)
+            else:
+                d = whole[b, r0:r1]
+            mk.run_signals(states[r0:r1], d, volts[r0:r1], static, self.first_step, self.dt_s, r0, sig[: r1 - r0])
+            metrics.add(sig[: r1 - r0])
+        return metrics.result(speed)
 
     def columns(self, b: int = 0) -> dict[str, np.ndarray]:
         """The time-series columns of scenario b, in order (timeseries.csv / .parquet)."""
@@ -210,10 +234,25 @@ class RunResult:
         return out
 
     def fingerprint(self, b: int = 0) -> str:
-        """SHA-256 of scenario b's states and voltages at full precision (bit-for-bit checks)."""
-        h = hashlib.sha256()
-        for arr in (self.t, self.q[:, b], self.qd[:, b], self.z[:, b], self.voltage_v[:, b]):
-            h.update(np.ascontiguousarray(arr, dtype=np.float64).tobytes())
+        """SHA-256 of scenario b's states and voltages at full precision (bit-for-bit checks): the bytes
+        of t, then q, qd, z and the voltages, each as a C-contiguous float64 (time, column) array.
+
+        Hashed in chunks of rows (a small copy each, the voltages in place): the same hash as of the
+        whole arrays' bytes, without a copy of the run. hashlib releases the GIL meanwhile."""
+        h, n = hashlib.sha256(), self.states.shape[1]
+        rows = min(CHUNK_ROWS * 8, n)
+        buffer = np.empty(rows * N_DOF)
+        for lo, hi in ((0, 0), (0, N_DOF), (N_DOF, 2 * N_DOF), (2 * N_DOF, N_STATES)):
+            for r0 in range(0, n, rows):
+                r1 = min(r0 + rows, n)
+                if hi == 0:  # t, as self.t
+                    part = np.multiply(self.first_step + np.arange(r0, r1), self.dt_s, out=buffer[: r1 - r0])
+                else:
+                    part = buffer[: (r1 - r0) * (hi - lo)].reshape(r1 - r0, hi - lo)
+                    np.copyto(part, self.states[b, r0:r1, lo:hi])
+                h.update(part)
+        volts = self.volts[b]
+        h.update(volts if volts.flags.c_contiguous else np.ascontiguousarray(volts))
         return h.hexdigest()
 
     def write_timeseries(self, path, kind: str = "csv", b: int = 0) -> None:
