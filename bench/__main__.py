@@ -206,6 +206,50 @@ def startup(quick: bool, tmp: Path):
     return rows
 
 
+def long_run(quick: bool, tmp: Path):
+    """The long run (#23): the whole command against the same closed loop called in this process (the
+    floor: no start, no road, no hash, no metrics), both the same seed."""
+    duration = 120.0 if quick else 1800.0
+    p, cal = load_parameters(), load_calibration()
+    road = make_road("iso8608-C", speed_kmh=p.speed_kmh, duration_s=duration, seed=1, wheelbase_m=p.wheelbase_m)
+    t_loop = best_of(lambda: run_law(p, road, "fuzzy", cal, duration_s=duration), 1 if quick else 3)
+    argv = [str(Path(sys.executable).parent / "plant-emulator"), "--road", "iso8608-C", "--seed", "1", "--law", "fuzzy",
+            "--duration", f"{duration:g}", "--timeseries", "none", "--out", str(tmp / "long-none"), "--quiet"]
+    t_cmd = command_time(argv, 1 if quick else 3)
+    rtf, floor = duration / t_cmd, duration / t_loop
+    return [Row(f"`plant-emulator --road iso8608-C --law fuzzy --duration {duration:g} --timeseries none`, whole process",
+                rtf, "x real time", floor, "x (the loop in-process)", rtf / floor, ">= 1500x (1800 s)",
+                rtf >= 1500 and not quick, f"{t_cmd:.2f} s wall, the loop alone {t_loop:.2f} s")]
+
+
+def sweep_command(quick: bool, tmp: Path):
+    """The 1,000-row sweep of 5 s scenarios (#23), whole `hil-sweep` command with default options (in this
+    process by the size rule) and on the local Dask cluster (--workers), against the same chunks
+    called here on 2 threads (the floor: no start, no sweep file, no summary or figures)."""
+    from bench.sweep import direct, whole_command, write_sweep  # lazy: pyarrow and the sweep package
+
+    scenarios = 64 if quick else 1024
+    path = write_sweep(tmp, scenarios)
+    floor = min((direct(path, tmp / f"sweep-direct-{i}", threads=2) for i in range(1 if quick else 2)),
+                key=lambda r: r["compute_s"])
+    runs = [whole_command(path, tmp / f"sweep-{i}", workers=None) for i in range(1 if quick else 2)]
+    best = min(runs, key=lambda r: r["command_wall_s"])
+    simulated, wall = best["simulated_s"], best["command_wall_s"]
+    fixed = wall - best["compute_s"]
+    rows = [Row(f"`hil-sweep` {scenarios} scenarios of 5 s, default options ({best['engine']}), whole command",
+                simulated / wall, "x real time", simulated / floor["compute_s"], "x (the chunks in-process)",
+                floor["compute_s"] / wall, ">= 2500x, fixed <= 1.5 s", simulated / wall >= 2500 and fixed <= 1.5
+                and not quick, f"{wall:.2f} s wall, fixed costs {fixed:.2f} s (start, load, warm, summary, figures)")]
+    if not quick:
+        dask = whole_command(path, tmp / "sweep-dask", workers=2)
+        rows.append(Row(f"`hil-sweep` {scenarios} scenarios of 5 s, --workers 2 (local Dask cluster), whole command",
+                        dask["simulated_s"] / dask["command_wall_s"], "x real time", simulated / wall,
+                        "x (default options)", wall / dask["command_wall_s"], "reported", True,
+                        f"{dask['command_wall_s']:.2f} s wall, cluster start {dask['engine_start_s']:.2f} s, "
+                        f"warm {dask['warm_s']:.2f} s"))
+    return rows
+
+
 # The controller with asammdf hidden from python-can, whose can.io.mf4 imports it (and pandas) at `import can`
 NO_ASAMMDF = ["-c", "import runpy, sys; sys.modules['asammdf'] = None; sys.argv[0] = 'controller'; "
                     "runpy.run_module('mr_hil.cli.controller', run_name='__main__')"]
@@ -496,7 +540,7 @@ def fmu(quick: bool, tmp: Path):
 
 
 CASES = [("fuzzy", fuzzy), ("integrator", integrator), ("offline", offline_loop), ("startup", startup),
-         ("aot", aot_startup),
+         ("aot", aot_startup), ("long-run", long_run), ("sweep", sweep_command),
          ("codec", codec), ("rerun", rerun_cost), ("controller-1khz", controller_1khz), ("lockstep", lockstep),
          ("mdf4", mdf4_cost), ("fmu", fmu)]
 
@@ -513,7 +557,7 @@ def main(argv=None) -> int:
     with tempfile.TemporaryDirectory() as tmp:
         for name, fn in cases:
             progress.message(f"{name} ...")
-            with_tmp = (controller_1khz, lockstep, startup, aot_startup, mdf4_cost, fmu)
+            with_tmp = (controller_1khz, lockstep, startup, aot_startup, mdf4_cost, fmu, long_run, sweep_command)
             params = (args.quick, Path(tmp)) if fn in with_tmp else (args.quick,)
             rows += fn(*params)
             progress.advance(1, f"{name} done")

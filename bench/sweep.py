@@ -64,8 +64,10 @@ def write_sweep(folder: Path, scenarios: int) -> Path:
     return path
 
 
-def whole_command(path: Path, out: Path, workers: int, figures: bool = True) -> dict:
-    argv = [sys.executable, "-m", "mr_hil.cli.hil_sweep", str(path), "--out", str(out), "--workers", str(workers), "--quiet"]
+def whole_command(path: Path, out: Path, workers: int | None, figures: bool = True) -> dict:
+    """The command as a user types it; workers None: default options (in this process for this size)."""
+    argv = [sys.executable, "-m", "mr_hil.cli.hil_sweep", str(path), "--out", str(out), "--quiet",
+            *(["--workers", str(workers)] if workers else [])]
     t0 = time.perf_counter()
     subprocess.run(argv + ([] if figures else ["--no-figures"]), check=True, env=dict(os.environ, CI="true"),
                    stdout=subprocess.DEVNULL)

@@ -1,4 +1,5 @@
-"""`hil-sweep SWEEP.toml --out DIR`: the command line of mr_hil.sweep (a grid of scenarios on Dask)."""
+"""`hil-sweep SWEEP.toml --out DIR`: the command line of mr_hil.sweep (a grid of scenarios, in this
+process or on Dask)."""
 
 from __future__ import annotations
 
@@ -9,7 +10,7 @@ from pathlib import Path
 
 from mr_hil.cli.options import Parser, check_outputs, exit_status, positive_int
 from mr_hil.cli.progress import Progress
-from mr_hil.sweep.engine import SweepOptions, plan, run
+from mr_hil.sweep.engine import LOCAL_LIMIT_S, SweepOptions, plan, run
 from mr_hil.sweep.file import SweepError, load_sweep
 
 EXIT_STATUS = {
@@ -51,9 +52,17 @@ results.parquet columns: scenario_id, plant_id (shared with the row's passive re
 road, seed, speed_kmh, duration_s, rate_hz, params.KEY and calibration.KEY for every swept key,
 then the metrics: peak_heave_m, ..., corners.FL.peak_deflection_m, ... (as in summary.json).
 
+where it runs: a sweep of at most {LOCAL_LIMIT_S:,.0f} s simulated in all (duration_s times the scenarios
+left; 10 s a scenario on a built-in road without duration_s) runs in this process, its chunks on
+threads, one per CPU (the batch kernels release the GIL): no cluster to start, no worker to load
+the kernels. A larger sweep, or any with --workers or --dashboard, runs on a local Dask cluster
+(one single-threaded worker process per CPU, bound to 127.0.0.1); --scheduler sends it to an
+existing cluster; --in-process keeps even a large one here. The rows are the same either way;
+sweep.json says which way it ran and why (engine, engine_rule).
+
 {exit_status(EXIT_STATUS)}
 After 1, 3, 130 or 143 the finished rows are kept: --resume finishes the sweep.
-A worker lost mid-sweep costs nothing: Dask runs its tasks again elsewhere, each row is written once.
+On Dask a worker lost mid-sweep costs nothing: Dask runs its tasks again elsewhere, each row is written once.
 
 examples:
   hil-sweep sweeps/robustness.toml --out results/robustness
@@ -64,7 +73,8 @@ examples:
 
 def build_parser() -> argparse.ArgumentParser:
     ap = Parser(prog="hil-sweep", description="Run a grid of scenarios (laws x roads x seeds x speeds x parameters x "
-                                             "calibrations) through the compiled batch kernels, on Dask.",
+                                             "calibrations) through the compiled batch kernels: a small sweep in this "
+                                             "process on threads, a large one on Dask (rule below).",
                                  epilog=EPILOG, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("sweep", metavar="SWEEP.toml", help="the sweep file (format below)")
     ap.add_argument("--out", metavar="DIR", required=True, help="results folder (created)")
@@ -72,14 +82,19 @@ def build_parser() -> argparse.ArgumentParser:
                     help="finish the sweep already in DIR: run only the scenarios whose rows are missing")
     engine = ap.add_mutually_exclusive_group()
     engine.add_argument("--workers", type=positive_int, metavar="N", default=None,
-                        help="worker processes of the local Dask cluster (default: the CPU count)")
+                        help="run on a local Dask cluster of N worker processes, whatever the sweep's size (a large "
+                             "sweep gets one by default, with one worker per CPU)")
     engine.add_argument("--scheduler", metavar="ADDRESS", default=None,
                         help="use an existing Dask cluster (e.g. tcp://127.0.0.1:8786) instead of a local one; its "
                              "workers need this package installed")
+    engine.add_argument("--in-process", action="store_true",
+                        help="run in this process on threads, one per CPU, whatever the sweep's size (the default for "
+                             f"sweeps of at most {LOCAL_LIMIT_S:,.0f} s simulated)")
     ap.add_argument("--chunk", type=positive_int, metavar="N", default=None,
                     help="scenarios per task, one batch each (default 32, fewer for long runs to bound memory)")
     ap.add_argument("--dashboard", type=positive_int, metavar="PORT", default=None,
-                    help="serve the local cluster's Dask dashboard on 127.0.0.1:PORT (needs bokeh); default: none")
+                    help="run on the local Dask cluster and serve its dashboard on 127.0.0.1:PORT (needs bokeh); "
+                         "default: none")
     ap.add_argument("--no-figures", action="store_true", help="skip the box plots (no matplotlib needed)")
     ap.add_argument("--quiet", action="store_true", help="no progress, only the final lines and errors")
     return ap
@@ -89,9 +104,11 @@ def main(argv: list[str] | None = None) -> int:
     ap = build_parser()
     args = ap.parse_args(argv)
     check_outputs(ap, {"--out": args.out})
+    if args.in_process and args.dashboard:
+        ap.error("--dashboard serves the local Dask cluster's dashboard: drop --in-process, or the dashboard")
     started = time.perf_counter()
     options = SweepOptions(Path(args.out), args.resume, args.workers, args.scheduler, args.chunk, args.dashboard,
-                           figures=not args.no_figures, quiet=args.quiet)
+                           figures=not args.no_figures, quiet=args.quiet, in_process=args.in_process)
     try:
         sweep = load_sweep(args.sweep)
         job = plan(sweep, options, started, load_s=time.perf_counter() - started)

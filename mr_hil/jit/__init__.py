@@ -86,6 +86,9 @@ def _numba_version() -> str:
         return numba.__version__
 
 
+numba_version = _numba_version  # for the sweep's code version: the version without importing numba
+
+
 def _source_key() -> str:
     h = hashlib.sha256()
     for name in KERNEL_MODULES + KEYED_MODULES:

@@ -27,7 +27,9 @@ from .wk_kernel import sos_filter
 WK = dict(f1=0.4, f2=100.0, f3=12.5, f4=12.5, q4=0.63, f5=2.37, q5=0.91, f6=3.35, q6=0.91)
 SETTLING_BAND_M = 0.002
 MIN_WK_RATE_HZ = 1000.0
-CHUNK_ROWS = 8192  # rows of signals per call of the compiled pass: a buffer that stays in the cache
+# Samples per call of the compiled pass: buffers that stay in the cache. Not a multiple of 512: the
+# rows of a (N_SIG, samples) chunk 16 KiB apart would share their L1 cache sets (3x slower).
+CHUNK_ROWS = 2000
 
 
 def wk_sections() -> list[tuple[list[float], list[float]]]:
@@ -92,8 +94,8 @@ def settling_time_s(t, heave_m, t_ref_s: float | None, band_m: float = SETTLING_
     """Time after t_ref until |heave| stays within band_m; None if undefined or never settles."""
     if t_ref_s is None:
         return None
-    sig = np.zeros((len(t), mk.N_SIG))
-    sig[:, mk.SIG_T], sig[:, mk.SIG_HEAVE] = t, heave_m
+    sig = np.zeros((mk.N_SIG, len(t)))
+    sig[mk.SIG_T], sig[mk.SIG_HEAVE] = t, heave_m
     acc = start()
     mk.accumulate(sig, wk_sos(MIN_WK_RATE_HZ), float(t_ref_s), float(band_m), acc)
     return _settling(acc, t_ref_s)
@@ -128,8 +130,8 @@ _SOS: dict[float, np.ndarray] = {}  # wk_sos by sample rate (never written to)
 
 
 class MetricsPass:
-    """The metrics of one run, its signals added in chunks of rows (time order) in metrics_kernel's
-    layout (SIG_*); fs_hz the sample rate, settle_ref_s where the settling time counts from."""
+    """The metrics of one run, its signals added in chunks (N_SIG, samples), in time order, in
+    metrics_kernel's layout (SIG_*); fs_hz the sample rate, settle_ref_s where the settling time counts from."""
 
     def __init__(self, fs_hz: float, settle_ref_s: float | None = None):
         if fs_hz < 0.999 * MIN_WK_RATE_HZ:
@@ -178,22 +180,28 @@ class MetricsPass:
         }
 
 
+def signals(flat: np.ndarray, samples: int) -> np.ndarray:
+    """A (N_SIG, samples) chunk of signals, C-contiguous, in the buffer flat (N_SIG * at least samples)."""
+    return flat[: mk.N_SIG * samples].reshape(mk.N_SIG, samples)
+
+
 def compute_metrics(t, q, qdd, deflection_m, voltage_v, tyres: Tyres, *, settle_ref_s=None, dt_s=None) -> dict:
     """All metrics for one run (arrays have time as axis 0; corners as last axis); dt_s the sample
     step (default: from t). One compiled pass (MetricsPass), in chunks of CHUNK_ROWS."""
     t = np.asarray(t)
     fs = 1.0 / (dt_s if dt_s is not None else float(np.median(np.diff(t))))
     metrics = MetricsPass(fs, settle_ref_s)
-    sig = np.empty((min(CHUNK_ROWS, len(t)), mk.N_SIG))
+    flat = np.empty(mk.N_SIG * min(CHUNK_ROWS, len(t)))
     four = lambda first: slice(first, first + len(CORNERS))  # noqa: E731
     sources = ((mk.SIG_T, t), (mk.SIG_HEAVE, q[:, HEAVE]), (mk.SIG_PITCH, q[:, PITCH]), (mk.SIG_ROLL, q[:, ROLL]),
                (mk.SIG_HEAVE_ACC, qdd[:, HEAVE]), (four(mk.SIG_DEFLECTION), deflection_m),
                (four(mk.SIG_LOAD_RATIO), tyres.load_ratio), (four(mk.SIG_VOLTAGE), voltage_v))
     for r0 in range(0, len(t), CHUNK_ROWS):
         r1 = min(r0 + CHUNK_ROWS, len(t))
-        for column, values in sources:
-            sig[: r1 - r0, column] = values[r0:r1]
-        metrics.add(sig[: r1 - r0])
+        sig = signals(flat, r1 - r0)
+        for row, values in sources:
+            sig[row] = np.transpose(values[r0:r1])
+        metrics.add(sig)
     return metrics.result(tyres.speed_m_s)
 
 

@@ -1,6 +1,7 @@
 """The run metrics in one compiled pass over a run's signals, fed in chunks (mr_hil.plant.metrics).
 
-A chunk is a (rows, N_SIG) array of signals in the layout below, rows in time order; `accumulate`
+A chunk is a (N_SIG, rows) array of signals, one row per signal (layout below), columns in time
+order (each signal contiguous: every loop below reads one after the other); `accumulate`
 adds it to an accumulator vector (N_ACC) that carries everything across chunks: peaks, sums,
 the Wk filter's section states, the tyre lift-off runs, the settling search. So a run of any
 length costs one small buffer, never a temporary array per metric.
@@ -18,7 +19,7 @@ from mr_hil.jit import F1, F2, Float, Int, kernel
 from . import kernel as pk
 
 N_CORNERS = 4
-# Signal columns of a chunk.
+# Signal rows of a chunk.
 SIG_T, SIG_HEAVE, SIG_PITCH, SIG_ROLL, SIG_HEAVE_ACC = 0, 1, 2, 3, 4
 SIG_DEFLECTION = 5  # +i for corner i: suspension deflection (m)
 SIG_LOAD_RATIO = 9  # +i: dynamic tyre load over static (-1: no contact force)
@@ -61,11 +62,11 @@ def _peak(p, x):
 
 @kernel
 def accumulate(sig: F2, sos: F2, t_ref: Float, band: Float, acc: F1) -> Int:
-    """Add the rows of sig (rows, N_SIG) to acc; t_ref NaN: no settling reference. sos (k, 6): the Wk
+    """Add the samples of sig (N_SIG, samples) to acc; t_ref NaN: no settling reference. sos (k, 6): the Wk
     weighting as sosfilt rows [b0 b1 b2 1 a1 a2], run as wk_kernel.sos_filter runs it (section by
-    section, the same operations: the same values). Column SIG_WK is overwritten. The rows taken,
+    section, the same operations: the same values). Row SIG_WK is overwritten. The samples taken,
     -1 if sos has more than MAX_SECTIONS sections."""
-    n, n_sections = sig.shape[0], sos.shape[0]
+    n, n_sections = sig.shape[1], sos.shape[0]
     if n_sections > MAX_SECTIONS:
         return -1
     for s in range(n_sections):
@@ -73,11 +74,11 @@ def accumulate(sig: F2, sos: F2, t_ref: Float, band: Float, acc: F1) -> Int:
         zi0, zi1 = acc[A_WK_STATE + 2 * s], acc[A_WK_STATE + 2 * s + 1]
         source = SIG_HEAVE_ACC if s == 0 else SIG_WK
         for k in range(n):
-            x = sig[k, source]
+            x = sig[source, k]
             y = b0 * x + zi0
             zi0 = b1 * x - a1 * y + zi1
             zi1 = b2 * x - a2 * y
-            sig[k, SIG_WK] = y
+            sig[SIG_WK, k] = y
         acc[A_WK_STATE + 2 * s], acc[A_WK_STATE + 2 * s + 1] = zi0, zi1
     _body(sig, t_ref, band, acc)
     for i in range(N_CORNERS):
@@ -93,17 +94,17 @@ def _body(sig, t_ref, band, acc):
     h2, h2c, a2, a2c = acc[A_HEAVE2], acc[A_HEAVE2 + 1], acc[A_HEAVE_ACC2], acc[A_HEAVE_ACC2 + 1]
     w2, w2c, w4, w4c = acc[A_WK2], acc[A_WK2 + 1], acc[A_WK4], acc[A_WK4 + 1]
     pending, settled_t, any_outside = acc[A_OUTSIDE_PENDING], acc[A_SETTLED_T], acc[A_ANY_OUTSIDE]
-    for k in range(sig.shape[0]):
-        heave, a, wk = sig[k, SIG_HEAVE], sig[k, SIG_HEAVE_ACC], sig[k, SIG_WK]
+    for k in range(sig.shape[1]):
+        heave, a, wk = sig[SIG_HEAVE, k], sig[SIG_HEAVE_ACC, k], sig[SIG_WK, k]
         peak_h = _peak(peak_h, abs(heave))
-        peak_p = _peak(peak_p, abs(sig[k, SIG_PITCH]))
-        peak_r = _peak(peak_r, abs(sig[k, SIG_ROLL]))
+        peak_p = _peak(peak_p, abs(sig[SIG_PITCH, k]))
+        peak_r = _peak(peak_r, abs(sig[SIG_ROLL, k]))
         h2, h2c = _neumaier(h2, h2c, heave * heave)
         a2, a2c = _neumaier(a2, a2c, a * a)
         wk2 = wk * wk
         w2, w2c = _neumaier(w2, w2c, wk2)
         w4, w4c = _neumaier(w4, w4c, wk2 * wk2)  # numpy's weighted**4 is pow(): within an ulp of this
-        t = sig[k, SIG_T]
+        t = sig[SIG_T, k]
         if pending == 1.0:  # the sample after one outside the band
             settled_t, pending = t, 0.0
         if t >= t_ref and abs(heave) > band:
@@ -121,10 +122,10 @@ def _corner(sig, i, acc, c):
     peak_s, s2, r2, peak_r = acc[c + C_PEAK_DEFLECTION], acc[c + C_DEFLECTION2], acc[c + C_RATIO2], acc[c + C_PEAK_RATIO]
     airborne, longest, run = acc[c + C_AIRBORNE], acc[c + C_LONGEST], acc[c + C_RUN]
     v_sum, peak_v = acc[c + C_VOLTAGE_SUM], acc[c + C_PEAK_VOLTAGE]
-    for k in range(sig.shape[0]):
-        s = sig[k, SIG_DEFLECTION + i]
-        r = sig[k, SIG_LOAD_RATIO + i]
-        v = sig[k, SIG_VOLTAGE + i]
+    for k in range(sig.shape[1]):
+        s = sig[SIG_DEFLECTION + i, k]
+        r = sig[SIG_LOAD_RATIO + i, k]
+        v = sig[SIG_VOLTAGE + i, k]
         peak_s = _peak(peak_s, abs(s))
         s2 += s * s
         r2 += r * r
@@ -145,15 +146,16 @@ def _corner(sig, i, acc, c):
 @kernel
 def run_signals(states: F2, derived: F2, volts: F2, static: F1, first_step: Int, dt: Float, r0: Int,
                 sig: F2) -> None:
-    """A plant run's rows r0.. as signals (sig's rows): states (rows, 18) and derived (rows, 35) in
-    mr_hil.plant.kernel's layout, volts (rows, 4); static the static tyre loads; t = (first_step + r) dt."""
-    for k in range(sig.shape[0]):
-        sig[k, SIG_T] = (first_step + r0 + k) * dt
-        sig[k, SIG_HEAVE] = states[k, pk.HEAVE]
-        sig[k, SIG_PITCH] = states[k, pk.PITCH]
-        sig[k, SIG_ROLL] = states[k, pk.ROLL]
-        sig[k, SIG_HEAVE_ACC] = derived[k, pk.D_QDD + pk.HEAVE]
+    """A plant run's samples r0.. as signals (sig (N_SIG, samples)): states (samples, 18) and derived
+    (samples, 35) in mr_hil.plant.kernel's layout, volts (samples, 4); static the static tyre loads;
+    t = (first_step + r) dt."""
+    for k in range(sig.shape[1]):
+        sig[SIG_T, k] = (first_step + r0 + k) * dt
+        sig[SIG_HEAVE, k] = states[k, pk.HEAVE]
+        sig[SIG_PITCH, k] = states[k, pk.PITCH]
+        sig[SIG_ROLL, k] = states[k, pk.ROLL]
+        sig[SIG_HEAVE_ACC, k] = derived[k, pk.D_QDD + pk.HEAVE]
         for i in range(N_CORNERS):
-            sig[k, SIG_DEFLECTION + i] = derived[k, pk.D_SENSORS + N_CORNERS * pk.DEFLECTION + i]
-            sig[k, SIG_LOAD_RATIO + i] = derived[k, pk.D_TYRE + i] / static[i]
-            sig[k, SIG_VOLTAGE + i] = volts[k, i]
+            sig[SIG_DEFLECTION + i, k] = derived[k, pk.D_SENSORS + N_CORNERS * pk.DEFLECTION + i]
+            sig[SIG_LOAD_RATIO + i, k] = derived[k, pk.D_TYRE + i] / static[i]
+            sig[SIG_VOLTAGE + i, k] = volts[k, i]

@@ -11,6 +11,7 @@ from __future__ import annotations
 import hashlib
 import math
 import os
+import threading
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from functools import cached_property
@@ -23,7 +24,7 @@ from mr_hil.dbc import CORNERS, LAW_INPUTS
 from . import kernel as pk
 from . import metrics_kernel as mk
 from .mdf4 import write_mf4
-from .metrics import CHUNK_ROWS, MetricsPass
+from .metrics import CHUNK_ROWS, MetricsPass, signals
 from .params import CarParameters, load_parameters
 from .roads import Road, make_road
 
@@ -116,6 +117,18 @@ def road_table(roads: list[Road]) -> tuple[np.ndarray, list[tuple[int, int]]]:
     return np.ascontiguousarray(np.hstack(parts), dtype=float), spans
 
 
+_SCRATCH = threading.local()
+
+
+def _metrics_scratch() -> tuple:
+    """This thread's buffers for RunResult.metrics: reused, since fresh ones cost their page faults
+    again on every run of a sweep (a quarter of the metrics' time)."""
+    if not hasattr(_SCRATCH, "buffers"):
+        _SCRATCH.buffers = (np.empty(CHUNK_ROWS * mk.N_SIG), np.empty((CHUNK_ROWS, pk.N_DERIVED)), pk.work_space(),
+                            np.zeros((pk.N_SENSORS, N_CORNERS)))
+    return _SCRATCH.buffers
+
+
 @dataclass
 class RunResult:
     """States and derived signals of a batch of runs; arrays are (time, scenario, ...) views."""
@@ -191,9 +204,8 @@ class RunResult:
         static = np.ascontiguousarray(self.S[b, pk.STATIC_LOAD : pk.STATIC_LOAD + N_CORNERS])  # the kernel's loads
         states, volts, zr, n = self.states[b], self.volts[b], self.road_z[b], self.states.shape[1]
         metrics = MetricsPass(1.0 / self.dt_s, settle)
-        rows = min(CHUNK_ROWS, n)
-        sig, buffer = np.empty((rows, mk.N_SIG)), np.empty((rows, pk.N_DERIVED))
-        w, sens = pk.work_space(), np.zeros((pk.N_SENSORS, N_CORNERS))
+        rows = CHUNK_ROWS
+        sig, buffer, w, sens = _metrics_scratch()
         whole = self.__dict__.get("_derived")
         for r0 in range(0, n, rows):
             r1 = min(r0 + rows, n)
@@ -202,8 +214,9 @@ class RunResult:
                 pk.derived(self.S[b], states[r0:r1], volts[r0:r1], zr[r0:r1], d, w, sens)
             else:
                 d = whole[b, r0:r1]
-            mk.run_signals(states[r0:r1], d, volts[r0:r1], static, self.first_step, self.dt_s, r0, sig[: r1 - r0])
-            metrics.add(sig[: r1 - r0])
+            chunk = signals(sig, r1 - r0)
+            mk.run_signals(states[r0:r1], d, volts[r0:r1], static, self.first_step, self.dt_s, r0, chunk)
+            metrics.add(chunk)
         return metrics.result(speed)
 
     def columns(self, b: int = 0) -> dict[str, np.ndarray]:

@@ -1,9 +1,12 @@
-"""A grid of scenarios through the compiled batch kernels, on Dask (`hil-sweep SWEEP.toml --out DIR`,
-whose command line is mr_hil.cli.hil_sweep).
+"""A grid of scenarios through the compiled batch kernels, in this process or on Dask (`hil-sweep
+SWEEP.toml --out DIR`, whose command line is mr_hil.cli.hil_sweep).
 
-By default a local Dask cluster on this machine (one single-threaded worker process per core,
-everything bound to 127.0.0.1); `--scheduler ADDRESS` sends the same work to an existing Dask
-cluster. Work goes out in chunks of scenarios (one batch each); each finished chunk is written
+Where it runs (choose_engine): a small sweep (at most LOCAL_LIMIT_S of simulated time, no
+--scheduler, --workers or --dashboard) runs in this process, its chunks on threads, one per CPU
+(the batch kernels release the GIL): a cluster's start and its workers' kernel loads would cost
+more than the work. Otherwise a local Dask cluster on this machine (one single-threaded worker
+process per core, everything bound to 127.0.0.1); `--scheduler ADDRESS` sends the same work to an
+existing Dask cluster; `--in-process` keeps a large sweep here. The rows are the same either way. Work goes out in chunks of scenarios (one batch each); each finished chunk is written
 at once as a Parquet part, so an interrupted sweep keeps what finished and `--resume` runs only
 what is missing. At the end: DIR/results.parquet (one row per scenario: inputs and every metric
 of plant-emulator's summary.json), DIR/summary.md, DIR/figures/*.png, DIR/sweep.json (how it ran).
@@ -46,6 +49,7 @@ class SweepOptions:
     dashboard: int | None = None  # the local cluster's dashboard port (None: no dashboard)
     figures: bool = True
     quiet: bool = False
+    in_process: bool = False  # run here on threads whatever the sweep's size (--in-process)
 
 
 @dataclass
@@ -88,6 +92,34 @@ class Stopped(BaseException):
     def __init__(self, signum: int):
         super().__init__(signal.Signals(signum).name)
         self.code = 128 + signum  # as a shell reports a death by that signal: 130 for SIGINT, 143 for SIGTERM
+
+
+# A sweep of at most this much simulated time runs in this process (about 7 s of compute on 2 cores
+# at 5,000x): the local cluster's start and its workers' kernel loads (2-3 s) would be a third of it.
+LOCAL_LIMIT_S = 36_000.0
+UNKNOWN_DURATION_S = 10.0  # a built-in road's default duration at most (bumps 5 s, sine and ISO 8608 10 s)
+
+
+def simulated_estimate(sweep: Sweep, todo: list[Scenario]) -> float:
+    """The simulated seconds of what is left: duration_s, else each road's default (a CSV road's own,
+    UNKNOWN_DURATION_S for a built-in road)."""
+    if sweep.duration_s is not None:
+        return sweep.duration_s * len(todo)
+    return sum(getattr(s.road_object, "default_duration_s", None) or UNKNOWN_DURATION_S for s in todo)
+
+
+def choose_engine(sweep: Sweep, todo: list[Scenario], options: SweepOptions) -> tuple[str, str]:
+    """("threads" or "dask", why): the rule of the module's docstring."""
+    if options.scheduler:
+        return "dask", "--scheduler: that cluster"
+    if options.workers or options.dashboard:
+        return "dask", "--workers or --dashboard: the local Dask cluster"
+    if options.in_process:
+        return "threads", "--in-process"
+    work = simulated_estimate(sweep, todo)
+    if work <= LOCAL_LIMIT_S:
+        return "threads", f"{work:,.0f} s simulated <= {LOCAL_LIMIT_S:,.0f} s: in this process, on threads"
+    return "dask", f"{work:,.0f} s simulated > {LOCAL_LIMIT_S:,.0f} s: the local Dask cluster"
 
 
 def default_workers() -> int:
@@ -198,14 +230,78 @@ class Engine:
         return first + self.client.gather([submit(a) for a in addresses[len(first):]])
 
 
-def run_sweep(job: Job, options: SweepOptions, progress, facts: dict) -> None:
-    """Run the missing scenarios on Dask, writing each finished chunk; `facts` gets how it went
-    (also when stopped half-way). progress: advance(n, note), started, clock, done (mr_hil.cli.progress)."""
-    from distributed import as_completed  # lazy: distributed costs a second at start-up; --help must not wait
+class Results:
+    """The finished chunks as they come: each written at once, its seconds and simulated time summed."""
 
+    def __init__(self, job: Job, progress):
+        self.job, self.progress = job, progress
+        self.busy: Counter[str] = Counter()  # the chunks' seconds by phase, summed
+        self.simulated = self.store_s = 0.0
+
+    def take(self, result) -> None:
+        t = time.perf_counter()
+        self.job.store.write_part(result.ids, result.rows)
+        self.store_s += time.perf_counter() - t
+        self.busy.update(result.seconds)
+        self.simulated += sum(r["duration_s"] for r in result.rows)
+        elapsed = max(1e-9, self.progress.clock() - self.progress.started)
+        self.progress.advance(len(result.ids), f"{self.simulated / elapsed:,.0f}x real time")
+
+    def facts(self, started: float, cpu0: float) -> dict:
+        return dict(compute_s=time.perf_counter() - started, computed_now=int(self.progress.done),
+                    simulated_s=self.simulated, profile={**self.busy, "store_s": self.store_s},
+                    cpu_s=cpu_seconds() - cpu0)
+
+
+def _failed(chunk, exc: BaseException) -> ChunkFailed:
+    return ChunkFailed(f"a chunk failed (law {chunk.law}, {len(chunk.scenarios)} scenarios from "
+                       f"{chunk.scenarios[0].road}): {type(exc).__name__}: {exc}")
+
+
+def run_sweep(job: Job, options: SweepOptions, progress, facts: dict) -> None:
+    """Run the missing scenarios where choose_engine says, writing each finished chunk; `facts` gets how
+    it went (also when stopped half-way). progress: advance(n, note), started, clock, done (mr_hil.cli.progress)."""
     size = chunk_size(job.sweep, options.chunk)
     chunks = plan_chunks(job.sweep, job.todo, size)
-    facts.update(chunks=len(chunks), chunk_size=size)
+    engine, why = choose_engine(job.sweep, job.todo, options)
+    facts.update(chunks=len(chunks), chunk_size=size, engine=engine, engine_rule=why)
+    (run_in_threads if engine == "threads" else run_on_dask)(job, chunks, options, progress, facts)
+
+
+def run_in_threads(job: Job, chunks: list, options: SweepOptions, progress, facts: dict) -> None:
+    """The chunks in this process on a pool of threads, one per CPU (each chunk's batch kernels on
+    one thread, or more when there are fewer chunks than CPUs)."""
+    from concurrent.futures import ThreadPoolExecutor, as_completed  # lazy: only this engine uses it
+
+    cpus = default_workers()
+    pool_size = max(1, min(cpus, len(chunks)))
+    threads = max(1, cpus // pool_size)  # the batch kernels' threads per chunk
+    facts.update(workers=pool_size, scheduler="this process (threads)", engine_start_s=0.0)
+    t1 = time.perf_counter()
+    facts.update(warm=[warm_kernels()], warm_s=time.perf_counter() - t1)
+    progress.started = progress.clock()
+    results, t2, cpu0 = Results(job, progress), time.perf_counter(), cpu_seconds()
+    pool = ThreadPoolExecutor(pool_size, thread_name_prefix="hil-sweep")
+    try:
+        futures = {pool.submit(run_chunk, c, threads): c for c in chunks}
+        for future in as_completed(futures):
+            try:
+                result = future.result()
+            except Exception as exc:  # noqa: BLE001 - the chunk's own error, raised here
+                raise _failed(futures[future], exc) from exc
+            results.take(result)
+        _defer_stops()  # every row is written: a stop now changes nothing
+    finally:
+        facts.update(results.facts(t2, cpu0))
+        t3 = time.perf_counter()
+        pool.shutdown(wait=True, cancel_futures=True)  # a stop: the chunks running finish (a fraction of a second)
+        facts["close_s"] = time.perf_counter() - t3
+
+
+def run_on_dask(job: Job, chunks: list, options: SweepOptions, progress, facts: dict) -> None:
+    """The chunks on the local Dask cluster or the one at --scheduler."""
+    from distributed import as_completed  # lazy: distributed costs a second at start-up; --help must not wait
+
     t0 = time.perf_counter()
     with Engine(options.workers, options.scheduler, options.dashboard) as engine:
         facts["engine_start_s"] = time.perf_counter() - t0
@@ -215,9 +311,7 @@ def run_sweep(job: Job, options: SweepOptions, progress, facts: dict) -> None:
         progress.started = progress.clock()  # the rate and time left of the work itself
         t2 = time.perf_counter()
         futures = [engine.client.submit(run_chunk, c, pure=False) for c in chunks]
-        busy: Counter[str] = Counter()  # the chunks' seconds by phase, summed
-        simulated = store_s = 0.0
-        cpu0 = cpu_seconds()
+        results, cpu0 = Results(job, progress), cpu_seconds()
         try:
             chunk_of = {f.key: c for f, c in zip(futures, chunks)}
             for future in as_completed(futures):
@@ -229,21 +323,11 @@ def run_sweep(job: Job, options: SweepOptions, progress, facts: dict) -> None:
                         where = f"at {options.scheduler}" if options.scheduler else "of the local cluster"
                         raise ClusterLost(f"the Dask scheduler {where} went away: the finished rows are kept; "
                                           "--resume finishes the sweep") from None
-                    c = chunk_of[future.key]
-                    raise ChunkFailed(f"a chunk failed (law {c.law}, {len(c.scenarios)} scenarios from "
-                                      f"{c.scenarios[0].road}): {type(exc).__name__}: {exc}") from exc
-                t = time.perf_counter()
-                job.store.write_part(result.ids, result.rows)
-                store_s += time.perf_counter() - t
-                busy.update(result.seconds)
-                simulated += sum(r["duration_s"] for r in result.rows)
-                elapsed = max(1e-9, progress.clock() - progress.started)
-                progress.advance(len(result.ids), f"{simulated / elapsed:,.0f}x real time")
+                    raise _failed(chunk_of[future.key], exc) from exc
+                results.take(result)
             _defer_stops()  # every row is written: a stop while the cluster closes changes nothing
         finally:
-            # cpu_s: this process and its children (the scheduler, nannies, workers)
-            facts.update(compute_s=time.perf_counter() - t2, computed_now=int(progress.done), simulated_s=simulated,
-                         profile={**busy, "store_s": store_s}, cpu_s=cpu_seconds() - cpu0)
+            facts.update(results.facts(t2, cpu0))  # cpu_s: this process and its children (scheduler, nannies, workers)
             pending = [f for f in futures if not f.done()]
             if pending and engine.client.status == "running":  # a lost scheduler took its tasks with it
                 engine.quiet()
@@ -385,8 +469,9 @@ def finish(job: Job, options: SweepOptions, facts: dict, code: int, error: str |
             f"run again with --resume to finish")
     if not options.quiet or code == 0:
         ran = facts.get("computed_now", 0)
-        speed = (f"; {simulated:,.0f} s simulated in {wall:.1f} s, {simulated / wall:,.0f}x real time "
-                 f"({facts.get('workers', 0)} workers)") if ran else ""
+        where = (f"{facts.get('workers', 0)} threads in this process" if facts.get("engine") == "threads"
+                 else f"{facts.get('workers', 0)} Dask workers")
+        speed = f"; {simulated:,.0f} s simulated in {wall:.1f} s, {simulated / wall:,.0f}x real time ({where})" if ran else ""
         print(f"{sweep.name}: {rows}/{len(sweep.scenarios)} scenarios ({ran} run now){speed}")
         written = ([store.results.name, "summary.md"] if table is not None else []) + \
             [f"figures/{p.name}" for p in figures] + ["sweep.json"]

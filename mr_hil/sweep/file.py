@@ -202,8 +202,9 @@ def reads(spec: str, key: str) -> bool:
 def code_version() -> str:
     """Hash of the source that computes a row (plant, laws, closed loop, kernels) and of the
     numerical libraries: a row computed by other code is never taken for this code's."""
-    import numba  # lazy: numba costs about 0.5 s at start-up
     import numpy
+
+    from mr_hil.jit import numba_version  # lazy, as the laws: numba's version without importing numba (0.5 s)
 
     root = Path(__file__).resolve().parent.parent
     files = sorted([*(root / "plant").glob("*.py"), *(root / "controller").glob("*.py"), *(root / "offline").glob("*.py"),
@@ -212,7 +213,7 @@ def code_version() -> str:
     for path in files:
         h.update(path.name.encode())
         h.update(path.read_bytes())
-    h.update(f"{numba.__version__}|{numpy.__version__}|{sys.version_info[:2]}".encode())
+    h.update(f"{numba_version()}|{numpy.__version__}|{sys.version_info[:2]}".encode())
     return h.hexdigest()[:16]
 
 

@@ -12,6 +12,7 @@ from __future__ import annotations
 import os
 from pathlib import Path
 
+import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
@@ -63,7 +64,7 @@ class Store:
     def done_ids(self) -> set[str]:
         """Ids of the rows already on disk (of this sweep or not)."""
         return {sid for path in self._files()
-                for sid in pq.read_table(path, columns=["scenario_id"]).column("scenario_id").to_pylist()}
+                for sid in _read(path, ["scenario_id"]).column("scenario_id").to_pylist()}
 
     def table(self, ids: list[str], rows: list[dict]) -> pa.Table:
         """Rows as a table: the scenario's inputs, then its duration and metrics."""
@@ -73,13 +74,12 @@ class Store:
                   "seed": [s.seed for s in scenarios], "speed_kmh": [s.speed_kmh for s in scenarios],
                   "duration_s": [r["duration_s"] for r in rows],
                   "rate_hz": [None if s.calibration is None else self.sweep.rate_hz for s in scenarios]}
-        columns = {name: pa.array(values, type=INPUT_TYPES[name]) for name, values in inputs.items()}
+        columns = {name: _array(values, INPUT_TYPES[name]) for name, values in inputs.items()}
         for name, kind in self.swept.items():
             group, _, key = name.partition(".")  # params_values or calibration_values of each scenario
-            columns[name] = pa.array([_cast(dict(getattr(s, f"{group}_values")).get(key), kind) for s in scenarios],
-                                     type=kind)
+            columns[name] = _array([_cast(dict(getattr(s, f"{group}_values")).get(key), kind) for s in scenarios], kind)
         metrics = [name for name in rows[0] if name != "duration_s"]
-        return pa.table({**columns, **{name: pa.array([r[name] for r in rows], type=pa.float64()) for name in metrics}})
+        return pa.table({**columns, **{name: _array([r[name] for r in rows], pa.float64()) for name in metrics}})
 
     def write_part(self, ids: list[str], rows: list[dict]) -> None:
         """One finished chunk, atomically (a temporary name, renamed when whole)."""
@@ -92,17 +92,17 @@ class Store:
         (computed for other inputs or by other code)."""
         tables, dropped = [], 0
         for path in self._files():
-            t = pq.read_table(path)
+            t = _read(path)
             keep = [i for i, sid in enumerate(t.column("scenario_id").to_pylist()) if sid in self.by_id]
             dropped += t.num_rows - len(keep)
             if keep:
-                tables.append(t.take(keep))
+                tables.append(t.take(_indices(keep)))
         if tables:
             merged = pa.concat_tables(tables, promote_options="permissive")
             order: dict[int, int] = {}  # grid index -> the first row of that scenario
             for i, sid in enumerate(merged.column("scenario_id").to_pylist()):
                 order.setdefault(self.by_id[sid].index, i)
-            merged = merged.take([order[k] for k in sorted(order)])
+            merged = merged.take(_indices([order[k] for k in sorted(order)]))
             _write_atomic(merged, self.results)
         else:
             merged = None
@@ -115,6 +115,34 @@ class Store:
         if self.parts.is_dir() and not any(self.parts.iterdir()):
             self.parts.rmdir()
         return merged, dropped
+
+
+def _array(values: list, kind: pa.DataType) -> pa.Array:
+    """The column of a list of values (None: null), from its buffers: pa.array first asks whether its
+    input is pandas's, importing pandas (1-2 s of a small sweep). Lists (per-corner keys) by pa.array."""
+    n = len(values)
+    valid = np.array([v is not None for v in values], dtype=bool)
+    nulls = n - int(np.count_nonzero(valid))
+    bitmap = pa.py_buffer(np.packbits(valid, bitorder="little")) if nulls else None
+    if kind == pa.string():
+        data = [b"" if v is None else v.encode() for v in values]
+        offsets = np.zeros(n + 1, dtype=np.int32)
+        np.cumsum([len(d) for d in data], out=offsets[1:])
+        return pa.Array.from_buffers(kind, n, [bitmap, pa.py_buffer(offsets), pa.py_buffer(b"".join(data))], nulls)
+    if kind in (pa.float64(), pa.int64()):
+        numbers = np.array([0 if v is None else v for v in values], dtype=np.float64 if kind == pa.float64() else np.int64)
+        return pa.Array.from_buffers(kind, n, [bitmap, pa.py_buffer(numbers)], nulls)
+    return pa.array(values, type=kind)
+
+
+def _indices(rows: list[int]) -> pa.Array:
+    """Row numbers for Table.take, from their buffer (take of a list goes through pa.array: pandas)."""
+    return pa.Array.from_buffers(pa.int64(), len(rows), [None, pa.py_buffer(np.array(rows, dtype=np.int64))])
+
+
+def _read(path: Path, columns: list[str] | None = None) -> pa.Table:
+    """A Parquet file whole: pq.read_table goes through pyarrow.dataset, which imports pandas (1-2 s)."""
+    return pq.ParquetFile(path).read(columns=columns)
 
 
 def _write_atomic(table: pa.Table, path: Path) -> None:

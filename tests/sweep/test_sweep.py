@@ -505,3 +505,53 @@ def test_rows_carry_the_health_and_summary_counts_the_unhealthy_ones(cluster, tm
     summary = (out / "summary.md").read_text()
     assert ("**Unhealthy rows**: 4 of 8 (health_laws.py:EveryHundredth 2, health_laws.py:AlwaysNaN 2)"
             in summary), summary
+
+
+def test_a_small_sweep_runs_in_this_process_with_the_rows_of_dask(full_run, tmp_path):
+    """No --scheduler, --workers or --dashboard and little work: in this process on threads (the
+    rule in sweep.json), other chunks, the same rows to the last bit as on the Dask cluster."""
+    out, sweep = full_run
+    folder = tmp_path / "here"
+    assert run([str(sweep.path), "--out", str(folder), "--chunk", "5", "--no-figures"]) == 0
+    record = json.loads((folder / "sweep.json").read_text())
+    assert record["engine"] == "threads" and record["engine_rule"].endswith("in this process, on threads")
+    assert record["workers"] >= 1 and record["engine_start_s"] == 0.0 and len(record["warm"]) == 1
+    assert json.loads((out / "sweep.json").read_text())["engine"] == "dask"
+    assert rows(folder) == rows(out)
+
+
+def test_resume_in_this_process(full_run, tmp_path):
+    out, sweep = full_run
+    folder = tmp_path / "grow"
+    first = write_sweep(tmp_path, seeds="[1]", name="first.toml")
+    assert run([str(first), "--out", str(folder), "--no-figures"]) == 0
+    done_first = len(rows(folder))
+    assert run([str(sweep.path), "--out", str(folder), "--resume", "--no-figures"]) == 0
+    record = json.loads((folder / "sweep.json").read_text())
+    assert record["engine"] == "threads" and record["from_earlier_runs"] == done_first
+    assert record["computed_now"] == len(sweep.scenarios) - done_first and rows(folder) == rows(out)
+
+
+def test_the_rule_that_chooses_where_a_sweep_runs(tmp_path):
+    from mr_hil.sweep.engine import LOCAL_LIMIT_S, UNKNOWN_DURATION_S, SweepOptions, choose_engine, simulated_estimate
+
+    sweep = load_sweep(write_sweep(tmp_path))  # 36 scenarios of 1 s
+    todo, out = sweep.scenarios, tmp_path / "out"
+    assert choose_engine(sweep, todo, SweepOptions(out))[0] == "threads"
+    assert choose_engine(sweep, todo, SweepOptions(out, workers=2))[0] == "dask"
+    assert choose_engine(sweep, todo, SweepOptions(out, dashboard=8787))[0] == "dask"
+    assert choose_engine(sweep, todo, SweepOptions(out, scheduler="tcp://127.0.0.1:1"))[0] == "dask"
+    many = todo * int(LOCAL_LIMIT_S // len(todo) + 1)  # over the limit: the local cluster, unless --in-process
+    kind, why = choose_engine(sweep, many, SweepOptions(out))
+    assert kind == "dask" and why.endswith("the local Dask cluster")
+    assert choose_engine(sweep, many, SweepOptions(out, in_process=True))[0] == "threads"
+    no_duration = write_sweep(tmp_path, name="d.toml", text=SWEEP.replace("duration_s = 1.0\n", ""))
+    undated = load_sweep(no_duration)
+    assert simulated_estimate(undated, undated.scenarios) == UNKNOWN_DURATION_S * len(undated.scenarios)
+
+
+def test_in_process_with_a_dashboard_is_refused(tmp_path, capsys):
+    path = write_sweep(tmp_path)
+    with pytest.raises(SystemExit) as exc:
+        hil_sweep.main([str(path), "--out", str(tmp_path / "o"), "--in-process", "--dashboard", "8787"])
+    assert exc.value.code == 2 and "--dashboard" in capsys.readouterr().err
