@@ -202,7 +202,7 @@ def reads(spec: str, key: str) -> bool:
 def code_version() -> str:
     """Hash of the source that computes a row (plant, laws, closed loop, kernels) and of the
     numerical libraries: a row computed by other code is never taken for this code's."""
-    import numpy
+    import numpy  # lazy: --help and a refused sweep file must not wait for numpy
 
     from mr_hil.jit import numba_version  # lazy, as the laws: numba's version without importing numba (0.5 s)
 

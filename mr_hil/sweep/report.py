@@ -31,10 +31,22 @@ MAIN_METRICS = {
 SPREAD = (10, 90)  # percentiles shown as the spread
 
 
+def floats(table: pa.Table, name: str) -> np.ndarray:
+    """A numeric column as a float64 array, null as NaN, from its buffers: to_numpy(zero_copy_only=False)
+    goes through pyarrow's pandas conversion, importing pandas (1-2 s of a small sweep)."""
+    column = table.column(name).combine_chunks().cast(pa.float64())
+    validity, data = column.buffers()
+    n, offset = len(column), column.offset
+    values = np.frombuffer(data, dtype=np.float64, count=offset + n)[offset:].copy() if n else np.zeros(0)
+    if column.null_count:
+        valid = np.unpackbits(np.frombuffer(validity, dtype=np.uint8), bitorder="little")[offset : offset + n]
+        values[valid == 0] = np.nan
+    return values
+
+
 def metric_values(table: pa.Table, key: str) -> np.ndarray:
     """One main metric per row (the worst of the four corners where it is per corner)."""
-    values = np.column_stack([np.asarray(table.column(c).to_numpy(zero_copy_only=False), dtype=float)
-                              for c in MAIN_METRICS[key][3]])
+    values = np.column_stack([floats(table, c) for c in MAIN_METRICS[key][3]])
     return np.max(values, axis=1)
 
 
@@ -69,7 +81,7 @@ def _spread(x: np.ndarray, fmt: str) -> str:
 
 def health_lines(table: pa.Table) -> list[str]:
     """How many rows are unhealthy (their law failed on some ticks: fail-safe then), by law."""
-    failed = np.asarray(table.column("law_failed_ticks").to_numpy(zero_copy_only=False), dtype=float)
+    failed = floats(table, "law_failed_ticks")
     bad = failed > 0
     if not bad.any():
         return [f"Health: all {table.num_rows} rows clean (no law failed on any tick).", ""]
@@ -107,10 +119,9 @@ def summary_markdown(sweep: Sweep, table: pa.Table, complete: bool, facts: list[
 
 def box_plots(sweep: Sweep, table: pa.Table, out_dir: Path) -> list[Path]:
     """figures/<metric>.png: one panel per road, one box per law of its ratio to passive."""
-    import matplotlib  # lazy: an optional extra (ImportError: no figures), 0.2 s at start-up
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    # The Figure alone, without pyplot (its import and backend set-up cost a quarter of a small
+    # sweep's figures), drawn by Agg on savefig.
+    from matplotlib.figure import Figure  # lazy: an optional extra (ImportError: no figures), 0.3 s at start-up
 
     out_dir.mkdir(parents=True, exist_ok=True)
     laws = [law for law in sweep.laws if law != PASSIVE]
@@ -122,8 +133,8 @@ def box_plots(sweep: Sweep, table: pa.Table, out_dir: Path) -> list[Path]:
         panels = [(road, boxes) for road, boxes in panels if boxes]
         if not panels:
             continue
-        fig, axes = plt.subplots(1, len(panels), figsize=(2.2 + 1.1 * max(len(b) for _, b in panels) * len(panels), 3.6),
-                                 squeeze=False, sharey=True)
+        fig = Figure(figsize=(2.2 + 1.1 * max(len(b) for _, b in panels) * len(panels), 3.6))
+        axes = fig.subplots(1, len(panels), squeeze=False, sharey=True)
         for ax, (road, boxes) in zip(axes[0], panels):
             data = [b[np.isfinite(b)] for _, b in boxes]
             ax.boxplot(data, tick_labels=[law for law, _ in boxes], whis=(SPREAD[0], SPREAD[1]), showfliers=True)
@@ -136,6 +147,5 @@ def box_plots(sweep: Sweep, table: pa.Table, out_dir: Path) -> list[Path]:
         fig.tight_layout()
         path = out_dir / f"{key}.png"
         fig.savefig(path, dpi=100)
-        plt.close(fig)
         written.append(path)
     return written

@@ -84,7 +84,7 @@ class Store:
     def write_part(self, ids: list[str], rows: list[dict]) -> None:
         """One finished chunk, atomically (a temporary name, renamed when whole)."""
         self.parts.mkdir(parents=True, exist_ok=True)
-        _write_atomic(self.table(ids, rows), self.parts / f"part-{ids[0]}.parquet")
+        _write_atomic(self.table(ids, rows), self.parts / f"part-{ids[0]}.parquet", compression="none")
 
     def merge(self) -> tuple[pa.Table, int]:
         """results.parquet from every row on disk that belongs to this sweep, in grid order; the
@@ -145,7 +145,9 @@ def _read(path: Path, columns: list[str] | None = None) -> pa.Table:
     return pq.ParquetFile(path).read(columns=columns)
 
 
-def _write_atomic(table: pa.Table, path: Path) -> None:
+def _write_atomic(table: pa.Table, path: Path, compression: str = "zstd") -> None:
+    """compression: "none" for the parts (temporary: merged, then removed; zstd costs them a third of
+    their writing time), zstd for results.parquet."""
     tmp = path.with_name(path.name + ".tmp")
-    pq.write_table(table, tmp, compression="zstd")
+    pq.write_table(table, tmp, compression=compression)
     os.replace(tmp, path)

@@ -555,3 +555,15 @@ def test_in_process_with_a_dashboard_is_refused(tmp_path, capsys):
     with pytest.raises(SystemExit) as exc:
         hil_sweep.main([str(path), "--out", str(tmp_path / "o"), "--in-process", "--dashboard", "8787"])
     assert exc.value.code == 2 and "--dashboard" in capsys.readouterr().err
+
+
+def test_a_sweep_imports_no_pandas(tmp_path):
+    """pyarrow imports pandas (1-2 s) for pa.array of a list, pq.read_table and to_numpy: the rows,
+    the merge and the summary go around them."""
+    path = write_sweep(tmp_path, text=SWEEP.replace('"sweep_plugin_law:StrokeDamping"', '"fuzzy"'))
+    code = ("import sys; from mr_hil.cli import hil_sweep; "
+            f"code = hil_sweep.main([{str(path)!r}, '--out', {str(tmp_path / 'out')!r}, '--quiet']); "
+            "print(code, 'pandas' in sys.modules)")
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
+    assert done.stdout.split()[-2:] == ["0", "False"], done.stdout + done.stderr
+    assert (tmp_path / "out" / "figures" / "peak_heave.png").stat().st_size > 1000
