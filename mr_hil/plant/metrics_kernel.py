@@ -15,8 +15,7 @@ where numpy sums pairwise, both within a few units in the last place of the exac
 from __future__ import annotations
 
 from mr_hil.jit import F1, F2, Float, Int, kernel
-
-from . import kernel as pk
+from mr_hil.plant import kernel as pk
 
 N_CORNERS = 4
 # Signal rows of a chunk.
