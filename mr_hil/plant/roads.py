@@ -117,15 +117,18 @@ def iso8608_profile(x0: float, dx: float, count: int, road_class: str, seed: int
     v[lag] = np.exp(-1j * np.pi * alpha * lag**2)  # the negative lags wrap to v's end
     v_hat = np.fft.fft(v)
     j = np.arange(BLOCK)
+    chirp_k = np.exp(1j * np.pi * alpha * k**2)  # a factor that depends on neither block nor track, once
+    u = np.zeros(size, dtype=complex)  # beyond n_components it stays zero
     for start in range(0, count, BLOCK):
         m = min(BLOCK, count - start)
         xb = x0 + start * dx
+        carrier = np.exp(2j * np.pi * n[0] * (xb + j[:m] * dx))
         for track in range(2):
             b = amp * np.exp(1j * (phases[track] + 2 * np.pi * k * dn * xb))
-            u = np.zeros(size, dtype=complex)
-            u[:n_components] = b * np.exp(1j * np.pi * alpha * k**2)
+            u[:n_components] = b * chirp_k
+            # (this chirp computed once for all blocks is not the same to the last bit: it stays here)
             inner = np.fft.ifft(np.fft.fft(u) * v_hat)[:m] * np.exp(1j * np.pi * alpha * j[:m] ** 2)
-            out[track, start : start + m] = np.real(np.exp(2j * np.pi * n[0] * (xb + j[:m] * dx)) * inner)
+            out[track, start : start + m] = np.real(carrier * inner)
     return out[0], out[1]
 
 
@@ -189,9 +192,12 @@ def make_road(
         duration = duration_s or 10.0
         x = _grid(speed * duration + wheelbase_m + 1.0, ISO_SPACING_M)
         left, right = iso8608_profile(x[0], ISO_SPACING_M, len(x), cls, seed)
-        fade = _fade_in(x)
+        ramp = int(np.searchsorted(x, ISO_FADE_IN_M))  # beyond the fade-in its factor is 1.0 exactly
+        fade = _fade_in(x[:ramp])
+        left[:ramp] *= fade
+        right[:ramp] *= fade
         desc = f"ISO 8608 class {cls}, Gd(n0) = {iso8608_gd0(cls) * 1e6:g}e-6 m^3, seed {seed}"
-        return Road(f"iso8608-{cls}", x, left * fade, right * fade, 10.0, description=desc)
+        return Road(f"iso8608-{cls}", x, left, right, 10.0, description=desc)
     path = Path(key)
     if path.suffix.lower() == ".csv" or path.exists():
         return load_road_csv(path, speed_kmh=speed_kmh, wheelbase_m=wheelbase_m)
