@@ -237,17 +237,20 @@ def test_a_failing_chunk_exits_1_and_says_why(cluster, tmp_path, capsys):
     assert json.loads((tmp_path / "out" / "sweep.json").read_text())["error"]
 
 
-@pytest.mark.parametrize("signum, code", [(signal.SIGINT, 130), (signal.SIGTERM, 143)])
-def test_a_stopped_sweep_keeps_its_rows_and_resumes(cluster, tmp_path, signum, code):
-    """The whole command with its own local cluster (--workers 2): stopped after the first progress
-    line, it exits with 128 + the signal and keeps every finished chunk; --resume completes it."""
+@pytest.mark.parametrize("signum, code, engine", [(signal.SIGINT, 130, ["--workers", "2"]),
+                                                  (signal.SIGTERM, 143, ["--workers", "2"]),
+                                                  (signal.SIGINT, 130, []), (signal.SIGTERM, 143, [])])
+def test_a_stopped_sweep_keeps_its_rows_and_resumes(cluster, tmp_path, signum, code, engine):
+    """The whole command with its own local cluster (--workers 2), or in its own process (small: no
+    option): stopped after the first progress line, it exits with 128 + the signal and keeps every
+    finished chunk; --resume completes it."""
     text = SWEEP.replace("duration_s = 1.0", "duration_s = 2.0").replace(
         '"body.mass_kg" = [1000.0, 1300.0]', '"body.mass_kg" = [1000.0, 1050.0, 1100.0, 1150.0, 1200.0, 1300.0]')
     path = write_sweep(tmp_path, seeds="[1, 2, 3, 4, 5]", text=text)
     sweep = load_sweep(path)
     out = tmp_path / "out"
     env = dict(os.environ, CI="true", PYTHONPATH=os.pathsep.join([str(HERE), os.environ.get("PYTHONPATH", "")]))
-    proc = subprocess.Popen([sys.executable, "-m", "mr_hil.cli.hil_sweep", str(path), "--out", str(out), "--workers", "2",
+    proc = subprocess.Popen([sys.executable, "-m", "mr_hil.cli.hil_sweep", str(path), "--out", str(out), *engine,
                              "--chunk", "2", "--no-figures"], cwd=ROOT, env=env, stderr=subprocess.PIPE, text=True)
     try:
         for line in proc.stderr:
