@@ -54,8 +54,8 @@ then the metrics: peak_heave_m, ..., corners.FL.peak_deflection_m, ... (as in su
 
 where it runs: a sweep of at most {LOCAL_LIMIT_S:,.0f} s simulated in all (duration_s times the scenarios
 left; 10 s a scenario on a built-in road without duration_s) runs in this process, its chunks on
-threads, one per CPU (the batch kernels release the GIL): no cluster to start, no worker to load
-the kernels. A larger sweep, or any with --workers or --dashboard, runs on a local Dask cluster
+threads, one per CPU (the batch kernels release the GIL; a plug-in law's chunks one at a time):
+no cluster to start, no worker to load the kernels. A larger sweep, or any with --workers or --dashboard, runs on a local Dask cluster
 (one single-threaded worker process per CPU, bound to 127.0.0.1); --scheduler sends it to an
 existing cluster; --in-process keeps even a large one here. The rows are the same either way;
 sweep.json says which way it ran and why (engine, engine_rule).

@@ -268,9 +268,25 @@ def run_sweep(job: Job, options: SweepOptions, progress, facts: dict) -> None:
     (run_in_threads if engine == "threads" else run_on_dask)(job, chunks, options, progress, facts)
 
 
+def _plug_in(chunk) -> bool:
+    """A chunk of a plug-in law (Python or FMU), not a built-in compiled law nor the passive car."""
+    from mr_hil.controller.laws import LAWS  # lazy: as run_chunk's imports
+
+    return chunk.law != PASSIVE and chunk.law not in LAWS
+
+
+def _run_here(chunk, threads: int, one_at_a_time: threading.Lock | None):
+    if one_at_a_time is None:
+        return run_chunk(chunk, threads)
+    with one_at_a_time:
+        return run_chunk(chunk, threads)
+
+
 def run_in_threads(job: Job, chunks: list, options: SweepOptions, progress, facts: dict) -> None:
     """The chunks in this process on a pool of threads, one per CPU (each chunk's batch kernels on
-    one thread, or more when there are fewer chunks than CPUs)."""
+    one thread, or more when there are fewer chunks than CPUs). Chunks of plug-in laws run one at a
+    time: a Python law holds the GIL anyway, and an FMU's instances need not be safe side by side
+    (some FMUs allow one per process)."""
     from concurrent.futures import ThreadPoolExecutor, as_completed  # lazy: only this engine uses it
 
     cpus = default_workers()
@@ -283,7 +299,8 @@ def run_in_threads(job: Job, chunks: list, options: SweepOptions, progress, fact
     results, t2, cpu0 = Results(job, progress), time.perf_counter(), cpu_seconds()
     pool = ThreadPoolExecutor(pool_size, thread_name_prefix="hil-sweep")
     try:
-        futures = {pool.submit(run_chunk, c, threads): c for c in chunks}
+        plug_in = threading.Lock()
+        futures = {pool.submit(_run_here, c, threads, plug_in if _plug_in(c) else None): c for c in chunks}
         for future in as_completed(futures):
             try:
                 result = future.result()
