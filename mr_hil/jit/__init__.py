@@ -44,6 +44,7 @@ ROOT = Path(__file__).resolve().parent.parent  # the mr_hil package
 KERNEL_MODULES = (
     "plant/kernel.py",
     "plant/wk_kernel.py",
+    "plant/metrics_kernel.py",
     "controller/law_kernel.py",
     "offline/loop_kernel.py",
 )
@@ -83,6 +84,9 @@ def _numba_version() -> str:
         import numba  # lazy: only where numba's version file is not where it is expected
 
         return numba.__version__
+
+
+numba_version = _numba_version  # for the sweep's code version: the version without importing numba
 
 
 def _source_key() -> str:
