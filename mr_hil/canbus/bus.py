@@ -8,6 +8,9 @@ Which bus the options name:
 - no `--bus` (the controller, and the plant with `--lockstep`): python-can's configuration when
   it names an interface, else `virtual`.
 - `--bus INTERFACE --channel CH`: any python-can interface (socketcan, pcan, vector, ...).
+- `--bus unix`: the opt-in transport between this project's own processes (mr_hil.canbus.unixbus),
+  Unix datagram sockets in the folder `--channel` (default: one per `--port`); not CAN, never a
+  default, host-local by construction.
 
 Whichever way a `udp_multicast` bus comes about (virtual, configuration or named), its multicast
 hop limit (IPv4 TTL, IPv6 hop limit) is set to `--hop-limit`, default 0: the kernel then
@@ -29,6 +32,7 @@ from dataclasses import dataclass
 
 VIRTUAL = "virtual"
 CONFIG = "config"
+UNIX = "unix"
 MULTICAST = "udp_multicast"
 VIRTUAL_GROUP = "239.74.163.2"  # python-can's own default IPv4 group
 VIRTUAL_PORT = 43113  # python-can's own default port
@@ -121,12 +125,17 @@ def bus_config(options: BusOptions, bitrate: int | None = None) -> dict:
             raise BusError("--bus config: python-can's configuration names no interface (set one in ~/.canrc or "
                            "CAN_INTERFACE, or use --bus virtual)")
         interface = VIRTUAL
+    if interface == UNIX:
+        from .unixbus import default_folder  # lazy: only for --bus unix
+
+        folder = options.channel or str(default_folder(_check_port(options.port or VIRTUAL_PORT)))
+        return {"interface": UNIX, "channel": folder, "source": "option"}
     if interface == VIRTUAL:
         group = _multicast_group(options.channel or VIRTUAL_GROUP, "--channel", ipv4_only=True)
         return {"interface": MULTICAST, "channel": group, "port": _check_port(options.port or VIRTUAL_PORT),
                 "hop_limit": hop_limit, "fd": False, "source": VIRTUAL}
     if interface not in can.VALID_INTERFACES:
-        raise BusError(f"--bus {interface!r} is not a python-can interface; allowed: virtual, config, "
+        raise BusError(f"--bus {interface!r} is not a python-can interface; allowed: virtual, config, unix, "
                        + ", ".join(sorted(can.VALID_INTERFACES)))
     kwargs = {"interface": interface, "source": "option"}
     if options.channel is not None:
@@ -152,6 +161,8 @@ def describe(options: BusOptions) -> str:
         group = cfg.get("channel") or "python-can's default group"
         name = "virtual bus (udp_multicast " if cfg["source"] == VIRTUAL else "udp_multicast bus ("
         return f"{name}{group}:{cfg.get('port', VIRTUAL_PORT)}, hop limit {cfg['hop_limit']}, {reach}){where}"
+    if cfg["interface"] == UNIX:
+        return f"unix datagram bus {cfg['channel']} (this project's processes only, host-local)"
     return f"{cfg['interface']} {cfg.get('channel') or ''}".strip() + where
 
 
@@ -175,6 +186,13 @@ def open_bus(options: BusOptions, bitrate: int | None = None):
 
     cfg = bus_config(options, bitrate)
     source = cfg.pop("source")
+    if cfg["interface"] == UNIX:
+        from .unixbus import UnixBus  # lazy: only for --bus unix
+
+        try:
+            return UnixBus(cfg["channel"])
+        except OSError as exc:
+            raise BusError(f"cannot open --bus unix in {cfg['channel']}: {exc.strerror or exc}") from None
     what = "the bus of python-can's configuration" if source == CONFIG else f"--bus {options.interface or VIRTUAL}"
     try:
         bus = can.Bus(ignore_config=True, **cfg)

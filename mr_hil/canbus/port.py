@@ -6,15 +6,29 @@ frames echoed by a multicast bus, checks the rest through the parser (which keep
 message's latest values and when they came) and logs them as received. It also sees what a
 bench must not contain: frames with this node's ids that it did not send (a second sender of
 its messages). Nothing here reads a clock: callers pass `now`.
+
+Under the port, a link moves (frame id, data) pairs (docs/guide/transport.md):
+- on python-can's `udp_multicast` bus (the virtual bus), `MulticastLink` uses its socket directly,
+  in python-can's own datagram format (mr_hil.canbus.wire): it drains with non-blocking receives
+  until the socket is empty and waits (one `select`) only when nothing has come, recognizes its
+  own echoes by their bytes before decoding anything, and makes a can.Message only for a CAN log;
+- a bus with its own link (mr_hil.canbus.unixbus, the opt-in Unix datagram transport) gives it;
+- any other python-can bus goes through python-can (`PythonCanLink`).
+Frames with ids outside the contract go to `on_foreign(frame_id, data)` when it is set (a
+diagnostic protocol's transport: XCP, ISO-TP), else they are only counted.
 """
 
 from __future__ import annotations
 
+import select
+import socket
 import time
 from collections import Counter, deque
+from functools import cache
 from pathlib import Path
 
-from . import ASAMMDF_MISSING
+from . import ASAMMDF_MISSING, wire
+from .bus import multicast_socket
 from .codec import INTERLEAVE_WINDOW, Contract, Packer, Parser
 
 ECHO_WINDOW = 64  # own frames per id awaiting their echo (a multicast bus returns them in order)
@@ -52,6 +66,123 @@ def open_can_log(path, database=None):
         raise ValueError(f"{path}: cannot write it ({exc.strerror or exc})") from None
 
 
+ECHO = -2  # a link's recv(): the echo of a frame this node sent
+
+
+class _Echoes:
+    """The node's own frames awaiting their echo, as the link sends them (a multicast bus returns
+    them in order: older ones before a match were lost on the way back)."""
+
+    def __init__(self, size: int):
+        self.pending = deque(maxlen=size)
+
+    def came_back(self, unit) -> bool:
+        pending = self.pending
+        if not pending:
+            return False
+        if pending[0] == unit:
+            pending.popleft()
+            return True
+        for i, sent in enumerate(pending):
+            if sent == unit:
+                for _ in range(i + 1):
+                    pending.popleft()
+                return True
+        return False
+
+
+class MulticastLink:
+    """python-can's udp_multicast socket, driven directly in python-can's datagram format."""
+
+    def __init__(self, bus, own_ids):
+        self.sock = multicast_socket(bus)
+        self.destination = bus._multicast._send_destination  # (group, port), as python-can sends
+        self.own_ids = frozenset(own_ids)
+        self.echoes = _Echoes(ECHO_WINDOW * max(1, len(self.own_ids)))
+        self._recv, self._sendto = self.sock.recv, self.sock.sendto
+
+    def send(self, frame_id: int, data: bytes) -> None:
+        datagram = wire.encode(frame_id, data)
+        self._sendto(datagram, self.destination)
+        if frame_id in self.own_ids:
+            self.echoes.pending.append(datagram)
+
+    def recv(self) -> tuple[int, bytes] | None:
+        """The next frame (ECHO for one of ours), None when the socket is empty; never blocks."""
+        try:
+            datagram = self._recv(wire.MAX_DATAGRAM, socket.MSG_DONTWAIT)
+        except BlockingIOError:
+            return None
+        if self.echoes.came_back(datagram):
+            return ECHO, b""
+        try:
+            return wire.decode(datagram)
+        except ValueError:
+            return wire.SKIP, b""  # not a python-can frame: python-can would raise; a node ignores it
+
+    def wait(self, timeout: float) -> bool:
+        return bool(select.select((self.sock,), (), (), timeout)[0])
+
+    def message(self, frame_id: int, data: bytes):
+        """A received frame as a can.Message (for the CAN log only), stamped now."""
+        return _message(frame_id, data, time.time())
+
+
+class PythonCanLink:
+    """Any python-can bus (or a bus-like object with send(msg) and recv(timeout)), through python-can."""
+
+    def __init__(self, bus, own_ids):
+        self.bus, self.own_ids = bus, frozenset(own_ids)
+        self.echoes = _Echoes(ECHO_WINDOW * max(1, len(self.own_ids)))
+        self._ahead = self._last = None  # a frame wait() took off the bus; the last one recv() gave
+
+    def send(self, frame_id: int, data: bytes) -> None:
+        self.bus.send(_message(frame_id, data))
+        if frame_id in self.own_ids:
+            self.echoes.pending.append((frame_id, bytes(data)))
+
+    def recv(self) -> tuple[int, bytes] | None:
+        msg, self._ahead = (self._ahead, None) if self._ahead is not None else (self.bus.recv(timeout=0.0), None)
+        if msg is None:
+            return None
+        self._last = msg
+        if msg.is_error_frame or msg.is_remote_frame:
+            return wire.SKIP, b""
+        frame_id, data = msg.arbitration_id | (wire.EXTENDED if msg.is_extended_id else 0), bytes(msg.data)
+        if frame_id in self.own_ids and self.echoes.came_back((frame_id, data)):
+            return ECHO, b""
+        return frame_id, data
+
+    def wait(self, timeout: float) -> bool:
+        if self._ahead is None:
+            self._ahead = self.bus.recv(timeout=timeout)
+        return self._ahead is not None
+
+    def message(self, frame_id: int, data: bytes):
+        return self._last
+
+
+@cache
+def _can_message():
+    import can  # lazy: python-can costs 0.09 s to import; --help must not wait
+
+    return can.Message
+
+
+def _message(frame_id: int, data: bytes, timestamp: float = 0.0):
+    return _can_message()(timestamp=timestamp, arbitration_id=frame_id & ~wire.EXTENDED, data=data,
+                       is_extended_id=bool(frame_id & wire.EXTENDED), is_fd=len(data) > 8, check=False)
+
+
+def link_for(bus, own_ids):
+    """The fastest link that speaks the bus's own format (see the module's doc)."""
+    if hasattr(bus, "link"):
+        return bus.link(own_ids)
+    if multicast_socket(bus) is not None and hasattr(getattr(bus, "_multicast", None), "_send_destination"):
+        return MulticastLink(bus, own_ids)
+    return PythonCanLink(bus, own_ids)
+
+
 class BenchInvalid(RuntimeError):
     """The bench holds more than one plant and one ECU: the run cannot be trusted."""
 
@@ -59,15 +190,13 @@ class BenchInvalid(RuntimeError):
 class BusPort:
     def __init__(self, bus, contract: Contract, node: str, *, packer: Packer | None = None,
                  parser: Parser | None = None, can_log=None):
-        import can  # lazy: python-can costs 0.09 s to import; --help must not wait
-
-        self._Message = can.Message
         self.bus, self.contract, self.node, self.can_log = bus, contract, node, can_log
         self.packer = packer or Packer(contract)
         self.parser = parser or Parser(contract, accept=contract.receives(node))
         self.own_ids = {contract[n].frame_id: n for n in contract.sends(node)}
         self.known_ids = set(contract.by_id)
-        self._sent = {frame_id: deque(maxlen=ECHO_WINDOW) for frame_id in self.own_ids}
+        self.link = link_for(bus, self.own_ids)
+        self.on_foreign = None  # (frame_id, data) of frames outside the contract: a diagnostic transport's hook
         # Frames handed to the bus (and logged), by message: counted after both, so that a stop
         # (SIGTERM raises anywhere) between the packing and the log cannot count a frame the log lacks.
         self.sent: Counter = Counter()
@@ -84,13 +213,10 @@ class BusPort:
 
     def send_frame(self, frame_id: int, data: bytes) -> None:
         """Send a frame already packed (or altered: fault injection)."""
-        msg = self._Message(arbitration_id=frame_id, data=data, is_extended_id=False)
-        self.bus.send(msg)
-        sent = self._sent.get(frame_id)
-        if sent is not None:
-            sent.append(bytes(data))
+        self.link.send(frame_id, data)
         if self.can_log is not None:
-            msg.timestamp, msg.is_rx = time.time(), False
+            msg = _message(frame_id, data, time.time())
+            msg.is_rx = False
             self.can_log(msg)
         name = self.own_ids.get(frame_id)
         if name is not None:
@@ -103,41 +229,33 @@ class BusPort:
         Accepted frames update the parser. With `until(name, values)`, draining stops at the
         first accepted frame for which it is true (later frames stay queued) and returns True.
         """
-        msg = self.bus.recv(timeout=timeout)
-        while msg is not None:
-            if self._take(msg, now, until):
-                return True
-            msg = self.bus.recv(timeout=0.0)
+        link = self.link
+        recv = link.recv
+        frame = recv()
+        if frame is None and timeout > 0.0 and link.wait(timeout):
+            frame = recv()
+        while frame is not None:
+            frame_id = frame[0]
+            if frame_id == ECHO:
+                self.echoes += 1
+            elif frame_id in self.known_ids:
+                if self._take(frame_id, frame[1], now, until):
+                    return True
+            elif frame_id != wire.SKIP:
+                self.foreign += 1
+                if self.on_foreign is not None:
+                    self.on_foreign(frame_id, frame[1])
+            frame = recv()
         return False
 
-    def _take(self, msg, now: float, until) -> bool:
-        frame_id = msg.arbitration_id
-        if msg.is_error_frame or msg.is_remote_frame:
-            return False
-        if frame_id not in self.known_ids:
-            self.foreign += 1
-            return False
-        own = frame_id in self.own_ids
-        if own and self._is_echo(frame_id, bytes(msg.data)):
-            return False
+    def _take(self, frame_id: int, data: bytes, now: float, until) -> bool:
         if self.can_log is not None:
-            self.can_log(msg)
-        if own:
+            self.can_log(self.link.message(frame_id, data))
+        if frame_id in self.own_ids:
             self.impostors[self.own_ids[frame_id]] += 1
             return False
-        parsed = self.parser.parse(frame_id, bytes(msg.data), now)
+        parsed = self.parser.parse(frame_id, data, now)
         return parsed is not None and until is not None and until(*parsed)
-
-    def _is_echo(self, frame_id: int, data: bytes) -> bool:
-        """A frame with one of this node's ids: the echo of one it sent, or someone else's."""
-        sent = self._sent[frame_id]
-        for i, payload in enumerate(sent):
-            if payload == data:
-                for _ in range(i + 1):  # older ones without an echo were lost on the way back
-                    sent.popleft()
-                self.echoes += 1
-                return True
-        return False
 
     def intruder(self, exclusive: tuple[str, ...], impostors_fatal: bool = True) -> str | None:
         """Why this bench has a second sender, or None: frames with this node's ids that it did

@@ -125,27 +125,26 @@ class Follow(Policy):
     """Wait for the peer: `ready(now, timeout)` (which drains the bus, blocking up to `timeout`)
     until true or `timeout()` s pass.
 
-    The peer usually answers within a few hundred microseconds: for the first `spin_s` the wait
-    polls without blocking (a process woken by the kernel for each frame would pay a wake-up
-    for every one of them), then it blocks in steps of POLL_S.
+    It blocks at once (in the bus's one `select`) for the time left. It used to poll without
+    blocking for its first 2 ms: on a machine busy with other work, a spinning process took the
+    CPU its peer needed to answer, and lockstep ran up to 3 times slower (8 alternating pairs:
+    1.2x real time with the spin, 3.2x without); with the drain no longer paying a `select` per
+    frame, a wake-up a tick is all the block costs. `spin_s` > 0 polls for that long first.
     """
 
-    POLL_S = 0.001
-
-    def __init__(self, ready, timeout, clock=time.perf_counter, spin_s: float = 0.002):
+    def __init__(self, ready, timeout, clock=time.perf_counter, spin_s: float = 0.0):
         self.ready, self.timeout, self.clock, self.spin_s = ready, timeout, clock, spin_s
 
     def wait(self) -> float | None:
-        started = self.clock()
+        clock, ready, spin_s = self.clock, self.ready, self.spin_s
+        started = now = clock()
         limit = self.timeout()
-        now = started
-        while not self.ready(now, 0.0 if now - started < self.spin_s else
-                             min(self.POLL_S, max(0.0, limit - (now - started)))):
-            now = self.clock()
+        while not ready(now, 0.0 if now - started < spin_s else max(0.0, limit - (now - started))):
+            now = clock()
             if now - started >= limit:
                 self._late = now - started
                 return None
-        now = self.clock()
+        now = clock()
         self._late = now - started
         return now
 

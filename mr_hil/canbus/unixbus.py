@@ -1,0 +1,148 @@
+"""`--bus unix`: an opt-in transport between this project's own processes, Unix datagram sockets.
+
+Not CAN and not python-can: for lockstep runs where both ends are plant-emulator and controller,
+never the default, and an ECU written with python-can cannot join it (it takes the virtual bus,
+or vcan: docs/guide/transport.md). Every process binds a socket of its own in one folder
+(`--channel DIR`; default a folder per `--port` in the temporary directory) and sends each frame
+to every other socket there, as a bus does; it never gets its own frames back (no echo). A
+process that joins says so with an empty datagram to each socket it finds, so that the ones
+there already send to it too; a socket nobody holds any more is dropped (and its file removed)
+at the first frame it refuses. A frame is one datagram: the CAN id, 4 bytes little-endian (bit
+31 set for an extended id, as SocketCAN's CAN_EFF_FLAG), then the data (0..64 bytes).
+
+A receiver's queue holds few datagrams (net.unix.max_dgram_qlen, 10 by default): a sender whose
+peer's queue is full retries for up to SEND_WAIT_S and then drops the frame, counted in `dropped`,
+so that two processes sending to each other's full queues cannot wait for each other for ever.
+"""
+
+from __future__ import annotations
+
+import os
+import secrets
+import select
+import socket
+import tempfile
+import time
+from pathlib import Path
+
+from .wire import EXTENDED, SKIP
+
+SEND_WAIT_S = 0.5
+RETRY_S = 20e-6
+RECEIVE_BUFFER_BYTES = 4 * 1024 * 1024
+MAX_PATH = 100  # sun_path holds 108 bytes
+
+
+def default_folder(port: int) -> Path:
+    """The folder of the unix bus numbered `port` (one bench per port, as the virtual bus)."""
+    return Path(tempfile.gettempdir()) / f"mr-hil-{os.getuid()}" / f"unix-bus-{port}"
+
+
+class UnixBus:
+    """One process's socket on the unix bus in `folder`; python-can's send(msg)/recv(timeout)/
+    shutdown() for tools, and link() for a BusPort's per-frame path."""
+
+    channel_info = "unix datagram bus"
+
+    def __init__(self, folder: str | Path):
+        self.folder = Path(folder)
+        self.folder.mkdir(parents=True, exist_ok=True, mode=0o700)
+        self.path = self.folder / f"{os.getpid()}-{secrets.token_hex(3)}.sock"
+        if len(str(self.path)) > MAX_PATH:
+            raise OSError(f"the socket path {self.path} is longer than {MAX_PATH} characters; give a shorter --channel")
+        self.sock = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
+        self.sock.bind(str(self.path))  # before looking for the others: one of two starting together sees the other
+        try:
+            self.sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, RECEIVE_BUFFER_BYTES)
+        except OSError:
+            pass
+        self.peers: list[str] = [str(p) for p in sorted(self.folder.glob("*.sock")) if p != self.path]
+        self.dropped = 0  # frames given up on a full queue (see the module's doc)
+        self._send_all(b"")  # hello
+
+    def _send_all(self, datagram: bytes) -> None:
+        sendto = self.sock.sendto
+        for peer in self.peers:
+            try:
+                sendto(datagram, socket.MSG_DONTWAIT, peer)
+            except BlockingIOError:
+                self._send_late(datagram, peer)
+            except (ConnectionRefusedError, FileNotFoundError):
+                self._gone(peer)
+
+    def _send_late(self, datagram: bytes, peer: str) -> None:
+        deadline = time.monotonic() + SEND_WAIT_S
+        while time.monotonic() < deadline:
+            time.sleep(RETRY_S)
+            try:
+                self.sock.sendto(datagram, socket.MSG_DONTWAIT, peer)
+                return
+            except BlockingIOError:
+                continue
+            except (ConnectionRefusedError, FileNotFoundError):
+                self._gone(peer)
+                return
+        self.dropped += 1
+
+    def _gone(self, peer: str) -> None:
+        if peer in self.peers:
+            self.peers = [p for p in self.peers if p != peer]
+        try:
+            os.unlink(peer)  # refused: no process holds it (a node that was killed)
+        except OSError:
+            pass
+
+    def send_frame(self, frame_id: int, data: bytes) -> None:
+        self._send_all(frame_id.to_bytes(4, "little") + data)
+
+    def recv_frame(self) -> tuple[int, bytes] | None:
+        """The next frame, None when nothing is queued; never blocks. A hello adds its sender."""
+        try:
+            datagram, sender = self.sock.recvfrom(72, socket.MSG_DONTWAIT)
+        except BlockingIOError:
+            return None
+        if sender and sender not in self.peers:
+            self.peers = [*self.peers, sender]
+        if len(datagram) < 4:
+            return SKIP, b""
+        return int.from_bytes(datagram[:4], "little"), datagram[4:]
+
+    def wait(self, timeout: float) -> bool:
+        return bool(select.select((self.sock,), (), (), timeout)[0])
+
+    def link(self, own_ids) -> UnixLink:
+        return UnixLink(self)
+
+    # python-can's side, for tools that take any bus
+    def send(self, msg, timeout: float | None = None) -> None:
+        self.send_frame(msg.arbitration_id | (EXTENDED if msg.is_extended_id else 0), bytes(msg.data))
+
+    def recv(self, timeout: float | None = None):
+        frame = self.recv_frame()
+        if frame is None and (timeout is None or timeout > 0) and self.wait(timeout):
+            frame = self.recv_frame()
+        while frame is not None and frame[0] == SKIP:
+            frame = self.recv_frame()
+        return None if frame is None else UnixLink.message(*frame)
+
+    def shutdown(self) -> None:
+        self.sock.close()
+        try:
+            self.path.unlink()
+        except OSError:
+            pass
+
+
+class UnixLink:
+    """A BusPort's link over a UnixBus (no echoes: a process never receives its own frames)."""
+
+    def __init__(self, bus: UnixBus):
+        self.bus = bus
+        self.send, self.recv, self.wait = bus.send_frame, bus.recv_frame, bus.wait
+
+    @staticmethod
+    def message(frame_id: int, data: bytes):
+        import can  # lazy: python-can costs 0.09 s to import (only for a CAN log, by then imported)
+
+        return can.Message(timestamp=time.time(), arbitration_id=frame_id & ~EXTENDED, data=data,
+                           is_extended_id=bool(frame_id & EXTENDED), is_fd=len(data) > 8, check=False)

@@ -1,0 +1,168 @@
+"""The per-frame path of the host-local bus against python-can itself: the same datagrams as its
+udp_multicast interface writes, its bus reads ours and we read its, our own echoes dropped by
+their bytes; and the opt-in unix datagram transport."""
+
+import os
+import subprocess
+import sys
+import time
+
+import can
+import pytest
+from can.interfaces.udp_multicast.utils import pack_message
+
+from mr_hil.canbus import wire
+from mr_hil.canbus.bus import BusOptions, VIRTUAL_GROUP, free_port, open_bus
+from mr_hil.canbus.port import BusPort, MulticastLink, PythonCanLink
+from mr_hil.canbus.unixbus import UnixBus, UnixLink
+from mr_hil.dbc.contract import Contract
+
+CONTRACT = Contract()
+BODY = {"BodyAccel": 0.5, "BodyVelocity": -0.1, "BodyDisplacement": 0.01, "DeflectionRate": 0.05}
+COMMAND = {"Voltage": 1.25, "SensorCounterEcho": 3, "FailSafe": 0}
+
+
+@pytest.mark.parametrize("frame_id", [0, 0x10, 0x7F, 0x80, 0xFF, 0x100, 0x123, 0x7FF])
+@pytest.mark.parametrize("length", [0, 1, 7, 8, 12, 64])
+def test_datagrams_are_python_cans_own_bytes(frame_id, length):
+    data = bytes((7 * i + 1) & 0xFF for i in range(length))
+    theirs = pack_message(can.Message(arbitration_id=frame_id, data=data, is_extended_id=False, is_fd=length > 8))
+    assert wire.encode(frame_id, data) == theirs
+    assert wire.decode(theirs) == (frame_id, data)
+
+
+def test_other_shapes_are_read_as_python_can_reads_them():
+    stamped = can.Message(timestamp=1234.5678, arbitration_id=0x110, data=b"\x01\x02", is_extended_id=False,
+                          channel="can0")
+    assert wire.decode(pack_message(stamped)) == (0x110, b"\x01\x02")
+    extended = can.Message(arbitration_id=0x110, data=b"\x05", is_extended_id=True)
+    assert wire.decode(pack_message(extended)) == (0x110 | wire.EXTENDED, b"\x05")
+    for odd in (can.Message(arbitration_id=0x110, is_remote_frame=True, is_extended_id=False),
+                can.Message(arbitration_id=0x110, is_error_frame=True, is_extended_id=False)):
+        assert wire.decode(pack_message(odd))[0] == wire.SKIP
+    with pytest.raises(ValueError, match="not a python-can udp_multicast frame"):
+        wire.decode(b"\x01\x02\x03")
+
+
+def virtual(port):
+    return open_bus(BusOptions("virtual", port=port))
+
+
+def wait_for(port: BusPort, name: str, timeout: float = 10.0) -> dict:
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        if port.drain(time.monotonic(), timeout=0.1, until=lambda n, v: n == name):
+            return port.parser.values[name]
+    raise AssertionError(f"no {name} within {timeout} s: {port.statistics()}")
+
+
+def test_python_cans_bus_and_ours_read_each_other():
+    port_no = free_port()
+    theirs = can.Bus(interface="udp_multicast", channel=VIRTUAL_GROUP, port=port_no, hop_limit=0, fd=False)
+    plant_bus = virtual(port_no)
+    try:
+        plant = BusPort(plant_bus, CONTRACT, "PLANT")
+        assert isinstance(plant.link, MulticastLink)
+        plant.send("BodySensor_FL", BODY)
+        msg = theirs.recv(timeout=5.0)
+        assert msg is not None and msg.arbitration_id == CONTRACT["BodySensor_FL"].frame_id
+        assert not msg.is_extended_id and not msg.is_fd and msg.dlc == 8
+        values = CONTRACT.db.decode_message(msg.arbitration_id, msg.data)  # cantools on python-can's side
+        assert values["BodyAccel"] == pytest.approx(0.5, abs=0.01)
+        # python-can's frame to us: a command the ECU would send
+        ecu_packer = BusPort(can.Bus(interface="virtual"), CONTRACT, "ECU").packer
+        frame_id, data = ecu_packer.pack("DamperCmd_FL", COMMAND)
+        theirs.send(can.Message(arbitration_id=frame_id, data=data, is_extended_id=False))
+        assert wait_for(plant, "DamperCmd_FL")["Voltage"] == pytest.approx(1.25, abs=0.01)
+        stats = plant.statistics()
+        assert stats["own_echoes"] == 1 and stats["frames_with_our_ids_not_sent_by_us"] == {}
+        assert stats["frames_rejected"] == {}
+    finally:
+        theirs.shutdown()
+        plant_bus.shutdown()
+
+
+def test_own_echoes_are_dropped_by_their_bytes_and_a_second_sender_is_seen():
+    port_no = free_port()
+    a_bus, b_bus = virtual(port_no), virtual(port_no)
+    try:
+        a, b = BusPort(a_bus, CONTRACT, "PLANT"), BusPort(b_bus, CONTRACT, "PLANT")  # two plants: a bad bench
+        for _ in range(5):
+            a.send("BodySensor_FL", BODY)
+        deadline = time.monotonic() + 5
+        while a.echoes < 5 and time.monotonic() < deadline:
+            a.drain(0.0, timeout=0.05)
+        assert a.echoes == 5 and not a.impostors
+        while b.impostors["BodySensor_FL"] < 5 and time.monotonic() < deadline:
+            b.drain(0.0, timeout=0.05)
+        assert b.impostors["BodySensor_FL"] == 5  # a frame with its ids that it did not send
+    finally:
+        a_bus.shutdown()
+        b_bus.shutdown()
+
+
+def test_ids_outside_the_contract_go_to_the_hook():
+    port_no = free_port()
+    theirs = can.Bus(interface="udp_multicast", channel=VIRTUAL_GROUP, port=port_no, hop_limit=0, fd=False)
+    ours = virtual(port_no)
+    try:
+        port, seen = BusPort(ours, CONTRACT, "ECU"), []
+        port.on_foreign = lambda frame_id, data: seen.append((frame_id, data))
+        theirs.send(can.Message(arbitration_id=0x7E0, data=b"\x02\x10\x03", is_extended_id=False))
+        deadline = time.monotonic() + 5
+        while not seen and time.monotonic() < deadline:
+            port.drain(0.0, timeout=0.05)
+        assert seen == [(0x7E0, b"\x02\x10\x03")] and port.foreign == 1
+    finally:
+        theirs.shutdown()
+        ours.shutdown()
+
+
+def test_other_python_can_buses_go_through_python_can():
+    bus = can.Bus(interface="virtual", channel="wire-test")
+    assert isinstance(BusPort(bus, CONTRACT, "ECU").link, PythonCanLink)
+    bus.shutdown()
+
+
+def test_unix_bus_between_two_nodes(tmp_path):
+    folder = tmp_path / "bus"
+    ecu_bus = open_bus(BusOptions("unix", channel=str(folder)))
+    plant_bus = open_bus(BusOptions("unix", channel=str(folder)))  # joins later: says hello
+    try:
+        ecu, plant = BusPort(ecu_bus, CONTRACT, "ECU"), BusPort(plant_bus, CONTRACT, "PLANT")
+        assert isinstance(plant.link, UnixLink)
+        plant.send("BodySensor_FL", BODY)
+        assert wait_for(ecu, "BodySensor_FL")["BodyAccel"] == pytest.approx(0.5, abs=0.01)
+        ecu.send("DamperCmd_FL", COMMAND)  # the ECU learnt the plant from its hello
+        assert wait_for(plant, "DamperCmd_FL")["Voltage"] == pytest.approx(1.25, abs=0.01)
+        assert ecu.echoes == plant.echoes == 0 and not ecu.impostors and not plant.impostors
+    finally:
+        ecu_bus.shutdown()
+        plant_bus.shutdown()
+    assert list(folder.glob("*.sock")) == []  # each removes its socket
+
+
+def test_unix_bus_drops_a_peer_that_was_killed(tmp_path):
+    folder = tmp_path / "bus"
+    code = f"from mr_hil.canbus.unixbus import UnixBus; UnixBus({str(folder)!r}); print('bound', flush=True); " \
+           "import time; time.sleep(60)"
+    child = subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE, text=True,
+                             env=dict(os.environ, PYTHONPATH=os.getcwd()))
+    try:
+        assert child.stdout.readline().strip() == "bound"
+    finally:
+        child.kill()
+        child.wait()
+    bus = UnixBus(folder)  # finds the dead one's socket file
+    try:
+        assert len(bus.peers) == 0 and list(folder.glob("*.sock")) == [bus.path]  # refused at the hello: removed
+    finally:
+        bus.shutdown()
+
+
+def test_unix_bus_is_described_and_its_folder_follows_the_port():
+    from mr_hil.canbus.bus import bus_config, describe
+
+    cfg = bus_config(BusOptions("unix", port=47123))
+    assert cfg["interface"] == "unix" and cfg["channel"].endswith("unix-bus-47123")
+    assert "this project's processes only" in describe(BusOptions("unix", port=47123))
