@@ -18,7 +18,6 @@ from __future__ import annotations
 import math
 from collections import Counter, defaultdict, deque
 from dataclasses import dataclass
-from functools import partial
 from pathlib import Path
 
 import cantools
@@ -70,6 +69,27 @@ def crc8_e2e_p01(data_id: int, data: bytes | bytearray) -> int:
     for byte in data:
         crc = _CRC_TABLE[crc ^ byte]
     return crc
+
+
+def e2e_p01_crc(data_id: int, crc_byte: int, end: int):
+    """The E2E Profile 1 CRC of one message as a function of its payload (the CRC byte at `crc_byte`
+    skipped, bytes from `end` on not covered): crc8_e2e_p01 with the DataId's two steps done once."""
+    table, start = _CRC_TABLE, _CRC_TABLE[_CRC_TABLE[data_id & 0xFF] ^ ((data_id >> 8) & 0xFF)]
+
+    def crc(payload: bytes | bytearray) -> int:
+        value = start
+        for byte in (payload[1:end] if crc_byte == 0 else bytes(payload[:crc_byte]) + bytes(payload[crc_byte + 1:end])):
+            value = table[value ^ byte]
+        return value
+
+    return crc
+
+
+def _compiled(name: str, source: str, env: dict):
+    """The function `name` defined by `source` (a codec's generated code) with `env` as its globals."""
+    namespace = dict(env)
+    exec(compile(source, f"<codec {name}>", "exec"), namespace)
+    return namespace[name]
 
 
 @dataclass(frozen=True)
@@ -152,15 +172,62 @@ class MessageCodec:
         self._range_plan = tuple((s.name, s.bounds[0] - 1e-9 * abs(s.scale), s.bounds[1] + 1e-9 * abs(s.scale))
                                  for s in self.data_signals)
         self._counter_shift = self.counter.start
+        # E2E Profile 1 CRC of a payload (its CRC byte skipped; of a secured frame, the authentic PDU):
+        # a per-message function, so another profile's CRC can take its place.
+        self.crc = e2e_p01_crc(self.data_id, self.crc_byte, self.authentic_length)
+        self.compile()
 
-    def crc(self, payload: bytes | bytearray) -> int:
-        """E2E Profile 1 CRC of a payload (its CRC byte skipped; of a secured frame, the authentic PDU)."""
-        end, at = self.authentic_length, self.crc_byte
-        return crc8_e2e_p01(self.data_id, payload[1:end] if at == 0 else bytes(payload[:at]) + bytes(payload[at + 1 : end]))
+    def compile(self) -> None:
+        """The per-frame paths as code generated for this layout (the plans' loops unrolled, the
+        constants in place): `encode` and `read`, bit for bit what encode_planned and
+        decode_unchecked with out_of_range give (tests/dbc/test_codec_compiled.py)."""
+        env = {"isfinite": math.isfinite, "crc": self.crc, "out_of_range": self._range_error}
+        self.encode = _compiled("encode", self._encoder_source(), env)
+        self.read = _compiled("read", self._reader_source(), env)
 
-    def encode(self, values: dict, counter: int) -> bytes:
-        """Physical values -> payload with counter and CRC (of a secured message: the authentic
-        PDU, which the Authenticator completes). Out-of-range values saturate."""
+    def _encoder_source(self) -> str:
+        lines = ["def encode(values, counter):", "    try:"]
+        terms = [f"((counter % {self.counter_modulo}) << {self._counter_shift})"]
+        for k, (name, start, mask, scale, offset, lo_v, hi_v, lo, hi) in enumerate(self._encode_plan):
+            lines += [f"        v = values[{name!r}]",
+                      f"        if not isfinite(v): raise ValueError({self.name + '.' + name!r} + ': refusing to send ' + repr(v))"]
+            lines += [f"        if v < {lo_v!r}: v = {lo_v!r}"] * (lo_v > -math.inf)
+            lines += [f"        if v > {hi_v!r}: v = {hi_v!r}"] * (hi_v < math.inf)
+            scaled = "v" if offset == 0.0 else f"(v - {offset!r})"  # exact: x - 0.0 and x / 1.0 are x
+            scaled = scaled if scale == 1.0 else f"{scaled} / {scale!r}"
+            lines += [f"        r = round({scaled})", f"        r{k} = {lo} if r < {lo} else {hi} if r > {hi} else r"]
+            terms.append(f"((r{k} & {mask}) << {start})")
+        lines += ["    except KeyError as exc:",
+                  f"        raise KeyError({self.name + ': no value given for signal '!r} + str(exc.args[0])) from None",
+                  f"    data = ({' | '.join(terms)}).to_bytes({self.authentic_length}, 'little')"]
+        at = self.crc_byte
+        lines += ["    return bytes((crc(data),)) + data[1:]"] if at == 0 else \
+            ["    data = bytearray(data)", f"    data[{at}] = crc(data)", "    return bytes(data)"]
+        return "\n".join(lines) + "\n"
+
+    def _reader_source(self) -> str:
+        by_name = dict((plan[0], plan) for plan in self._decode_plan)
+        bounds = {name: (lo, hi) for name, lo, hi in self._range_plan}
+        lines = ["def read(data):", "    word = int.from_bytes(data, 'little')"]
+        for k, s in enumerate(self.data_signals):
+            _, start, mask, sign, full, scale, offset = by_name[s.name]
+            lines.append(f"    r = (word >> {start}) & {mask}")
+            lines += [f"    if r & {sign}: r -= {full}"] * bool(sign)
+            lines.append(f"    v{k} = r * {scale!r} + {offset!r}")
+        for k, s in enumerate(self.data_signals):  # checked after all are decoded, in the DBC's order
+            lo, hi = bounds[s.name]
+            test = " or ".join([f"v{k} < {lo!r}"] * (lo > -math.inf) + [f"v{k} > {hi!r}"] * (hi < math.inf))
+            lines += [f"    if {test}: raise out_of_range({k}, v{k})"] * bool(test)
+        values = ", ".join(f"{s.name!r}: v{k}" for k, s in enumerate(self.data_signals))
+        lines.append(f"    return {{{values}}}, (word >> {self._counter_shift}) & {self.counter.mask}")
+        return "\n".join(lines) + "\n"
+
+    def _range_error(self, k: int, value: float) -> FrameRejected:
+        s = self.data_signals[k]
+        return FrameRejected("range", f"{self.name}.{s.name} = {value:g} outside [{s.minimum}, {s.maximum}]")
+
+    def encode_planned(self, values: dict, counter: int) -> bytes:
+        """encode() by the plan, interpreted (the reference the generated code is tested against)."""
         word = (counter % self.counter_modulo) << self._counter_shift
         isfinite = math.isfinite
         for name, start, mask, scale, offset, lo_v, hi_v, lo, hi in self._encode_plan:
@@ -177,7 +244,7 @@ class MessageCodec:
             raw = round((value - offset) / scale)
             raw = lo if raw < lo else hi if raw > hi else raw  # rounding at the range edge
             word |= (raw & mask) << start
-        payload = bytearray(word.to_bytes(8, "little")[: self.authentic_length])
+        payload = bytearray(word.to_bytes(self.authentic_length, "little"))
         payload[self.crc_byte] = self.crc(payload)
         return bytes(payload)
 
@@ -267,6 +334,7 @@ class Packer:
     def __init__(self, contract: Contract, authenticator=None):
         self.contract = contract
         self.authenticator = authenticator
+        self._codecs = contract.codecs
         self._counters: dict[str, int] = {}
         self.sent: Counter = Counter()
 
@@ -275,7 +343,7 @@ class Packer:
 
     def pack(self, name: str, values: dict) -> tuple[int, bytes]:
         """(frame id, payload) of the next frame of `name`; the counter advances."""
-        codec = self.contract[name]
+        codec = self._codecs[name]
         counter = (self._counters.get(name, -1) + 1) % codec.counter_modulo
         data = codec.encode(values, counter)
         if codec.secured:
@@ -285,6 +353,22 @@ class Packer:
         self._counters[name] = counter
         self.sent[name] += 1
         return codec.frame_id, data
+
+
+class _Steps:
+    """The last INTERLEAVE_WINDOW counter-step weights of one message and their sum, kept as they come."""
+
+    __slots__ = ("weights", "total")
+
+    def __init__(self):
+        self.weights, self.total = deque(maxlen=INTERLEAVE_WINDOW), 0
+
+    def add(self, weight: int) -> None:
+        weights = self.weights
+        if len(weights) == INTERLEAVE_WINDOW:
+            self.total -= weights[0]
+        weights.append(weight)
+        self.total += weight
 
 
 class Parser:
@@ -319,7 +403,7 @@ class Parser:
         self._rejected_since: Counter = Counter()  # rejected frames of a message since its last good one
         self.ignored = 0  # contract frames not addressed to this receiver
         # per message: recent counter steps, weighted (see interleaved)
-        self._steps: dict[str, deque] = defaultdict(partial(deque, maxlen=INTERLEAVE_WINDOW))
+        self._steps: dict[str, _Steps] = defaultdict(_Steps)
         self._last_data: dict[str, bytes] = {}  # the latest accepted frame per message
         self.values: dict[str, dict] = {}  # latest accepted values per message
         self.received_at: dict[str, float] = {}  # when the latest accepted frame came (caller's clock)
@@ -335,9 +419,9 @@ class Parser:
         (weight 2): half of a window is far beyond what frame loss does.
         """
         steps = self._steps.get(name)
-        if steps is None or len(steps) < INTERLEAVE_WINDOW:
+        if steps is None or len(steps.weights) < INTERLEAVE_WINDOW:
             return 0
-        n = sum(steps)
+        n = steps.total
         return n if n >= INTERLEAVE_LIMIT else 0
 
     def age(self, name: str, now: float) -> float:
@@ -362,30 +446,25 @@ class Parser:
         if data[codec.crc_byte] != codec.crc(data):
             raise FrameRejected("crc", f"{codec.name}: CRC mismatch")
         freshness = self.authenticator.verify(codec, data) if codec.secured else None
-        values = codec.decode_unchecked(data)
-        wrong = codec.out_of_range(values)
-        if wrong is not None:
-            raise FrameRejected("range", wrong)
-        counter = int(values.pop(COUNTER_SIGNAL))
-        values.pop(CRC_SIGNAL)
-        for name in (FRESHNESS_SIGNAL, MAC_SIGNAL):
-            values.pop(name, None)
+        values, counter = codec.read(data)  # FrameRejected("range") for the first value outside its range
         if counter >= codec.counter_modulo:
             raise FrameRejected("counter", f"{codec.name}: alive counter {counter} is outside 0..14 (E2E Profile 1)")
-        last = self._last_counter.get(codec.name)
+        name = codec.name
+        last = self._last_counter.get(name)
         if last is not None:
             step = (counter - last) % codec.counter_modulo
             if step:
-                self._steps[codec.name].append(int(step != 1))
+                self._steps[name].add(step != 1)
             else:
-                if bytes(data) != self._last_data.get(codec.name):  # the same counter, other contents
-                    self._steps[codec.name].append(2)
-                raise FrameRejected("counter", f"{codec.name}: alive counter {counter} repeated")
+                if bytes(data) != self._last_data.get(name):  # the same counter, other contents
+                    self._steps[name].add(2)
+                raise FrameRejected("counter", f"{name}: alive counter {counter} repeated")
             # frames rejected in between used counter values too: they were received, not lost
-            self.lost[codec.name] += max(0, step - 1 - self._rejected_since[codec.name])
-        self._rejected_since[codec.name] = 0
-        self._last_counter[codec.name] = counter
-        self._last_data[codec.name] = bytes(data)
+            missing = step - 1 - self._rejected_since[name]
+            self.lost[name] += missing if missing > 0 else 0
+        self._rejected_since[name] = 0
+        self._last_counter[name] = counter
+        self._last_data[name] = data if type(data) is bytes else bytes(data)
         if freshness is not None:
             self.authenticator.accept(codec, data, freshness)
         elif codec.name == SYNC_MESSAGE and self.authenticator is not None:

@@ -43,6 +43,7 @@ from mr_hil.node.loop import Follow, Loop, SkipMissed
 from .config import Calibration
 from .laws import CompiledLaw, Law
 
+NO_INPUTS = [math.nan] * len(SENSOR_SIGNALS)  # a corner whose frame is not usable this tick
 RECOVER_AFTER_FRAMES = 3  # valid frames in a row before a faulted corner leaves fail-safe
 LOCKSTEP_IDLE_S = 0.5  # lockstep: how long one wait for a marker lasts before the ECU looks around
 # A second controller seen: go on for this many ticks before stopping, so the plant sees the two
@@ -194,9 +195,10 @@ class ECU:
 
     def update(self, now: float) -> None:
         """Voltages for this tick (fail-safe per corner where the inputs are not usable)."""
-        usable = np.array([self._usable(i, now) for i in range(4)])
-        for i in range(4):  # corner i's law inputs from its BodySensor frame (NaN where not usable)
-            self.inputs[:, i] = [self.parser.values[BODY[i]][s] for s in SENSOR_SIGNALS] if usable[i] else math.nan
+        flags = [self._usable(i, now) for i in range(4)]
+        values = self.parser.values  # corner i's law inputs from its BodySensor frame (NaN where not usable)
+        self.inputs.T[:] = [[values[BODY[i]][s] for s in SENSOR_SIGNALS] if flags[i] else NO_INPUTS for i in range(4)]
+        usable = np.array(flags)
         v = self.voltages
         try:
             if isinstance(self.law, CompiledLaw):
@@ -230,10 +232,10 @@ class ECU:
                 self.send_status()  # first; a plant without a key, which sends none, sees an ECU that commands nothing
             return
         self.secoc_synced |= auth is not None
-        for i, name in enumerate(COMMANDS):
-            counter = self.parser.values.get(BODY[i], {}).get("AliveCounter", 0)
-            self.port.send(name, {COMMAND_SIGNAL: float(self.voltages[i]), "SensorCounterEcho": int(counter),
-                                  "FailSafe": int(self.failsafe_mask[i])})
+        values, send = self.parser.values, self.port.send
+        for i, (name, volts, failsafe) in enumerate(zip(COMMANDS, self.voltages.tolist(), self.failsafe_mask.tolist())):
+            counter = values[BODY[i]]["AliveCounter"] if BODY[i] in values else 0
+            send(name, {COMMAND_SIGNAL: volts, "SensorCounterEcho": int(counter), "FailSafe": int(failsafe)})
         if self.ticks % self.status_every == 0:
             self.send_status()
 

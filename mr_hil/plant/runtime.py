@@ -149,8 +149,9 @@ class PlantFrames:
     def send_sensors(self, rows: np.ndarray, sim_time_s: float = 0.0, now: float = 0.0, *, faults: bool = True) -> None:
         """The four BodySensor frames from the kernel's sensor rows (5, 4); faults applied here,
         unless faults=False (the announcements before and after a run stay clean)."""
+        columns = rows.T.tolist()  # Python floats, corner by corner (each the same double as float(rows[j, i]))
         for i, name in enumerate(BODY):  # row j of the kernel's sensor rows is SENSOR_SIGNALS[j]
-            frame_id, data = self.port.packer.pack(name, {s: float(rows[j, i]) for j, s in enumerate(SENSOR_SIGNALS)})
+            frame_id, data = self.port.packer.pack(name, dict(zip(SENSOR_SIGNALS, columns[i])))
             self.sensor_counters[i], self.sensor_intact[i] = self.port.packer.last_counter(name), True
             if faults and self.faults is not None:
                 packed = data

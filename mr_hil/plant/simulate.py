@@ -290,6 +290,11 @@ class Stepper:
 
         The damper driver clamps it to [0, V_max].
         """
+        v = voltage_v  # a lockstep tick's four commands as they come: straight to the kernel (10 us less a tick)
+        if self.batch == 1 and type(v) is np.ndarray and v.shape == (N_CORNERS,) and v.dtype == np.float64 \
+                and v.flags.c_contiguous and v.flags.writeable:
+            pk.hold_voltage(self.S[0], voltage_v, self.v[0])
+            return
         # A writable copy: a read-only view (broadcast_to) is another type to numba, a second kernel to load
         command = np.array(np.broadcast_to(np.asarray(voltage_v, dtype=float), (self.batch, N_CORNERS)))
         for b in range(self.batch):
