@@ -21,6 +21,7 @@ import can
 import numpy as np
 from skfuzzy import control as ctrl
 
+from bench import transport
 from bench.table import fmt
 from mr_hil.canbus.bus import free_port
 from mr_hil.canbus.codec import Packer, Parser
@@ -267,11 +268,11 @@ def start(*args):
                             text=True, env=ENV, cwd=ROOT)
 
 
-def pair(out: Path, rate: float, plant_args, controller_args=()):
+def pair(out: Path, rate: float, plant_args, controller_args=(), bus: str = "virtual"):
     port = free_port()  # a free port for each bench run
-    ctrl = start("mr_hil.cli.controller", "--bus", "virtual", "--port", port, "--rate", rate, "--once", "--out", out,
+    ctrl = start("mr_hil.cli.controller", "--bus", bus, "--port", port, "--rate", rate, "--once", "--out", out,
                  "--bus-load-limit", 75, "--quiet", *controller_args)
-    plant = start("mr_hil.cli.plant_emulator", "--bus", "virtual", "--port", port, "--out", out, "--quiet",
+    plant = start("mr_hil.cli.plant_emulator", "--bus", bus, "--port", port, "--out", out, "--quiet",
                   "--bus-load-limit", 75, *plant_args)
     p_out, _ = plant.communicate(timeout=600)
     c_out, _ = ctrl.communicate(timeout=120)
@@ -348,21 +349,35 @@ def echo_round_trip(n: int) -> np.ndarray:
 
 
 def lockstep(quick: bool, tmp: Path):
+    """Lockstep over the host-local bus (python-can's udp_multicast format: an ECU of python-can alone can
+    take the plant's place) and over the opt-in --bus unix, against the floors measured in this run: a
+    two-process ping-pong of a tick's frames and nothing else (bench/transport.py), and python-can's echo."""
     duration = 2 if quick else 5
     echo = echo_round_trip(300 if quick else 3000)
-    summary, ctrl = pair(tmp / "ls", 500, ["--road", "bump1", "--lockstep", "--duration", duration], ["--law", "fuzzy"])
-    loop = summary["loop"]
+    floor = transport.floors(300 if quick else 2000)
+    args = ["--road", "bump1", "--lockstep", "--duration", duration]
+    runs = {bus: pair(tmp / f"ls-{bus}", 500, args, ["--law", "fuzzy"], bus=bus)[0]["loop"] for bus in ("virtual", "unix")}
+    loop = runs["virtual"]
     lat = loop["tick_wait_ms"]
     e50, e99 = float(np.percentile(echo, 50)), float(np.percentile(echo, 99))
-    rtf = loop["realtime_factor"]
-    compute = loop["tick_compute_us"]
-    return [Row("sensor-to-command latency p50 (lockstep tick: 5 frames out, 4 commands back)", lat["p50"], "ms", e50,
+    floors = ", ".join(f"{k} {v:.1f}x" for k, v in floor.items())
+    rows = [Row("sensor-to-command latency p50 (lockstep tick: 5 frames out, 4 commands back)", lat["p50"], "ms", e50,
                 "ms (echo p50)", lat["p50"] / e50, "", True),
             Row("sensor-to-command latency p99", lat["p99"], "ms", e99, "ms (echo p99)", lat["p99"] / e99,
-                "<= 2x the echo", lat["p99"] <= 2 * e99),
-            Row(f"lockstep over the bus, bump1 {duration} s", rtf, "x real time", 1.0, "real time", rtf, ">= 10x",
-                rtf >= 10, f"{loop['ticks']} ticks in {loop['wall_s']:.2f} s; plant compute per tick p50 "
-                           f"{compute['p50']:.0f} us")]
+                "<= 1.5x the echo", lat["p99"] <= 1.5 * e99)]
+    for bus, what, kind, target in (("virtual", "the virtual bus (python-can's udp_multicast format)", "wire", 10),
+                                    ("unix", "--bus unix (opt-in, this project's processes only)", "unix", 20)):
+        run = runs[bus]
+        rtf, compute = run["realtime_factor"], run["tick_compute_us"]
+        rows.append(Row(f"lockstep over {what}, bump1 {duration} s, fuzzy 500 Hz", rtf, "x real time", floor[kind],
+                        f"x ({kind} ping-pong floor)", rtf / floor[kind], f">= {target}x", rtf >= target,
+                        f"{run['ticks']} ticks in {run['wall_s']:.2f} s; plant compute per tick p50 {compute['p50']:.0f} us;"
+                        f" floors this run: {floors}"))
+    for kind in transport.KINDS[1:]:
+        rows.append(Row(f"floor: two-process ping-pong of a lockstep tick over {transport.LABELS[kind]}", floor[kind],
+                        "x real time", floor["python-can"], "x (python-can's bus)", floor[kind] / floor["python-can"],
+                        "reported", True))
+    return rows
 
 
 # 7 -----------------------------------------------------------------------------------------

@@ -10,8 +10,9 @@ its messages). Nothing here reads a clock: callers pass `now`.
 Under the port, a link moves (frame id, data) pairs (docs/guide/transport.md):
 - on python-can's `udp_multicast` bus (the virtual bus), `MulticastLink` uses its socket directly,
   in python-can's own datagram format (mr_hil.canbus.wire): it drains with non-blocking receives
-  until the socket is empty and waits (one `select`) only when nothing has come, recognizes its
-  own echoes by their bytes before decoding anything, and makes a can.Message only for a CAN log;
+  until the socket is empty and waits (one `select`) only when nothing has come, never sees its
+  own echoes (a kernel filter on its sending port drops them) and makes a can.Message only for a
+  CAN log;
 - a bus with its own link (mr_hil.canbus.unixbus, the opt-in Unix datagram transport) gives it;
 - any other python-can bus goes through python-can (`PythonCanLink`).
 Frames with ids outside the contract go to `on_foreign(frame_id, data)` when it is set (a
@@ -22,13 +23,14 @@ from __future__ import annotations
 
 import select
 import socket
+import struct
 import time
 from collections import Counter, deque
 from functools import cache
 from pathlib import Path
 
-from . import ASAMMDF_MISSING, wire
-from .bus import multicast_socket
+from . import ASAMMDF_MISSING, mmsg, wire
+from .bus import multicast_socket, socket_hop_limit
 from .codec import INTERLEAVE_WINDOW, Contract, Packer, Parser
 
 ECHO_WINDOW = 64  # own frames per id awaiting their echo (a multicast bus returns them in order)
@@ -67,6 +69,7 @@ def open_can_log(path, database=None):
 
 
 ECHO = -2  # a link's recv(): the echo of a frame this node sent
+BURST_S = 100e-6  # see BusPort.drain
 
 
 class _Echoes:
@@ -92,29 +95,61 @@ class _Echoes:
 
 
 class MulticastLink:
-    """python-can's udp_multicast socket, driven directly in python-can's datagram format."""
+    """python-can's udp_multicast bus, driven directly in python-can's datagram format.
+
+    It receives on python-can's socket and sends from a socket of its own (same group, port and
+    hop limit, read back), whose source port is this node's alone: on Linux a socket filter drops
+    the node's own frames in the kernel (no echo ever reaches it: no wake-up, no receive, nothing
+    to unpack); elsewhere they are recognized by that sender port. What a node sends in a step is
+    held until BusPort.flush() and then handed to the kernel in one sendmmsg (mr_hil.canbus.mmsg),
+    one python-can datagram a frame as ever.
+    """
 
     def __init__(self, bus, own_ids):
         self.sock = multicast_socket(bus)
         self.destination = bus._multicast._send_destination  # (group, port), as python-can sends
-        self.own_ids = frozenset(own_ids)
-        self.echoes = _Echoes(ECHO_WINDOW * max(1, len(self.own_ids)))
-        self._recv, self._sendto = self.sock.recv, self.sock.sendto
+        self.out = socket.socket(self.sock.family, socket.SOCK_DGRAM)
+        hop_limit = socket_hop_limit(self.sock)
+        if self.sock.family == socket.AF_INET6:
+            self.out.setsockopt(socket.IPPROTO_IPV6, socket.IPV6_MULTICAST_HOPS, hop_limit)
+            self.out.bind(("::", 0))
+        else:
+            self.out.setsockopt(socket.IPPROTO_IP, socket.IP_MULTICAST_TTL, hop_limit)
+            self.out.bind(("0.0.0.0", 0))
+        if socket_hop_limit(self.out) != hop_limit:  # defence in depth, as bus.open_bus
+            raise OSError(f"the sending socket's multicast hop limit is {socket_hop_limit(self.out)}, not {hop_limit}")
+        self.out_port = self.out.getsockname()[1]
+        self.filtered = drop_from_port(self.sock, self.out_port)
+        self._recv, self._recvfrom, self._sendto = self.sock.recv, self.sock.recvfrom, self.out.sendto
+        self._batch = mmsg.batch(self.out, self.destination)
+        self._held: list[bytes] = []
 
     def send(self, frame_id: int, data: bytes) -> None:
-        datagram = wire.encode(frame_id, data)
-        self._sendto(datagram, self.destination)
-        if frame_id in self.own_ids:
-            self.echoes.pending.append(datagram)
+        """Hold the frame's datagram for flush() (a step's frames go to the kernel together)."""
+        self._held.append(wire.encode(frame_id, data))
+
+    def flush(self) -> None:
+        held = self._held
+        if not held:
+            return
+        self._held = []
+        if self._batch is not None and len(held) > 1:
+            self._batch.send(held)
+        else:
+            for datagram in held:
+                self._sendto(datagram, self.destination)
 
     def recv(self) -> tuple[int, bytes] | None:
         """The next frame (ECHO for one of ours), None when the socket is empty; never blocks."""
         try:
-            datagram = self._recv(wire.MAX_DATAGRAM, socket.MSG_DONTWAIT)
+            if self.filtered:
+                datagram = self._recv(wire.MAX_DATAGRAM, socket.MSG_DONTWAIT)
+            else:
+                datagram, sender = self._recvfrom(wire.MAX_DATAGRAM, socket.MSG_DONTWAIT)
+                if sender[1] == self.out_port:
+                    return ECHO, b""
         except BlockingIOError:
             return None
-        if self.echoes.came_back(datagram):
-            return ECHO, b""
         try:
             return wire.decode(datagram)
         except ValueError:
@@ -126,6 +161,27 @@ class MulticastLink:
     def message(self, frame_id: int, data: bytes):
         """A received frame as a can.Message (for the CAN log only), stamped now."""
         return _message(frame_id, data, time.time())
+
+
+SO_ATTACH_FILTER = 26  # Linux
+_BPF = ((0x28, 0, 0, 0),  # ldh [0]: the UDP source port (a UDP socket's filter starts at the UDP header)
+        (0x15, 0, 1, None),  # jeq #port: next, else skip one
+        (0x06, 0, 0, 0),  # ret 0: drop
+        (0x06, 0, 0, 0xFFFFFFFF))  # ret all: keep
+
+
+def drop_from_port(sock: socket.socket, port: int) -> bool:
+    """Attach a classic BPF filter to `sock` that drops UDP datagrams from source port `port`;
+    False where the OS has no such filter."""
+    import ctypes  # lazy: only for a multicast link
+
+    code = b"".join(struct.pack("HBBI", op, jt, jf, port if k is None else k) for op, jt, jf, k in _BPF)
+    program = ctypes.create_string_buffer(code)
+    try:
+        sock.setsockopt(socket.SOL_SOCKET, SO_ATTACH_FILTER, struct.pack("HL", len(_BPF), ctypes.addressof(program)))
+    except (OSError, AttributeError):
+        return False
+    return True
 
 
 class PythonCanLink:
@@ -160,6 +216,9 @@ class PythonCanLink:
 
     def message(self, frame_id: int, data: bytes):
         return self._last
+
+    def flush(self) -> None:
+        pass  # every frame went out as it was sent
 
 
 @cache
@@ -211,6 +270,11 @@ class BusPort:
         self.send_frame(frame_id, data)
         return self.packer.last_counter(name)
 
+    def flush(self) -> None:
+        """Hand the link what it holds (a unix bus sends a node's frames of one step in one datagram;
+        drain() and the loop after each step call this; the other links send every frame at once)."""
+        self.link.flush()
+
     def send_frame(self, frame_id: int, data: bytes) -> None:
         """Send a frame already packed (or altered: fault injection)."""
         self.link.send(frame_id, data)
@@ -228,25 +292,37 @@ class BusPort:
 
         Accepted frames update the parser. With `until(name, values)`, draining stops at the
         first accepted frame for which it is true (later frames stay queued) and returns True.
+        A drain that waited looks on without blocking for BURST_S after each frame: the rest of
+        the peer's burst (a lockstep tick's frames) comes within microseconds, and blocking again
+        would cost a wake-up a frame, which a busy machine makes long.
         """
         link = self.link
+        link.flush()  # what this node sent goes out before it looks for the answer
         recv = link.recv
         frame = recv()
-        if frame is None and timeout > 0.0 and link.wait(timeout):
+        waited = frame is None and timeout > 0.0 and link.wait(timeout)
+        if waited:
             frame = recv()
-        while frame is not None:
-            frame_id = frame[0]
-            if frame_id == ECHO:
-                self.echoes += 1
-            elif frame_id in self.known_ids:
-                if self._take(frame_id, frame[1], now, until):
-                    return True
-            elif frame_id != wire.SKIP:
-                self.foreign += 1
-                if self.on_foreign is not None:
-                    self.on_foreign(frame_id, frame[1])
-            frame = recv()
-        return False
+        while True:
+            while frame is not None:
+                frame_id = frame[0]
+                if frame_id == ECHO:
+                    self.echoes += 1
+                elif frame_id in self.known_ids:
+                    if self._take(frame_id, frame[1], now, until):
+                        return True
+                elif frame_id != wire.SKIP:
+                    self.foreign += 1
+                    if self.on_foreign is not None:
+                        self.on_foreign(frame_id, frame[1])
+                frame = recv()
+            if not waited:
+                return False
+            deadline = time.perf_counter() + BURST_S
+            while frame is None and time.perf_counter() < deadline:
+                frame = recv()
+            if frame is None:
+                return False
 
     def _take(self, frame_id: int, data: bytes, now: float, until) -> bool:
         if self.can_log is not None:

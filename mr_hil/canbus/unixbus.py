@@ -7,8 +7,13 @@ or vcan: docs/guide/transport.md). Every process binds a socket of its own in on
 to every other socket there, as a bus does; it never gets its own frames back (no echo). A
 process that joins says so with an empty datagram to each socket it finds, so that the ones
 there already send to it too; a socket nobody holds any more is dropped (and its file removed)
-at the first frame it refuses. A frame is one datagram: the CAN id, 4 bytes little-endian (bit
-31 set for an extended id, as SocketCAN's CAN_EFF_FLAG), then the data (0..64 bytes).
+at the first frame it refuses.
+
+A datagram carries the frames a node sent since it last waited for its peer: each the CAN id, 4
+bytes little-endian (bit 31 set for an extended id, as SocketCAN's CAN_EFF_FLAG), the data length
+(one byte) and the data (0..64 bytes), in the order sent. A BusPort holds what it sends until it
+drains the bus or its loop's step ends (BusPort.flush): a lockstep tick is one datagram each way,
+one wake-up of the peer instead of one a frame (bench/transport.py measures both).
 
 A receiver's queue holds few datagrams (net.unix.max_dgram_qlen, 10 by default): a sender whose
 peer's queue is full retries for up to SEND_WAIT_S and then drops the frame, counted in `dropped`,
@@ -19,6 +24,7 @@ from __future__ import annotations
 
 import os
 import secrets
+import struct
 import select
 import socket
 import tempfile
@@ -31,6 +37,8 @@ SEND_WAIT_S = 0.5
 RETRY_S = 20e-6
 RECEIVE_BUFFER_BYTES = 4 * 1024 * 1024
 MAX_PATH = 100  # sun_path holds 108 bytes
+MAX_DATAGRAM = 65536
+_HEADER = struct.Struct("<IB")
 
 
 def default_folder(port: int) -> Path:
@@ -57,7 +65,9 @@ class UnixBus:
         except OSError:
             pass
         self.peers: list[str] = [str(p) for p in sorted(self.folder.glob("*.sock")) if p != self.path]
-        self.dropped = 0  # frames given up on a full queue (see the module's doc)
+        self.dropped = 0  # datagrams given up on a full queue (see the module's doc)
+        self._held: list[bytes] = []  # frames sent since the last flush
+        self._inbox: list[tuple[int, bytes]] = []  # the rest of the last datagram received, last frame first
         self._send_all(b"")  # hello
 
     def _send_all(self, datagram: bytes) -> None:
@@ -93,19 +103,37 @@ class UnixBus:
             pass
 
     def send_frame(self, frame_id: int, data: bytes) -> None:
-        self._send_all(frame_id.to_bytes(4, "little") + data)
+        """Hold a frame for the next flush()."""
+        self._held.append(_HEADER.pack(frame_id, len(data)) + data)
+
+    def flush(self) -> None:
+        """Send the frames held, in one datagram."""
+        if self._held:
+            datagram = b"".join(self._held)
+            self._held.clear()
+            self._send_all(datagram)
 
     def recv_frame(self) -> tuple[int, bytes] | None:
         """The next frame, None when nothing is queued; never blocks. A hello adds its sender."""
+        if self._inbox:
+            return self._inbox.pop()
         try:
-            datagram, sender = self.sock.recvfrom(72, socket.MSG_DONTWAIT)
+            datagram, sender = self.sock.recvfrom(MAX_DATAGRAM, socket.MSG_DONTWAIT)
         except BlockingIOError:
             return None
         if sender and sender not in self.peers:
             self.peers = [*self.peers, sender]
-        if len(datagram) < 4:
-            return SKIP, b""
-        return int.from_bytes(datagram[:4], "little"), datagram[4:]
+        frames, at, size = [], 0, _HEADER.size
+        while at + size <= len(datagram):
+            frame_id, n = _HEADER.unpack_from(datagram, at)
+            frames.append((frame_id, datagram[at + size:at + size + n]))
+            at += size + n
+        if not frames:
+            return SKIP, b""  # a hello
+        frames.reverse()
+        first = frames.pop()
+        self._inbox = frames
+        return first
 
     def wait(self, timeout: float) -> bool:
         return bool(select.select((self.sock,), (), (), timeout)[0])
@@ -116,6 +144,7 @@ class UnixBus:
     # python-can's side, for tools that take any bus
     def send(self, msg, timeout: float | None = None) -> None:
         self.send_frame(msg.arbitration_id | (EXTENDED if msg.is_extended_id else 0), bytes(msg.data))
+        self.flush()
 
     def recv(self, timeout: float | None = None):
         frame = self.recv_frame()
@@ -126,6 +155,7 @@ class UnixBus:
         return None if frame is None else UnixLink.message(*frame)
 
     def shutdown(self) -> None:
+        self.flush()
         self.sock.close()
         try:
             self.path.unlink()
@@ -138,7 +168,7 @@ class UnixLink:
 
     def __init__(self, bus: UnixBus):
         self.bus = bus
-        self.send, self.recv, self.wait = bus.send_frame, bus.recv_frame, bus.wait
+        self.send, self.recv, self.wait, self.flush = bus.send_frame, bus.recv_frame, bus.wait, bus.flush
 
     @staticmethod
     def message(frame_id: int, data: bytes):

@@ -273,9 +273,10 @@ class ECULoops:
 
     def __init__(self, ecu: ECU, rate_hz: float, clock=time.perf_counter, after=None):
         self.ecu, self.clock = ecu, clock
-        self.fixed = Loop(ecu, SkipMissed(rate_hz, clock=clock), clock=clock, after=after)
+        flush = ecu.port.flush
+        self.fixed = Loop(ecu, SkipMissed(rate_hz, clock=clock), clock=clock, after=after, flush=flush)
         self.follow = Loop(ecu, Follow(ecu.tick_arrived, lambda: LOCKSTEP_IDLE_S, clock=clock), clock=clock,
-                           after=after)
+                           after=after, flush=flush)
 
     def run(self, once: bool = False, max_ticks: int | None = None, wait_s: float = ONCE_WAIT_S) -> str:
         """Run until Ctrl-C (KeyboardInterrupt), max_ticks, or with once the plant's end or no plant
@@ -351,6 +352,7 @@ def run_ecu(ecu: ECU, *, rate_hz: float, once: bool = False, max_ticks: int | No
     finally:
         try:
             ecu.send_status()
+            ecu.port.flush()
         except Exception:  # the bus may be gone already
             pass
     if ecu.invalid is None and ecu._invalid_why is not None:  # stopped (the plant's end) within the grace

@@ -154,6 +154,7 @@ class Loop:
     """Run `node` (read, update, write, a `done` flag) under `policy` until done or `stop()`.
 
     A policy that returns None (Follow's timeout) calls node.on_timeout(now) instead of a step.
+    `flush()`, when given, ends each write (a BusPort's: a unix bus sends the step's frames then).
     `after(now, loop)`, when given, runs after each step (recording; the step's timing is in
     loop.timing already), timed apart from it.
     """
@@ -164,21 +165,25 @@ class Loop:
     after: object = None
     timing: RingStats = field(default_factory=RingStats)
     steps: int = 0
+    flush: object = None
 
     def run(self, stop=lambda: False) -> None:
         node, policy, clock, after = self.node, self.policy, self.clock, self.after
+        flush = self.flush or (lambda: None)
         policy.start(clock())
         last = None
         while not node.done and not stop():
             now = policy.wait()
             if now is None:
                 node.on_timeout(clock())
+                flush()
                 continue
             node.read(now)
             t1 = clock()
             node.update(now)
             t2 = clock()
             node.write(now)
+            flush()
             t3 = clock()
             period = now - last if last is not None else policy.period
             last = now

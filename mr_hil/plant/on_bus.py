@@ -157,7 +157,7 @@ def drive(run: BusRun, frames: PlantFrames, stepper: Stepper, streamer: RerunStr
     try:
         t0 = time.perf_counter()
         announce = Announce(frames, stepper, timeout_s=run.wait_s or DEFAULT_WAIT_S)
-        Loop(announce, SkipMissed(1.0 / frames.contract.sensor_cycle_s)).run()
+        Loop(announce, SkipMissed(1.0 / frames.contract.sensor_cycle_s), flush=frames.port.flush).run()
         outcome.waited_s = time.perf_counter() - t0
         say(f"  controller found after {outcome.waited_s:.2f} s; running")
         after = (lambda now, loop: streamer.on_step(stepper.completed)) if streamer.log else None
@@ -167,10 +167,12 @@ def drive(run: BusRun, frames: PlantFrames, stepper: Stepper, streamer: RerunStr
             outcome.node = LockstepPlant(frames, stepper, every, startup_markers=announce.rounds)
             policy = Follow(outcome.node.answered, outcome.node.timeout)
             outcome.node.begin(time.perf_counter())
+            frames.port.flush()
         else:
             outcome.node = RealTimePlant(frames, stepper)
             policy = CatchUp(1.0 / run.dt_s)
-        outcome.runner = Loop(outcome.node, policy, after=after, timing=RingStats(size=stepper.n_steps + 16))
+        outcome.runner = Loop(outcome.node, policy, after=after, timing=RingStats(size=stepper.n_steps + 16),
+                              flush=frames.port.flush)
         if not run.lockstep:
             streamer.timing = outcome.runner.timing
             outcome.node.drain_backlog(time.perf_counter)  # the commands sent while we set up: not in the first step

@@ -380,6 +380,7 @@ class LockstepPlant:
         self.lost_ticks = np.zeros(4, dtype=int)
         self._answers = np.zeros(4, dtype=int)  # this tick's commands that echo its sensor frames' counters
         self._others = np.zeros(4, dtype=int)  # ... and that echo another (late answers to an earlier marker)
+        self._corner_answered, self._corners_answered = [False] * 4, 0  # _answered() as the commands come
         self.done = stepper.n_steps == 0
 
     def begin(self, now: float) -> None:
@@ -389,7 +390,8 @@ class LockstepPlant:
     def answered(self, now: float, timeout: float) -> bool:
         """Follow's ready(): drain (up to `timeout`) until all four commands of this tick came."""
         f = self.frames
-        f.drain(now, timeout=timeout, until=self._take_command)
+        if f.drain(now, timeout=timeout, until=self._take_command):  # stopped at the command that completed it
+            f.drain(now, until=self._sort_command)  # and what else has come already (a second controller's)
         f.check_bench()
         if np.any(self._answers > 1):  # the ECU answers a marker with one command per corner
             raise BenchInvalid(f"a second controller is on this bench ("
@@ -402,15 +404,25 @@ class LockstepPlant:
         return bool(self._answered().all())
 
     def _take_command(self, name: str, values: dict) -> bool:
+        """_sort_command, and stop the drain when the tick is answered (BusPort.drain then looks no
+        further for the rest of a burst)."""
+        self._sort_command(name, values)
+        return self._corners_answered == 4
+
+    def _sort_command(self, name: str, values: dict) -> bool:
         """Sort a command that came during this tick: an answer to this tick's sensors, or a late
         answer to an earlier marker (an ECU still working through the markers of the start-up)."""
         i = COMMAND_INDEX.get(name)
         if i is not None:
-            if int(values["SensorCounterEcho"]) == self.frames.sensor_counters[i]:
+            f = self.frames
+            if int(values["SensorCounterEcho"]) == f.sensor_counters[i]:
                 self._answers[i] += 1
             else:
                 self._others[i] += 1
-                self.unmatched[i] += self.frames.sensor_intact[i]
+                self.unmatched[i] += f.sensor_intact[i]
+            if not self._corner_answered[i] and (self._answers[i] or not f.sensor_intact[i]):  # as _answered()
+                self._corner_answered[i] = True
+                self._corners_answered += 1
         return False  # drain on
 
     def _answered(self) -> np.ndarray:
@@ -461,6 +473,7 @@ class LockstepPlant:
         rows = st.sensor_rows(self.k)
         f.drain(now)  # commands that came late for the last tick must not answer this one
         self._answers[:], self._others[:] = 0, 0
+        self._corner_answered, self._corners_answered = [False] * 4, 0
         f.send_sensors(rows, st.time(self.k))
         f.flood(self.every * st.dt_s)
         if self.schedule.due(DEFLECTION_MESSAGE, self.tick):
@@ -486,6 +499,7 @@ def announce_end(frames: PlantFrames, state: str, sim_time_s: float, final_rows=
         frames.send_sensors(final_rows, faults=False)
     for _ in range(repeats):
         frames.send_status(state, sim_time_s)
+        frames.port.flush()
         time.sleep(frames.contract[STATUS].cycle_time_s)
 
 

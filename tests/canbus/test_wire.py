@@ -20,6 +20,7 @@ from mr_hil.dbc.contract import Contract
 CONTRACT = Contract()
 BODY = {"BodyAccel": 0.5, "BodyVelocity": -0.1, "BodyDisplacement": 0.01, "DeflectionRate": 0.05}
 COMMAND = {"Voltage": 1.25, "SensorCounterEcho": 3, "FailSafe": 0}
+STATUS = {"RunState": 1, "Lockstep": 1, "RoadId": 1, "SimTime": 0.5, "FailSafeMask": 0}
 
 
 @pytest.mark.parametrize("frame_id", [0, 0x10, 0x7F, 0x80, 0xFF, 0x100, 0x123, 0x7FF])
@@ -64,6 +65,7 @@ def test_python_cans_bus_and_ours_read_each_other():
         plant = BusPort(plant_bus, CONTRACT, "PLANT")
         assert isinstance(plant.link, MulticastLink)
         plant.send("BodySensor_FL", BODY)
+        plant.flush()  # (the loop's, after each step)
         msg = theirs.recv(timeout=5.0)
         assert msg is not None and msg.arbitration_id == CONTRACT["BodySensor_FL"].frame_id
         assert not msg.is_extended_id and not msg.is_fd and msg.dlc == 8
@@ -75,27 +77,33 @@ def test_python_cans_bus_and_ours_read_each_other():
         theirs.send(can.Message(arbitration_id=frame_id, data=data, is_extended_id=False))
         assert wait_for(plant, "DamperCmd_FL")["Voltage"] == pytest.approx(1.25, abs=0.01)
         stats = plant.statistics()
-        assert stats["own_echoes"] == 1 and stats["frames_with_our_ids_not_sent_by_us"] == {}
+        assert stats["own_echoes"] == 0 and stats["frames_with_our_ids_not_sent_by_us"] == {}  # filtered out
         assert stats["frames_rejected"] == {}
     finally:
         theirs.shutdown()
         plant_bus.shutdown()
 
 
-def test_own_echoes_are_dropped_by_their_bytes_and_a_second_sender_is_seen():
+@pytest.mark.parametrize("kernel_filter", [True, False])
+def test_own_echoes_never_come_back_and_a_second_sender_is_seen(kernel_filter, monkeypatch):
+    if not kernel_filter:  # an OS without socket filters: the echoes come and are known by their sender port
+        monkeypatch.setattr("mr_hil.canbus.port.drop_from_port", lambda sock, port: False)
     port_no = free_port()
     a_bus, b_bus = virtual(port_no), virtual(port_no)
     try:
         a, b = BusPort(a_bus, CONTRACT, "PLANT"), BusPort(b_bus, CONTRACT, "PLANT")  # two plants: a bad bench
+        assert a.link.filtered is kernel_filter
         for _ in range(5):
             a.send("BodySensor_FL", BODY)
+        a.flush()  # five datagrams, one sendmmsg
         deadline = time.monotonic() + 5
-        while a.echoes < 5 and time.monotonic() < deadline:
-            a.drain(0.0, timeout=0.05)
-        assert a.echoes == 5 and not a.impostors
         while b.impostors["BodySensor_FL"] < 5 and time.monotonic() < deadline:
             b.drain(0.0, timeout=0.05)
-        assert b.impostors["BodySensor_FL"] == 5  # a frame with its ids that it did not send
+        assert b.impostors["BodySensor_FL"] == 5  # frames with its ids that it did not send
+        while a.echoes < 5 * (not kernel_filter) and time.monotonic() < deadline:
+            a.drain(0.0, timeout=0.05)
+        a.drain(0.0, timeout=0.05)
+        assert a.echoes == (0 if kernel_filter else 5) and not a.impostors and a.parser.accepted == {}
     finally:
         a_bus.shutdown()
         b_bus.shutdown()
@@ -131,9 +139,18 @@ def test_unix_bus_between_two_nodes(tmp_path):
     try:
         ecu, plant = BusPort(ecu_bus, CONTRACT, "ECU"), BusPort(plant_bus, CONTRACT, "PLANT")
         assert isinstance(plant.link, UnixLink)
-        plant.send("BodySensor_FL", BODY)
-        assert wait_for(ecu, "BodySensor_FL")["BodyAccel"] == pytest.approx(0.5, abs=0.01)
+        for name in ("BodySensor_FL", "BodySensor_FR", "PlantStatus"):
+            plant.send(name, BODY if name != "PlantStatus" else STATUS)
+        assert not ecu.drain(0.0, timeout=0.05)  # held until the plant's step ends
+        plant.flush()  # the loop's, after a step: the three frames in one datagram, in order
+        got = []
+        deadline = time.monotonic() + 10
+        while len(got) < 3 and time.monotonic() < deadline:
+            ecu.drain(0.0, timeout=0.1, until=lambda n, v: got.append(n) or False)
+        assert got == ["BodySensor_FL", "BodySensor_FR", "PlantStatus"]
+        assert ecu.parser.values["BodySensor_FL"]["BodyAccel"] == pytest.approx(0.5, abs=0.01)
         ecu.send("DamperCmd_FL", COMMAND)  # the ECU learnt the plant from its hello
+        ecu.flush()
         assert wait_for(plant, "DamperCmd_FL")["Voltage"] == pytest.approx(1.25, abs=0.01)
         assert ecu.echoes == plant.echoes == 0 and not ecu.impostors and not plant.impostors
     finally:
