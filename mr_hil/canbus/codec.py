@@ -22,8 +22,6 @@ from pathlib import Path
 
 import cantools
 
-from mr_hil.canbus import REJECT_REASONS
-
 CRC_SIGNAL = "Crc"
 COUNTER_SIGNAL = "AliveCounter"
 FRESHNESS_SIGNAL, MAC_SIGNAL = "SecOcFreshness", "SecOcMac"  # see mr_hil/canbus/secoc.py
@@ -242,7 +240,7 @@ class MessageCodec:
             elif value > hi_v:
                 value = hi_v
             raw = round((value - offset) / scale)
-            raw = lo if raw < lo else hi if raw > hi else raw  # rounding at the range edge
+            raw = lo if raw < lo else min(raw, hi)  # rounding at the range edge
             word |= (raw & mask) << start
         payload = bytearray(word.to_bytes(self.authentic_length, "little"))
         payload[self.crc_byte] = self.crc(payload)
@@ -358,7 +356,7 @@ class Packer:
 class _Steps:
     """The last INTERLEAVE_WINDOW counter-step weights of one message and their sum, kept as they come."""
 
-    __slots__ = ("weights", "total")
+    __slots__ = ("total", "weights")
 
     def __init__(self):
         self.weights, self.total = deque(maxlen=INTERLEAVE_WINDOW), 0
@@ -461,7 +459,7 @@ class Parser:
                 raise FrameRejected("counter", f"{name}: alive counter {counter} repeated")
             # frames rejected in between used counter values too: they were received, not lost
             missing = step - 1 - self._rejected_since[name]
-            self.lost[name] += missing if missing > 0 else 0
+            self.lost[name] += max(0, missing)
         self._rejected_since[name] = 0
         self._last_counter[name] = counter
         self._last_data[name] = data if type(data) is bytes else bytes(data)

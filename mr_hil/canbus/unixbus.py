@@ -24,9 +24,9 @@ from __future__ import annotations
 
 import os
 import secrets
-import struct
 import select
 import socket
+import struct
 import tempfile
 import time
 from pathlib import Path

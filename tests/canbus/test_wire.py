@@ -12,7 +12,7 @@ import pytest
 from can.interfaces.udp_multicast.utils import pack_message
 
 from mr_hil.canbus import wire
-from mr_hil.canbus.bus import BusOptions, VIRTUAL_GROUP, free_port, open_bus
+from mr_hil.canbus.bus import VIRTUAL_GROUP, BusOptions, free_port, open_bus
 from mr_hil.canbus.port import BusPort, MulticastLink, PythonCanLink
 from mr_hil.canbus.unixbus import UnixBus, UnixLink
 from mr_hil.dbc.contract import Contract
