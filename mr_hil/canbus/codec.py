@@ -22,6 +22,8 @@ from pathlib import Path
 
 import cantools
 
+from mr_hil.canbus import REJECT_REASONS  # noqa: F401 (the reasons a FrameRejected names)
+
 CRC_SIGNAL = "Crc"
 COUNTER_SIGNAL = "AliveCounter"
 FRESHNESS_SIGNAL, MAC_SIGNAL = "SecOcFreshness", "SecOcMac"  # see mr_hil/canbus/secoc.py
