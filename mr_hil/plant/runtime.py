@@ -143,8 +143,8 @@ class PlantFrames:
         return self.port.parser
 
     def command_voltage(self) -> np.ndarray:
-        values = self.parser.values
-        return np.array([values[n][COMMAND_SIGNAL] if n in values else self.failsafe_voltage_v for n in COMMANDS])
+        values, fallback = self.parser.values, self.failsafe_voltage_v
+        return np.array([values[n][COMMAND_SIGNAL] if n in values else fallback for n in COMMANDS])
 
     def send_sensors(self, rows: np.ndarray, sim_time_s: float = 0.0, now: float = 0.0, *, faults: bool = True) -> None:
         """The four BodySensor frames from the kernel's sensor rows (5, 4); faults applied here,
@@ -381,6 +381,7 @@ class LockstepPlant:
         self._answers = np.zeros(4, dtype=int)  # this tick's commands that echo its sensor frames' counters
         self._others = np.zeros(4, dtype=int)  # ... and that echo another (late answers to an earlier marker)
         self._corner_answered, self._corners_answered = [False] * 4, 0  # _answered() as the commands come
+        self._twice, self._unmatched_max = False, 0  # a corner answered twice this tick; max(unmatched)
         self.done = stepper.n_steps == 0
 
     def begin(self, now: float) -> None:
@@ -393,11 +394,11 @@ class LockstepPlant:
         if f.drain(now, timeout=timeout, until=self._take_command):  # stopped at the command that completed it
             f.drain(now, until=self._sort_command)  # and what else has come already (a second controller's)
         f.check_bench()
-        if np.any(self._answers > 1):  # the ECU answers a marker with one command per corner
+        if self._twice:  # the ECU answers a marker with one command per corner
             raise BenchInvalid(f"a second controller is on this bench ("
                                f"{', '.join(c for c, n in zip(COMMANDS, self._answers) if n > 1)} answered one tick "
                                f"marker more than once)")
-        if np.any(self.unmatched > self.unmatched_allowed):
+        if self._unmatched_max > self.unmatched_allowed:
             raise BenchInvalid("a second controller is on this bench (" + ", ".join(
                 f"{c} {n} commands" for c, n in zip(COMMANDS, self.unmatched) if n > self.unmatched_allowed)
                 + " that answered no tick marker of this run)")
@@ -417,9 +418,11 @@ class LockstepPlant:
             f = self.frames
             if int(values["SensorCounterEcho"]) == f.sensor_counters[i]:
                 self._answers[i] += 1
+                self._twice = self._twice or self._answers[i] > 1
             else:
                 self._others[i] += 1
                 self.unmatched[i] += f.sensor_intact[i]
+                self._unmatched_max = max(self._unmatched_max, int(self.unmatched[i]))
             if not self._corner_answered[i] and (self._answers[i] or not f.sensor_intact[i]):  # as _answered()
                 self._corner_answered[i] = True
                 self._corners_answered += 1
@@ -437,7 +440,7 @@ class LockstepPlant:
         pass  # answered() has drained the commands of this tick
 
     def update(self, now: float) -> None:
-        self._integrate(np.ones(4, dtype=bool))
+        self._integrate(None)
 
     def on_timeout(self, now: float) -> None:
         """Not all four commands came in time: fail-safe for the missing ones, and go on."""
@@ -449,14 +452,20 @@ class LockstepPlant:
         self._integrate(answered)
         self.write(now)
 
-    def _integrate(self, answered: np.ndarray) -> None:
+    def _integrate(self, answered: np.ndarray | None) -> None:
+        """One tick with the commands of the corners that `answered` (None: all four, the usual case,
+        which skips the fail-safe bookkeeping when no damper was in fail-safe either)."""
         f, st = self.frames, self.stepper
-        if answered.all() and self.wait_s != LOCKSTEP_FIRST_WAIT_S:
-            f.events.append((st.time(self.k), "controller answering again"))
-            self.wait_s = LOCKSTEP_FIRST_WAIT_S
-        self.lost_ticks += ~answered
-        f.set_failsafe(~answered, st.time(self.k), "no command this tick")
-        st.set_voltage(np.where(answered, f.command_voltage(), f.failsafe_voltage_v))
+        if answered is None and not f.failsafe.any() and self.wait_s == LOCKSTEP_FIRST_WAIT_S:
+            st.set_voltage(f.command_voltage())
+        else:
+            answered = np.ones(4, dtype=bool) if answered is None else answered
+            if answered.all() and self.wait_s != LOCKSTEP_FIRST_WAIT_S:
+                f.events.append((st.time(self.k), "controller answering again"))
+                self.wait_s = LOCKSTEP_FIRST_WAIT_S
+            self.lost_ticks += ~answered
+            f.set_failsafe(~answered, st.time(self.k), "no command this tick")
+            st.set_voltage(np.where(answered, f.command_voltage(), f.failsafe_voltage_v))
         n = min(self.every, st.n_steps - self.k)
         self.failsafe[self.k : self.k + n] = f.failsafe
         st.step(self.k, n)
@@ -473,7 +482,7 @@ class LockstepPlant:
         rows = st.sensor_rows(self.k)
         f.drain(now)  # commands that came late for the last tick must not answer this one
         self._answers[:], self._others[:] = 0, 0
-        self._corner_answered, self._corners_answered = [False] * 4, 0
+        self._corner_answered, self._corners_answered, self._twice = [False] * 4, 0, False
         f.send_sensors(rows, st.time(self.k))
         f.flood(self.every * st.dt_s)
         if self.schedule.due(DEFLECTION_MESSAGE, self.tick):
