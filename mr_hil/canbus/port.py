@@ -21,6 +21,7 @@ diagnostic protocol's transport: XCP, ISO-TP), else they are only counted.
 
 from __future__ import annotations
 
+import os
 import select
 import socket
 import struct
@@ -294,7 +295,10 @@ class BusPort:
         first accepted frame for which it is true (later frames stay queued) and returns True.
         A drain that waited looks on without blocking for BURST_S after each frame: the rest of
         the peer's burst (a lockstep tick's frames) comes within microseconds, and blocking again
-        would cost a wake-up a frame, which a busy machine makes long.
+        would cost a wake-up a frame, which a busy machine makes long. It yields the CPU while it
+        looks: our wake-up may have preempted the peer in the middle of its burst, on this CPU
+        (measured over the virtual bus on 2 busy cores: 2.0 -> 1.0 wake-ups a tick, half the
+        CPU time, 2.4x -> 4.2x real time).
         """
         link = self.link
         link.flush()  # what this node sent goes out before it looks for the answer
@@ -320,6 +324,7 @@ class BusPort:
                 return False
             deadline = time.perf_counter() + BURST_S
             while frame is None and time.perf_counter() < deadline:
+                os.sched_yield()  # a peer that our wake-up preempted in the middle of its burst goes on
                 frame = recv()
             if frame is None:
                 return False
