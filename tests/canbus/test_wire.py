@@ -12,7 +12,7 @@ import pytest
 from can.interfaces.udp_multicast.utils import pack_message
 
 from mr_hil.canbus import wire
-from mr_hil.canbus.bus import VIRTUAL_GROUP, BusOptions, free_port, open_bus
+from mr_hil.canbus.bus import VIRTUAL_GROUP, BusOptions, free_port, open_bus, socket_hop_limit
 from mr_hil.canbus.port import BusPort, MulticastLink, PythonCanLink
 from mr_hil.canbus.unixbus import UnixBus, UnixLink
 from mr_hil.dbc.contract import Contract
@@ -64,6 +64,7 @@ def test_python_cans_bus_and_ours_read_each_other():
     try:
         plant = BusPort(plant_bus, CONTRACT, "PLANT")
         assert isinstance(plant.link, MulticastLink)
+        assert socket_hop_limit(plant.link.out) == 0  # the sending socket of its own never leaves the host either
         plant.send("BodySensor_FL", BODY)
         plant.flush()  # (the loop's, after each step)
         msg = theirs.recv(timeout=5.0)
