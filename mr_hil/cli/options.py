@@ -135,10 +135,12 @@ def add_bus_arguments(ap: argparse.ArgumentParser, default_note: str = "") -> No
     g = ap.add_argument_group("CAN bus")
     g.add_argument("--bus", metavar="INTERFACE", default=None,
                    help="'virtual' (host-local, between processes, no setup), 'config' (python-can's "
-                        "configuration: ~/.canrc, CAN_INTERFACE), or any python-can interface (socketcan, pcan, "
-                        "vector, ...)" + default_note)
+                        "configuration: ~/.canrc, CAN_INTERFACE), 'unix' (opt-in, faster lockstep when both ends "
+                        "are this project's plant-emulator and controller; not CAN, python-can ECUs cannot join), "
+                        "or any python-can interface (socketcan, pcan, vector, ...)" + default_note)
     g.add_argument("--channel", metavar="CH", default=None,
-                   help=f"interface channel; for virtual, the IPv4 multicast group (default {VIRTUAL_GROUP})")
+                   help=f"interface channel; for virtual, the IPv4 multicast group (default {VIRTUAL_GROUP}); for "
+                        "unix, the folder of its sockets (default one per --port in the temporary directory)")
     g.add_argument("--port", type=int, metavar="N", default=None,
                    help=f"UDP port of the virtual bus (default ${PORT_VARIABLE}, else {VIRTUAL_PORT}); give each bench "
                         f"its own: `export {PORT_VARIABLE}=$(python -m mr_hil.cli.bus --free-port)` in its shell")
