@@ -267,6 +267,11 @@ class MessageCodec:
             self.authentic_length = fv.start // 8
             self.freshness_bytes, self.mac_bytes = fv.length // 8, mac.length // 8
         self.e2e = E2E_PROFILES[profile](self, signals)
+        self._plan(signals, header)
+        self.compile()
+
+    def _plan(self, signals: dict, header: tuple[str, ...]) -> None:
+        """The per-frame constants of the layout, and the message's CRC function."""
         self.counter_modulo = self.e2e.counter_modulo
         self.crc_byte = self.e2e.crc_byte
         overhead = (CRC_SIGNAL, COUNTER_SIGNAL, FRESHNESS_SIGNAL, MAC_SIGNAL, *header)
@@ -279,13 +284,12 @@ class MessageCodec:
                                    s.scale, s.offset) for n, s in signals.items() if n not in header)
         self._range_plan = tuple((s.name, s.bounds[0] - 1e-9 * abs(s.scale), s.bounds[1] + 1e-9 * abs(s.scale))
                                  for s in self.data_signals)
-        self._counter_shift = self.counter.start if profile == 1 else None  # Profile 1: the counter is in the layout
+        p1 = self.e2e.number == 1
+        self._counter_shift = self.counter.start if p1 else None  # Profile 1: the counter is in the layout
         # The E2E CRC of a payload (of a secured frame, of its authentic PDU), a per-message function:
         # Profile 1's CRC-8 with its CRC byte skipped (the DataId's steps done once), or Profile 4's
         # CRC-32P4 (E2EProfile4.crc).
-        self.crc = e2e_p01_crc(self.data_id, self.crc_byte, self.authentic_length) if profile == 1 \
-            else partial(self.e2e.crc, self)
-        self.compile()
+        self.crc = e2e_p01_crc(self.data_id, self.crc_byte, self.authentic_length) if p1 else partial(self.e2e.crc, self)
 
     def e2e_ok(self, data: bytes | bytearray) -> bool:
         """The frame's E2E protection holds (CRC; Profile 4 also its length and DataId fields)."""
