@@ -289,7 +289,8 @@ class MessageCodec:
         # The E2E CRC of a payload (of a secured frame, of its authentic PDU), a per-message function:
         # Profile 1's CRC-8 with its CRC byte skipped (the DataId's steps done once), or Profile 4's
         # CRC-32P4 (E2EProfile4.crc).
-        self.crc = e2e_p01_crc(self.data_id, self.crc_byte, self.authentic_length) if p1 else partial(self.e2e.crc, self)
+        self.crc = e2e_p01_crc(self.data_id, self.crc_byte, self.authentic_length) if p1 \
+            else partial(self.e2e.crc, self)
 
     def e2e_ok(self, data: bytes | bytearray) -> bool:
         """The frame's E2E protection holds (CRC; Profile 4 also its length and DataId fields)."""

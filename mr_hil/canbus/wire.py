@@ -6,10 +6,10 @@ is_error_frame, channel, dlc, data, is_fd, bitrate_switch, error_state_indicator
 with an 11-bit id and no channel is a constant head, the timestamp, the id, a constant middle, the
 DLC, the data and a constant tail: `encode` writes exactly what pack_message writes for
 can.Message(arbitration_id=id, data=data, is_extended_id=False, is_fd=fd, bitrate_switch=fd)
-(timestamp 0.0, as python-can sends a Message made without one), and `decode` reads such datagrams with one regular expression; any
-other shape (an extended id, a channel, an error or remote frame, another timestamp encoding)
-falls back to msgpack, as python-can reads it. tests/canbus/test_wire.py checks both against
-python-can's own functions and its bus.
+(timestamp 0.0, as python-can sends a Message made without one), and `decode` reads such
+datagrams with one regular expression; any other shape (an extended id, a channel, an error or
+remote frame, another timestamp encoding) falls back to msgpack, as python-can reads it.
+tests/canbus/test_wire.py checks both against python-can's own functions and its bus.
 """
 
 from __future__ import annotations

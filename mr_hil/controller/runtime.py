@@ -197,7 +197,8 @@ class ECU:
             self.xcp.serve(now)  # XCP commands answered, accepted calibration applied: before the law runs
         flags = [self._usable(i, now) for i in range(4)]
         values, sensors = self.parser.values, self.map.sensors  # corner i's law inputs from its BodySensor frame
-        self.inputs.T[:] = [[values[sensors[i]][s] for s in SENSOR_SIGNALS] if flags[i] else NO_INPUTS for i in range(4)]
+        self.inputs.T[:] = [[values[sensors[i]][s] for s in SENSOR_SIGNALS] if flags[i] else NO_INPUTS
+                            for i in range(4)]
         usable = np.array(flags)  # (NaN where not usable)
         data_ok = usable.copy()  # the inputs' own state, whatever the law does (the diagnostics' monitors)
         v = self.voltages
