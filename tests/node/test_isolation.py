@@ -77,7 +77,9 @@ def test_a_spoofer_joining_a_lockstep_run_stops_it_as_invalid(bench):
 def test_two_controllers_on_one_plant_stop_as_invalid(bench, tmp_path):
     """The accident the isolation is for: a second `controller` started on the same port."""
     first = bench.controller("--once", out=tmp_path / "c1")
-    plant = bench.plant("--lockstep", "--duration", 5)
+    # long enough to outlast the second process's start-up: lockstep runs several times faster than
+    # real time (a 5 s run could end first on the wire path); the plant stops at the second's first frames
+    plant = bench.plant("--lockstep", "--duration", 60)
     plant.wait_for("controller found")
     second = bench.controller("--once", law="passive-mr", out=tmp_path / "c2")
     codes = {name: proc.finish() for name, proc in (("plant", plant), ("first", first), ("second", second))}
