@@ -22,6 +22,7 @@ import can
 import numpy as np
 from skfuzzy import control as ctrl
 
+from bench import transport
 from bench.table import fmt
 from mr_hil.canbus.bus import free_port
 from mr_hil.canbus.codec import Packer, Parser
@@ -208,6 +209,50 @@ def startup(quick: bool, tmp: Path):
     return rows
 
 
+def long_run(quick: bool, tmp: Path):
+    """The long run (#23): the whole command against the same closed loop called in this process (the
+    floor: no start, no road, no hash, no metrics), both the same seed."""
+    duration = 120.0 if quick else 1800.0
+    p, cal = load_parameters(), load_calibration()
+    road = make_road("iso8608-C", speed_kmh=p.speed_kmh, duration_s=duration, seed=1, wheelbase_m=p.wheelbase_m)
+    t_loop = best_of(lambda: run_law(p, road, "fuzzy", cal, duration_s=duration), 1 if quick else 3)
+    argv = [str(Path(sys.executable).parent / "plant-emulator"), "--road", "iso8608-C", "--seed", "1", "--law", "fuzzy",
+            "--duration", f"{duration:g}", "--timeseries", "none", "--out", str(tmp / "long-none"), "--quiet"]
+    t_cmd = command_time(argv, 1 if quick else 3)
+    rtf, floor = duration / t_cmd, duration / t_loop
+    return [Row(f"`plant-emulator --road iso8608-C --law fuzzy --duration {duration:g} --timeseries none`, whole process",
+                rtf, "x real time", floor, "x (the loop in-process)", rtf / floor, ">= 1500x (1800 s)",
+                rtf >= 1500 and not quick, f"{t_cmd:.2f} s wall, the loop alone {t_loop:.2f} s")]
+
+
+def sweep_command(quick: bool, tmp: Path):
+    """The 1,000-row sweep of 5 s scenarios (#23), whole `hil-sweep` command with default options (in this
+    process by the size rule) and on the local Dask cluster (--workers), against the same chunks
+    called here on 2 threads (the floor: no start, no sweep file, no summary or figures)."""
+    from bench.sweep import direct, whole_command, write_sweep  # lazy: pyarrow and the sweep package
+
+    scenarios = 64 if quick else 1024
+    path = write_sweep(tmp, scenarios)
+    floor = min((direct(path, tmp / f"sweep-direct-{i}", threads=2) for i in range(1 if quick else 2)),
+                key=lambda r: r["compute_s"])
+    runs = [whole_command(path, tmp / f"sweep-{i}", workers=None) for i in range(1 if quick else 2)]
+    best = min(runs, key=lambda r: r["command_wall_s"])
+    simulated, wall = best["simulated_s"], best["command_wall_s"]
+    fixed = wall - best["compute_s"]
+    rows = [Row(f"`hil-sweep` {scenarios} scenarios of 5 s, default options ({best['engine']}), whole command",
+                simulated / wall, "x real time", simulated / floor["compute_s"], "x (the chunks in-process)",
+                floor["compute_s"] / wall, ">= 2500x, fixed <= 1.5 s", simulated / wall >= 2500 and fixed <= 1.5
+                and not quick, f"{wall:.2f} s wall, fixed costs {fixed:.2f} s (start, load, warm, summary, figures)")]
+    if not quick:
+        dask = whole_command(path, tmp / "sweep-dask", workers=2)
+        rows.append(Row(f"`hil-sweep` {scenarios} scenarios of 5 s, --workers 2 (local Dask cluster), whole command",
+                        dask["simulated_s"] / dask["command_wall_s"], "x real time", simulated / wall,
+                        "x (default options)", wall / dask["command_wall_s"], "reported", True,
+                        f"{dask['command_wall_s']:.2f} s wall, cluster start {dask['engine_start_s']:.2f} s, "
+                        f"warm {dask['warm_s']:.2f} s"))
+    return rows
+
+
 # The controller with asammdf hidden from python-can, whose can.io.mf4 imports it (and pandas) at `import can`
 NO_ASAMMDF = ["-c", "import runpy, sys; sys.modules['asammdf'] = None; sys.argv[0] = 'controller'; "
                     "runpy.run_module('mr_hil.cli.controller', run_name='__main__')"]
@@ -269,11 +314,11 @@ def start(*args):
                             text=True, env=ENV, cwd=ROOT)
 
 
-def pair(out: Path, rate: float, plant_args, controller_args=()):
+def pair(out: Path, rate: float, plant_args, controller_args=(), bus: str = "virtual"):
     port = free_port()  # a free port for each bench run
-    ctrl = start("mr_hil.cli.controller", "--bus", "virtual", "--port", port, "--rate", rate, "--once", "--out", out,
+    ctrl = start("mr_hil.cli.controller", "--bus", bus, "--port", port, "--rate", rate, "--once", "--out", out,
                  "--bus-load-limit", 75, "--quiet", *controller_args)
-    plant = start("mr_hil.cli.plant_emulator", "--bus", "virtual", "--port", port, "--out", out, "--quiet",
+    plant = start("mr_hil.cli.plant_emulator", "--bus", bus, "--port", port, "--out", out, "--quiet",
                   "--bus-load-limit", 75, *plant_args)
     p_out, _ = plant.communicate(timeout=600)
     c_out, _ = ctrl.communicate(timeout=120)
@@ -350,21 +395,35 @@ def echo_round_trip(n: int) -> np.ndarray:
 
 
 def lockstep(quick: bool, tmp: Path):
+    """Lockstep over the host-local bus (python-can's udp_multicast format: an ECU of python-can alone can
+    take the plant's place) and over the opt-in --bus unix, against the floors measured in this run: a
+    two-process ping-pong of a tick's frames and nothing else (bench/transport.py), and python-can's echo."""
     duration = 2 if quick else 5
     echo = echo_round_trip(300 if quick else 3000)
-    summary, ctrl = pair(tmp / "ls", 500, ["--road", "bump1", "--lockstep", "--duration", duration], ["--law", "fuzzy"])
-    loop = summary["loop"]
+    floor = transport.floors(300 if quick else 2000)
+    args = ["--road", "bump1", "--lockstep", "--duration", duration]
+    runs = {bus: pair(tmp / f"ls-{bus}", 500, args, ["--law", "fuzzy"], bus=bus)[0]["loop"] for bus in ("virtual", "unix")}
+    loop = runs["virtual"]
     lat = loop["tick_wait_ms"]
     e50, e99 = float(np.percentile(echo, 50)), float(np.percentile(echo, 99))
-    rtf = loop["realtime_factor"]
-    compute = loop["tick_compute_us"]
-    return [Row("sensor-to-command latency p50 (lockstep tick: 5 frames out, 4 commands back)", lat["p50"], "ms", e50,
+    floors = ", ".join(f"{k} {v:.1f}x" for k, v in floor.items())
+    rows = [Row("sensor-to-command latency p50 (lockstep tick: 5 frames out, 4 commands back)", lat["p50"], "ms", e50,
                 "ms (echo p50)", lat["p50"] / e50, "", True),
             Row("sensor-to-command latency p99", lat["p99"], "ms", e99, "ms (echo p99)", lat["p99"] / e99,
-                "<= 2x the echo", lat["p99"] <= 2 * e99),
-            Row(f"lockstep over the bus, bump1 {duration} s", rtf, "x real time", 1.0, "real time", rtf, ">= 10x",
-                rtf >= 10, f"{loop['ticks']} ticks in {loop['wall_s']:.2f} s; plant compute per tick p50 "
-                           f"{compute['p50']:.0f} us")]
+                "<= 1.5x the echo", lat["p99"] <= 1.5 * e99)]
+    for bus, what, kind, target in (("virtual", "the virtual bus (python-can's udp_multicast format)", "wire", 10),
+                                    ("unix", "--bus unix (opt-in, this project's processes only)", "unix", 20)):
+        run = runs[bus]
+        rtf, compute = run["realtime_factor"], run["tick_compute_us"]
+        rows.append(Row(f"lockstep over {what}, bump1 {duration} s, fuzzy 500 Hz", rtf, "x real time", floor[kind],
+                        f"x ({kind} ping-pong floor)", rtf / floor[kind], f">= {target}x", rtf >= target,
+                        f"{run['ticks']} ticks in {run['wall_s']:.2f} s; plant compute per tick p50 {compute['p50']:.0f} us;"
+                        f" floors this run: {floors}"))
+    for kind in transport.KINDS[1:]:
+        rows.append(Row(f"floor: two-process ping-pong of a lockstep tick over {transport.LABELS[kind]}", floor[kind],
+                        "x real time", floor["python-can"], "x (python-can's bus)", floor[kind] / floor["python-can"],
+                        "reported", True))
+    return rows
 
 
 # 7 -----------------------------------------------------------------------------------------
@@ -598,7 +657,7 @@ def xcp_run(out: Path, plant_args) -> tuple[dict, int, int]:
 
 
 CASES = [("fuzzy", fuzzy), ("integrator", integrator), ("offline", offline_loop), ("startup", startup),
-         ("aot", aot_startup),
+         ("aot", aot_startup), ("long-run", long_run), ("sweep", sweep_command),
          ("codec", codec), ("rerun", rerun_cost), ("controller-1khz", controller_1khz), ("lockstep", lockstep),
          ("mdf4", mdf4_cost), ("fmu", fmu), ("xcp", xcp_cost), ("canfd", canfd)]
 
@@ -615,7 +674,7 @@ def main(argv=None) -> int:
     with tempfile.TemporaryDirectory() as tmp:
         for name, fn in cases:
             progress.message(f"{name} ...")
-            with_tmp = (controller_1khz, lockstep, startup, aot_startup, mdf4_cost, fmu, xcp_cost)
+            with_tmp = (controller_1khz, lockstep, startup, aot_startup, mdf4_cost, fmu, xcp_cost, long_run, sweep_command)
             params = (args.quick, Path(tmp)) if fn in with_tmp else (args.quick,)
             rows += fn(*params)
             progress.advance(1, f"{name} done")

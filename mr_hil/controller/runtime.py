@@ -32,6 +32,7 @@ from mr_hil.node.loop import Follow, Loop, SkipMissed
 from .config import Calibration
 from .laws import CompiledLaw, Law
 
+NO_INPUTS = [math.nan] * len(SENSOR_SIGNALS)  # a corner whose frame is not usable this tick
 RECOVER_AFTER_FRAMES = 3  # valid frames in a row before a faulted corner leaves fail-safe
 LOCKSTEP_IDLE_S = 0.5  # lockstep: how long one wait for a marker lasts before the ECU looks around
 # A second controller seen: go on for this many ticks before stopping, so the plant sees the two
@@ -110,6 +111,7 @@ class ECU:
         self._plant_state(now)
         if not marker and self.diag is not None:  # idle between ticks: a request need not wait for the next one
             self.diag.serve(now)
+            self.port.flush()  # the answer goes now, not at the next drain
         return marker
 
     def check_bench(self, now: float) -> None:
@@ -193,11 +195,12 @@ class ECU:
         """Voltages for this tick (fail-safe per corner where the inputs are not usable)."""
         if self.xcp is not None:
             self.xcp.serve(now)  # XCP commands answered, accepted calibration applied: before the law runs
-        usable = np.array([self._usable(i, now) for i in range(4)])
+        flags = [self._usable(i, now) for i in range(4)]
+        values, sensors = self.parser.values, self.map.sensors  # corner i's law inputs from its BodySensor frame
+        self.inputs.T[:] = [[values[sensors[i]][s] for s in SENSOR_SIGNALS] if flags[i] else NO_INPUTS
+                            for i in range(4)]
+        usable = np.array(flags)  # (NaN where not usable)
         data_ok = usable.copy()  # the inputs' own state, whatever the law does (the diagnostics' monitors)
-        for i in range(4):  # corner i's law inputs from its BodySensor frame (NaN where not usable)
-            self.inputs[:, i] = [self.parser.values[self.map.sensors[i]][s] for s in SENSOR_SIGNALS] if usable[i] \
-                else math.nan
         v = self.voltages
         try:
             if isinstance(self.law, CompiledLaw):
@@ -240,14 +243,15 @@ class ECU:
                 self.send_status()  # first; a plant without a key, which sends none, sees an ECU that commands nothing
             return
         self.secoc_synced |= auth is not None
-        values, sensors = self.parser.values, self.map.sensors
+        values, sensors, send = self.parser.values, self.map.sensors, self.port.send
+        volts, mask = self.voltages.tolist(), self.failsafe_mask.tolist()
         for name, corners in self._commands:
             frame = {}
             for i, voltage, echo, failsafe in corners:
-                frame[voltage] = float(self.voltages[i])
-                frame[echo] = int(values.get(sensors[i], {}).get("AliveCounter", 0))
-                frame[failsafe] = int(self.failsafe_mask[i])
-            self.port.send(name, frame)
+                frame[voltage] = volts[i]
+                frame[echo] = int(values[sensors[i]]["AliveCounter"]) if sensors[i] in values else 0
+                frame[failsafe] = int(mask[i])
+            send(name, frame)
         if self.ticks % self.status_every == 0:
             self.send_status()
 
@@ -290,9 +294,10 @@ class ECULoops:
 
     def __init__(self, ecu: ECU, rate_hz: float, clock=time.perf_counter, after=None):
         self.ecu, self.clock = ecu, clock
-        self.fixed = Loop(ecu, SkipMissed(rate_hz, clock=clock), clock=clock, after=after)
+        flush = ecu.port.flush
+        self.fixed = Loop(ecu, SkipMissed(rate_hz, clock=clock), clock=clock, after=after, flush=flush)
         self.follow = Loop(ecu, Follow(ecu.tick_arrived, lambda: LOCKSTEP_IDLE_S, clock=clock), clock=clock,
-                           after=after)
+                           after=after, flush=flush)
 
     def run(self, once: bool = False, max_ticks: int | None = None, wait_s: float = ONCE_WAIT_S) -> str:
         """Run until Ctrl-C (KeyboardInterrupt), max_ticks, or with once the plant's end or no plant
@@ -368,6 +373,7 @@ def run_ecu(ecu: ECU, *, rate_hz: float, once: bool = False, max_ticks: int | No
     finally:
         try:
             ecu.send_status()
+            ecu.port.flush()
         except Exception:  # the bus may be gone already
             pass
     if ecu.invalid is None and ecu._invalid_why is not None:  # stopped (the plant's end) within the grace

@@ -101,6 +101,7 @@ class PlantFrames:
     def __init__(self, port: BusPort, run: PlantRun, *, failsafe_voltage_v: float, faults=None, authenticator=None):
         self.port, self.contract = port, port.contract  # a dbc.contract.Contract
         self.map = port.contract.signal_map  # which frame and signal carries what (classic or CAN FD)
+        self._deflection_in_sensor_frame = [self.map.deflection_in_sensor_frame(i) for i in range(4)]
         self.auth = authenticator  # mr_hil.canbus.secoc.Authenticator with a key: the plant is the freshness master
         if self.auth is not None:
             self.auth.start_trip(run.run_id)
@@ -131,20 +132,21 @@ class PlantFrames:
         return self.port.parser
 
     def command_voltage(self) -> np.ndarray:
-        values, m = self.parser.values, self.map
-        return np.array([values[n][signals[0]] if n in values else self.failsafe_voltage_v
+        values, m, fallback = self.parser.values, self.map, self.failsafe_voltage_v
+        return np.array([values[n][signals[0]] if n in values else fallback
                          for n, signals in zip(m.commands, m.command_signals)])
 
     def send_sensors(self, rows: np.ndarray, sim_time_s: float = 0.0, now: float = 0.0, *, faults: bool = True) -> None:
         """The four BodySensor frames from the kernel's sensor rows (5, 4) (with the deflection
         where the map puts it in the corner's frame); faults applied here, unless faults=False (the
         announcements before and after a run stay clean)."""
+        columns = rows.T.tolist()  # Python floats, corner by corner (each the same double as float(rows[j, i]))
+        pack, in_frame = self.port.packer.pack, self._deflection_in_sensor_frame
         for i, name in enumerate(self.map.sensors):  # row j of the kernel's sensor rows is SENSOR_SIGNALS[j]
-            values = {s: float(rows[j, i]) for j, s in enumerate(SENSOR_SIGNALS)}
-            deflection = self.map.deflection_in_sensor_frame(i)
-            if deflection is not None:
-                values[deflection] = float(rows[DEFLECTION, i])
-            frame_id, data = self.port.packer.pack(name, values)
+            values = dict(zip(SENSOR_SIGNALS, columns[i]))
+            if in_frame[i] is not None:
+                values[in_frame[i]] = columns[i][DEFLECTION]
+            frame_id, data = pack(name, values)
             self.sensor_counters[i], self.sensor_intact[i] = self.port.packer.last_counter(name), True
             if faults and self.faults is not None:
                 packed = data
@@ -377,6 +379,8 @@ class LockstepPlant:
         self.lost_ticks = np.zeros(4, dtype=int)
         self._answers = np.zeros(4, dtype=int)  # this tick's commands that echo its sensor frames' counters
         self._others = np.zeros(4, dtype=int)  # ... and that echo another (late answers to an earlier marker)
+        self._corner_answered, self._corners_answered = [False] * 4, 0  # _answered() as the commands come
+        self._twice, self._unmatched_max = False, 0  # a corner answered twice this tick; max(unmatched)
         self.done = stepper.n_steps == 0
 
     def begin(self, now: float) -> None:
@@ -386,27 +390,40 @@ class LockstepPlant:
     def answered(self, now: float, timeout: float) -> bool:
         """Follow's ready(): drain (up to `timeout`) until all four commands of this tick came."""
         f = self.frames
-        f.drain(now, timeout=timeout, until=self._take_command)
+        if f.drain(now, timeout=timeout, until=self._take_command):  # stopped at the command that completed it
+            f.drain(now, until=self._sort_command)  # and what else has come already (a second controller's)
         f.check_bench()
-        if np.any(self._answers > 1):  # the ECU answers a marker with one command per corner
+        if self._twice:  # the ECU answers a marker with one command per corner
             twice = ", ".join(f.map.command_label(i) for i, n in enumerate(self._answers) if n > 1)
             raise BenchInvalid(f"a second controller is on this bench ({twice} answered one tick marker more than once)")
-        if np.any(self.unmatched > self.unmatched_allowed):
+        if self._unmatched_max > self.unmatched_allowed:
             extra = ", ".join(f"{f.map.command_label(i)} {n} commands" for i, n in enumerate(self.unmatched)
                               if n > self.unmatched_allowed)
             raise BenchInvalid(f"a second controller is on this bench ({extra} that answered no tick marker of this run)")
         return bool(self._answered().all())
 
     def _take_command(self, name: str, values: dict) -> bool:
+        """_sort_command, and stop the drain when the tick is answered (BusPort.drain then looks no
+        further for the rest of a burst)."""
+        self._sort_command(name, values)
+        return self._corners_answered == 4
+
+    def _sort_command(self, name: str, values: dict) -> bool:
         """Sort a command that came during this tick: an answer to this tick's sensors, or a late
         answer to an earlier marker (an ECU still working through the markers of the start-up)."""
-        m = self.frames.map
+        f = self.frames
+        m = f.map
         for i in m.corners_of(name):
-            if int(values[m.command_signals[i][1]]) == self.frames.sensor_counters[i]:
+            if int(values[m.command_signals[i][1]]) == f.sensor_counters[i]:
                 self._answers[i] += 1
+                self._twice = self._twice or self._answers[i] > 1
             else:
                 self._others[i] += 1
-                self.unmatched[i] += self.frames.sensor_intact[i]
+                self.unmatched[i] += f.sensor_intact[i]
+                self._unmatched_max = max(self._unmatched_max, int(self.unmatched[i]))
+            if not self._corner_answered[i] and (self._answers[i] or not f.sensor_intact[i]):  # as _answered()
+                self._corner_answered[i] = True
+                self._corners_answered += 1
         return False  # drain on
 
     def _answered(self) -> np.ndarray:
@@ -421,7 +438,7 @@ class LockstepPlant:
         pass  # answered() has drained the commands of this tick
 
     def update(self, now: float) -> None:
-        self._integrate(np.ones(4, dtype=bool))
+        self._integrate(None)
 
     def on_timeout(self, now: float) -> None:
         """Not all four commands came in time: fail-safe for the missing ones, and go on."""
@@ -433,14 +450,20 @@ class LockstepPlant:
         self._integrate(answered)
         self.write(now)
 
-    def _integrate(self, answered: np.ndarray) -> None:
+    def _integrate(self, answered: np.ndarray | None) -> None:
+        """One tick with the commands of the corners that `answered` (None: all four, the usual case,
+        which skips the fail-safe bookkeeping when no damper was in fail-safe either)."""
         f, st = self.frames, self.stepper
-        if answered.all() and self.wait_s != LOCKSTEP_FIRST_WAIT_S:
-            f.events.append((st.time(self.k), "controller answering again"))
-            self.wait_s = LOCKSTEP_FIRST_WAIT_S
-        self.lost_ticks += ~answered
-        f.set_failsafe(~answered, st.time(self.k), "no command this tick")
-        st.set_voltage(np.where(answered, f.command_voltage(), f.failsafe_voltage_v))
+        if answered is None and not f.failsafe.any() and self.wait_s == LOCKSTEP_FIRST_WAIT_S:
+            st.set_voltage(f.command_voltage())
+        else:
+            answered = np.ones(4, dtype=bool) if answered is None else answered
+            if answered.all() and self.wait_s != LOCKSTEP_FIRST_WAIT_S:
+                f.events.append((st.time(self.k), "controller answering again"))
+                self.wait_s = LOCKSTEP_FIRST_WAIT_S
+            self.lost_ticks += ~answered
+            f.set_failsafe(~answered, st.time(self.k), "no command this tick")
+            st.set_voltage(np.where(answered, f.command_voltage(), f.failsafe_voltage_v))
         n = min(self.every, st.n_steps - self.k)
         self.failsafe[self.k : self.k + n] = f.failsafe
         st.step(self.k, n)
@@ -457,6 +480,7 @@ class LockstepPlant:
         rows = st.sensor_rows(self.k)
         f.drain(now)  # commands that came late for the last tick must not answer this one
         self._answers[:], self._others[:] = 0, 0
+        self._corner_answered, self._corners_answered, self._twice = [False] * 4, 0, False
         f.send_sensors(rows, st.time(self.k))
         f.flood(self.every * st.dt_s)
         f.send_deflection(rows, lambda name: self.schedule.due(name, self.tick))
@@ -481,6 +505,7 @@ def announce_end(frames: PlantFrames, state: str, sim_time_s: float, final_rows=
         frames.send_sensors(final_rows, faults=False)
     for _ in range(repeats):
         frames.send_status(state, sim_time_s)
+        frames.port.flush()
         time.sleep(frames.contract[STATUS].cycle_time_s)
 
 
