@@ -42,6 +42,9 @@ nav:
   - "Interoperability: MDF4": guide/mdf4.md
   - "Interoperability: the plant as an FMU": guide/fmu-plant.md
   - "Fast starts: kernels compiled ahead of time": guide/startup.md
+  - "Transports: the host-local bus at its floor, --bus unix, vcan": guide/transport.md
+  - "Batches: blocks of lanes, bit for bit the single run": guide/batch.md
+  - "Long runs and sweeps: what they cost": guide/long-runs.md
   - Benchmarks: guide/benchmarks.md
   - Reference: guide/reference.md
   - Design: design.md

@@ -103,7 +103,7 @@ def build(force: bool = False, log=print) -> Path:
         from numba.pycc import CC  # lazy: numba and its AOT compiler, only when building
 
     entries = exports()
-    log(f"compiling {len(entries)} kernels ahead of time into {AOT_PATH} (about 30 s) ...")
+    log(f"compiling {len(entries)} kernels ahead of time into {AOT_PATH} (about 2 minutes) ...")
     CACHE_DIR.mkdir(parents=True, exist_ok=True)
     with tempfile.TemporaryDirectory(prefix="aot-", dir=CACHE_DIR) as tmp:
         try:
