@@ -253,18 +253,13 @@ def sweep_command(quick: bool, tmp: Path):
     return rows
 
 
-# The controller with asammdf hidden from python-can, whose can.io.mf4 imports it (and pandas) at `import can`
-NO_ASAMMDF = ["-c", "import runpy, sys; sys.modules['asammdf'] = None; sys.argv[0] = 'controller'; "
-                    "runpy.run_module('mr_hil.cli.controller', run_name='__main__')"]
-
-
-def ecu_ready_s(env: dict, repeat: int, out: Path, how=("-m", "mr_hil.cli.controller")) -> float:
+def ecu_ready_s(env: dict, repeat: int, out: Path) -> float:
     """Best time from starting `controller` to its 'waiting for the plant' line: bus open, kernels
     loaded, ready for its first tick."""
     port, times, said = free_port(), [], []
     for _ in range(repeat):
         t0 = time.perf_counter()
-        p = subprocess.Popen([sys.executable, *how, "--bus", "virtual", "--port", str(port), "--law", "fuzzy",
+        p = subprocess.Popen([sys.executable, "-m", "mr_hil.cli.controller", "--bus", "virtual", "--port", str(port), "--law", "fuzzy",
                               "--once", "--wait", "30", "--out", str(out)], stdout=subprocess.PIPE,
                              stderr=subprocess.STDOUT, text=True, env=env, cwd=ROOT)
         try:
@@ -297,7 +292,6 @@ def aot_startup(quick: bool, tmp: Path):
     k_aot, k_jit = (best_of(lambda: subprocess.run([sys.executable, "-c", load], env=e, cwd=ROOT, check=True,
                                                    capture_output=True), repeat) for e in (ENV, jit_env))
     e_aot, e_jit = ecu_ready_s(ENV, repeat, tmp / "ecu"), ecu_ready_s(jit_env, repeat, tmp / "ecu")
-    e_floor = ecu_ready_s(ENV, repeat, tmp / "ecu", NO_ASAMMDF)
     return [Row("`plant-emulator --road bump1`, whole process: kernels compiled ahead of time vs the JIT's cache",
                 t_aot, "s", t_jit, "s (JIT, cached)", t_aot / t_jit, "<= 0.25 s", t_aot <= 0.25,
                 f"python -c pass {t_py:.3f} s"),
@@ -305,7 +299,7 @@ def aot_startup(quick: bool, tmp: Path):
                 k_aot, "s", k_jit, "s (JIT, cached)", k_aot / k_jit, "reported", True, f"python -c pass {t_py:.3f} s"),
             Row("`controller --law fuzzy` ready for its first tick (bus open, kernels loaded): ahead of time vs JIT",
                 e_aot, "s", e_jit, "s (JIT, cached)", e_aot / e_jit, "<= 0.3 s", e_aot <= 0.3,
-                f"{e_floor:.3f} s with asammdf kept out of python-can's import (can.io.mf4 imports it, and pandas)")]
+                f"python -c pass {t_py:.3f} s")]
 
 
 # 4, 5, 6: processes on the virtual bus -------------------------------------------------------

@@ -1,15 +1,19 @@
 """`python -m mr_hil.cli.kernels`: the kernels compiled ahead of time, for starts without numba.
 
 `--build` compiles every kernel into one extension module in the cache folder of this source
-(mr_hil.jit.aot; nothing to do when it is there), `--clear` removes such modules, and without an
+(mr_hil.jit.aot; nothing to do when it is there) and the package's Python modules to bytecode (where
+PYTHONDONTWRITEBYTECODE is set, Python never writes it, and every process compiles the twenty
+modules it imports: 30-60 ms of each start), `--clear` removes such modules, and without an
 option it says which compiled code this machine's processes run. docs/guide/startup.md.
 """
 
 from __future__ import annotations
 
 import argparse
+import compileall
 import os
 import sys
+from pathlib import Path
 
 from .options import Parser, exit_status
 
@@ -24,8 +28,8 @@ def build_parser() -> Parser:
                 epilog=exit_status(EXIT_STATUS), formatter_class=argparse.RawDescriptionHelpFormatter)
     what = ap.add_mutually_exclusive_group()
     what.add_argument("--build", action="store_true",
-                      help="compile the ahead-of-time module for the current source (about 30 s; nothing to do when "
-                           "it is built)")
+                      help="compile the ahead-of-time module for the current source (about 2 minutes; nothing to do "
+                           "when it is built) and the package's bytecode")
     what.add_argument("--clear", action="store_true",
                       help="remove the ahead-of-time modules of every source version (the JIT cache stays)")
     ap.add_argument("--force", action="store_true", help="with --build: build again even if it is there")
@@ -47,6 +51,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"removed {len(removed)} ahead-of-time module(s) under {jit.cache_root()}")
         return 0
     if args.build:
+        compileall.compile_dir(Path(__file__).resolve().parent.parent, quiet=1)  # in place, as an import would
         try:
             aot.build(force=args.force)
         except aot.BuildError as exc:
