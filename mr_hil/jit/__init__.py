@@ -13,12 +13,13 @@ starts an empty cache and nothing stale can be loaded. The folder is
 $MR_HIL_CACHE_DIR, else $XDG_CACHE_HOME/mr-suspension-hil, else ~/.cache/mr-suspension-hil.
 
 Ahead of time. `python -m mr_hil.cli.kernels --build` compiles the same functions with numba.pycc
-into one extension module in that folder (jit/aot.py, docs/guide/startup.md). When it is there
-(and NUMBA_DISABLE_JIT and MR_HIL_AOT=0 are not set), `@kernel` returns its functions and numba is
-never imported: a process starts 0.8 s sooner. An edit or an upgrade changes the folder, so a
-stale module is never found and the JIT takes over. An exported kernel's argument types are the
-annotations of its parameters (F1, Int, ... below); the module checks them on every call (numba's
-own unboxing checks no more than an element's size).
+into one extension module in that folder (jit/aot.py, docs/guide/startup.md), for this CPU (the
+JIT's instructions) under this CPU's key (cpu_key). When it is there (and NUMBA_DISABLE_JIT and
+MR_HIL_AOT=0 are not set), `@kernel` returns its functions and numba is never imported: a process
+starts 0.8 s sooner. An edit or an upgrade changes the folder, another CPU the file name, so a
+stale module or one for other instructions is never found and the JIT takes over. An exported
+kernel's argument types are the annotations of its parameters (F1, Int, ... below); the module
+checks them on every call (numba's own unboxing checks no more than an element's size).
 
 Compiling is reported on stderr: one line when the first kernel starts compiling in a process
 (which happens once per machine and source version) and, through `warm()`, the time it took.
@@ -72,7 +73,7 @@ TYPES = {"Float": Float, "Int": Int, "Bool": Bool, "F1": F1, "F2": F2, "F3": F3,
 # Lanes of a block in the batch kernels (plant.kernel, controller.law_kernel, offline.loop_kernel):
 # scenarios side by side, structure of arrays, each lane loop one or two vector instructions wide.
 LANES = 8
-AOT_NAME = "mr_hil_aot"  # the extension module's name (its file: mr_hil_aot.cpython-311-....so)
+AOT_NAME = "mr_hil_aot"  # the extension module's name (its file: mr_hil_aot.<cpu key>.cpython-311-....so)
 _STATE = {"compiling_since": None, "depth": 0, "compiled_s": 0.0, "announced": False}
 KERNELS: list = []  # (function, options) of every @kernel, in definition order (the build's list)
 
@@ -112,8 +113,45 @@ def _env_flag(name: str, default: str) -> bool:
     return os.environ.get(name, default).strip() not in ("", "0")
 
 
+# The CPU facts that decide which instructions compiled code may use (Linux: the first processor of
+# /proc/cpuinfo; its clock, microcode and other lines are left out).
+CPU_FIELDS = ("vendor_id", "cpu family", "model", "model name", "stepping", "flags", "Features", "CPU implementer",
+              "CPU architecture", "CPU variant", "CPU part", "isa")
+
+
+def cpu_key(cpuinfo: str | None = None) -> str:
+    """A key of this CPU's model and instruction-set features, "generic" where they cannot be read.
+
+    The ahead-of-time module is built for the CPU it is built on (its vector instructions: AVX2 or
+    AVX-512 where there are) and carries this key in its file name, so it is only ever loaded on a
+    CPU with the same model and features; elsewhere the JIT serves (or a build for that CPU)."""
+    if cpuinfo is None:
+        try:
+            with open("/proc/cpuinfo", encoding="utf-8", errors="replace") as fh:
+                lines = []
+                for line in fh:  # the first processor only: a many-core machine's file is long
+                    if not line.strip() and lines:
+                        break
+                    lines.append(line)
+            cpuinfo = "".join(lines)
+        except OSError:
+            return "generic"
+    facts = sorted(line.split(":", 1)[0].strip() + ":" + " ".join(sorted(line.split(":", 1)[1].split()))
+                   for line in cpuinfo.split("\n\n")[0].splitlines()
+                   if ":" in line and line.split(":", 1)[0].strip() in CPU_FIELDS)
+    if not facts:
+        return "generic"
+    return "cpu-" + hashlib.sha256("\n".join(facts).encode()).hexdigest()[:12]
+
+
+def aot_path(cache_dir: Path, cpu: str) -> Path:
+    """Where the ahead-of-time module of a source version (its cache folder) and a CPU key lies."""
+    return cache_dir / f"{AOT_NAME}.{cpu}{importlib.machinery.EXTENSION_SUFFIXES[0]}"
+
+
 CACHE_DIR = cache_root() / f"numba-{_source_key()}"
-AOT_PATH = CACHE_DIR / (AOT_NAME + importlib.machinery.EXTENSION_SUFFIXES[0])
+CPU_KEY = cpu_key()
+AOT_PATH = aot_path(CACHE_DIR, CPU_KEY)
 JIT_DISABLED = _env_flag("NUMBA_DISABLE_JIT", "0")
 
 

@@ -6,8 +6,12 @@ refuses otherwise, naming it), so every kernel Python calls is in the module; in
 annotations only if Python calls them too (without, they run as Python when the module serves).
 The exported functions are compiled from the same Python functions as the JIT's, with the same
 options: the kernels they call are numba's own dispatchers (inlined or linked in), error model
-numpy, no fastmath, no reference counting, and the GIL released as with nogil=True. No CPU-specific
-instructions (pycc's generic target), so the module runs wherever the cache folder is shared.
+numpy, no fastmath, no reference counting, and the GIL released as with nogil=True. And for the
+same CPU as the JIT's: this machine's CPU model and instruction-set features (AVX2, AVX-512 where
+there are; the batch's lanes are vector loops), where pycc alone would target a generic x86-64
+(SSE2). The module's file name carries jit.cpu_key(), so it is loaded only on a CPU with the same
+model and features; where the CPU cannot be read (no /proc/cpuinfo) it is built for the generic
+target under the key "generic".
 
 The module lands in jit.CACHE_DIR, the folder keyed by the kernels' source and the numba, numpy and
 Python versions, so an edit or an upgrade can only miss it. It is written to a temporary folder and
@@ -26,8 +30,8 @@ import time
 import warnings
 from pathlib import Path
 
-from . import (AOT, AOT_NAME, AOT_PATH, CACHE_DIR, JIT_DISABLED, KERNEL_MODULES, KERNELS, OPTIONS, _source_key,
-               argument_types, symbol)
+from . import (AOT, AOT_NAME, AOT_PATH, CACHE_DIR, CPU_KEY, JIT_DISABLED, KERNEL_MODULES, KERNELS, OPTIONS,
+               _source_key, argument_types, cpu_key, symbol)
 
 
 class BuildError(RuntimeError):
@@ -66,8 +70,12 @@ def exports() -> list[tuple[str, object, str]]:
 
 
 @contextlib.contextmanager
-def _project_flags():
-    """pycc compiles an exported function with numba's default flags; give it @kernel's options."""
+def _project_flags(host: bool):
+    """pycc compiles an exported function with numba's default flags; give it @kernel's options and,
+    with host, the JIT's CPU: pycc's "host" target names this CPU's model but no features (LLVM
+    would take the model's defaults), so the features are the JIT's own (numba's host features,
+    NUMBA_CPU_NAME / NUMBA_CPU_FEATURES honoured as the JIT honours them)."""
+    from numba.core.codegen import AOTCPUCodegen  # lazy: numba, only when building
     from numba.core.compiler import Flags  # lazy: numba, only when building
     from numba.pycc import compiler  # lazy: numba, only when building
 
@@ -79,12 +87,14 @@ def _project_flags():
             self.nrt = OPTIONS["_nrt"]
             self.fastmath = OPTIONS["fastmath"]
 
-    saved = compiler.Flags
+    saved, features = compiler.Flags, AOTCPUCodegen._customize_tm_features
     compiler.Flags = KernelFlags
+    if host:
+        AOTCPUCodegen._customize_tm_features = lambda self: self._get_host_cpu_features()
     try:
         yield
     finally:
-        compiler.Flags = saved
+        compiler.Flags, AOTCPUCodegen._customize_tm_features = saved, features
 
 
 def build(force: bool = False, log=print) -> Path:
@@ -103,16 +113,19 @@ def build(force: bool = False, log=print) -> Path:
         from numba.pycc import CC  # lazy: numba and its AOT compiler, only when building
 
     entries = exports()
-    log(f"compiling {len(entries)} kernels ahead of time into {AOT_PATH} (about 2 minutes) ...")
+    log(f"compiling {len(entries)} kernels ahead of time for this CPU ({CPU_KEY}) into {AOT_PATH} "
+        "(about 2 minutes) ...")
     CACHE_DIR.mkdir(parents=True, exist_ok=True)
     with tempfile.TemporaryDirectory(prefix="aot-", dir=CACHE_DIR) as tmp:
         try:
             cc = CC(AOT_NAME)  # looks for the C compiler that links the module
             cc.output_dir = tmp
             cc.use_nrt = OPTIONS["_nrt"]
+            host = CPU_KEY != "generic"
+            cc.target_cpu = "host" if host else ""  # "": pycc's generic target for the architecture
             for name, fn, signature in entries:
                 cc.export(name, signature)(fn)
-            with _project_flags(), contextlib.redirect_stdout(sys.stderr):
+            with _project_flags(host), contextlib.redirect_stdout(sys.stderr):
                 cc.compile()
         except BuildError:
             raise
@@ -120,8 +133,8 @@ def build(force: bool = False, log=print) -> Path:
             first = (str(exc).strip().split(". ")[0].splitlines() or [type(exc).__name__])[0]
             raise BuildError(f"numba.pycc could not build the module: {first} (it needs a C compiler, cc: "
                              "apt-get install gcc; the JIT keeps serving)") from exc
-        if _source_key() != key:
-            raise BuildError("the kernels' source changed during the build; run it again")
+        if _source_key() != key or cpu_key() != CPU_KEY:
+            raise BuildError("the kernels' source (or this CPU's key) changed during the build; run it again")
         os.replace(Path(tmp) / cc.output_file, AOT_PATH)
     log(f"built in {time.perf_counter() - started:.0f} s: {AOT_PATH}")
     return AOT_PATH

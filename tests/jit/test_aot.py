@@ -145,6 +145,56 @@ def test_a_module_under_another_key_folder_is_not_used(built, tmp_path):
     assert aot.clear(tmp_path) == [stale] and not stale.exists()
 
 
+CPUINFO = """processor\t: 0
+vendor_id\t: GenuineIntel
+cpu family\t: 6
+model\t\t: 167
+model name\t: Intel(R) Xeon(R) Processor
+cpu MHz\t\t: 2600.000
+flags\t\t: fpu sse sse2 avx avx2 fma
+
+processor\t: 1
+vendor_id\t: GenuineIntel
+flags\t\t: fpu sse sse2
+"""
+
+
+def test_the_cpu_key_names_the_model_and_its_features_and_nothing_else():
+    key = jit.cpu_key(CPUINFO)
+    assert key.startswith("cpu-") and key == jit.cpu_key(CPUINFO.replace("2600.000", "1200.512"))  # the clock
+    assert key == jit.cpu_key(CPUINFO.replace("avx avx2", "avx2 avx"))  # the features as a set
+    assert key == jit.cpu_key(CPUINFO.split("\n\n")[0])  # the first processor only
+    for other in (CPUINFO.replace(" avx2", ""), CPUINFO.replace("167", "85"), CPUINFO.replace("Intel(R)", "AMD")):
+        assert jit.cpu_key(other) != key
+    assert jit.cpu_key("") == "generic" and jit.cpu_key("cpu MHz : 1.0\n") == "generic"
+    assert jit.CPU_KEY in jit.AOT_PATH.name and jit.AOT_PATH.parent == jit.CACHE_DIR
+
+
+def test_a_module_built_for_another_cpu_is_never_loaded(built, tmp_path):
+    """The module is for this CPU's instructions: under another CPU's key (the same source) it is not found."""
+    other = tmp_path / jit.CACHE_DIR.name / jit.aot_path(jit.CACHE_DIR, jit.cpu_key(CPUINFO)).name
+    other.parent.mkdir()
+    shutil.copy(built, other)
+    assert other.name != built.name
+    assert _starts(REPO, tmp_path) == [False, True]
+    shutil.copy(built, other.parent / built.name)
+    assert _starts(REPO, tmp_path) == [True, False]
+
+
+def _has_avx2() -> bool:
+    cpuinfo = Path("/proc/cpuinfo")
+    return cpuinfo.exists() and " avx2" in cpuinfo.read_text(encoding="utf-8", errors="replace")
+
+
+@pytest.mark.skipif(shutil.which("objdump") is None or not _has_avx2(), reason="needs objdump and a CPU with AVX2")
+def test_the_module_uses_this_cpus_vector_instructions(built):
+    """Built for the CPU's model and features (as the JIT's code), not pycc's generic x86-64: the
+    batch's lane loops are AVX2 (ymm registers), which the generic target never emits."""
+    done = subprocess.run(["objdump", "-d", "--no-show-raw-insn", str(built)], capture_output=True, text=True,
+                          timeout=120, check=True)
+    assert "%ymm" in done.stdout
+
+
 def test_every_kernel_that_python_calls_is_annotated_and_exported():
     entries = aot.exports()
     names = {name for name, _, _ in entries}
