@@ -18,6 +18,7 @@ from mr_hil.plant.roads import Road, make_road
 from mr_hil.plant.simulate import DEFAULT_DT_S, RunResult, Stepper, control_every, in_threads
 
 from . import loop_kernel as lk
+from .recycle import record_into_kept
 
 DEFAULT_RATE_HZ = 500.0
 
@@ -75,6 +76,7 @@ def run_compiled(run: Stepper, laws: list[CompiledLaw], every: int, contract=Non
     # without a contract the kernel reads no table (use_quant False)
     quant = contract.quantization() if contract is not None else np.zeros((len(CORNERS), Q_COMMAND + 1, Q_COLUMNS))
     lanes, batch = lk.pk.LANES, run.batch
+    record_into_kept(run)  # the memory of a result let go (no page faults), or fresh
 
     def edge(s):  # a thread's share ends on a whole block
         return batch if s >= batch else min(batch, lanes * round(s / lanes))
