@@ -18,7 +18,7 @@ from mr_hil.plant.roads import Road, make_road
 from mr_hil.plant.simulate import DEFAULT_DT_S, RunResult, Stepper, control_every, in_threads
 
 from . import loop_kernel as lk
-from .recycle import record_into_kept
+from . import recycle
 
 DEFAULT_RATE_HZ = 500.0
 
@@ -49,10 +49,12 @@ def run_law(
     law.clear_health()  # this run's health, per scenario (a compiled law cannot fail: it stays zero)
     speed_kmh = [p.speed_kmh for p in params] if isinstance(params, (list, tuple)) else params.speed_kmh
     duration_s = duration_s if duration_s is not None else max(r.default_duration_s for r in roads)
-    run = Stepper(params, roads, damper="mr", duration_s=duration_s, dt_s=dt_s, speed_kmh=speed_kmh)
+    compiled = isinstance(law, CompiledLaw)  # its loop writes every sample: memory a result let go will do
+    run = Stepper(params, roads, damper="mr", duration_s=duration_s, dt_s=dt_s, speed_kmh=speed_kmh,
+                  memory=recycle.memory if compiled else None)
     # without a contract the kernel reads no table (use_quant False)
     quant = contract.quantization() if contract is not None else np.zeros((len(CORNERS), Q_COMMAND + 1, Q_COLUMNS))
-    if isinstance(law, CompiledLaw):
+    if compiled:
         return run_compiled(run, [law], every, contract), law
     return _python_loop(run, law, every, quant if contract is not None else None), law
 
@@ -76,7 +78,6 @@ def run_compiled(run: Stepper, laws: list[CompiledLaw], every: int, contract=Non
     # without a contract the kernel reads no table (use_quant False)
     quant = contract.quantization() if contract is not None else np.zeros((len(CORNERS), Q_COMMAND + 1, Q_COLUMNS))
     lanes, batch = lk.pk.LANES, run.batch
-    record_into_kept(run)  # the memory of a result let go (no page faults), or fresh
 
     def edge(s):  # a thread's share ends on a whole block
         return batch if s >= batch else min(batch, lanes * round(s / lanes))

@@ -1,11 +1,12 @@
-"""The memory of a batch's results, kept for the next batch once nobody holds the last one's.
+"""The memory of a batch's road table and results, kept for the next batch once nobody holds them.
 
-A batch of 256 scenarios of 5 s records 266 MB of states, voltages and road heights. Fresh from
-the system, that memory costs its page faults and the kernel's zeroing on the compiled loop's
-first touch: a quarter of the batch's time here (docs/guide/batch.md). A caller that runs batch
-after batch (a sweep's chunks, a tuning loop, the bench's repeats) and lets each result go gets
-the same memory back instead: every element is written again by the loop, so nothing of the old
-run can show through.
+A batch of 256 scenarios of 5 s records 266 MB of states, voltages and road heights, and builds a
+45 MB table of its roads. Fresh from the system, that memory costs its page faults and the
+kernel's zeroing at the first touch: a fifth of the batch's time here (docs/guide/batch.md). A
+caller that runs batch after batch (a sweep's chunks, a tuning loop, the bench's repeats) and
+lets each result go gets the same memory back instead. Its old contents do not matter: the
+Stepper fills the table and sets the initial state, and the compiled loop writes all the
+other samples before the result is returned.
 
 A buffer is free when only this module holds it: the arrays a RunResult gives out are views
 whose base is the buffer, so a result (or any view of it) still alive keeps it in use. At most
@@ -19,9 +20,7 @@ import threading
 
 import numpy as np
 
-from mr_hil.plant.simulate import Stepper
-
-KEEP = 2  # two threads of a sweep each running its chunks
+KEEP = 4  # a road table and the records, for each of two threads of a sweep running its chunks
 _LOCK = threading.Lock()
 _KEPT: list[np.ndarray] = []  # flat float64 buffers, most recently kept last
 
@@ -49,21 +48,12 @@ def _keep(buf: np.ndarray) -> None:
             _KEPT.pop(free[0] if free else 0)  # a buffer in use is then its result's alone, freed with it
 
 
-def record_into_kept(run: Stepper) -> None:
-    """Give a new Stepper's records (states, voltages, road heights: untouched zeros so far) memory
-    kept from an earlier batch, their first samples copied over (the initial state, the road at t_0).
-
-    For the compiled loop only: it writes every sample of the three arrays but the initial state."""
-    parts = (run.states, run.volts, run.road_z)
-    buf = _take(sum(a.size for a in parts))
-    start, carved = 0, []
-    for a in parts:
-        view = buf[start : start + a.size].reshape(a.shape)
-        view[:, 0] = a[:, 0]
-        carved.append(view)
-        start += a.size
-    run.states, run.volts, run.road_z = carved
+def memory(n: int) -> np.ndarray:
+    """n float64 elements whatever they hold (a Stepper's `memory`): a kept buffer nobody holds, or
+    a new one; kept in turn for a later batch."""
+    buf = _take(n)
     _keep(buf)
+    return buf[:n]
 
 
 def release() -> None:

@@ -102,10 +102,12 @@ def scenario_vector(params: CarParameters, damper: str, speed_kmh: float, road: 
     return s
 
 
-def road_table(roads: list[Road]) -> tuple[np.ndarray, list[tuple[int, int]]]:
+def road_table(roads: list[Road],
+               memory: Callable[[int], np.ndarray] = np.empty) -> tuple[np.ndarray, list[tuple[int, int]]]:
     """The roads of a batch as one (3, L) table (distance, left, right) and each one's span.
 
-    A road shared by several scenarios is stored once.
+    A road shared by several scenarios is stored once. memory(n): a flat float64 array of n
+    elements to fill (Stepper's `memory`).
     """
     spans, stored, index, start = [], [], {}, 0
     for road in roads:
@@ -114,7 +116,7 @@ def road_table(roads: list[Road]) -> tuple[np.ndarray, list[tuple[int, int]]]:
             stored.append(road)
             start += len(road.distance_m)
         spans.append(index[id(road)])
-    table = np.empty((3, start))  # filled in place: one copy (stacking twice cost 4x, a batch's largest fixed cost)
+    table = memory(3 * start).reshape(3, start)  # filled in place: one copy (stacking twice cost 4x)
     for road in stored:
         lo, n = index[id(road)]
         for row, column in enumerate((road.distance_m, road.left_m, road.right_m)):
@@ -301,11 +303,15 @@ class RunResult:
 class Stepper:
     """A batch of cars over their roads on the fixed step grid, recording as it goes.
 
-    params and speed_kmh may be one value for the batch or one per road (scenario).
+    params and speed_kmh may be one value for the batch or one per road (scenario). memory(n), if
+    given, supplies the road table and the records (states, volts, road_z: views of one flat
+    buffer) as flat float64 arrays whose contents do not matter, since every sample is written
+    before it is read or returned (mr_hil.offline.recycle lends a result's memory let go).
     """
 
     def __init__(self, params: CarParameters | list[CarParameters], roads: list[Road], *, damper: str,
-                 duration_s: float, dt_s: float, speed_kmh: float | list[float]):
+                 duration_s: float, dt_s: float, speed_kmh: float | list[float],
+                 memory: Callable[[int], np.ndarray] | None = None):
         b = len(roads)
         params = list(params) if isinstance(params, (list, tuple)) else [params] * b
         speeds = np.broadcast_to(np.asarray(speed_kmh, dtype=float), (b,)).copy()
@@ -317,12 +323,19 @@ class Stepper:
         self.params, self.roads, self.damper = params, roads, damper
         self.dt_s, self.speed_kmh = dt_s, speeds
         self.n_steps = int(round(duration_s / dt_s))
-        self.table, spans = road_table(roads)
+        self.table, spans = road_table(roads, memory or np.empty)
         self.S = np.array([scenario_vector(p, damper, s, r, span) for p, s, r, span in zip(params, speeds, roads, spans)])
         n = self.n_steps + 1
-        self.states = np.zeros((b, n, N_STATES))
-        self.volts = np.zeros((b, n, N_CORNERS))
-        self.road_z = np.zeros((b, n, N_CORNERS))
+        if memory is None:
+            self.states = np.zeros((b, n, N_STATES))
+            self.volts = np.zeros((b, n, N_CORNERS))
+            self.road_z = np.zeros((b, n, N_CORNERS))
+        else:
+            flat = memory(b * n * (N_STATES + 2 * N_CORNERS))
+            self.states = flat[: b * n * N_STATES].reshape(b, n, N_STATES)
+            self.volts = flat[b * n * N_STATES : b * n * (N_STATES + N_CORNERS)].reshape(b, n, N_CORNERS)
+            self.road_z = flat[b * n * (N_STATES + N_CORNERS) :].reshape(b, n, N_CORNERS)
+            self.states[:, 0] = 0.0  # the initial state (the rest is written as the run goes)
         self.y = np.zeros((b, N_STATES))  # the current state (from static equilibrium: zero)
         self.v = np.zeros((b, N_CORNERS))  # the voltage held now
         self.cursor = np.zeros((b, 2), dtype=np.int64)

@@ -38,7 +38,7 @@ def test_a_result_let_go_lends_its_memory_and_every_element_is_written_again():
     del old
     assert not np.shares_memory(batch(ROADS, "pid").states, view)
     del view
-    assert len(recycle._KEPT) == 2
+    assert len(recycle._KEPT) == 3  # two records (one was in use, held by the view), one road table
     for buf in recycle._KEPT:
         buf.fill(np.nan)  # garbage where nothing is written would show
     again = batch(ROADS, "pid")
