@@ -24,6 +24,7 @@ from skfuzzy import control as ctrl
 
 from bench import transport
 from bench.table import fmt
+from mr_hil import jit
 from mr_hil.canbus.bus import free_port
 from mr_hil.canbus.codec import Packer, Parser
 from mr_hil.canbus.port import BusPort, open_can_log
@@ -156,8 +157,13 @@ def offline_loop(quick: bool):
     t1 = best_of(lambda: single.setdefault("r", run_law(p, road, "fuzzy", cal)[0]), 3 if quick else 10)
     n = 32 if quick else 256
     roads = [make_road(name, seed=i) for i, name in zip(range(n), ["bump1", "bump2", "iso8608-C", "step"] * n)]
-    batch = {}
-    tb = best_of(lambda: batch.setdefault("r", run_law(p, roads, "fuzzy", cal, duration_s=5.0)[0]), 1 if quick else 3)
+    batch, times = {}, []
+    for _ in range(1 if quick else 3):  # the first in fresh memory, the others in the memory of a result let go
+        t0 = time.perf_counter()
+        batch.setdefault("r", run_law(p, roads, "fuzzy", cal, duration_s=5.0)[0])
+        times.append(time.perf_counter() - t0)
+    tb = min(times)
+    code = f"ahead of time for this CPU ({jit.CPU_KEY})" if jit.AOT is not None else "the JIT"
     worst = 0.0
     for b in range(0, n, max(1, n // 16)):  # a scenario in the batch against its own single run
         one, _ = run_law(p, roads[b], "fuzzy", cal, duration_s=5.0)
@@ -168,7 +174,7 @@ def offline_loop(quick: bool):
                 "real time", rtf1, ">= 2000x", rtf1 >= 2000, f"{1e3 * t1:.2f} ms wall, {1e9 * t1 / 5000:.0f} ns per step"),
             Row(f"offline closed loop: batch of {n} scenarios (aggregate, {os.cpu_count()} CPUs)", rtfb, "x real time",
                 1.0, "real time", rtfb, ">= 10000x (256)", rtfb >= 10000 and n == 256,
-                f"{tb:.2f} s wall, {1e3 * tb / n:.2f} ms per scenario"),
+                f"{tb:.3f} s wall (the first call {times[0]:.3f} s), {1e3 * tb / n:.2f} ms per scenario; kernels {code}"),
             Row("a scenario in the batch vs its single run: largest state difference", worst, "of the state's peak",
                 None, "", None, "<= 1e-12", worst <= 1e-12, f"{len(range(0, n, max(1, n // 16)))} scenarios compared")]
 
