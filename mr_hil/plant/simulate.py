@@ -305,8 +305,9 @@ class Stepper:
 
     params and speed_kmh may be one value for the batch or one per road (scenario). memory(n), if
     given, supplies the road table and the records (states, volts, road_z: views of one flat
-    buffer) as flat float64 arrays whose contents do not matter, since every sample is written
-    before it is read or returned (mr_hil.offline.recycle lends a result's memory let go).
+    buffer) as flat float64 arrays whatever they hold: only for a run that writes every sample
+    before it is read or returned, as the compiled closed loop does (mr_hil.offline.recycle lends
+    the memory of a result let go).
     """
 
     def __init__(self, params: CarParameters | list[CarParameters], roads: list[Road], *, damper: str,
