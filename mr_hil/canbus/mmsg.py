@@ -14,6 +14,7 @@ import ctypes.util
 import os
 import socket
 import struct
+from functools import partial
 
 
 class _IoVec(ctypes.Structure):
@@ -53,34 +54,57 @@ def _sockaddr(family: int, address: tuple) -> bytes:
 
 
 class Batch:
-    """sendmmsg of up to CAPACITY datagrams from `sock` to `address` (larger batches in turns)."""
+    """sendmmsg of up to CAPACITY datagrams from `sock` to `address` (larger batches in turns).
 
-    CAPACITY = 64
+    The datagrams are copied into one buffer of SLOT bytes a datagram, whose message headers and
+    I/O vectors are set up once: a send writes two numbers a datagram and makes one foreign call
+    (a ctypes pointer made per datagram cost as much as the system call)."""
+
+    CAPACITY, SLOT = 64, 256  # a python-can datagram of a 64-byte CAN FD frame is under 200 bytes
 
     def __init__(self, sock: socket.socket, address: tuple):
-        self.fd = sock.fileno()
+        self.fd, self.address, self._sendto = sock.fileno(), address, sock.sendto
         self._name = ctypes.create_string_buffer(_sockaddr(sock.family, address))
         self._iov = (_IoVec * self.CAPACITY)()
         self._msgs = (_MMsgHdr * self.CAPACITY)()
+        self._buffer = ctypes.create_string_buffer(self.CAPACITY * self.SLOT)
+        base = ctypes.addressof(self._buffer)
         for i in range(self.CAPACITY):
             hdr = self._msgs[i].hdr
             hdr.name, hdr.namelen = ctypes.addressof(self._name), len(self._name.raw)
             hdr.iov, hdr.iovlen = ctypes.pointer(self._iov[i]), 1
+            self._iov[i].base = base + i * self.SLOT
+        self._lengths = memoryview(self._iov).cast("B").cast("Q")[1::2]  # each I/O vector's length field
+        self._bytes = memoryview(self._buffer).cast("B")
+        self._call = partial(_SENDMMSG, self.fd, self._msgs)
 
     def send(self, datagrams: list[bytes]) -> None:
-        """All of `datagrams`, in order; OSError as sendto would raise it."""
-        for start in range(0, len(datagrams), self.CAPACITY):
-            chunk = datagrams[start:start + self.CAPACITY]
-            keep = [ctypes.c_char_p(d) for d in chunk]  # pointers into the bytes objects, alive for the call
-            for iov, d, pointer in zip(self._iov, chunk, keep):
-                iov.base, iov.len = ctypes.cast(pointer, ctypes.c_void_p).value, len(d)
-            sent = 0
-            while sent < len(chunk):
-                n = _SENDMMSG(self.fd, ctypes.byref(self._msgs[sent]), len(chunk) - sent, 0)
-                if n < 0:
-                    err = ctypes.get_errno()
-                    raise OSError(err, f"sendmmsg: {os.strerror(err)}")
-                sent += n
+        """All of `datagrams`, in order; OSError as sendto would raise it. Datagrams beyond CAPACITY,
+        or longer than a SLOT (not a CAN frame), go one sendto at a time."""
+        buffer, lengths, slot = self._bytes, self._lengths, self.SLOT
+        n = 0
+        for d in datagrams:
+            size = len(d)
+            if size > slot or n == self.CAPACITY:
+                self._flush(n)
+                n = 0
+                if size > slot:
+                    self._sendto(d, self.address)
+                    continue
+            at = n * slot
+            buffer[at:at + size] = d
+            lengths[n] = size
+            n += 1
+        self._flush(n)
+
+    def _flush(self, n: int) -> None:
+        sent = 0
+        while sent < n:
+            done = self._call(n, 0) if sent == 0 else _SENDMMSG(self.fd, ctypes.byref(self._msgs[sent]), n - sent, 0)
+            if done < 0:
+                err = ctypes.get_errno()
+                raise OSError(err, f"sendmmsg: {os.strerror(err)}")
+            sent += done
 
 
 def batch(sock: socket.socket, address: tuple) -> Batch | None:

@@ -27,6 +27,10 @@ from dataclasses import dataclass, field
 import numpy as np
 
 SPIN_S = 200e-6  # the last part of a wait is a spin on the clock
+FOLLOW_SPIN_S = 500e-6  # Follow polls this long before it blocks (see Follow)
+# ... unless a poll longer than SPIN_JUDGED_S had less than SPIN_SHARE of the CPU: then it blocks at
+# once for the next SPIN_PAUSE_TICKS waits (the machine is busy)
+SPIN_JUDGED_S, SPIN_SHARE, SPIN_PAUSE_TICKS = 50e-6, 0.5, 500
 TIMING = ("period", "lateness", "read", "update", "write", "step", "log")
 
 
@@ -125,28 +129,52 @@ class Follow(Policy):
     """Wait for the peer: `ready(now, timeout)` (which drains the bus, blocking up to `timeout`)
     until true or `timeout()` s pass.
 
-    It blocks at once (in the bus's one `select`) for the time left. It used to poll without
-    blocking for its first 2 ms: on a machine busy with other work, a spinning process took the
-    CPU its peer needed to answer, and lockstep ran up to 3 times slower (8 alternating pairs:
-    1.2x real time with the spin, 3.2x without); with the drain no longer paying a `select` per
-    frame, a wake-up a tick is all the block costs. `spin_s` > 0 polls for that long first.
+    It first polls for up to `spin_s` (FOLLOW_SPIN_S), yielding the CPU between looks, then blocks
+    (in the bus's one `select`) for the time left. A peer that answers within the poll finds this
+    process awake: on this 2-core KVM guest waking a process blocked in `select` cost its peer's
+    send about 35 us a tick, and the woken process ran its tick slower (caches and a halted vCPU
+    cold): bump1 over the virtual bus went 5.5x -> 8-9x real time. The poll yields: a 2 ms poll
+    that did not (an earlier version) took the CPU its peer needed on a busy machine and ran up to
+    3 times slower; yielding, others' work runs first (A/B at load 5: no loss).
     """
 
-    def __init__(self, ready, timeout, clock=time.perf_counter, spin_s: float = 0.0):
+    def __init__(self, ready, timeout, clock=time.perf_counter, spin_s: float | None = None):
+        spin_s = FOLLOW_SPIN_S if spin_s is None else spin_s
+        self.spin_paused = self.spin_pauses = 0  # ticks left without polling; how often it paused
         self.ready, self.timeout, self.clock, self.spin_s = ready, timeout, clock, spin_s
 
     def wait(self) -> float | None:
-        clock, ready, spin_s = self.clock, self.ready, self.spin_s
+        clock, ready, limit = self.clock, self.ready, self.timeout()
+        spin_s = min(self.spin_s, limit) if not self.spin_paused else 0.0
+        self.spin_paused -= self.spin_paused > 0
         started = now = clock()
-        limit = self.timeout()
-        while not ready(now, 0.0 if now - started < spin_s else max(0.0, limit - (now - started))):
+        if spin_s:  # poll, giving the CPU to whoever else wants it between looks
+            cpu = time.thread_time()
+            while now - started < spin_s:
+                if ready(now, 0.0):
+                    self._spun(cpu, clock() - started)
+                    return self._released(started)
+                os.sched_yield()
+                now = clock()
+            self._spun(cpu, now - started)
+        while not ready(now, max(0.0, limit - (now - started))):
             now = clock()
             if now - started >= limit:
                 self._late = now - started
                 return None
-        now = clock()
+        return self._released(started)
+
+    def _released(self, started: float) -> float:
+        now = self.clock()
         self._late = now - started
         return now
+
+    def _spun(self, cpu_started: float, waited: float) -> None:
+        """After a poll of `waited` s: pause polling when it did not have the CPU to itself (others
+        ran on it meanwhile: the machine is busy, and polling would spend the time they need)."""
+        if waited > SPIN_JUDGED_S and time.thread_time() - cpu_started < SPIN_SHARE * waited:
+            self.spin_paused = SPIN_PAUSE_TICKS
+            self.spin_pauses += 1
 
 
 @dataclass
