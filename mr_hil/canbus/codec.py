@@ -291,6 +291,8 @@ class MessageCodec:
         # CRC-32P4 (E2EProfile4.crc).
         self.crc = e2e_p01_crc(self.data_id, self.crc_byte, self.authentic_length) if p1 \
             else partial(self.e2e.crc, self)
+        # Parser.parse's short path: a Profile 1 frame checked by its CRC byte alone, no MAC, no freshness
+        self.fast = p1 and not self.secured and self.name != SYNC_MESSAGE
 
     def e2e_ok(self, data: bytes | bytearray) -> bool:
         """The frame's E2E protection holds (CRC; Profile 4 also its length and DataId fields)."""
@@ -623,6 +625,26 @@ class Parser:
         values[COUNTER_SIGNAL] = counter
         return codec.name, values
 
+    def _next_in_sequence(self, name: str, data, values: dict, counter: int, now: float) -> tuple[str, dict]:
+        """parse() of a frame that passed every check of check() and steps its counter by one: what
+        check() and parse() do for it, without the branches that cannot apply (the path of nearly
+        every frame; 2-3 us less a frame)."""
+        steps = self._steps[name]
+        weights = steps.weights
+        if len(weights) == INTERLEAVE_WINDOW:
+            steps.total -= weights[0]
+        weights.append(False)
+        if name not in self.lost:
+            self.lost[name] = 0  # as check(): a message that came twice has its entry
+        self._rejected_since[name] = 0
+        self._last_counter[name] = counter
+        self._last_data[name] = data if type(data) is bytes else bytes(data)
+        values[COUNTER_SIGNAL] = counter
+        self.accepted[name] += 1
+        self.values[name], self.received_at[name] = values, now
+        self.seq[name] += 1
+        return name, values
+
     def parse(self, frame_id: int, data: bytes | bytearray, now: float = 0.0) -> tuple[str, dict] | None:
         """Like check(), but a rejected frame is counted by reason and returns None; an accepted
         one becomes the message's latest values, received at `now`.
@@ -632,6 +654,17 @@ class Parser:
         if frame_id in self._others:
             self.ignored += 1
             return None
+        codec = self._by_id.get(frame_id)
+        if codec is not None and codec.fast and len(data) == codec.length and data[codec.crc_byte] == codec.crc(data):
+            try:
+                values, counter = codec.read(data)
+            except FrameRejected:
+                values = None  # check() below rejects it, counted
+            name = codec.name
+            last = self._last_counter.get(name)
+            if values is not None and last is not None and counter < codec.counter_modulo \
+                    and (counter - last) % codec.counter_modulo == 1:
+                return self._next_in_sequence(name, data, values, counter, now)
         try:
             result = self.check(frame_id, data)
         except FrameRejected as exc:

@@ -264,6 +264,7 @@ class BusPort:
         # (SIGTERM raises anywhere) between the packing and the log cannot count a frame the log lacks.
         self.sent: Counter = Counter()
         self.echoes = 0  # own frames that came back
+        self.taken = 0  # contract frames received (a node that sees it unchanged has nothing new to look at)
         self.foreign = 0  # ids outside the contract (other nodes' traffic, a flood)
         self.impostors: Counter = Counter()  # frames with this node's ids that it did not send, by message
         self.taps: dict = {}  # ids outside the contract -> tap(msg), True when taken and logged (XCP, ISO-TP)
@@ -345,6 +346,7 @@ class BusPort:
             self.can_log(msg)
 
     def _take(self, frame_id: int, data: bytes, now: float, until) -> bool:
+        self.taken += 1
         if self.can_log is not None:
             self.can_log(self.link.message(frame_id, data, frame_id in self._fd))
         if frame_id in self.own_ids:

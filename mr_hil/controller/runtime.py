@@ -32,7 +32,7 @@ from mr_hil.node.loop import Follow, Loop, SkipMissed
 from .config import Calibration
 from .laws import CompiledLaw, Law
 
-NO_INPUTS = [math.nan] * len(SENSOR_SIGNALS)  # a corner whose frame is not usable this tick
+NO_INPUTS = dict.fromkeys(SENSOR_SIGNALS, math.nan)  # the law inputs of a corner whose frame is not usable this tick
 RECOVER_AFTER_FRAMES = 3  # valid frames in a row before a faulted corner leaves fail-safe
 LOCKSTEP_IDLE_S = 0.5  # lockstep: how long one wait for a marker lasts before the ECU looks around
 # A second controller seen: go on for this many ticks before stopping, so the plant sees the two
@@ -66,6 +66,7 @@ class ECU:
         self.good_in_row = [0] * 4
         self.ever = [False] * 4  # a frame of this corner has ever come
         self.inputs = np.zeros((4, 4))  # [law input, corner]
+        self._inputs_flat = self.inputs.reshape(-1)  # the same numbers, input by input
         self.voltages = np.full(4, cal.failsafe_voltage_v)
         self.failsafe_mask = np.ones(4, dtype=bool)
         self.lockstep = False
@@ -102,8 +103,10 @@ class ECU:
 
     def read(self, now: float) -> None:
         """Take what the bus delivered (in lockstep, up to the tick marker)."""
+        taken = self.port.taken
         self.port.drain(now, until=self.is_marker if self.lockstep else None)
-        self._plant_state(now)
+        if not self.lockstep or self.port.taken != taken:  # (in lockstep tick_arrived has looked at the same frames)
+            self._plant_state(now)
 
     def tick_arrived(self, now: float, timeout: float) -> bool:
         """node.loop.Follow's ready(): drain (up to `timeout`) until a tick marker came."""
@@ -197,10 +200,11 @@ class ECU:
             self.xcp.serve(now)  # XCP commands answered, accepted calibration applied: before the law runs
         flags = [self._usable(i, now) for i in range(4)]
         values, sensors = self.parser.values, self.map.sensors  # corner i's law inputs from its BodySensor frame
-        self.inputs.T[:] = [[values[sensors[i]][s] for s in SENSOR_SIGNALS] if flags[i] else NO_INPUTS
-                            for i in range(4)]
-        usable = np.array(flags)  # (NaN where not usable)
+        frames = [values[sensors[i]] if flags[i] else NO_INPUTS for i in range(4)]
+        self._inputs_flat[:] = [frame[s] for s in SENSOR_SIGNALS for frame in frames]  # inputs[j, i]; NaN where not usable
+        usable = np.array(flags)
         data_ok = usable.copy()  # the inputs' own state, whatever the law does (the diagnostics' monitors)
+        all_usable = all(flags)
         v = self.voltages
         try:
             if isinstance(self.law, CompiledLaw):
@@ -215,17 +219,19 @@ class ECU:
         except Exception as exc:  # a law must never take the ECU down: fail-safe, flag, go on
             v[:] = self.cal.failsafe_voltage_v
             usable[:] = False
+            all_usable = False
             self.law_faults += 1
             self.law_fault_since_status = True
             if not self.internal_fault:
                 self.events.append((now, f"law error: {exc!r}"))
             self.internal_fault = True
-        v[~usable] = self.cal.failsafe_voltage_v
         self.failsafe_mask = ~usable
+        if not all_usable:
+            v[~usable] = self.cal.failsafe_voltage_v
+            if self.run_state == "running":  # before the plant runs (and after) fail-safe is the rule, not a fault
+                self.failsafe_ticks += self.failsafe_mask
         if self.diag is not None:
             self.diag.on_update(now, data_ok)
-        if self.run_state == "running":  # before the plant runs (and after) fail-safe is the rule, not a fault
-            self.failsafe_ticks += self.failsafe_mask
         self.ticks += 1
 
     # -- write --------------------------------------------------------------------------------

@@ -112,6 +112,7 @@ class PlantFrames:
         self.sensor_counters = np.full(4, -1)  # the alive counter of each corner's last BodySensor frame
         self.sensor_intact = np.zeros(4, dtype=bool)  # ... and whether it went out unaltered (no fault)
         self.failsafe = np.ones(4, dtype=bool)
+        self._mask, self._mask_of = 0, None  # PlantStatus.FailSafeMask of the array `failsafe` was when computed
         self.events: list[tuple[float, str]] = []
         self.report: ControllerReport | None = None  # the ECU's reports, counted once the run started
         self._until = None  # the stop test of the drain under way
@@ -179,7 +180,9 @@ class PlantFrames:
                 self.port.send(name, {s: float(rows[DEFLECTION, i]) for i, s in corners})
 
     def send_status(self, run_state: str, sim_time_s: float) -> None:
-        mask = sum(1 << i for i in range(4) if self.failsafe[i])
+        if self._mask_of is not self.failsafe:  # a new mask (set_failsafe, a phase) since the last status
+            self._mask, self._mask_of = sum(1 << i for i in range(4) if self.failsafe[i]), self.failsafe
+        mask = self._mask
         self.port.send(STATUS, {"RunState": self.contract.run_state_value[run_state], "Lockstep": int(self.run.lockstep),
                                 "RoadId": self.run.road_id, "SimTime": sim_time_s, "FailSafeMask": mask})
 
@@ -373,6 +376,7 @@ class LockstepPlant:
         self.schedule = Schedule(frames.contract, frames.sync_schedule((RUN_INFO,)), tick_s)
         self.failsafe = np.zeros((stepper.n_steps + 1, 4), dtype=bool)
         frames.failsafe = np.zeros(4, dtype=bool)
+        self.any_failsafe = False  # a damper in fail-safe (frames.failsafe.any(), kept as it changes)
         frames.report = ControllerReport()
         self.k = self.tick = 0
         self.wait_s = LOCKSTEP_FIRST_WAIT_S
@@ -400,7 +404,7 @@ class LockstepPlant:
             extra = ", ".join(f"{f.map.command_label(i)} {n} commands" for i, n in enumerate(self.unmatched)
                               if n > self.unmatched_allowed)
             raise BenchInvalid(f"a second controller is on this bench ({extra} that answered no tick marker of this run)")
-        return bool(self._answered().all())
+        return self._corners_answered == 4  # as _answered().all(), counted as the commands came
 
     def _take_command(self, name: str, values: dict) -> bool:
         """_sort_command, and stop the drain when the tick is answered (BusPort.drain then looks no
@@ -454,7 +458,7 @@ class LockstepPlant:
         """One tick with the commands of the corners that `answered` (None: all four, the usual case,
         which skips the fail-safe bookkeeping when no damper was in fail-safe either)."""
         f, st = self.frames, self.stepper
-        if answered is None and not f.failsafe.any() and self.wait_s == LOCKSTEP_FIRST_WAIT_S:
+        if answered is None and not self.any_failsafe and self.wait_s == LOCKSTEP_FIRST_WAIT_S:
             st.set_voltage(f.command_voltage())
         else:
             answered = np.ones(4, dtype=bool) if answered is None else answered
@@ -465,7 +469,9 @@ class LockstepPlant:
             f.set_failsafe(~answered, st.time(self.k), "no command this tick")
             st.set_voltage(np.where(answered, f.command_voltage(), f.failsafe_voltage_v))
         n = min(self.every, st.n_steps - self.k)
-        self.failsafe[self.k : self.k + n] = f.failsafe
+        if answered is not None:  # (the usual case leaves the rows as they start: all False)
+            self.failsafe[self.k : self.k + n] = f.failsafe
+            self.any_failsafe = bool(f.failsafe.any())
         st.step(self.k, n)
         self.k += n
         self.tick += 1
