@@ -491,6 +491,10 @@ class Packer:
 
     def pack(self, name: str, values: dict) -> tuple[int, bytes]:
         """(frame id, payload) of the next frame of `name`; the counter advances."""
+        return self.pack_counted(name, values)[:2]
+
+    def pack_counted(self, name: str, values: dict) -> tuple[int, bytes, int]:
+        """(frame id, payload, alive counter) of the next frame of `name`; the counter advances."""
         codec = self._codecs[name]
         counter = (self._counters.get(name, -1) + 1) % codec.counter_modulo
         data = codec.encode(values, counter)
@@ -500,7 +504,7 @@ class Packer:
             data = self.authenticator.secure(codec, data)  # FreshnessUnavailable before the first SecOcSync
         self._counters[name] = counter
         self.sent[name] += 1
-        return codec.frame_id, data
+        return codec.frame_id, data, counter
 
 
 class _Steps:

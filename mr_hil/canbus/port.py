@@ -272,9 +272,9 @@ class BusPort:
     # -- out --------------------------------------------------------------------------------
     def send(self, name: str, values: dict) -> int:
         """Pack and send the next frame of `name`; returns its alive counter."""
-        frame_id, data = self.packer.pack(name, values)
+        frame_id, data, counter = self.packer.pack_counted(name, values)
         self.send_frame(frame_id, data)
-        return self.packer.last_counter(name)
+        return counter
 
     def flush(self) -> None:
         """Hand the link what it holds (a unix bus sends a node's frames of one step in one datagram;

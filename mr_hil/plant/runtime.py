@@ -111,6 +111,7 @@ class PlantFrames:
         self._delayed: list[tuple[float, int, bytes]] = []  # (release time, id, payload)
         self.sensor_counters = np.full(4, -1)  # the alive counter of each corner's last BodySensor frame
         self.sensor_intact = np.zeros(4, dtype=bool)  # ... and whether it went out unaltered (no fault)
+        self.counters_sent, self.intact_sent = [-1] * 4, [False] * 4  # the same two, as lists
         self.failsafe = np.ones(4, dtype=bool)
         self._mask, self._mask_of = 0, None  # PlantStatus.FailSafeMask of the array `failsafe` was when computed
         self.events: list[tuple[float, str]] = []
@@ -142,23 +143,25 @@ class PlantFrames:
         where the map puts it in the corner's frame); faults applied here, unless faults=False (the
         announcements before and after a run stay clean)."""
         columns = rows.T.tolist()  # Python floats, corner by corner (each the same double as float(rows[j, i]))
-        pack, in_frame = self.port.packer.pack, self._deflection_in_sensor_frame
+        pack, in_frame, send = self.port.packer.pack_counted, self._deflection_in_sensor_frame, self.port.send_frame
+        counters, intact = [-1] * 4, [True] * 4
         for i, name in enumerate(self.map.sensors):  # row j of the kernel's sensor rows is SENSOR_SIGNALS[j]
             values = dict(zip(SENSOR_SIGNALS, columns[i]))
             if in_frame[i] is not None:
                 values[in_frame[i]] = columns[i][DEFLECTION]
-            frame_id, data = pack(name, values)
-            self.sensor_counters[i], self.sensor_intact[i] = self.port.packer.last_counter(name), True
+            frame_id, data, counters[i] = pack(name, values)
             if faults and self.faults is not None:
                 packed = data
                 data, delay = self.faults.sensor_frame(self.contract[name], data, sim_time_s)
-                self.sensor_intact[i] = data is not None and data == packed
+                intact[i] = data is not None and data == packed
                 if data is None:
                     continue
                 if delay > 0:
                     self._delayed.append((now + delay, frame_id, data))
                     continue
-            self.port.send_frame(frame_id, data)
+            send(frame_id, data)
+        self.counters_sent, self.intact_sent = counters, intact  # as lists, for the per-command sorting
+        self.sensor_counters[:], self.sensor_intact[:] = counters, intact
 
     def release_delayed(self, now: float) -> None:
         """Send the delayed frames that are due (real time)."""
@@ -381,8 +384,8 @@ class LockstepPlant:
         self.k = self.tick = 0
         self.wait_s = LOCKSTEP_FIRST_WAIT_S
         self.lost_ticks = np.zeros(4, dtype=int)
-        self._answers = np.zeros(4, dtype=int)  # this tick's commands that echo its sensor frames' counters
-        self._others = np.zeros(4, dtype=int)  # ... and that echo another (late answers to an earlier marker)
+        self._answers = [0] * 4  # this tick's commands that echo its sensor frames' counters
+        self._others = [0] * 4  # ... and that echo another (late answers to an earlier marker)
         self._corner_answered, self._corners_answered = [False] * 4, 0  # _answered() as the commands come
         self._twice, self._unmatched_max = False, 0  # a corner answered twice this tick; max(unmatched)
         self.done = stepper.n_steps == 0
@@ -416,16 +419,17 @@ class LockstepPlant:
         """Sort a command that came during this tick: an answer to this tick's sensors, or a late
         answer to an earlier marker (an ECU still working through the markers of the start-up)."""
         f = self.frames
-        m = f.map
+        m, counters, intact, answers = f.map, f.counters_sent, f.intact_sent, self._answers
         for i in m.corners_of(name):
-            if int(values[m.command_signals[i][1]]) == f.sensor_counters[i]:
-                self._answers[i] += 1
-                self._twice = self._twice or self._answers[i] > 1
+            if int(values[m.command_signals[i][1]]) == counters[i]:
+                answers[i] += 1
+                self._twice = self._twice or answers[i] > 1
             else:
                 self._others[i] += 1
-                self.unmatched[i] += f.sensor_intact[i]
-                self._unmatched_max = max(self._unmatched_max, int(self.unmatched[i]))
-            if not self._corner_answered[i] and (self._answers[i] or not f.sensor_intact[i]):  # as _answered()
+                if intact[i]:
+                    self.unmatched[i] += 1
+                    self._unmatched_max = max(self._unmatched_max, int(self.unmatched[i]))
+            if not self._corner_answered[i] and (answers[i] or not intact[i]):  # as _answered()
                 self._corner_answered[i] = True
                 self._corners_answered += 1
         return False  # drain on
@@ -433,7 +437,8 @@ class LockstepPlant:
     def _answered(self) -> np.ndarray:
         """Per corner: a command answering this tick came. Where this tick's sensor frame was lost or
         altered (a fault), the ECU answers from an older one, and any command is the answer."""
-        return (self._answers > 0) | ((self._others > 0) & ~self.frames.sensor_intact)
+        return np.array([a > 0 or (o > 0 and not ok) for a, o, ok in zip(self._answers, self._others,
+                                                                          self.frames.intact_sent)])
 
     def timeout(self) -> float:
         return self.wait_s
@@ -485,7 +490,7 @@ class LockstepPlant:
         f, st = self.frames, self.stepper
         rows = st.sensor_rows(self.k)
         f.drain(now)  # commands that came late for the last tick must not answer this one
-        self._answers[:], self._others[:] = 0, 0
+        self._answers, self._others = [0] * 4, [0] * 4
         self._corner_answered, self._corners_answered, self._twice = [False] * 4, 0, False
         f.send_sensors(rows, st.time(self.k))
         f.flood(self.every * st.dt_s)
