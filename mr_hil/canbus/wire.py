@@ -65,13 +65,29 @@ def encode(frame_id: int, data: bytes, fd: bool = False) -> bytes:
     return b"".join((_ID_FIELD[frame_id], _uint(n), b"\xa4data\xc4", bytes([n]), data, _TAILS[fd or n > 8]))
 
 
+# What `encode` writes, read back without the expression: the head up to the DLC (by its length: an id
+# of 1, 2 or 3 bytes), then the DLC, the data's key and length, the data and one of the two tails.
+_HEAD_OF = {head: i for i, head in _ID_FIELD.items()}
+_HEAD_LENGTHS = sorted({len(head) for head in _ID_FIELD.values()})
+_DATA_KEY = b"\xa4data\xc4"
+_TAIL_SET = frozenset(_TAILS.values())
+
+
 def decode(datagram: bytes) -> tuple[int, bytes]:
     """(frame id, data) of a python-can datagram; the id | EXTENDED for an extended one, SKIP for an
     error or remote frame. ValueError for what is not a python-can frame."""
+    for at in _HEAD_LENGTHS:  # the datagrams `encode` writes (this project's nodes): 0.5 us, the expression 1.5
+        frame_id = _HEAD_OF.get(datagram[:at])
+        if frame_id is not None:
+            if len(datagram) > at + 7 and datagram[at] < 0x80 and datagram[at + 1:at + 7] == _DATA_KEY:
+                n, start = datagram[at + 7], at + 8
+                if datagram[start + n:] in _TAIL_SET:
+                    return frame_id, datagram[start:start + n]
+            break
     m = _FRAME.fullmatch(datagram)
     if m is not None:
         id_bytes, length, data = m.group(1, 3, 4)
-        if len(data) == length[0]:
+        if len(data) == length[0] and id_bytes in _ID_OF:  # (an 11-bit id above 0x7FF is python-can's to judge)
             return _ID_OF[id_bytes], data
     return _decode_any(datagram)
 

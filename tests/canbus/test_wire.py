@@ -9,7 +9,7 @@ import time
 
 import can
 import pytest
-from can.interfaces.udp_multicast.utils import pack_message
+from can.interfaces.udp_multicast.utils import pack_message, unpack_message
 
 from mr_hil.canbus import wire
 from mr_hil.canbus.bus import VIRTUAL_GROUP, BusOptions, free_port, open_bus, socket_hop_limit
@@ -46,6 +46,28 @@ def test_other_shapes_are_read_as_python_can_reads_them():
         assert wire.decode(pack_message(odd))[0] == wire.SKIP
     with pytest.raises(ValueError, match="not a python-can udp_multicast frame"):
         wire.decode(b"\x01\x02\x03")
+
+
+def test_altered_datagrams_are_read_as_python_can_reads_them_or_refused():
+    """Every one-byte change of a datagram (and every cut): decode's short path and its expression give
+    python-can's own reading (unpack_message) of the id and data, SKIP, or ValueError; never another error."""
+    datagram = wire.encode(0x110, bytes(range(1, 9)))
+    altered = [datagram[:cut] for cut in range(len(datagram))]
+    altered += [datagram[:i] + bytes([b]) + datagram[i + 1:] for i in range(len(datagram)) for b in (0x00, 0x7F, 0xC3, 0xFF)]
+    for d in altered:
+        try:
+            msg = unpack_message(d, check=False)
+            theirs = (msg.arbitration_id | (wire.EXTENDED if msg.is_extended_id else 0), bytes(msg.data))
+            if msg.is_error_frame or msg.is_remote_frame:
+                theirs = (wire.SKIP, b"")
+        except Exception:  # python-can refuses it too (or raises what it raises)
+            theirs = None
+        try:
+            ours = wire.decode(d)
+        except ValueError:
+            continue  # refused: a node counts nothing of it
+        if theirs is not None and ours[0] != wire.SKIP:
+            assert ours == theirs, d
 
 
 def virtual(port):
