@@ -126,10 +126,15 @@ class MulticastLink:
         self._recv, self._recvfrom, self._sendto = self.sock.recv, self.sock.recvfrom, self.out.sendto
         self._batch = mmsg.batch(self.out, self.destination)
         self._held: list[bytes] = []
+        self.at_once = False  # see BusPort.send_at_once
 
     def send(self, frame_id: int, data: bytes, fd: bool = False) -> None:
-        """Hold the frame's datagram for flush() (a step's frames go to the kernel together)."""
-        self._held.append(wire.encode(frame_id, data, fd))
+        """Send the frame's datagram now (`at_once`) or hold it for flush() (a step's frames go to the
+        kernel together)."""
+        if self.at_once:
+            self._sendto(wire.encode(frame_id, data, fd), self.destination)
+        else:
+            self._held.append(wire.encode(frame_id, data, fd))
 
     def flush(self) -> None:
         held = self._held
@@ -275,6 +280,16 @@ class BusPort:
         frame_id, data, counter = self.packer.pack_counted(name, values)
         self.send_frame(frame_id, data)
         return counter
+
+    def send_at_once(self, at_once: bool) -> None:
+        """Frames to a multicast link go out one by one as they are sent (True), or a step's together at
+        flush() (False, the default). One by one, a peer awake on another CPU (polling: node.loop.Follow)
+        takes each frame while this node packs the next: over the virtual bus lockstep went 9.3-9.9x ->
+        12.6-13.4x real time. A peer blocked in `select` on a busy machine would be woken at the first
+        and might preempt this node for each frame: then together (in one sendmmsg) is better."""
+        self.link.flush()
+        if hasattr(self.link, "at_once"):
+            self.link.at_once = at_once
 
     def flush(self) -> None:
         """Hand the link what it holds (a unix bus sends a node's frames of one step in one datagram;

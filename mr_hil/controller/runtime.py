@@ -300,10 +300,18 @@ class ECULoops:
 
     def __init__(self, ecu: ECU, rate_hz: float, clock=time.perf_counter, after=None):
         self.ecu, self.clock = ecu, clock
+        self.following = self.polls = False  # in the follow loop; its Follow polls (see _polling)
         flush = ecu.port.flush
         self.fixed = Loop(ecu, SkipMissed(rate_hz, clock=clock), clock=clock, after=after, flush=flush)
-        self.follow = Loop(ecu, Follow(ecu.tick_arrived, lambda: LOCKSTEP_IDLE_S, clock=clock), clock=clock,
+        self.follow = Loop(ecu, Follow(ecu.tick_arrived, lambda: LOCKSTEP_IDLE_S, clock=clock,
+                                       polling=self._polling), clock=clock,
                            after=after, flush=flush)
+
+    def _polling(self, on: bool) -> None:
+        """Follow polls (or stopped): frames one by one while it follows (BusPort.send_at_once)."""
+        self.polls = on
+        if self.following:
+            self.ecu.port.send_at_once(on)
 
     def run(self, once: bool = False, max_ticks: int | None = None, wait_s: float = ONCE_WAIT_S) -> str:
         """Run until Ctrl-C (KeyboardInterrupt), max_ticks, or with once the plant's end or no plant
@@ -343,7 +351,13 @@ class ECULoops:
         self.stopped_by = "interrupted"
         while not finished():
             if ecu.lockstep and ecu.parser.age(STATUS, clock()) <= PLANT_GONE_S:
-                self.follow.run(stop=follow_stop)
+                self.following = True
+                ecu.port.send_at_once(self.polls)
+                try:
+                    self.follow.run(stop=follow_stop)
+                finally:
+                    self.following = False
+                    ecu.port.send_at_once(False)  # the fixed-rate loop sends a step's frames together
             else:
                 self.fixed.run(stop=fixed_stop)
         return self.stopped_by

@@ -138,15 +138,22 @@ class Follow(Policy):
     3 times slower; yielding, others' work runs first (A/B at load 5: no loss).
     """
 
-    def __init__(self, ready, timeout, clock=time.perf_counter, spin_s: float | None = None):
+    def __init__(self, ready, timeout, clock=time.perf_counter, spin_s: float | None = None, polling=None):
+        """`polling(bool)`, when given, is told whether the waits poll, at the start and as it changes
+        (a BusPort's send_at_once: frames one by one to a peer that polls too)."""
         spin_s = FOLLOW_SPIN_S if spin_s is None else spin_s
         self.spin_paused = self.spin_pauses = 0  # ticks left without polling; how often it paused
         self.ready, self.timeout, self.clock, self.spin_s = ready, timeout, clock, spin_s
+        self.polling = polling or (lambda on: None)
+        self.polling(spin_s > 0)
 
     def wait(self) -> float | None:
         clock, ready, limit = self.clock, self.ready, self.timeout()
         spin_s = min(self.spin_s, limit) if not self.spin_paused else 0.0
-        self.spin_paused -= self.spin_paused > 0
+        if self.spin_paused:
+            self.spin_paused -= 1
+            if not self.spin_paused:
+                self.polling(self.spin_s > 0)
         started = now = clock()
         if spin_s:  # poll, giving the CPU to whoever else wants it between looks
             cpu = time.thread_time()
@@ -175,6 +182,7 @@ class Follow(Policy):
         if waited > SPIN_JUDGED_S and time.thread_time() - cpu_started < SPIN_SHARE * waited:
             self.spin_paused = SPIN_PAUSE_TICKS
             self.spin_pauses += 1
+            self.polling(False)
 
 
 @dataclass

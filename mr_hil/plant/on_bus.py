@@ -169,7 +169,7 @@ def drive(run: BusRun, frames: PlantFrames, stepper: Stepper, streamer: RerunStr
         gc.disable()  # and no collection runs during the run
         if run.lockstep:
             outcome.node = LockstepPlant(frames, stepper, every, startup_markers=announce.rounds)
-            policy = Follow(outcome.node.answered, outcome.node.timeout)
+            policy = Follow(outcome.node.answered, outcome.node.timeout, polling=frames.port.send_at_once)
             outcome.node.begin(time.perf_counter())
             frames.port.flush()
         else:

@@ -82,6 +82,31 @@ def wait_for(port: BusPort, name: str, timeout: float = 10.0) -> dict:
     raise AssertionError(f"no {name} within {timeout} s: {port.statistics()}")
 
 
+def test_frames_go_at_flush_or_one_by_one_at_once():
+    """A multicast link holds a step's frames for flush() (one sendmmsg); with send_at_once(True) each
+    goes as it is sent (a python-can bus reads them the same)."""
+    port_no = free_port()
+    theirs = can.Bus(interface="udp_multicast", channel=VIRTUAL_GROUP, port=port_no, hop_limit=0, fd=False)
+    plant_bus = virtual(port_no)
+    try:
+        plant = BusPort(plant_bus, CONTRACT, "PLANT")
+        plant.send("BodySensor_FL", BODY)
+        plant.send("BodySensor_FR", BODY)
+        assert theirs.recv(timeout=0.2) is None  # held
+        plant.flush()
+        assert [theirs.recv(timeout=5.0).arbitration_id for _ in range(2)] == [CONTRACT["BodySensor_FL"].frame_id,
+                                                                               CONTRACT["BodySensor_FR"].frame_id]
+        plant.send("BodySensor_RL", BODY)
+        plant.send_at_once(True)  # what was held goes first
+        plant.send("BodySensor_RR", BODY)
+        got = [theirs.recv(timeout=5.0) for _ in range(2)]  # no flush
+        assert [m.arbitration_id for m in got] == [CONTRACT["BodySensor_RL"].frame_id, CONTRACT["BodySensor_RR"].frame_id]
+        assert CONTRACT.codecs["BodySensor_RR"].read(bytes(got[1].data))[0]["BodyAccel"] == pytest.approx(0.5, abs=0.01)
+    finally:
+        theirs.shutdown()
+        plant_bus.shutdown()
+
+
 def test_python_cans_bus_and_ours_read_each_other():
     port_no = free_port()
     theirs = can.Bus(interface="udp_multicast", channel=VIRTUAL_GROUP, port=port_no, hop_limit=0, fd=False)
