@@ -67,6 +67,7 @@ class UnixBus:
         self.peers: list[str] = [str(p) for p in sorted(self.folder.glob("*.sock")) if p != self.path]
         self.dropped = 0  # datagrams given up on a full queue (see the module's doc)
         self._held: list[bytes] = []  # frames sent since the last flush
+        self.at_once = False  # each frame a datagram as it is sent (BusPort.send_at_once), else one a flush
         self._inbox: list[tuple[int, bytes]] = []  # the rest of the last datagram received, last frame first
         self._send_all(b"")  # hello
 
@@ -103,9 +104,13 @@ class UnixBus:
             pass
 
     def send_frame(self, frame_id: int, data: bytes, fd: bool = False) -> None:
-        """Hold a frame for the next flush() (the format carries no FD flag: a receiver's port knows
-        a CAN FD frame by its message in the contract, or its length)."""
-        self._held.append(_HEADER.pack(frame_id, len(data)) + data)
+        """Hold a frame for the next flush(), or with `at_once` send it now, a datagram of its own (the
+        format carries no FD flag: a receiver's port knows a CAN FD frame by its message in the
+        contract, or its length)."""
+        if self.at_once:
+            self._send_all(_HEADER.pack(frame_id, len(data)) + data)
+        else:
+            self._held.append(_HEADER.pack(frame_id, len(data)) + data)
 
     def flush(self) -> None:
         """Send the frames held, in one datagram."""
@@ -170,6 +175,14 @@ class UnixLink:
     def __init__(self, bus: UnixBus):
         self.bus = bus
         self.send, self.recv, self.wait, self.flush = bus.send_frame, bus.recv_frame, bus.wait, bus.flush
+
+    @property
+    def at_once(self) -> bool:
+        return self.bus.at_once
+
+    @at_once.setter
+    def at_once(self, on: bool) -> None:
+        self.bus.at_once = on
 
     @staticmethod
     def message(frame_id: int, data: bytes, fd: bool = False):

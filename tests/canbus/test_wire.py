@@ -235,6 +235,9 @@ def test_unix_bus_between_two_nodes(tmp_path):
         ecu.flush()
         assert wait_for(plant, "DamperCmd_FL")["Voltage"] == pytest.approx(1.25, abs=0.01)
         assert ecu.echoes == plant.echoes == 0 and not ecu.impostors and not plant.impostors
+        plant.send_at_once(True)  # a datagram a frame, as it is sent (while lockstep polls)
+        plant.send("BodySensor_RL", BODY)
+        assert wait_for(ecu, "BodySensor_RL")["BodyAccel"] == pytest.approx(0.5, abs=0.01)  # no flush
     finally:
         ecu_bus.shutdown()
         plant_bus.shutdown()
