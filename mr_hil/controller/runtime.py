@@ -110,8 +110,10 @@ class ECU:
 
     def tick_arrived(self, now: float, timeout: float) -> bool:
         """node.loop.Follow's ready(): drain (up to `timeout`) until a tick marker came."""
+        taken = self.port.taken
         marker = self.port.drain(now, timeout=timeout, until=self.is_marker)
-        self._plant_state(now)
+        if self.port.taken != taken:  # (a poll that found nothing has nothing new to look at)
+            self._plant_state(now)
         if not marker and self.diag is not None:  # idle between ticks: a request need not wait for the next one
             self.diag.serve(now)
             self.port.flush()  # the answer goes now, not at the next drain

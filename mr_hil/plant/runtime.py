@@ -397,9 +397,11 @@ class LockstepPlant:
     def answered(self, now: float, timeout: float) -> bool:
         """Follow's ready(): drain (up to `timeout`) until all four commands of this tick came."""
         f = self.frames
+        taken = f.port.taken
         if f.drain(now, timeout=timeout, until=self._take_command):  # stopped at the command that completed it
             f.drain(now, until=self._sort_command)  # and what else has come already (a second controller's)
-        f.check_bench()
+        if f.port.taken != taken:  # (a poll that found nothing has nothing new to check)
+            f.check_bench()
         if self._twice:  # the ECU answers a marker with one command per corner
             twice = ", ".join(f.map.command_label(i) for i, n in enumerate(self._answers) if n > 1)
             raise BenchInvalid(f"a second controller is on this bench ({twice} answered one tick marker more than once)")

@@ -122,7 +122,8 @@ def test_the_damper_self_test_on_the_real_plant(bench, damper):
     ctrl.wait_for("waiting for the plant")
     dead = ("--set", "lugre.sigma_b_n_s_per_m_v=1e-9", "--set", "lugre.sigma_0_n_per_m_v=0",
             "--failsafe-voltage", "0.76") if damper == "dead" else ()  # the voltage does nothing
-    plant = bench.plant("--lockstep", "--duration", "4", "--seed", "3", *dead, road="iso8608-C")
+    # long enough for the tester: a lockstep run at 10x real time is over before its requests are
+    plant = bench.plant("--lockstep", "--duration", "10", "--seed", "3", *dead, road="iso8608-C")
     with uds_tester(bench.port) as client:
         with pytest.raises(udsoncan.exceptions.NegativeResponseException, match="ServiceNotSupportedInActiveSession"):
             client.start_routine(ROUTINE_SELF_TEST)  # the default session refuses it
