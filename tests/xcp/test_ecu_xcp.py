@@ -6,6 +6,7 @@ commands the ECU logged."""
 import json
 import logging
 import signal
+import socket
 import struct
 import subprocess
 import sys
@@ -120,7 +121,27 @@ def daq_lists(db):
                     measurements=[(n, ms[n].ecu_address.address, 0, kinds[ms[n].datatype]) for n in names])]
 
 
-def test_a_gain_changed_in_a_lockstep_run_acts_from_the_next_tick_and_daq_equals_the_commands(bench, tmp_path, params):
+@pytest.fixture
+def master_receive_buffer(monkeypatch):
+    """The master's python-can socket with the receive buffer this project's nodes take (4 MiB): it
+    reads every frame of the bus, and at lockstep over 10x real time python-can's default buffer
+    overflowed (DAQ samples lost in bursts, counted in the kernel's UDP RcvbufErrors)."""
+    from can.interfaces.udp_multicast.bus import GeneralPurposeUdpMulticastBus
+
+    from mr_hil.canbus.bus import RECEIVE_BUFFER_BYTES
+
+    create = GeneralPurposeUdpMulticastBus._create_socket
+
+    def with_buffer(self, address_family):
+        sock = create(self, address_family)
+        sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, RECEIVE_BUFFER_BYTES)
+        return sock
+
+    monkeypatch.setattr(GeneralPurposeUdpMulticastBus, "_create_socket", with_buffer)
+
+
+def test_a_gain_changed_in_a_lockstep_run_acts_from_the_next_tick_and_daq_equals_the_commands(bench, tmp_path, params,
+                                                                                              master_receive_buffer):
     ctrl = bench.controller("--xcp", "--can-log", tmp_path / "bus.blf", law="pid")
     ctrl.wait_for("waiting for the plant")
     db = a2l(tmp_path / "ecu.a2l")
