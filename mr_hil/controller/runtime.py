@@ -56,6 +56,7 @@ class ECU:
         # per command frame: (name, ((corner, voltage, echo, fail-safe signal), ...))
         self._commands = tuple((name, tuple((i, *self.map.command_signals[i]) for i in self.map.corners_of(name)))
                                for name in self.map.command_messages)
+        self._exclusive = self.map.sensors + (STATUS,)  # messages only the plant sends (check_bench)
         self.period = 1.0 / rate_hz
         # Stale after `stale_cycles` sensor periods without a new frame, counted in ticks.
         self.stale_ticks = max(1, math.ceil(stale_cycles * contract.sensor_cycle_s * rate_hz - 1e-9))
@@ -123,7 +124,7 @@ class ECU:
         """Stop when the bench holds a second controller or a second plant. With authenticated
         commands a second sender of commands cannot drive the dampers (the plant rejects them)."""
         secured = self.port.packer.authenticator is not None
-        why = self.port.intruder(self.map.sensors + (STATUS,), impostors_fatal=not secured)
+        why = self.port.intruder(self._exclusive, impostors_fatal=not secured)
         if why is not None:
             who = "controller" if why.startswith("frames with this node's ids") else "plant"
             if who == "controller":

@@ -102,6 +102,9 @@ class PlantFrames:
         self.port, self.contract = port, port.contract  # a dbc.contract.Contract
         self.map = port.contract.signal_map  # which frame and signal carries what (classic or CAN FD)
         self._deflection_in_sensor_frame = [self.map.deflection_in_sensor_frame(i) for i in range(4)]
+        # the map's derived tuples, computed once (they are properties: a loop's worth of work a call)
+        self._deflection_frames = tuple(self.map.deflection_frames.items())
+        self._command_messages = self.map.command_messages
         self.auth = authenticator  # mr_hil.canbus.secoc.Authenticator with a key: the plant is the freshness master
         if self.auth is not None:
             self.auth.start_trip(run.run_id)
@@ -178,7 +181,7 @@ class PlantFrames:
 
     def send_deflection(self, rows: np.ndarray, due=lambda name: True) -> None:
         """The deflection frames of their own (classic: SuspensionDeflection) that are `due`."""
-        for name, corners in self.map.deflection_frames.items():
+        for name, corners in self._deflection_frames:
             if due(name):
                 self.port.send(name, {s: float(rows[DEFLECTION, i]) for i, s in corners})
 
@@ -202,7 +205,7 @@ class PlantFrames:
 
     def check_bench(self) -> None:
         """Stop the run when the bench holds a second plant or a second controller."""
-        why = self.port.intruder(self.map.command_messages)
+        why = self.port.intruder(self._command_messages)
         if why is not None:
             who = "plant" if why.startswith("frames with this node's ids") else "controller"
             raise BenchInvalid(f"a second {who} is on this bench ({why})")
