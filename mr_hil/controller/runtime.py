@@ -32,7 +32,7 @@ from mr_hil.node.loop import Follow, Loop, SkipMissed
 from .config import Calibration
 from .laws import CompiledLaw, Law
 
-NO_INPUTS = [math.nan] * len(SENSOR_SIGNALS)  # a corner whose frame is not usable this tick
+NO_INPUTS = dict.fromkeys(SENSOR_SIGNALS, math.nan)  # the law inputs of a corner whose frame is not usable this tick
 RECOVER_AFTER_FRAMES = 3  # valid frames in a row before a faulted corner leaves fail-safe
 LOCKSTEP_IDLE_S = 0.5  # lockstep: how long one wait for a marker lasts before the ECU looks around
 # A second controller seen: go on for this many ticks before stopping, so the plant sees the two
@@ -56,6 +56,7 @@ class ECU:
         # per command frame: (name, ((corner, voltage, echo, fail-safe signal), ...))
         self._commands = tuple((name, tuple((i, *self.map.command_signals[i]) for i in self.map.corners_of(name)))
                                for name in self.map.command_messages)
+        self._exclusive = self.map.sensors + (STATUS,)  # messages only the plant sends (check_bench)
         self.period = 1.0 / rate_hz
         # Stale after `stale_cycles` sensor periods without a new frame, counted in ticks.
         self.stale_ticks = max(1, math.ceil(stale_cycles * contract.sensor_cycle_s * rate_hz - 1e-9))
@@ -66,6 +67,7 @@ class ECU:
         self.good_in_row = [0] * 4
         self.ever = [False] * 4  # a frame of this corner has ever come
         self.inputs = np.zeros((4, 4))  # [law input, corner]
+        self._inputs_flat = self.inputs.reshape(-1)  # the same numbers, input by input
         self.voltages = np.full(4, cal.failsafe_voltage_v)
         self.failsafe_mask = np.ones(4, dtype=bool)
         self.lockstep = False
@@ -102,13 +104,17 @@ class ECU:
 
     def read(self, now: float) -> None:
         """Take what the bus delivered (in lockstep, up to the tick marker)."""
+        taken = self.port.taken
         self.port.drain(now, until=self.is_marker if self.lockstep else None)
-        self._plant_state(now)
+        if not self.lockstep or self.port.taken != taken:  # (in lockstep tick_arrived has looked at the same frames)
+            self._plant_state(now)
 
     def tick_arrived(self, now: float, timeout: float) -> bool:
         """node.loop.Follow's ready(): drain (up to `timeout`) until a tick marker came."""
+        taken = self.port.taken
         marker = self.port.drain(now, timeout=timeout, until=self.is_marker)
-        self._plant_state(now)
+        if self.port.taken != taken:  # (a poll that found nothing has nothing new to look at)
+            self._plant_state(now)
         if not marker and self.diag is not None:  # idle between ticks: a request need not wait for the next one
             self.diag.serve(now)
             self.port.flush()  # the answer goes now, not at the next drain
@@ -118,7 +124,7 @@ class ECU:
         """Stop when the bench holds a second controller or a second plant. With authenticated
         commands a second sender of commands cannot drive the dampers (the plant rejects them)."""
         secured = self.port.packer.authenticator is not None
-        why = self.port.intruder(self.map.sensors + (STATUS,), impostors_fatal=not secured)
+        why = self.port.intruder(self._exclusive, impostors_fatal=not secured)
         if why is not None:
             who = "controller" if why.startswith("frames with this node's ids") else "plant"
             if who == "controller":
@@ -197,10 +203,11 @@ class ECU:
             self.xcp.serve(now)  # XCP commands answered, accepted calibration applied: before the law runs
         flags = [self._usable(i, now) for i in range(4)]
         values, sensors = self.parser.values, self.map.sensors  # corner i's law inputs from its BodySensor frame
-        self.inputs.T[:] = [[values[sensors[i]][s] for s in SENSOR_SIGNALS] if flags[i] else NO_INPUTS
-                            for i in range(4)]
-        usable = np.array(flags)  # (NaN where not usable)
+        frames = [values[sensors[i]] if flags[i] else NO_INPUTS for i in range(4)]
+        self._inputs_flat[:] = [frame[s] for s in SENSOR_SIGNALS for frame in frames]  # inputs[j, i]; NaN where not usable
+        usable = np.array(flags)
         data_ok = usable.copy()  # the inputs' own state, whatever the law does (the diagnostics' monitors)
+        all_usable = all(flags)
         v = self.voltages
         try:
             if isinstance(self.law, CompiledLaw):
@@ -215,17 +222,19 @@ class ECU:
         except Exception as exc:  # a law must never take the ECU down: fail-safe, flag, go on
             v[:] = self.cal.failsafe_voltage_v
             usable[:] = False
+            all_usable = False
             self.law_faults += 1
             self.law_fault_since_status = True
             if not self.internal_fault:
                 self.events.append((now, f"law error: {exc!r}"))
             self.internal_fault = True
-        v[~usable] = self.cal.failsafe_voltage_v
         self.failsafe_mask = ~usable
+        if not all_usable:
+            v[~usable] = self.cal.failsafe_voltage_v
+            if self.run_state == "running":  # before the plant runs (and after) fail-safe is the rule, not a fault
+                self.failsafe_ticks += self.failsafe_mask
         if self.diag is not None:
             self.diag.on_update(now, data_ok)
-        if self.run_state == "running":  # before the plant runs (and after) fail-safe is the rule, not a fault
-            self.failsafe_ticks += self.failsafe_mask
         self.ticks += 1
 
     # -- write --------------------------------------------------------------------------------
@@ -294,10 +303,18 @@ class ECULoops:
 
     def __init__(self, ecu: ECU, rate_hz: float, clock=time.perf_counter, after=None):
         self.ecu, self.clock = ecu, clock
+        self.following = self.polls = False  # in the follow loop; its Follow polls (see _polling)
         flush = ecu.port.flush
         self.fixed = Loop(ecu, SkipMissed(rate_hz, clock=clock), clock=clock, after=after, flush=flush)
-        self.follow = Loop(ecu, Follow(ecu.tick_arrived, lambda: LOCKSTEP_IDLE_S, clock=clock), clock=clock,
+        self.follow = Loop(ecu, Follow(ecu.tick_arrived, lambda: LOCKSTEP_IDLE_S, clock=clock,
+                                       polling=self._polling), clock=clock,
                            after=after, flush=flush)
+
+    def _polling(self, on: bool) -> None:
+        """Follow polls (or stopped): frames one by one while it follows (BusPort.send_at_once)."""
+        self.polls = on
+        if self.following:
+            self.ecu.port.send_at_once(on)
 
     def run(self, once: bool = False, max_ticks: int | None = None, wait_s: float = ONCE_WAIT_S) -> str:
         """Run until Ctrl-C (KeyboardInterrupt), max_ticks, or with once the plant's end or no plant
@@ -337,7 +354,13 @@ class ECULoops:
         self.stopped_by = "interrupted"
         while not finished():
             if ecu.lockstep and ecu.parser.age(STATUS, clock()) <= PLANT_GONE_S:
-                self.follow.run(stop=follow_stop)
+                self.following = True
+                ecu.port.send_at_once(self.polls)
+                try:
+                    self.follow.run(stop=follow_stop)
+                finally:
+                    self.following = False
+                    ecu.port.send_at_once(False)  # the fixed-rate loop sends a step's frames together
             else:
                 self.fixed.run(stop=fixed_stop)
         return self.stopped_by

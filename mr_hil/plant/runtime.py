@@ -102,6 +102,9 @@ class PlantFrames:
         self.port, self.contract = port, port.contract  # a dbc.contract.Contract
         self.map = port.contract.signal_map  # which frame and signal carries what (classic or CAN FD)
         self._deflection_in_sensor_frame = [self.map.deflection_in_sensor_frame(i) for i in range(4)]
+        # the map's derived tuples, computed once (they are properties: a loop's worth of work a call)
+        self._deflection_frames = tuple(self.map.deflection_frames.items())
+        self._command_messages = self.map.command_messages
         self.auth = authenticator  # mr_hil.canbus.secoc.Authenticator with a key: the plant is the freshness master
         if self.auth is not None:
             self.auth.start_trip(run.run_id)
@@ -111,7 +114,9 @@ class PlantFrames:
         self._delayed: list[tuple[float, int, bytes]] = []  # (release time, id, payload)
         self.sensor_counters = np.full(4, -1)  # the alive counter of each corner's last BodySensor frame
         self.sensor_intact = np.zeros(4, dtype=bool)  # ... and whether it went out unaltered (no fault)
+        self.counters_sent, self.intact_sent = [-1] * 4, [False] * 4  # the same two, as lists
         self.failsafe = np.ones(4, dtype=bool)
+        self._mask, self._mask_of = 0, None  # PlantStatus.FailSafeMask of the array `failsafe` was when computed
         self.events: list[tuple[float, str]] = []
         self.report: ControllerReport | None = None  # the ECU's reports, counted once the run started
         self._until = None  # the stop test of the drain under way
@@ -141,23 +146,25 @@ class PlantFrames:
         where the map puts it in the corner's frame); faults applied here, unless faults=False (the
         announcements before and after a run stay clean)."""
         columns = rows.T.tolist()  # Python floats, corner by corner (each the same double as float(rows[j, i]))
-        pack, in_frame = self.port.packer.pack, self._deflection_in_sensor_frame
+        pack, in_frame, send = self.port.packer.pack_counted, self._deflection_in_sensor_frame, self.port.send_frame
+        counters, intact = [-1] * 4, [True] * 4
         for i, name in enumerate(self.map.sensors):  # row j of the kernel's sensor rows is SENSOR_SIGNALS[j]
             values = dict(zip(SENSOR_SIGNALS, columns[i]))
             if in_frame[i] is not None:
                 values[in_frame[i]] = columns[i][DEFLECTION]
-            frame_id, data = pack(name, values)
-            self.sensor_counters[i], self.sensor_intact[i] = self.port.packer.last_counter(name), True
+            frame_id, data, counters[i] = pack(name, values)
             if faults and self.faults is not None:
                 packed = data
                 data, delay = self.faults.sensor_frame(self.contract[name], data, sim_time_s)
-                self.sensor_intact[i] = data is not None and data == packed
+                intact[i] = data is not None and data == packed
                 if data is None:
                     continue
                 if delay > 0:
                     self._delayed.append((now + delay, frame_id, data))
                     continue
-            self.port.send_frame(frame_id, data)
+            send(frame_id, data)
+        self.counters_sent, self.intact_sent = counters, intact  # as lists, for the per-command sorting
+        self.sensor_counters[:], self.sensor_intact[:] = counters, intact
 
     def release_delayed(self, now: float) -> None:
         """Send the delayed frames that are due (real time)."""
@@ -174,12 +181,14 @@ class PlantFrames:
 
     def send_deflection(self, rows: np.ndarray, due=lambda name: True) -> None:
         """The deflection frames of their own (classic: SuspensionDeflection) that are `due`."""
-        for name, corners in self.map.deflection_frames.items():
+        for name, corners in self._deflection_frames:
             if due(name):
                 self.port.send(name, {s: float(rows[DEFLECTION, i]) for i, s in corners})
 
     def send_status(self, run_state: str, sim_time_s: float) -> None:
-        mask = sum(1 << i for i in range(4) if self.failsafe[i])
+        if self._mask_of is not self.failsafe:  # a new mask (set_failsafe, a phase) since the last status
+            self._mask, self._mask_of = sum(1 << i for i in range(4) if self.failsafe[i]), self.failsafe
+        mask = self._mask
         self.port.send(STATUS, {"RunState": self.contract.run_state_value[run_state], "Lockstep": int(self.run.lockstep),
                                 "RoadId": self.run.road_id, "SimTime": sim_time_s, "FailSafeMask": mask})
 
@@ -196,7 +205,7 @@ class PlantFrames:
 
     def check_bench(self) -> None:
         """Stop the run when the bench holds a second plant or a second controller."""
-        why = self.port.intruder(self.map.command_messages)
+        why = self.port.intruder(self._command_messages)
         if why is not None:
             who = "plant" if why.startswith("frames with this node's ids") else "controller"
             raise BenchInvalid(f"a second {who} is on this bench ({why})")
@@ -373,12 +382,13 @@ class LockstepPlant:
         self.schedule = Schedule(frames.contract, frames.sync_schedule((RUN_INFO,)), tick_s)
         self.failsafe = np.zeros((stepper.n_steps + 1, 4), dtype=bool)
         frames.failsafe = np.zeros(4, dtype=bool)
+        self.any_failsafe = False  # a damper in fail-safe (frames.failsafe.any(), kept as it changes)
         frames.report = ControllerReport()
         self.k = self.tick = 0
         self.wait_s = LOCKSTEP_FIRST_WAIT_S
         self.lost_ticks = np.zeros(4, dtype=int)
-        self._answers = np.zeros(4, dtype=int)  # this tick's commands that echo its sensor frames' counters
-        self._others = np.zeros(4, dtype=int)  # ... and that echo another (late answers to an earlier marker)
+        self._answers = [0] * 4  # this tick's commands that echo its sensor frames' counters
+        self._others = [0] * 4  # ... and that echo another (late answers to an earlier marker)
         self._corner_answered, self._corners_answered = [False] * 4, 0  # _answered() as the commands come
         self._twice, self._unmatched_max = False, 0  # a corner answered twice this tick; max(unmatched)
         self.done = stepper.n_steps == 0
@@ -390,9 +400,11 @@ class LockstepPlant:
     def answered(self, now: float, timeout: float) -> bool:
         """Follow's ready(): drain (up to `timeout`) until all four commands of this tick came."""
         f = self.frames
+        taken = f.port.taken
         if f.drain(now, timeout=timeout, until=self._take_command):  # stopped at the command that completed it
             f.drain(now, until=self._sort_command)  # and what else has come already (a second controller's)
-        f.check_bench()
+        if f.port.taken != taken:  # (a poll that found nothing has nothing new to check)
+            f.check_bench()
         if self._twice:  # the ECU answers a marker with one command per corner
             twice = ", ".join(f.map.command_label(i) for i, n in enumerate(self._answers) if n > 1)
             raise BenchInvalid(f"a second controller is on this bench ({twice} answered one tick marker more than once)")
@@ -400,7 +412,7 @@ class LockstepPlant:
             extra = ", ".join(f"{f.map.command_label(i)} {n} commands" for i, n in enumerate(self.unmatched)
                               if n > self.unmatched_allowed)
             raise BenchInvalid(f"a second controller is on this bench ({extra} that answered no tick marker of this run)")
-        return bool(self._answered().all())
+        return self._corners_answered == 4  # as _answered().all(), counted as the commands came
 
     def _take_command(self, name: str, values: dict) -> bool:
         """_sort_command, and stop the drain when the tick is answered (BusPort.drain then looks no
@@ -412,16 +424,17 @@ class LockstepPlant:
         """Sort a command that came during this tick: an answer to this tick's sensors, or a late
         answer to an earlier marker (an ECU still working through the markers of the start-up)."""
         f = self.frames
-        m = f.map
+        m, counters, intact, answers = f.map, f.counters_sent, f.intact_sent, self._answers
         for i in m.corners_of(name):
-            if int(values[m.command_signals[i][1]]) == f.sensor_counters[i]:
-                self._answers[i] += 1
-                self._twice = self._twice or self._answers[i] > 1
+            if int(values[m.command_signals[i][1]]) == counters[i]:
+                answers[i] += 1
+                self._twice = self._twice or answers[i] > 1
             else:
                 self._others[i] += 1
-                self.unmatched[i] += f.sensor_intact[i]
-                self._unmatched_max = max(self._unmatched_max, int(self.unmatched[i]))
-            if not self._corner_answered[i] and (self._answers[i] or not f.sensor_intact[i]):  # as _answered()
+                if intact[i]:
+                    self.unmatched[i] += 1
+                    self._unmatched_max = max(self._unmatched_max, int(self.unmatched[i]))
+            if not self._corner_answered[i] and (answers[i] or not intact[i]):  # as _answered()
                 self._corner_answered[i] = True
                 self._corners_answered += 1
         return False  # drain on
@@ -429,7 +442,8 @@ class LockstepPlant:
     def _answered(self) -> np.ndarray:
         """Per corner: a command answering this tick came. Where this tick's sensor frame was lost or
         altered (a fault), the ECU answers from an older one, and any command is the answer."""
-        return (self._answers > 0) | ((self._others > 0) & ~self.frames.sensor_intact)
+        return np.array([a > 0 or (o > 0 and not ok) for a, o, ok in zip(self._answers, self._others,
+                                                                          self.frames.intact_sent)])
 
     def timeout(self) -> float:
         return self.wait_s
@@ -454,7 +468,7 @@ class LockstepPlant:
         """One tick with the commands of the corners that `answered` (None: all four, the usual case,
         which skips the fail-safe bookkeeping when no damper was in fail-safe either)."""
         f, st = self.frames, self.stepper
-        if answered is None and not f.failsafe.any() and self.wait_s == LOCKSTEP_FIRST_WAIT_S:
+        if answered is None and not self.any_failsafe and self.wait_s == LOCKSTEP_FIRST_WAIT_S:
             st.set_voltage(f.command_voltage())
         else:
             answered = np.ones(4, dtype=bool) if answered is None else answered
@@ -465,7 +479,9 @@ class LockstepPlant:
             f.set_failsafe(~answered, st.time(self.k), "no command this tick")
             st.set_voltage(np.where(answered, f.command_voltage(), f.failsafe_voltage_v))
         n = min(self.every, st.n_steps - self.k)
-        self.failsafe[self.k : self.k + n] = f.failsafe
+        if answered is not None:  # (the usual case leaves the rows as they start: all False)
+            self.failsafe[self.k : self.k + n] = f.failsafe
+            self.any_failsafe = bool(f.failsafe.any())
         st.step(self.k, n)
         self.k += n
         self.tick += 1
@@ -479,7 +495,7 @@ class LockstepPlant:
         f, st = self.frames, self.stepper
         rows = st.sensor_rows(self.k)
         f.drain(now)  # commands that came late for the last tick must not answer this one
-        self._answers[:], self._others[:] = 0, 0
+        self._answers, self._others = [0] * 4, [0] * 4
         self._corner_answered, self._corners_answered, self._twice = [False] * 4, 0, False
         f.send_sensors(rows, st.time(self.k))
         f.flood(self.every * st.dt_s)

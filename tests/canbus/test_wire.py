@@ -9,7 +9,7 @@ import time
 
 import can
 import pytest
-from can.interfaces.udp_multicast.utils import pack_message
+from can.interfaces.udp_multicast.utils import pack_message, unpack_message
 
 from mr_hil.canbus import wire
 from mr_hil.canbus.bus import VIRTUAL_GROUP, BusOptions, free_port, open_bus, socket_hop_limit
@@ -48,6 +48,28 @@ def test_other_shapes_are_read_as_python_can_reads_them():
         wire.decode(b"\x01\x02\x03")
 
 
+def test_altered_datagrams_are_read_as_python_can_reads_them_or_refused():
+    """Every one-byte change of a datagram (and every cut): decode's short path and its expression give
+    python-can's own reading (unpack_message) of the id and data, SKIP, or ValueError; never another error."""
+    datagram = wire.encode(0x110, bytes(range(1, 9)))
+    altered = [datagram[:cut] for cut in range(len(datagram))]
+    altered += [datagram[:i] + bytes([b]) + datagram[i + 1:] for i in range(len(datagram)) for b in (0x00, 0x7F, 0xC3, 0xFF)]
+    for d in altered:
+        try:
+            msg = unpack_message(d, check=False)
+            theirs = (msg.arbitration_id | (wire.EXTENDED if msg.is_extended_id else 0), bytes(msg.data))
+            if msg.is_error_frame or msg.is_remote_frame:
+                theirs = (wire.SKIP, b"")
+        except Exception:  # python-can refuses it too (or raises what it raises)
+            theirs = None
+        try:
+            ours = wire.decode(d)
+        except ValueError:
+            continue  # refused: a node counts nothing of it
+        if theirs is not None and ours[0] != wire.SKIP:
+            assert ours == theirs, d
+
+
 def virtual(port):
     return open_bus(BusOptions("virtual", port=port))
 
@@ -58,6 +80,31 @@ def wait_for(port: BusPort, name: str, timeout: float = 10.0) -> dict:
         if port.drain(time.monotonic(), timeout=0.1, until=lambda n, v: n == name):
             return port.parser.values[name]
     raise AssertionError(f"no {name} within {timeout} s: {port.statistics()}")
+
+
+def test_frames_go_at_flush_or_one_by_one_at_once():
+    """A multicast link holds a step's frames for flush() (one sendmmsg); with send_at_once(True) each
+    goes as it is sent (a python-can bus reads them the same)."""
+    port_no = free_port()
+    theirs = can.Bus(interface="udp_multicast", channel=VIRTUAL_GROUP, port=port_no, hop_limit=0, fd=False)
+    plant_bus = virtual(port_no)
+    try:
+        plant = BusPort(plant_bus, CONTRACT, "PLANT")
+        plant.send("BodySensor_FL", BODY)
+        plant.send("BodySensor_FR", BODY)
+        assert theirs.recv(timeout=0.2) is None  # held
+        plant.flush()
+        assert [theirs.recv(timeout=5.0).arbitration_id for _ in range(2)] == [CONTRACT["BodySensor_FL"].frame_id,
+                                                                               CONTRACT["BodySensor_FR"].frame_id]
+        plant.send("BodySensor_RL", BODY)
+        plant.send_at_once(True)  # what was held goes first
+        plant.send("BodySensor_RR", BODY)
+        got = [theirs.recv(timeout=5.0) for _ in range(2)]  # no flush
+        assert [m.arbitration_id for m in got] == [CONTRACT["BodySensor_RL"].frame_id, CONTRACT["BodySensor_RR"].frame_id]
+        assert CONTRACT.codecs["BodySensor_RR"].read(bytes(got[1].data))[0]["BodyAccel"] == pytest.approx(0.5, abs=0.01)
+    finally:
+        theirs.shutdown()
+        plant_bus.shutdown()
 
 
 def test_python_cans_bus_and_ours_read_each_other():
@@ -188,6 +235,9 @@ def test_unix_bus_between_two_nodes(tmp_path):
         ecu.flush()
         assert wait_for(plant, "DamperCmd_FL")["Voltage"] == pytest.approx(1.25, abs=0.01)
         assert ecu.echoes == plant.echoes == 0 and not ecu.impostors and not plant.impostors
+        plant.send_at_once(True)  # a datagram a frame, as it is sent (while lockstep polls)
+        plant.send("BodySensor_RL", BODY)
+        assert wait_for(ecu, "BodySensor_RL")["BodyAccel"] == pytest.approx(0.5, abs=0.01)  # no flush
     finally:
         ecu_bus.shutdown()
         plant_bus.shutdown()
