@@ -11,6 +11,7 @@ from pathlib import Path
 from mr_hil.cli.options import Parser, check_outputs, exit_status, positive_int
 from mr_hil.cli.progress import Progress
 from mr_hil.sweep.engine import LOCAL_LIMIT_S, SweepOptions, plan, run
+from mr_hil.sweep.figures import FigureHelper
 from mr_hil.sweep.file import SweepError, load_sweep
 
 EXIT_STATUS = {
@@ -108,14 +109,20 @@ def main(argv: list[str] | None = None) -> int:
         ap.error("--dashboard serves the local Dask cluster's dashboard: drop --in-process, or the dashboard")
     started = time.perf_counter()
     options = SweepOptions(Path(args.out), args.resume, args.workers, args.scheduler, args.chunk, args.dashboard,
-                           figures=not args.no_figures, quiet=args.quiet, in_process=args.in_process)
+                           quiet=args.quiet, in_process=args.in_process)
+    # First: the figures' process imports matplotlib while this one reads the sweep and runs it
+    helper = None if args.no_figures else FigureHelper()
     try:
-        sweep = load_sweep(args.sweep)
-        job = plan(sweep, options, started, load_s=time.perf_counter() - started)
-    except SweepError as exc:
-        ap.error(str(exc))
-    say = (lambda m: None) if args.quiet else (lambda m: print(f"hil-sweep: {m}", file=sys.stderr, flush=True))
-    return run(job, options, Progress(len(job.todo), "scenarios", quiet=args.quiet), say)
+        try:
+            sweep = load_sweep(args.sweep)
+            job = plan(sweep, options, started, load_s=time.perf_counter() - started)
+        except SweepError as exc:
+            ap.error(str(exc))
+        say = (lambda m: None) if args.quiet else (lambda m: print(f"hil-sweep: {m}", file=sys.stderr, flush=True))
+        return run(job, options, Progress(len(job.todo), "scenarios", quiet=args.quiet), say, helper)
+    finally:
+        if helper is not None:
+            helper.close()
 
 
 if __name__ == "__main__":  # pragma: no cover

@@ -29,6 +29,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from .chunks import chunk_size, plan_chunks, run_chunk, warm_kernels
+from .figures import FigureHelper
 from .file import PASSIVE, Scenario, Sweep, SweepError
 
 # A local cluster without a dashboard needs no statistical profile of its tasks and no fine-grained
@@ -47,7 +48,6 @@ class SweepOptions:
     scheduler: str | None = None  # an existing Dask cluster instead of a local one
     chunk: int | None = None  # scenarios per task (None: chunks.chunk_size's choice)
     dashboard: int | None = None  # the local cluster's dashboard port (None: no dashboard)
-    figures: bool = True
     quiet: bool = False
     in_process: bool = False  # run here on threads whatever the sweep's size (--in-process)
 
@@ -396,9 +396,10 @@ def plan(sweep: Sweep, options: SweepOptions, started: float, load_s: float) -> 
     return Job(sweep, store, todo, started, load_s)
 
 
-def run(job: Job, options: SweepOptions, progress, say: Say) -> int:
+def run(job: Job, options: SweepOptions, progress, say: Say, helper: FigureHelper | None = None) -> int:
     """Run what is left of the job and write the results; the exit status (0 complete, 1 a chunk failed,
-    2 no cluster, 3 the scheduler went away, 130/143 stopped)."""
+    2 no cluster, 3 the scheduler went away, 130/143 stopped). helper: draws the figures (None: no
+    figures); its caller closes it."""
     sweep, out = job.sweep, options.out
     say(f"{sweep.name}: {len(sweep.scenarios)} scenarios ({', '.join(f'{n} {law}' for law, n in sweep.counts().items())})"
         + (f"; {job.kept} already in {out}" if options.resume else ""))
@@ -425,10 +426,11 @@ def run(job: Job, options: SweepOptions, progress, say: Say) -> int:
         if job.todo:
             progress.finish("" if code == 0 else "stopped")
     try:
-        return finish(job, options, facts, code, error, say)
+        return finish(job, options, facts, code, error, say, helper)
     finally:
         for signum, handler in previous.items():
             signal.signal(signum, handler)
+
 
 
 def grid_text(sweep: Sweep) -> list[str]:
@@ -442,24 +444,35 @@ def grid_text(sweep: Sweep) -> list[str]:
          for what, swept in (("parameters", sweep.params), ("calibration", sweep.calibration)) if swept]
 
 
-def write_summary(job: Job, table, figures: bool, say: Say) -> list[Path]:
-    """summary.md and (unless figures is False) the box plots; the figures written."""
+def write_summary(job: Job, table, helper: FigureHelper | None, say: Say) -> list[Path]:
+    """summary.md and (with a helper: figures asked for) the box plots, drawn by the helper meanwhile;
+    the figures written."""
     from .report import box_plots, summary_markdown  # lazy: numpy and pyarrow; --help must not wait
 
     sweep, folder = job.sweep, job.store.dir
+    if helper is not None:
+        helper.ask(sweep, job.store.results, folder / "figures")
     complete = table.num_rows == len(sweep.scenarios)
     (folder / "summary.md").write_text(summary_markdown(sweep, table, complete, grid_text(sweep), folder),
                                        encoding="utf-8")
-    if not figures:
+    if helper is None:
         return []
     try:
-        return box_plots(sweep, table, folder / "figures")
-    except ImportError:
+        figures = helper.figures()
+    except RuntimeError as exc:
+        say(f"{exc}: drawing them here")
+        try:
+            figures = box_plots(sweep, table, folder / "figures")
+        except ImportError:
+            figures = None
+    if figures is None:
         say("figures skipped: matplotlib is not installed (pip install 'mr-suspension-hil[report]')")
         return []
+    return figures
 
 
-def finish(job: Job, options: SweepOptions, facts: dict, code: int, error: str | None, say: Say) -> int:
+def finish(job: Job, options: SweepOptions, facts: dict, code: int, error: str | None, say: Say,
+           helper: FigureHelper | None = None) -> int:
     """Merge what is on disk into results.parquet, write summary.md, figures and sweep.json."""
     sweep, store = job.sweep, job.store
     t_finish = time.perf_counter()
@@ -469,7 +482,7 @@ def finish(job: Job, options: SweepOptions, facts: dict, code: int, error: str |
         code = 0  # stopped once every row was written: a completed sweep
     if dropped:
         say(f"{dropped} rows in {store.dir} were computed for other inputs or by other code: left out")
-    figures = [] if table is None else write_summary(job, table, options.figures, say)
+    figures = [] if table is None else write_summary(job, table, helper, say)
     wall = time.perf_counter() - job.started
     facts["finish_s"] = time.perf_counter() - t_finish  # merge, summary, figures
     simulated = facts.get("simulated_s", 0.0)

@@ -117,8 +117,27 @@ def summary_markdown(sweep: Sweep, table: pa.Table, complete: bool, facts: list[
     return "\n".join(lines) + "\n"
 
 
+# Margins of the box plots, in inches, set by hand: tight_layout measures every text by drawing the
+# figure once more (a third of the figures' time). The bottom one grows with the longest law name.
+MARGIN_IN = {"left": 0.85, "right": 0.15, "top": 0.65, "bottom": 0.3, "between": 0.12}
+CHAR_IN = 0.085  # a tick label's character at 10 pt (DejaVu Sans, average width)
+LABEL_ANGLE_DEG = 30
+
+
+def _margins(width_in: float, height_in: float, labels: list[str]) -> dict:
+    """subplots_adjust's fractions for a figure of that size whose x tick labels are `labels`
+    (rotated by LABEL_ANGLE_DEG)."""
+    angle = math.radians(LABEL_ANGLE_DEG)
+    longest = max((len(x) for x in labels), default=0) * CHAR_IN
+    bottom = MARGIN_IN["bottom"] + longest * math.sin(angle) + 0.14 * math.cos(angle)
+    return {"left": MARGIN_IN["left"] / width_in, "right": 1 - MARGIN_IN["right"] / width_in,
+            "top": 1 - MARGIN_IN["top"] / height_in, "bottom": min(0.6, bottom / height_in),
+            "wspace": MARGIN_IN["between"]}
+
+
 def box_plots(sweep: Sweep, table: pa.Table, out_dir: Path) -> list[Path]:
-    """figures/<metric>.png: one panel per road, one box per law of its ratio to passive."""
+    """figures/<metric>.png: one panel per road, one box per law of its ratio to passive. sweep: what
+    names the grid (name, laws, roads; a Sweep or mr_hil.sweep.figures' copy of one)."""
     # The Figure alone, without pyplot (its import and backend set-up cost a quarter of a small
     # sweep's figures), drawn by Agg on savefig.
     from matplotlib.figure import Figure  # lazy: an optional extra (ImportError: no figures), 0.3 s at start-up
@@ -133,18 +152,19 @@ def box_plots(sweep: Sweep, table: pa.Table, out_dir: Path) -> list[Path]:
         panels = [(road, boxes) for road, boxes in panels if boxes]
         if not panels:
             continue
-        fig = Figure(figsize=(2.2 + 1.1 * max(len(b) for _, b in panels) * len(panels), 3.6))
+        size = (2.2 + 1.1 * max(len(b) for _, b in panels) * len(panels), 3.6)
+        fig = Figure(figsize=size)
+        fig.subplots_adjust(**_margins(*size, [law for _, boxes in panels for law, _ in boxes]))
         axes = fig.subplots(1, len(panels), squeeze=False, sharey=True)
         for ax, (road, boxes) in zip(axes[0], panels):
             data = [b[np.isfinite(b)] for _, b in boxes]
             ax.boxplot(data, tick_labels=[law for law, _ in boxes], whis=(SPREAD[0], SPREAD[1]), showfliers=True)
             ax.axhline(1.0, color="0.4", linestyle="--", linewidth=1)
-            ax.set_title(road)
-            ax.tick_params(axis="x", labelrotation=30)
+            ax.set_title(road, y=1.0)  # a fixed place: finding one above the ticks measures them (a fifth of the time)
+            ax.tick_params(axis="x", labelrotation=LABEL_ANGLE_DEG)
         axes[0][0].set_ylabel(f"{label}\nover passive")
         fig.suptitle(f"{sweep.name}: {label} against the passive car (whiskers p{SPREAD[0]}-p{SPREAD[1]})",
                      fontsize=10)
-        fig.tight_layout()
         path = out_dir / f"{key}.png"
         fig.savefig(path, dpi=100)
         written.append(path)

@@ -64,7 +64,7 @@ class Store:
     def done_ids(self) -> set[str]:
         """Ids of the rows already on disk (of this sweep or not)."""
         return {sid for path in self._files()
-                for sid in _read(path, ["scenario_id"]).column("scenario_id").to_pylist()}
+                for sid in read_table(path, ["scenario_id"]).column("scenario_id").to_pylist()}
 
     def table(self, ids: list[str], rows: list[dict]) -> pa.Table:
         """Rows as a table: the scenario's inputs, then its duration and metrics."""
@@ -92,7 +92,7 @@ class Store:
         (computed for other inputs or by other code)."""
         tables, dropped = [], 0
         for path in self._files():
-            t = _read(path)
+            t = read_table(path)
             keep = [i for i, sid in enumerate(t.column("scenario_id").to_pylist()) if sid in self.by_id]
             dropped += t.num_rows - len(keep)
             if keep:
@@ -140,7 +140,7 @@ def _indices(rows: list[int]) -> pa.Array:
     return pa.Array.from_buffers(pa.int64(), len(rows), [None, pa.py_buffer(np.array(rows, dtype=np.int64))])
 
 
-def _read(path: Path, columns: list[str] | None = None) -> pa.Table:
+def read_table(path: Path, columns: list[str] | None = None) -> pa.Table:
     """A Parquet file whole: pq.read_table goes through pyarrow.dataset, which imports pandas (1-2 s)."""
     return pq.ParquetFile(path).read(columns=columns)
 
