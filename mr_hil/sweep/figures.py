@@ -17,6 +17,7 @@ group, and it is hil-sweep that decides what is still drawn.
 from __future__ import annotations
 
 import contextlib
+import io
 import json
 import os
 import signal
@@ -87,6 +88,52 @@ def _ignore_sigint():
     return signal.signal(signal.SIGINT, signal.SIG_IGN)
 
 
+def _warm_up() -> None:
+    """One small figure drawn to memory: the fonts, the Agg renderer and the PNG writer loaded
+    before the request comes (0.05-0.1 s of the first figure otherwise)."""
+    from matplotlib.figure import Figure  # lazy: as main's import
+
+    fig = Figure(figsize=(2.0, 2.0))
+    ax = fig.subplots()
+    ax.boxplot([[0.9, 1.0, 1.1, 2.0]], tick_labels=["law"])
+    ax.set_title("road", y=1.0)
+    fig.suptitle("warm-up", fontsize=10)
+    fig.savefig(io.BytesIO(), format="png", dpi=100)
+
+
+def _draw_in_two(grid, table, out_dir: Path) -> list[Path]:
+    """The figures drawn by this process and a fork of it side by side, half each (hil-sweep waits
+    with nothing else to do: two CPUs draw them in half the time); all here if the fork fails."""
+    from .report import MAIN_METRICS, box_plots  # lazy: as main's imports
+
+    keys = list(MAIN_METRICS)
+    first, second = keys[: len(keys) // 2], keys[len(keys) // 2 :]
+    read, write = os.pipe()
+    try:
+        pid = os.fork()
+    except OSError:  # no fork here (a process limit): one process draws them all
+        os.close(read)
+        os.close(write)
+        return box_plots(grid, table, out_dir)
+    if pid == 0:  # the fork: the second half, its paths back through the pipe
+        os.close(read)
+        code = 1
+        try:
+            paths = box_plots(grid, table, out_dir, second)
+            os.write(write, json.dumps([str(p) for p in paths]).encode())
+            code = 0
+        finally:
+            os._exit(code)
+    os.close(write)
+    written = box_plots(grid, table, out_dir, first)
+    with os.fdopen(read, "rb") as pipe:
+        theirs = pipe.read()
+    _, status = os.waitpid(pid, 0)
+    if status != 0 or not theirs:  # the fork failed: its half drawn here
+        return written + box_plots(grid, table, out_dir, second)
+    return written + [Path(p) for p in json.loads(theirs)]
+
+
 def main() -> int:
     """The helper: import what drawing needs, then answer one request (see the module's docstring)."""
     try:
@@ -95,8 +142,8 @@ def main() -> int:
         matplotlib_missing = True
     else:
         matplotlib_missing = False
+        _warm_up()
     # lazy: numpy and pyarrow, loaded here before the request comes (hil-sweep imports this module for FigureHelper)
-    from .report import box_plots
     from .store import read_table
 
     line = sys.stdin.readline()
@@ -107,7 +154,7 @@ def main() -> int:
         answer = {"missing": "matplotlib"}
     else:
         grid = SimpleNamespace(name=request["name"], laws=request["laws"], roads=request["roads"])
-        written = box_plots(grid, read_table(Path(request["results"])), Path(request["out"]))
+        written = _draw_in_two(grid, read_table(Path(request["results"])), Path(request["out"]))
         answer = {"written": [str(p) for p in written]}
     sys.stdout.write(json.dumps(answer) + "\n")
     sys.stdout.flush()

@@ -135,9 +135,10 @@ def _margins(width_in: float, height_in: float, labels: list[str]) -> dict:
             "wspace": MARGIN_IN["between"]}
 
 
-def box_plots(sweep: Sweep, table: pa.Table, out_dir: Path) -> list[Path]:
-    """figures/<metric>.png: one panel per road, one box per law of its ratio to passive. sweep: what
-    names the grid (name, laws, roads; a Sweep or mr_hil.sweep.figures' copy of one)."""
+def box_plots(sweep: Sweep, table: pa.Table, out_dir: Path, keys: list[str] | None = None) -> list[Path]:
+    """figures/<metric>.png: one panel per road, one box per law of its ratio to passive, for the
+    MAIN_METRICS `keys` (default all). sweep: what names the grid (name, laws, roads; a Sweep or
+    mr_hil.sweep.figures' copy of one)."""
     # The Figure alone, without pyplot (its import and backend set-up cost a quarter of a small
     # sweep's figures), drawn by Agg on savefig.
     from matplotlib.figure import Figure  # lazy: an optional extra (ImportError: no figures), 0.3 s at start-up
@@ -145,7 +146,8 @@ def box_plots(sweep: Sweep, table: pa.Table, out_dir: Path) -> list[Path]:
     out_dir.mkdir(parents=True, exist_ok=True)
     laws = [law for law in sweep.laws if law != PASSIVE]
     written = []
-    for key, (label, _, _, _) in MAIN_METRICS.items():
+    for key in MAIN_METRICS if keys is None else keys:
+        label = MAIN_METRICS[key][0]
         ratio = against_passive(table, key)
         panels = [(road, [(law, ratio[mask]) for r, law, mask in groups(table, [road], laws) if law != PASSIVE])
                   for road in sweep.roads]
