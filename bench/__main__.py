@@ -228,12 +228,13 @@ def long_run(quick: bool, tmp: Path):
 def sweep_command(quick: bool, tmp: Path):
     """The 1,000-row sweep of 5 s scenarios (#23), whole `hil-sweep` command with default options (in this
     process by the size rule) and on the local Dask cluster (--workers), against the same chunks
-    called here on 2 threads (the floor: no start, no sweep file, no summary or figures)."""
+    called here two at a time on 2 threads, as hil-sweep runs them (the floor: no start, no sweep
+    file, no summary or figures)."""
     from bench.sweep import direct, whole_command, write_sweep  # lazy: pyarrow and the sweep package
 
     scenarios = 64 if quick else 1024
     path = write_sweep(tmp, scenarios)
-    floor = min((direct(path, tmp / f"sweep-direct-{i}", threads=2) for i in range(1 if quick else 2)),
+    floor = min((direct(path, tmp / f"sweep-direct-{i}", pool=2) for i in range(1 if quick else 2)),
                 key=lambda r: r["compute_s"])
     runs = [whole_command(path, tmp / f"sweep-{i}", workers=None) for i in range(1 if quick else 2)]
     best = min(runs, key=lambda r: r["command_wall_s"])

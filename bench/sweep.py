@@ -76,9 +76,12 @@ def whole_command(path: Path, out: Path, workers: int | None, figures: bool = Tr
     return {**record, "command_wall_s": wall}
 
 
-def direct(path: Path, out: Path, threads: int = 1) -> dict:
-    """The same chunks, called here one after the other (no Dask), rows written as hil-sweep does;
-    threads: the batch kernels' threads (run_law's own parallelism)."""
+def direct(path: Path, out: Path, threads: int = 1, pool: int = 1) -> dict:
+    """The same chunks, called here (no Dask), rows written as hil-sweep does; threads: the batch
+    kernels' threads (run_law's own parallelism); pool: chunks side by side on that many threads
+    (hil-sweep's in-process way: pool 2, threads 1 on 2 CPUs), else one after the other."""
+    from concurrent.futures import ThreadPoolExecutor  # lazy: only the pooled floor uses it
+
     sweep = load_sweep(path)
     warm_kernels()
     forget_roads()  # build the roads as a fresh worker does
@@ -87,11 +90,11 @@ def direct(path: Path, out: Path, threads: int = 1) -> dict:
     t0, cpu0 = time.perf_counter(), time.process_time()
     simulated = 0.0
     profile: Counter = Counter()  # seconds by phase, summed over the chunks
-    for c in chunks:
-        result = run_chunk(c, threads=threads)
-        store.write_part(result.ids, result.rows)
-        simulated += sum(r["duration_s"] for r in result.rows)
-        profile.update(result.seconds)
+    with ThreadPoolExecutor(pool) as executor:
+        for result in executor.map(lambda c: run_chunk(c, threads=threads), chunks):
+            store.write_part(result.ids, result.rows)
+            simulated += sum(r["duration_s"] for r in result.rows)
+            profile.update(result.seconds)
     seconds, cpu = time.perf_counter() - t0, time.process_time() - cpu0
     store.merge()
     return {"compute_s": seconds, "cpu_s": cpu, "simulated_s": simulated, "profile": profile}

@@ -158,3 +158,28 @@ def run_signals(states: F2, derived: F2, volts: F2, static: F1, first_step: Int,
             sig[SIG_DEFLECTION + i, k] = derived[k, pk.D_SENSORS + N_CORNERS * pk.DEFLECTION + i]
             sig[SIG_LOAD_RATIO + i, k] = derived[k, pk.D_TYRE + i] / static[i]
             sig[SIG_VOLTAGE + i, k] = volts[k, i]
+
+
+@kernel
+def plant_signals(S: F1, states: F2, volts: F2, zr: F2, first_step: Int, dt: Float, r0: Int, sig: F2,
+                  w: F2) -> None:
+    """run_signals' chunk (samples r0.. of a plant run into sig (N_SIG, samples)) from the run's
+    states (N, 18), voltages and road heights (N, 4) alone: the derived signals the metrics read
+    (heave acceleration, deflections, tyre loads) computed here by the operations of
+    mr_hil.plant.kernel.derived (the same values), without derived's 35 columns a sample written and
+    read back (a third of the metrics' time). S: the scenario's kernel vector; w: pk.work_space()."""
+    dy, force = w[0], w[4]
+    for k in range(sig.shape[1]):
+        j = r0 + k
+        y, z, v = states[j], zr[j], volts[j]
+        pk.rate(S, y, z, v, dy, force)
+        sig[SIG_T, k] = (first_step + j) * dt
+        sig[SIG_HEAVE, k] = y[pk.HEAVE]
+        sig[SIG_PITCH, k] = y[pk.PITCH]
+        sig[SIG_ROLL, k] = y[pk.ROLL]
+        sig[SIG_HEAVE_ACC, k] = dy[pk.N_DOF + pk.HEAVE]
+        for i in range(N_CORNERS):
+            sig[SIG_DEFLECTION + i, k] = pk.sense_corner(S, 0, y, 0, dy, 0, 1, 0, i)[4]
+            tyre = pk.tyre_force(S[pk.TYRE_K + i], S[pk.STATIC_LOAD + i], S[pk.UNILATERAL], y[i], z[i])
+            sig[SIG_LOAD_RATIO + i, k] = tyre / S[pk.STATIC_LOAD + i]
+            sig[SIG_VOLTAGE + i, k] = v[i]

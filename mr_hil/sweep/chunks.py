@@ -11,6 +11,7 @@ its --help and a refused sweep file must not wait for numpy and numba).
 from __future__ import annotations
 
 import os
+import threading
 import time
 from dataclasses import dataclass, fields, replace
 from functools import lru_cache
@@ -134,6 +135,34 @@ def run_batch(chunk: Chunk, roads: list):
                    duration_s=chunk.duration_s, dt_s=chunk.dt_s)
 
 
+_SCRATCH = threading.local()
+
+
+def scenario_metrics(run, b: int) -> dict:
+    """run.metrics(b) (plant-emulator's summary.json metrics of scenario b, the same values: a test
+    compares them), with the signals of each chunk of samples computed in one compiled call from the
+    run's states (metrics_kernel.plant_signals) rather than through the 35 derived columns of
+    every sample: 0.1 ms less a 5 s scenario, a sixth of a sweep's work."""
+    # lazy: numpy and the kernels, as run_batch's imports
+    from mr_hil.plant import kernel as pk
+    from mr_hil.plant import metrics_kernel as mk
+    from mr_hil.plant.metrics import CHUNK_ROWS, MetricsPass, signals
+
+    if not hasattr(_SCRATCH, "buffers"):  # this thread's, reused: fresh ones cost their page faults every run
+        import numpy as np  # lazy: as above
+
+        _SCRATCH.buffers = np.empty(mk.N_SIG * CHUNK_ROWS), pk.work_space()
+    flat, w = _SCRATCH.buffers
+    p, speed = run.params[b], run.speed_kmh[b] / 3.6
+    metrics = MetricsPass(1.0 / run.dt_s, run.roads[b].rear_exit_time_s(speed, p.wheelbase_m))
+    S, states, volts, zr, n = run.S[b], run.states[b], run.volts[b], run.road_z[b], run.states.shape[1]
+    for r0 in range(0, n, CHUNK_ROWS):
+        chunk = signals(flat, min(CHUNK_ROWS, n - r0))
+        mk.plant_signals(S, states, volts, zr, run.first_step, run.dt_s, r0, chunk, w)
+        metrics.add(chunk)
+    return metrics.result(speed)
+
+
 HEALTH_COLUMNS = ("law_failed_ticks", *(f"failsafe_ticks.{c}" for c in CORNERS))
 
 
@@ -158,7 +187,7 @@ def run_chunk(chunk: Chunk, threads: int = 1) -> ChunkResult:
     marks.append(mark())
     run, law = run_batch(chunk, roads)
     marks.append(mark())
-    rows = [{"duration_s": float(run.t[-1]), **health_columns(law, b), **flat_metrics(run.metrics(b))}
+    rows = [{"duration_s": run.end_s, **health_columns(law, b), **flat_metrics(scenario_metrics(run, b))}
             for b in range(len(roads))]
     marks.append(mark())
     seconds = {}
