@@ -34,7 +34,9 @@ SPREAD = (10, 90)  # percentiles shown as the spread
 def floats(table: pa.Table, name: str) -> np.ndarray:
     """A numeric column as a float64 array, null as NaN, from its buffers: to_numpy(zero_copy_only=False)
     goes through pyarrow's pandas conversion, importing pandas (1-2 s of a small sweep)."""
-    column = table.column(name).combine_chunks().cast(pa.float64())
+    column = table.column(name).combine_chunks()
+    if column.type != pa.float64():  # a cast imports pyarrow.compute (0.05 s); the metrics are float64 already
+        column = column.cast(pa.float64())
     validity, data = column.buffers()
     n, offset = len(column), column.offset
     values = np.frombuffer(data, dtype=np.float64, count=offset + n)[offset:].copy() if n else np.zeros(0)

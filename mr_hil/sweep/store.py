@@ -96,13 +96,13 @@ class Store:
             keep = [i for i, sid in enumerate(t.column("scenario_id").to_pylist()) if sid in self.by_id]
             dropped += t.num_rows - len(keep)
             if keep:
-                tables.append(t.take(_indices(keep)))
+                tables.append(t if len(keep) == t.num_rows else take(t, keep))
         if tables:
             merged = pa.concat_tables(tables, promote_options="permissive")
             order: dict[int, int] = {}  # grid index -> the first row of that scenario
             for i, sid in enumerate(merged.column("scenario_id").to_pylist()):
                 order.setdefault(self.by_id[sid].index, i)
-            merged = merged.take(_indices([order[k] for k in sorted(order)]))
+            merged = take(merged, [order[k] for k in sorted(order)])
             _write_atomic(merged, self.results)
         else:
             merged = None
@@ -135,9 +135,33 @@ def _array(values: list, kind: pa.DataType) -> pa.Array:
     return pa.array(values, type=kind)
 
 
-def _indices(rows: list[int]) -> pa.Array:
-    """Row numbers for Table.take, from their buffer (take of a list goes through pa.array: pandas)."""
-    return pa.Array.from_buffers(pa.int64(), len(rows), [None, pa.py_buffer(np.array(rows, dtype=np.int64))])
+def take(table: pa.Table, rows: list[int]) -> pa.Table:
+    """table.take(rows), numbers from their buffers and text through _array: Table.take imports
+    pyarrow.compute (0.05 s, a third of a 1,000-row merge) and pa.array pandas (see _array)."""
+    index = np.asarray(rows, dtype=np.int64)
+    columns = []
+    for name in table.column_names:
+        column = table.column(name).combine_chunks()
+        if column.type in (pa.float64(), pa.int64()) and len(column):
+            columns.append(_take_numbers(column, index))
+        else:
+            values = column.to_pylist()
+            columns.append(_array([values[i] for i in rows], column.type))
+    return pa.Table.from_arrays(columns, schema=table.schema)
+
+
+def _take_numbers(column: pa.Array, index: np.ndarray) -> pa.Array:
+    """The rows `index` of a float64 or int64 array (nulls kept), from its buffers."""
+    validity, data = column.buffers()
+    n, offset = len(column), column.offset
+    dtype = np.float64 if column.type == pa.float64() else np.int64
+    values = np.frombuffer(data, dtype=dtype, count=offset + n)[offset:][index]
+    bitmap, nulls = None, 0
+    if column.null_count:
+        valid = np.unpackbits(np.frombuffer(validity, dtype=np.uint8), bitorder="little")[offset : offset + n][index]
+        nulls = len(index) - int(np.count_nonzero(valid))
+        bitmap = pa.py_buffer(np.packbits(valid, bitorder="little"))
+    return pa.Array.from_buffers(column.type, len(index), [bitmap, pa.py_buffer(values)], nulls)
 
 
 def read_table(path: Path, columns: list[str] | None = None) -> pa.Table:
