@@ -1,5 +1,5 @@
-"""The box plots of a sweep, drawn by a helper process started with the sweep (`python -m
-mr_hil.sweep.figures`, one per hil-sweep run that draws figures).
+"""The box plots of a sweep, drawn by a helper process started with the sweep (this module, run as
+a script by FigureHelper; one per hil-sweep run that draws figures).
 
 Importing matplotlib costs about 0.3 s of CPU and drawing the six figures about as much again: in
 hil-sweep's own process that is a quarter of a 1,000-row sweep of 5 s scenarios. The helper imports
@@ -28,6 +28,9 @@ from pathlib import Path
 from types import SimpleNamespace
 
 PACKAGE_ROOT = Path(__file__).resolve().parents[2]  # the folder holding this mr_hil (a checkout or site-packages)
+# `python -m` would put the working directory first on sys.path: run from another checkout, the
+# helper would draw with that checkout's code. This runs the module without it.
+HELPER = "import runpy, sys; sys.path.pop(0); runpy.run_module('mr_hil.sweep.figures', run_name='__main__')"
 
 
 class FigureHelper:
@@ -38,7 +41,7 @@ class FigureHelper:
             [str(PACKAGE_ROOT), *filter(None, [os.environ.get("PYTHONPATH")])]))  # this code, not another install's
         previous = _ignore_sigint()
         try:
-            self.proc = subprocess.Popen([sys.executable, "-m", "mr_hil.sweep.figures"], stdin=subprocess.PIPE,
+            self.proc = subprocess.Popen([sys.executable, "-c", HELPER], stdin=subprocess.PIPE,
                                          stdout=subprocess.PIPE, env=env, text=True)
         finally:
             if previous is not None:

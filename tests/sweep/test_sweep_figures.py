@@ -81,6 +81,29 @@ def test_without_matplotlib_the_figures_are_skipped_with_one_line(swept, tmp_pat
     assert not (tmp_path / "o" / "figures").exists() and (tmp_path / "o" / "summary.md").exists()
 
 
+def test_the_helper_runs_this_code_from_any_working_directory(swept, tmp_path):
+    """Started from a folder holding another mr_hil (a second checkout), the helper still imports
+    the mr_hil of the hil-sweep that started it."""
+    out, sweep = swept
+    other = tmp_path / "mr_hil" / "sweep"
+    other.mkdir(parents=True)
+    (other / "__init__.py").write_text("")
+    (other.parent / "__init__.py").write_text("")
+    (other / "figures.py").write_text("raise SystemExit('another checkout')\n")
+    helper = figures.FigureHelper.__new__(figures.FigureHelper)
+    cwd = os.getcwd()
+    os.chdir(tmp_path)
+    try:
+        helper.__init__()
+    finally:
+        os.chdir(cwd)
+    try:
+        helper.ask(sweep, out / "results.parquet", tmp_path / "f")
+        assert len(helper.figures()) == len(MAIN_METRICS)
+    finally:
+        helper.close()
+
+
 def test_a_refused_sweep_file_does_not_wait_for_the_helper(tmp_path, capsys):
     """The helper is started first (it imports matplotlib meanwhile); a sweep file refused at once
     kills it rather than waiting for its imports."""
