@@ -398,7 +398,7 @@ def run_law_offline(args: argparse.Namespace, params, road, rerun: RerunOptions)
     started = time.perf_counter()
     try:
         run, law = run_law(params, road, args.law, cal, rate_hz=rate, duration_s=args.duration, dt_s=args.dt,
-                           contract=contract)
+                           contract=contract, analyse=True)  # the summary's hash and metrics while it runs
     except ValueError as exc:  # a rate that does not divide the plant rate
         raise SetupError(str(exc)) from None
     extra = {"law": {**law.describe(), "spec": args.law, "rate_hz": rate, "calibration": cal.source,

@@ -18,6 +18,7 @@ from mr_hil.plant.roads import Road, make_road
 from mr_hil.plant.simulate import DEFAULT_DT_S, RunResult, Stepper, control_every, in_threads
 
 from . import loop_kernel as lk
+from .spans import run_in_spans
 
 DEFAULT_RATE_HZ = 500.0
 
@@ -32,6 +33,7 @@ def run_law(
     duration_s: float | None = None,
     dt_s: float = DEFAULT_DT_S,
     contract=None,
+    analyse: bool = False,
 ) -> tuple[RunResult, Law]:
     """Run MR dampers under a law over one road or a batch (one scenario per road), each scenario
     at its car's speed (CarParameters.speed_kmh).
@@ -39,6 +41,8 @@ def run_law(
     With a contract (dbc.contract.Contract), sensors and commands go through the DBC quantization
     (encode, decode) as they would on the bus, so the run equals a lockstep run over CAN.
     A calibration change at a tick (what an XCP write does in the ECU): law=CalibrationChanges(...).
+    analyse: one scenario under a built-in law has its states hash and metrics taken while the loop
+    runs, on other threads (offline/spans.py); the RunResult returns them at once.
     """
     roads = [roads] if isinstance(roads, Road) else list(roads)
     every = control_every(rate_hz, dt_s)
@@ -52,11 +56,11 @@ def run_law(
     # without a contract the kernel reads no table (use_quant False)
     quant = contract.quantization() if contract is not None else np.zeros((len(CORNERS), Q_COMMAND + 1, Q_COLUMNS))
     if isinstance(law, CompiledLaw):
-        return run_compiled(run, [law], every, contract), law
+        return run_compiled(run, [law], every, contract, analyse), law
     return _python_loop(run, law, every, quant if contract is not None else None), law
 
 
-def run_compiled(run: Stepper, laws: list[CompiledLaw], every: int, contract=None) -> RunResult:
+def run_compiled(run: Stepper, laws: list[CompiledLaw], every: int, contract=None, analyse: bool = False) -> RunResult:
     """Built-in laws over the Stepper's batch in the compiled loop, blocks of lanes over threads.
 
     `laws`: one law for the whole batch (its state and calibration rows per scenario), or one
@@ -74,6 +78,8 @@ def run_compiled(run: Stepper, laws: list[CompiledLaw], every: int, contract=Non
     v0 = np.repeat(C[:, lkl.FAILSAFE_V : lkl.FAILSAFE_V + 1], 4, axis=1)
     # without a contract the kernel reads no table (use_quant False)
     quant = contract.quantization() if contract is not None else np.zeros((len(CORNERS), Q_COMMAND + 1, Q_COLUMNS))
+    if analyse and run.batch == 1:  # the loop in spans, the hash and the metrics following it
+        return run_in_spans(run, ids, C, state, table, every, v0, quant, contract is not None)
     lanes, batch = lk.pk.LANES, run.batch
 
     def edge(s):  # a thread's share ends on a whole block

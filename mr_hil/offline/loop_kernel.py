@@ -128,3 +128,45 @@ def closed_loop(S: F2, roads: F2, laws: I1, C: F2, law_state: F2, table: F2, eve
             substeps[first + lane] += iw[pk.at(pk.I_TAKEN * L, 0, L, lane)]
             for j in range(lk.N_STATE):
                 law_state[first + lane, j] = lw[pk.at(lk.R_STATE * L, j, L, lane)]
+
+
+@kernel
+def closed_loop_span(S: F2, roads: F2, laws: I1, C: F2, law_state: F2, table: F2, every: Int, k0: Int, k1: Int,
+                     n_steps: Int, dt: Float, v0: F2, quant: F3, use_quant: Bool, first: Int, nl: Int, states: F3,
+                     volts: F3, zr: F3, substeps: I1, w: F1, iw: I1, lw: F1) -> None:
+    """Steps k0..k1-1 of closed_loop's block of scenarios first..first+nl-1 (nl <= pk.LANES), the block
+    kept in the work space (its last three arguments) between calls. Called for spans one after the
+    other from k0 = 0 (which loads the block) to k1 = n_steps (which stores its law state, last voltage
+    and substeps back), it gives closed_loop's numbers: the same operations in the same order. Between
+    calls another thread may read the rows the spans have finished: states and zr up to k1, volts up
+    to k1 - 1 (the long run hashes and measures them while the loop goes on)."""
+    period = every * dt
+    L = pk.LANES
+    if k0 == 0:
+        _load_block(S, roads, C, law_state, v0, states, zr, first, nl, w, iw, lw)
+    countdown = (every - k0 % every) % every  # closed_loop's: the law runs at the multiples of `every`
+    for k in range(k0, k1):
+        if countdown == 0:
+            countdown = every
+            pk.block_sense(w, nl)
+            _control(laws, table, period, quant, use_quant, first, nl, w, lw)
+        countdown -= 1
+        for lane in range(nl):
+            for i in range(pk.N_CORNERS):
+                volts[first + lane, k, i] = w[pk.at(pk.R_V * L, i, L, lane)]
+        pk.block_step(roads, w, iw, k, dt, nl)
+        for lane in range(nl):
+            for j in range(pk.N_STATES):
+                states[first + lane, k + 1, j] = w[pk.at(pk.R_Y * L, j, L, lane)]
+            for i in range(pk.N_CORNERS):
+                zr[first + lane, k + 1, i] = w[pk.at(pk.R_ZR1 * L, i, L, lane)]
+        for i in range(pk.N_CORNERS):
+            for lane in range(L):
+                w[pk.at(pk.R_ZR0 * L, i, L, lane)] = w[pk.at(pk.R_ZR1 * L, i, L, lane)]
+    if k1 == n_steps:
+        for lane in range(nl):
+            for i in range(pk.N_CORNERS):
+                volts[first + lane, n_steps, i] = w[pk.at(pk.R_V * L, i, L, lane)]
+            substeps[first + lane] += iw[pk.at(pk.I_TAKEN * L, 0, L, lane)]
+            for j in range(lk.N_STATE):
+                law_state[first + lane, j] = lw[pk.at(lk.R_STATE * L, j, L, lane)]

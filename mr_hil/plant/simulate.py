@@ -8,9 +8,11 @@ Time is an input: step k goes from t_k = k dt to t_k+1; the caller says which k.
 
 from __future__ import annotations
 
+import copy
 import hashlib
 import math
 import os
+import queue
 import threading
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
@@ -34,6 +36,8 @@ N_DOF, N_CORNERS, N_STATES = pk.N_DOF, pk.N_CORNERS, pk.N_STATES
 SENSOR_KEYS = LAW_INPUTS + ("deflection_m",)  # the kernel's sensor rows by name: the law inputs, then the deflection
 # A batch is split over threads (the kernels release the GIL) when it has at least this many scenarios.
 THREADS_FROM = 8
+# fingerprint copies on a thread of its own from this many chunks of rows, through this many buffers.
+COPIER_FROM, HASH_BUFFERS = 8, 4
 
 
 def control_every(rate_hz: float, dt_s: float = DEFAULT_DT_S) -> int:
@@ -117,6 +121,37 @@ def road_table(roads: list[Road]) -> tuple[np.ndarray, list[tuple[int, int]]]:
     return np.ascontiguousarray(np.hstack(parts), dtype=float), spans
 
 
+class RowFeed:
+    """How many rows of a run are final while a loop on another thread writes the rest: the loop
+    publishes, readers (the hash, the metrics) wait for the rows they read next. What they compute
+    does not depend on when the rows came, only their progress does."""
+
+    def __init__(self, rows: int):
+        self.rows, self.ready, self.failed = rows, 0, False
+        self._cond = threading.Condition()
+
+    def publish(self, ready: int) -> None:
+        """Rows 0..ready-1 are final (their writes happened before this call)."""
+        with self._cond:
+            self.ready = ready
+            self._cond.notify_all()
+
+    def fail(self) -> None:
+        """The loop stopped early (an exception, Ctrl-C): readers give up."""
+        with self._cond:
+            self.failed = True
+            self._cond.notify_all()
+
+    def wait(self, rows: int) -> None:
+        """Return once rows 0..rows-1 are final; RuntimeError if the loop stopped before."""
+        if self.ready >= rows:  # the common case once the loop is ahead: no lock
+            return
+        with self._cond:
+            self._cond.wait_for(lambda: self.ready >= rows or self.failed)
+            if self.ready < rows:
+                raise RuntimeError(f"the loop stopped at row {self.ready} of {self.rows}")
+
+
 _SCRATCH = threading.local()
 
 
@@ -146,6 +181,8 @@ class RunResult:
     substeps: int = 0
     extra_columns: dict | None = None  # scenario 0 only: per-step columns of a HIL run
     first_step: int = 0  # the step of the first sample (a window of a running plant starts later)
+    # scenario 0's fingerprint and metrics when they were taken while the loop ran (offline/spans.py)
+    known: dict = field(default_factory=dict, repr=False)
 
     @property
     def t(self) -> np.ndarray:
@@ -196,9 +233,12 @@ class RunResult:
                 "zbdd": sensor(pk.BODY_ACCEL), "s": sensor(pk.DEFLECTION), "sd": sensor(pk.DEFLECTION_RATE),
                 "tyre_dyn": d(pk.D_TYRE)}
 
-    def metrics(self, b: int = 0) -> dict:
+    def metrics(self, b: int = 0, feed: RowFeed | None = None) -> dict:
         """Scenario b's metrics (summary.json's), in one compiled pass over chunks of its samples: the
-        derived signals it needs are computed chunk by chunk, unless the time series computed them all."""
+        derived signals it needs are computed chunk by chunk, unless the time series computed them all.
+        With a feed, each chunk once the loop has written it (the loop runs on another thread)."""
+        if b == 0 and "metrics" in self.known:
+            return copy.deepcopy(self.known["metrics"])
         p, speed = self.params[b], self.speed_kmh[b] / 3.6
         settle = self.roads[b].rear_exit_time_s(speed, p.wheelbase_m)
         static = np.ascontiguousarray(self.S[b, pk.STATIC_LOAD : pk.STATIC_LOAD + N_CORNERS])  # the kernel's loads
@@ -209,6 +249,8 @@ class RunResult:
         whole = self.__dict__.get("_derived")
         for r0 in range(0, n, rows):
             r1 = min(r0 + rows, n)
+            if feed is not None:
+                feed.wait(r1)
             if whole is None:
                 d = buffer[: r1 - r0]
                 pk.derived(self.S[b], states[r0:r1], volts[r0:r1], zr[r0:r1], d, w, sens)
@@ -246,27 +288,69 @@ class RunResult:
             out[f"/corners/{c}/voltage/applied"] = self.voltage_v[:, b, i]
         return out
 
-    def fingerprint(self, b: int = 0) -> str:
+    def fingerprint(self, b: int = 0, feed: RowFeed | None = None) -> str:
         """SHA-256 of scenario b's states and voltages at full precision (bit-for-bit checks): the bytes
         of t, then q, qd, z and the voltages, each as a C-contiguous float64 (time, column) array.
 
         Hashed in chunks of rows (a small copy each, the voltages in place): the same hash as of the
-        whole arrays' bytes, without a copy of the run. hashlib releases the GIL meanwhile."""
+        whole arrays' bytes, without a copy of the run. hashlib releases the GIL meanwhile; in a long
+        run the copies are made on another thread, ahead of the hashing. With a feed, each chunk once
+        the loop has written it (the loop runs on another thread)."""
+        if b == 0 and "fingerprint" in self.known:
+            return self.known["fingerprint"]
         h, n = hashlib.sha256(), self.states.shape[1]
         rows = min(CHUNK_ROWS * 8, n)
-        buffer = np.empty(rows * N_DOF)
+        if n < COPIER_FROM * rows:  # one buffer, filled again once hashed
+            buffer = np.empty(rows * N_DOF)
+            for part, _ in self._hash_parts(b, feed, lambda: buffer):
+                h.update(part)
+            return h.hexdigest()
+        free, full = queue.Queue(), queue.Queue()
+        for _ in range(HASH_BUFFERS):
+            free.put(np.empty(rows * N_DOF))
+        copier = threading.Thread(target=self._copy_parts, args=(b, feed, free.get, full.put), daemon=True)
+        copier.start()
+        while (item := full.get()) is not None:
+            if isinstance(item, BaseException):
+                copier.join()
+                raise item
+            part, buffer = item
+            h.update(part)
+            if buffer is not None:
+                free.put(buffer)  # hashed: the copier may fill it again
+        copier.join()
+        return h.hexdigest()
+
+    def _copy_parts(self, b, feed, take, put) -> None:
+        """fingerprint's copier thread: the parts in order through put, then None (or the error)."""
+        try:
+            for item in self._hash_parts(b, feed, take):
+                put(item)
+            put(None)
+        except BaseException as exc:  # raised again by the hashing thread
+            put(exc)
+
+    def _hash_parts(self, b, feed, take):
+        """fingerprint's bytes in order, as (array, the buffer it is in): chunks of rows copied into
+        a buffer from take(), then the voltages in place (buffer None)."""
+        n = self.states.shape[1]
+        rows = min(CHUNK_ROWS * 8, n)
         for lo, hi in ((0, 0), (0, N_DOF), (N_DOF, 2 * N_DOF), (2 * N_DOF, N_STATES)):
             for r0 in range(0, n, rows):
                 r1 = min(r0 + rows, n)
+                buffer = take()
                 if hi == 0:  # t, as self.t
-                    part = np.multiply(self.first_step + np.arange(r0, r1), self.dt_s, out=buffer[: r1 - r0])
-                else:
-                    part = buffer[: (r1 - r0) * (hi - lo)].reshape(r1 - r0, hi - lo)
-                    np.copyto(part, self.states[b, r0:r1, lo:hi])
-                h.update(part)
+                    yield np.multiply(self.first_step + np.arange(r0, r1), self.dt_s, out=buffer[: r1 - r0]), buffer
+                    continue
+                if feed is not None:
+                    feed.wait(r1)
+                part = buffer[: (r1 - r0) * (hi - lo)].reshape(r1 - r0, hi - lo)
+                np.copyto(part, self.states[b, r0:r1, lo:hi])
+                yield part, buffer
+        if feed is not None:
+            feed.wait(n)
         volts = self.volts[b]
-        h.update(volts if volts.flags.c_contiguous else np.ascontiguousarray(volts))
-        return h.hexdigest()
+        yield (volts if volts.flags.c_contiguous else np.ascontiguousarray(volts)), None
 
     def write_timeseries(self, path, kind: str = "csv", b: int = 0) -> None:
         """Scenario b's time series as CSV or Parquet (same columns and units), with pyarrow, or MDF4."""
