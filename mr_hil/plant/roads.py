@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import csv
 import math
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -21,6 +22,7 @@ ISO_COMPONENTS = 1000
 ISO_FADE_IN_M = 2.0  # random roads start flat and fade in, so the car starts at rest
 ISO_SPACING_M = 0.01  # grid of the synthesized tracks
 BLOCK = 1 << 14  # points per chirp-z block (iso8608_profile)
+THREADS_FROM_BLOCKS = 4  # a road of this many blocks (650 m) is built on two threads
 BUILTIN_ROADS = ("bump1", "bump2", "step", "sine", *(f"iso8608-{c}" for c in ISO_CLASSES))
 CSV_HEADER = ["distance_m", "left_m", "right_m"]
 
@@ -118,17 +120,30 @@ def iso8608_profile(x0: float, dx: float, count: int, road_class: str, seed: int
     v_hat = np.fft.fft(v)
     j = np.arange(BLOCK)
     chirp_k = np.exp(1j * np.pi * alpha * k**2)  # a factor that depends on neither block nor track, once
-    u = np.zeros(size, dtype=complex)  # beyond n_components it stays zero
-    for start in range(0, count, BLOCK):
-        m = min(BLOCK, count - start)
-        xb = x0 + start * dx
-        carrier = np.exp(2j * np.pi * n[0] * (xb + j[:m] * dx))
-        for track in range(2):
-            b = amp * np.exp(1j * (phases[track] + 2 * np.pi * k * dn * xb))
-            u[:n_components] = b * chirp_k
-            # (this chirp computed once for all blocks is not the same to the last bit: it stays here)
-            inner = np.fft.ifft(np.fft.fft(u) * v_hat)[:m] * np.exp(1j * np.pi * alpha * j[:m] ** 2)
-            out[track, start : start + m] = np.real(carrier * inner)
+
+    def blocks(starts):
+        u = np.zeros(size, dtype=complex)  # beyond n_components it stays zero
+        for start in starts:
+            m = min(BLOCK, count - start)
+            xb = x0 + start * dx
+            carrier = np.exp(2j * np.pi * n[0] * (xb + j[:m] * dx))
+            for track in range(2):
+                b = amp * np.exp(1j * (phases[track] + 2 * np.pi * k * dn * xb))
+                u[:n_components] = b * chirp_k
+                # (this chirp computed once for all blocks is not the same to the last bit: numpy multiplies
+                # into a temporary of 256 KiB or more, operands swapped, and its complex product is not
+                # commutative to the last bit; so it stays here)
+                inner = np.fft.ifft(np.fft.fft(u) * v_hat)[:m] * np.exp(1j * np.pi * alpha * j[:m] ** 2)
+                out[track, start : start + m] = np.real(carrier * inner)
+
+    starts = range(0, count, BLOCK)
+    if len(starts) < THREADS_FROM_BLOCKS:
+        blocks(starts)
+    else:  # a long road: half the blocks on another thread (numpy's FFT and ufuncs release the GIL)
+        with ThreadPoolExecutor(1) as pool:
+            other = pool.submit(blocks, starts[1::2])
+            blocks(starts[0::2])
+            other.result()
     return out[0], out[1]
 
 
