@@ -20,6 +20,7 @@ from mr_hil.plant.simulate import RowFeed, RunResult, Stepper
 from . import loop_kernel as lk
 
 SPAN_STEPS = 16_000  # steps a call of the loop: about 4 ms of it, the readers' granularity
+PAGE_FLOATS = 512  # float64s in a page of 4 KiB
 
 
 def run_in_spans(run: Stepper, ids, C, state, table, every: int, v0, quant, use_quant: bool) -> RunResult:
@@ -29,21 +30,37 @@ def run_in_spans(run: Stepper, ids, C, state, table, every: int, v0, quant, use_
         raise ValueError(f"run_in_spans runs one scenario, not {run.batch}")
     n = run.n_steps
     reader = run.window(0, n + 1)  # views of the arrays the loop writes
-    feed = RowFeed(n + 1)
+    feed, paged = RowFeed(n + 1), RowFeed(n + 1)
+    edges = [*range(0, n, SPAN_STEPS), n] if n else [0, 0]  # no steps: one span loads and stores the block
     w, iw, lw = lk.work_space()
-    with ThreadPoolExecutor(2, thread_name_prefix="long-run") as pool:
+    with ThreadPoolExecutor(3, thread_name_prefix="long-run") as pool:
+        pager = pool.submit(_page_in, run, edges, paged)
         metrics = pool.submit(reader.metrics, 0, feed)
         sha = pool.submit(reader.fingerprint, 0, feed)
         try:
-            edges = [*range(0, n, SPAN_STEPS), n] if n else [0, 0]  # no steps: one span loads and stores the block
             for k0, k1 in zip(edges[:-1], edges[1:]):
+                paged.wait(k1)
                 lk.closed_loop_span(run.S, run.table, ids, C, state, table, every, k0, k1, n, run.dt_s, v0, quant,
                                     use_quant, 0, 1, run.states, run.volts, run.road_z, run.substeps, w, iw, lw)
                 feed.publish(k1 if k1 < n else n + 1)  # the last voltage row comes with the last span
         except BaseException:
             feed.fail()  # the readers stop waiting
             raise
+        finally:
+            paged.fail()  # (a no-op once it is done)
+        pager.result()
         known = {"metrics": metrics.result(), "fingerprint": sha.result()}
     run.completed = n
     return replace(run.window(0, n + 1, substeps=int(run.substeps.sum())), known=known)
 
+
+def _page_in(run: Stepper, edges: list[int], paged: RowFeed) -> None:
+    """Span by span ahead of the loop, a write of zero (what the rows hold: np.zeros) to every page of
+    the rows the span will write: a fresh page costs its fault (the kernel zeroes it, 2 MB with huge
+    pages, more when it must compact memory for one) here, on the other core, not in the loop."""
+    for k0, k1 in zip(edges[:-1], edges[1:]):
+        last = k1 + 1 if k1 == run.n_steps else k1  # the voltage row k1 is the next span's but at the end
+        for rows, lo, hi in ((run.states, k0 + 1, k1 + 1), (run.road_z, k0 + 1, k1 + 1), (run.volts, k0, last)):
+            cols = rows.shape[2]
+            rows.reshape(-1)[lo * cols : hi * cols : PAGE_FLOATS] = 0.0
+        paged.publish(k1)
