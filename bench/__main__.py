@@ -211,18 +211,22 @@ def startup(quick: bool, tmp: Path):
 
 def long_run(quick: bool, tmp: Path):
     """The long run (#23): the whole command against the same closed loop called in this process (the
-    floor: no start, no road, no hash, no metrics), both the same seed."""
+    floor: no start, no road, no hash, no metrics), both the same seed; in the note, the loop as the
+    command runs it, its hash and metrics taken meanwhile (what is left after the loop: the hash's tail)."""
     duration = 120.0 if quick else 1800.0
     p, cal = load_parameters(), load_calibration()
     road = make_road("iso8608-C", speed_kmh=p.speed_kmh, duration_s=duration, seed=1, wheelbase_m=p.wheelbase_m)
     t_loop = best_of(lambda: run_law(p, road, "fuzzy", cal, duration_s=duration), 1 if quick else 3)
+    # what the command runs: the loop in spans, the hash and the metrics following it on other threads
+    t_followed = best_of(lambda: run_law(p, road, "fuzzy", cal, duration_s=duration, analyse=True), 1 if quick else 3)
     argv = [str(Path(sys.executable).parent / "plant-emulator"), "--road", "iso8608-C", "--seed", "1", "--law", "fuzzy",
             "--duration", f"{duration:g}", "--timeseries", "none", "--out", str(tmp / "long-none"), "--quiet"]
     t_cmd = command_time(argv, 1 if quick else 3)
     rtf, floor = duration / t_cmd, duration / t_loop
     return [Row(f"`plant-emulator --road iso8608-C --law fuzzy --duration {duration:g} --timeseries none`, whole process",
                 rtf, "x real time", floor, "x (the loop in-process)", rtf / floor, ">= 1500x (1800 s)",
-                rtf >= 1500 and not quick, f"{t_cmd:.2f} s wall, the loop alone {t_loop:.2f} s")]
+                rtf >= 1500 and not quick, f"{t_cmd:.2f} s wall, the loop alone {t_loop:.2f} s, with the hash and "
+                f"metrics following it {t_followed:.2f} s")]
 
 
 def sweep_command(quick: bool, tmp: Path):
