@@ -11,7 +11,6 @@ from pathlib import Path
 
 from mr_hil import __version__
 from mr_hil.node.life import law_failed, verdict
-from mr_hil.recording import rerun_log
 from mr_hil.recording.options import RerunOptions, RunContext
 
 
@@ -57,11 +56,16 @@ def write_outputs(run, out_dir: Path, summary: dict, rerun: RerunOptions | None 
     if kind != "none":
         run.write_timeseries(out_dir / f"timeseries.{kind}", kind)
     (out_dir / "summary.json").write_text(json.dumps(summary, indent=2) + "\n", encoding="utf-8")
-    rerun_log.stop(recording, hurry=run.interrupted)  # the outputs first: a viewer that does not answer cannot cost them
+    if recording is not None:
+        from mr_hil.recording import rerun_log  # lazy: 5 ms of imports that a run without rerun does not need
+
+        rerun_log.stop(recording, hurry=run.interrupted)  # the outputs first: a viewer that does not answer cannot cost them
 
 
 def record_offline(run, rerun: RerunOptions, context: RunContext, summary: dict):
     """An offline run handed to rerun, whole; returns the recording (its id goes in the summary)."""
+    from mr_hil.recording import rerun_log  # lazy: 5 ms of imports that a run without rerun does not need
+
     rec_id = rerun.recording_id or rerun_log.recording_id("offline", secrets.randbits(32))
     rec = rerun_log.start(rerun, rec_id, context)
     log = rerun_log.PlantLog(rec, run.params[0], run.roads[0], float(run.speed_kmh[0]) / 3.6,
