@@ -36,7 +36,7 @@ from mr_hil.controller.laws import make_law
 from mr_hil.controller.runtime import ECU
 from mr_hil.dbc import BODY, COMMANDS
 from mr_hil.dbc.contract import FD_DBC, FD_SECURED_DBC, SECURED_DBC, Contract
-from mr_hil.offline.closed_loop import run_law
+from mr_hil.offline.closed_loop import run_law, run_law_analysed
 from mr_hil.plant.params import load_parameters
 from mr_hil.plant.reference import radau_reference, rk3_reference
 from mr_hil.plant.roads import make_road
@@ -217,8 +217,8 @@ def long_run(quick: bool, tmp: Path):
     p, cal = load_parameters(), load_calibration()
     road = make_road("iso8608-C", speed_kmh=p.speed_kmh, duration_s=duration, seed=1, wheelbase_m=p.wheelbase_m)
     t_loop = best_of(lambda: run_law(p, road, "fuzzy", cal, duration_s=duration), 1 if quick else 3)
-    # what the command runs: the loop in spans, the hash and the metrics following it on other threads
-    t_followed = best_of(lambda: run_law(p, road, "fuzzy", cal, duration_s=duration, analyse=True), 1 if quick else 3)
+    # as the command runs it: the loop in spans, the hash and the metrics following it on other threads
+    t_followed = best_of(lambda: run_law_analysed(p, road, "fuzzy", cal, duration_s=duration), 1 if quick else 3)
     argv = [str(Path(sys.executable).parent / "plant-emulator"), "--road", "iso8608-C", "--seed", "1", "--law", "fuzzy",
             "--duration", f"{duration:g}", "--timeseries", "none", "--out", str(tmp / "long-none"), "--quiet"]
     t_cmd = command_time(argv, 1 if quick else 3)

@@ -380,7 +380,7 @@ def run_law_offline(args: argparse.Namespace, params, road, rerun: RerunOptions)
     from mr_hil.controller.config import CalibrationError, load_calibration
     from mr_hil.controller.laws import LawError, calibration_sections
     from mr_hil.node.life import SetupError, interrupt_on_sigterm
-    from mr_hil.offline.closed_loop import law_health, run_law
+    from mr_hil.offline.closed_loop import law_health, run_law_analysed
 
     rate = args.rate or DEFAULT_RATE_HZ
     try:
@@ -397,8 +397,8 @@ def run_law_offline(args: argparse.Namespace, params, road, rerun: RerunOptions)
     interrupt_on_sigterm()
     started = time.perf_counter()
     try:
-        run, law = run_law(params, road, args.law, cal, rate_hz=rate, duration_s=args.duration, dt_s=args.dt,
-                           contract=contract, analyse=True)  # the summary's hash and metrics while it runs
+        run, law = run_law_analysed(params, road, args.law, cal, rate_hz=rate, duration_s=args.duration, dt_s=args.dt,
+                                    contract=contract)  # the summary's hash and metrics while it runs
     except ValueError as exc:  # a rate that does not divide the plant rate
         raise SetupError(str(exc)) from None
     extra = {"law": {**law.describe(), "spec": args.law, "rate_hz": rate, "calibration": cal.source,

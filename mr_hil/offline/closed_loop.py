@@ -33,7 +33,6 @@ def run_law(
     duration_s: float | None = None,
     dt_s: float = DEFAULT_DT_S,
     contract=None,
-    analyse: bool = False,
 ) -> tuple[RunResult, Law]:
     """Run MR dampers under a law over one road or a batch (one scenario per road), each scenario
     at its car's speed (CarParameters.speed_kmh).
@@ -41,9 +40,24 @@ def run_law(
     With a contract (dbc.contract.Contract), sensors and commands go through the DBC quantization
     (encode, decode) as they would on the bus, so the run equals a lockstep run over CAN.
     A calibration change at a tick (what an XCP write does in the ECU): law=CalibrationChanges(...).
-    analyse: one scenario under a built-in law has its states hash and metrics taken while the loop
-    runs, on other threads (offline/spans.py); the RunResult returns them at once.
     """
+    run, law, every = law_run(params, roads, law, cal, rate_hz=rate_hz, duration_s=duration_s, dt_s=dt_s)
+    return run_prepared(run, law, every, contract), law
+
+
+def run_law_analysed(params: CarParameters, road: Road, law: str | Law, cal: Calibration, *,
+                     rate_hz: float = DEFAULT_RATE_HZ, duration_s: float | None = None, dt_s: float = DEFAULT_DT_S,
+                     contract=None) -> tuple[RunResult, Law]:
+    """run_law over one road, its states hash and metrics taken while it runs: a built-in law's loop
+    in spans, the hash and the metrics on other threads (offline/spans.py); the RunResult returns
+    them at once (fingerprint(), metrics()). A law in Python runs as in run_law."""
+    run, law, every = law_run(params, road, law, cal, rate_hz=rate_hz, duration_s=duration_s, dt_s=dt_s)
+    return run_prepared(run, law, every, contract, analyse=True), law
+
+
+def law_run(params, roads, law: str | Law, cal: Calibration, *, rate_hz: float, duration_s: float | None,
+            dt_s: float) -> tuple[Stepper, Law, int]:
+    """run_law's plant (at rest) and law (made from its name, reset), and the plant steps per law update."""
     roads = [roads] if isinstance(roads, Road) else list(roads)
     every = control_every(rate_hz, dt_s)
     if isinstance(law, str):
@@ -53,11 +67,14 @@ def run_law(
     speed_kmh = [p.speed_kmh for p in params] if isinstance(params, (list, tuple)) else params.speed_kmh
     duration_s = duration_s if duration_s is not None else max(r.default_duration_s for r in roads)
     run = Stepper(params, roads, damper="mr", duration_s=duration_s, dt_s=dt_s, speed_kmh=speed_kmh)
-    # without a contract the kernel reads no table (use_quant False)
-    quant = contract.quantization() if contract is not None else np.zeros((len(CORNERS), Q_COMMAND + 1, Q_COLUMNS))
+    return run, law, every
+
+
+def run_prepared(run: Stepper, law: Law, every: int, contract=None, analyse: bool = False) -> RunResult:
+    """law_run's plant and law run: a built-in law in the compiled loop, a law in Python tick by tick."""
     if isinstance(law, CompiledLaw):
-        return run_compiled(run, [law], every, contract, analyse), law
-    return _python_loop(run, law, every, quant if contract is not None else None), law
+        return run_compiled(run, [law], every, contract, analyse)
+    return _python_loop(run, law, every, contract.quantization() if contract is not None else None)
 
 
 def run_compiled(run: Stepper, laws: list[CompiledLaw], every: int, contract=None, analyse: bool = False) -> RunResult:
@@ -79,7 +96,7 @@ def run_compiled(run: Stepper, laws: list[CompiledLaw], every: int, contract=Non
     # without a contract the kernel reads no table (use_quant False)
     quant = contract.quantization() if contract is not None else np.zeros((len(CORNERS), Q_COMMAND + 1, Q_COLUMNS))
     if analyse and run.batch == 1:  # the loop in spans, the hash and the metrics following it
-        return run_in_spans(run, ids, C, state, table, every, v0, quant, contract is not None)
+        return run_in_spans(run, (ids, C, state, table, every, v0, quant, contract is not None))
     lanes, batch = lk.pk.LANES, run.batch
 
     def edge(s):  # a thread's share ends on a whole block

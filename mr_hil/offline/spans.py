@@ -23,9 +23,11 @@ SPAN_STEPS = 16_000  # steps a call of the loop: about 4 ms of it, the readers' 
 PAGE_FLOATS = 512  # float64s in a page of 4 KiB
 
 
-def run_in_spans(run: Stepper, ids, C, state, table, every: int, v0, quant, use_quant: bool) -> RunResult:
-    """closed_loop over the Stepper's one scenario in spans (closed_loop's arguments), its fingerprint
-    and metrics computed meanwhile on two threads; the RunResult knows them (RunResult.known)."""
+def run_in_spans(run: Stepper, law_arguments: tuple) -> RunResult:
+    """closed_loop over the Stepper's one scenario in spans, its fingerprint and metrics computed
+    meanwhile on other threads; the RunResult knows them (RunResult.known). law_arguments: closed_loop's
+    (ids, C, law_state, table, every, v0, quant, use_quant)."""
+    ids, C, state, table, every, v0, quant, use_quant = law_arguments
     if run.batch != 1:
         raise ValueError(f"run_in_spans runs one scenario, not {run.batch}")
     n = run.n_steps

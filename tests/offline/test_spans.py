@@ -10,7 +10,7 @@ import pytest
 from mr_hil.controller.config import load_calibration
 from mr_hil.dbc.contract import Contract
 from mr_hil.offline import loop_kernel, spans
-from mr_hil.offline.closed_loop import run_law
+from mr_hil.offline.closed_loop import run_law, run_law_analysed
 from mr_hil.plant import simulate
 from mr_hil.plant.params import load_parameters
 from mr_hil.plant.roads import make_road
@@ -43,8 +43,7 @@ def test_spans_give_the_whole_loops_numbers_hash_and_metrics(params, monkeypatch
     road = make_road("iso8608-D", speed_kmh=params.speed_kmh, duration_s=duration_s, seed=4)
     contract = Contract() if quantize else None
     whole, law_w = run_law(params, road, law, CAL, rate_hz=rate_hz, duration_s=duration_s, contract=contract)
-    split, law_s = run_law(params, road, law, CAL, rate_hz=rate_hz, duration_s=duration_s, contract=contract,
-                           analyse=True)
+    split, law_s = run_law_analysed(params, road, law, CAL, rate_hz=rate_hz, duration_s=duration_s, contract=contract)
     same_run(whole, split, law_w, law_s)
     assert set(split.known) == {"fingerprint", "metrics"}  # taken while the loop ran
     assert split.fingerprint() == whole.fingerprint() and split.metrics() == whole.metrics()
@@ -86,7 +85,7 @@ def test_readers_give_up_when_the_loop_stops(params, monkeypatch):
     road = make_road("iso8608-C", speed_kmh=params.speed_kmh, duration_s=5.0, seed=2)
     before = threading.active_count()
     with pytest.raises(KeyboardInterrupt):
-        run_law(params, road, "fuzzy", CAL, duration_s=5.0, analyse=True)
+        run_law_analysed(params, road, "fuzzy", CAL, duration_s=5.0)
     assert threading.active_count() == before  # the readers ended
     feed = RowFeed(10)
     feed.publish(4)
