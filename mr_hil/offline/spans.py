@@ -12,6 +12,7 @@ Their values do not depend on the threads' timing: each reads the same rows in t
 
 from __future__ import annotations
 
+import threading
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import replace
 
@@ -21,6 +22,7 @@ from . import loop_kernel as lk
 
 SPAN_STEPS = 16_000  # steps a call of the loop: about 4 ms of it, the readers' granularity
 PAGE_FLOATS = 512  # float64s in a page of 4 KiB
+PIECES = 4  # the pager pages a span in quarters, the loop waits for one at most
 
 
 def run_in_spans(run: Stepper, law_arguments: tuple) -> RunResult:
@@ -32,16 +34,17 @@ def run_in_spans(run: Stepper, law_arguments: tuple) -> RunResult:
         raise ValueError(f"run_in_spans runs one scenario, not {run.batch}")
     n = run.n_steps
     reader = run.window(0, n + 1)  # views of the arrays the loop writes
-    feed, paged = RowFeed(n + 1), RowFeed(n + 1)
+    feed = RowFeed(n + 1)
     edges = [*range(0, n, SPAN_STEPS), n] if n else [0, 0]  # no steps: one span loads and stores the block
+    pages = Pager(run, edges)
     w, iw, lw = lk.work_space()
     with ThreadPoolExecutor(3, thread_name_prefix="long-run") as pool:
-        pager = pool.submit(_page_in, run, edges, paged)
+        pager = pool.submit(pages.work)
         metrics = pool.submit(reader.metrics, 0, feed)
         sha = pool.submit(reader.fingerprint, 0, feed)
         try:
-            for k0, k1 in zip(edges[:-1], edges[1:]):
-                paged.wait(k1)
+            for span, (k0, k1) in enumerate(zip(edges[:-1], edges[1:])):
+                pages.take(span)
                 lk.closed_loop_span(run.S, run.table, ids, C, state, table, every, k0, k1, n, run.dt_s, v0, quant,
                                     use_quant, 0, 1, run.states, run.volts, run.road_z, run.substeps, w, iw, lw)
                 feed.publish(k1 if k1 < n else n + 1)  # the last voltage row comes with the last span
@@ -49,20 +52,63 @@ def run_in_spans(run: Stepper, law_arguments: tuple) -> RunResult:
             feed.fail()  # the readers stop waiting
             raise
         finally:
-            paged.fail()  # (a no-op once it is done)
+            pages.take(len(edges))  # the pager stops
         pager.result()
         known = {"metrics": metrics.result(), "fingerprint": sha.result()}
     run.completed = n
     return replace(run.window(0, n + 1, substeps=int(run.substeps.sum())), known=known)
 
 
-def _page_in(run: Stepper, edges: list[int], paged: RowFeed) -> None:
-    """Span by span ahead of the loop, a write of zero (what the rows hold: np.zeros) to every page of
-    the rows the span will write: a fresh page costs its fault (the kernel zeroes it, 2 MB with huge
-    pages, more when it must compact memory for one) here, on the other core, not in the loop."""
-    for k0, k1 in zip(edges[:-1], edges[1:]):
-        last = k1 + 1 if k1 == run.n_steps else k1  # the voltage row k1 is the next span's but at the end
-        for rows, lo, hi in ((run.states, k0 + 1, k1 + 1), (run.road_z, k0 + 1, k1 + 1), (run.volts, k0, last)):
+class Pager:
+    """Pages the spans' rows in ahead of the loop, on another thread: a write of zero (what the rows
+    hold: np.zeros) to every page of a span's rows. A fresh page costs a fault the first time it is
+    written (the kernel zeroes it, 2 MB with huge pages; on this project's virtual machine a page the
+    host has not backed yet costs several times that): here, not in the loop. The loop takes each span
+    before it runs it; a span the pager has not reached, the pager skips; one it is paging in, it stops
+    at the next quarter (the loop writes the rest, paying their faults) and goes on after it. So the
+    two never write the same rows at once, and the loop waits for at most a quarter of a span's pages."""
+
+    def __init__(self, run: Stepper, edges: list[int]):
+        self.run, self.edges = run, edges
+        self.next, self.busy, self.taken = 0, -1, -1  # the first span left; the one being paged; the loop's
+        self._cond = threading.Condition()
+
+    def take(self, span: int) -> None:
+        """The loop's: span is the loop's from now on (and every span before it)."""
+        with self._cond:
+            self.taken, self.next = span, max(self.next, span + 1)
+            self._cond.wait_for(lambda: self.busy != span)
+
+    def work(self) -> None:
+        """The pager thread: the spans in order, but those the loop has taken."""
+        try:
+            while (span := self._claim()) >= 0:
+                k0, k1 = self.edges[span : span + 2]
+                for q in range(PIECES):
+                    if self.taken >= span:  # the loop wants it: it writes the rest
+                        break
+                    self._page(k0 + (k1 - k0) * q // PIECES, k0 + (k1 - k0) * (q + 1) // PIECES, k1)
+        finally:  # also on an error (raised by pager.result() after the loop): the loop never waits for it
+            with self._cond:
+                self.busy, self.next = -1, len(self.edges)
+                self._cond.notify_all()
+
+    def _claim(self) -> int:
+        """The next span to page in (the one before is done), -1 when there is none."""
+        with self._cond:
+            self.busy = -1
+            self._cond.notify_all()
+            if self.next >= len(self.edges) - 1:
+                return -1
+            self.busy = self.next
+            self.next += 1
+            return self.busy
+
+    def _page(self, r0: int, r1: int, k1: int) -> None:
+        """Rows r0..r1 of the span ending at k1 (states and road heights r0+1..r1, voltages r0..r1-1, and
+        at the end of the run the last voltage row too)."""
+        run = self.run
+        last = r1 + 1 if r1 == k1 == run.n_steps else r1
+        for rows, lo, hi in ((run.states, r0 + 1, r1 + 1), (run.road_z, r0 + 1, r1 + 1), (run.volts, r0, last)):
             cols = rows.shape[2]
             rows.reshape(-1)[lo * cols : hi * cols : PAGE_FLOATS] = 0.0
-        paged.publish(k1)

@@ -93,3 +93,24 @@ def test_readers_give_up_when_the_loop_stops(params, monkeypatch):
     feed.wait(4)
     with pytest.raises(RuntimeError, match="stopped at row 4 of 10"):
         feed.wait(5)
+
+
+def test_the_pager_leaves_the_loops_spans_alone_and_never_blocks_it(params, monkeypatch):
+    road = make_road("iso8608-C", speed_kmh=params.speed_kmh, duration_s=2.0, seed=2)
+    run = simulate.Stepper(params, [road], damper="mr", duration_s=2.0, dt_s=1e-3, speed_kmh=params.speed_kmh)
+    edges = [0, 500, 1000, 1500, 2000]
+    paged = []
+    monkeypatch.setattr(spans.Pager, "_page", lambda self, r0, r1, k1: paged.append((r0, r1, k1)))
+    pager = spans.Pager(run, edges)
+    pager.take(1)  # the loop is at span 1: spans 0 and 1 are its
+    pager.work()
+    assert paged == [(1000 + 125 * q, 1125 + 125 * q, 1500) for q in range(4)] + \
+                    [(1500 + 125 * q, 1625 + 125 * q, 2000) for q in range(4)]
+    pager.take(3)  # returns at once: nothing is being paged
+
+    def broken(self, r0, r1, k1):
+        raise OSError("no page")
+
+    monkeypatch.setattr(spans.Pager, "_page", broken)  # a pager that fails: the loop goes on, the error comes after
+    with pytest.raises(OSError, match="no page"):
+        run_law_analysed(params, road, "fuzzy", CAL, duration_s=2.0)
