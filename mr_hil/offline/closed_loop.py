@@ -82,7 +82,8 @@ def run_compiled(run: Stepper, laws: list[CompiledLaw], every: int, contract=Non
 
     `laws`: one law for the whole batch (its state and calibration rows per scenario), or one
     one-scenario law per scenario (a mixed batch). Each scenario starts at its law's fail-safe
-    voltage. Every scenario gives, bit for bit, what it gives alone (docs/guide/batch.md)."""
+    voltage. Every scenario gives, bit for bit, what it gives alone (docs/guide/batch.md). analyse, for
+    one scenario: the loop in spans, its hash and metrics taken meanwhile (offline/spans.py)."""
     if len(laws) == 1 and laws[0].batch == run.batch:
         law = laws[0]
         ids, C, state, table = np.full(run.batch, law.kernel_id), law.cal_vector, law.state, law.table
