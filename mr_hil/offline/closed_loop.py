@@ -19,6 +19,7 @@ from mr_hil.plant.simulate import DEFAULT_DT_S, RunResult, Stepper, control_ever
 
 from . import loop_kernel as lk
 from . import recycle
+from .spans import run_in_spans
 
 DEFAULT_RATE_HZ = 500.0
 
@@ -41,6 +42,23 @@ def run_law(
     (encode, decode) as they would on the bus, so the run equals a lockstep run over CAN.
     A calibration change at a tick (what an XCP write does in the ECU): law=CalibrationChanges(...).
     """
+    run, law, every = law_run(params, roads, law, cal, rate_hz=rate_hz, duration_s=duration_s, dt_s=dt_s)
+    return run_prepared(run, law, every, contract), law
+
+
+def run_law_analysed(params: CarParameters, road: Road, law: str | Law, cal: Calibration, *,
+                     rate_hz: float = DEFAULT_RATE_HZ, duration_s: float | None = None, dt_s: float = DEFAULT_DT_S,
+                     contract=None) -> tuple[RunResult, Law]:
+    """run_law over one road, its states hash and metrics taken while it runs: a built-in law's loop
+    in spans, the hash and the metrics on other threads (offline/spans.py); the RunResult returns
+    them at once (fingerprint(), metrics()). A law in Python runs as in run_law."""
+    run, law, every = law_run(params, road, law, cal, rate_hz=rate_hz, duration_s=duration_s, dt_s=dt_s)
+    return run_prepared(run, law, every, contract, analyse=True), law
+
+
+def law_run(params, roads, law: str | Law, cal: Calibration, *, rate_hz: float, duration_s: float | None,
+            dt_s: float) -> tuple[Stepper, Law, int]:
+    """run_law's plant (at rest) and law (made from its name, reset), and the plant steps per law update."""
     roads = [roads] if isinstance(roads, Road) else list(roads)
     every = control_every(rate_hz, dt_s)
     if isinstance(law, str):
@@ -52,19 +70,23 @@ def run_law(
     compiled = isinstance(law, CompiledLaw)  # its loop writes every sample: memory a result let go will do
     run = Stepper(params, roads, damper="mr", duration_s=duration_s, dt_s=dt_s, speed_kmh=speed_kmh,
                   memory=recycle.memory if compiled else None)
-    # without a contract the kernel reads no table (use_quant False)
-    quant = contract.quantization() if contract is not None else np.zeros((len(CORNERS), Q_COMMAND + 1, Q_COLUMNS))
-    if compiled:
-        return run_compiled(run, [law], every, contract), law
-    return _python_loop(run, law, every, quant if contract is not None else None), law
+    return run, law, every
 
 
-def run_compiled(run: Stepper, laws: list[CompiledLaw], every: int, contract=None) -> RunResult:
+def run_prepared(run: Stepper, law: Law, every: int, contract=None, analyse: bool = False) -> RunResult:
+    """law_run's plant and law run: a built-in law in the compiled loop, a law in Python tick by tick."""
+    if isinstance(law, CompiledLaw):
+        return run_compiled(run, [law], every, contract, analyse)
+    return _python_loop(run, law, every, contract.quantization() if contract is not None else None)
+
+
+def run_compiled(run: Stepper, laws: list[CompiledLaw], every: int, contract=None, analyse: bool = False) -> RunResult:
     """Built-in laws over the Stepper's batch in the compiled loop, blocks of lanes over threads.
 
     `laws`: one law for the whole batch (its state and calibration rows per scenario), or one
     one-scenario law per scenario (a mixed batch). Each scenario starts at its law's fail-safe
-    voltage. Every scenario gives, bit for bit, what it gives alone (docs/guide/batch.md)."""
+    voltage. Every scenario gives, bit for bit, what it gives alone (docs/guide/batch.md). analyse, for
+    one scenario: the loop in spans, its hash and metrics taken meanwhile (offline/spans.py)."""
     if len(laws) == 1 and laws[0].batch == run.batch:
         law = laws[0]
         ids, C, state, table = np.full(run.batch, law.kernel_id), law.cal_vector, law.state, law.table
@@ -77,6 +99,8 @@ def run_compiled(run: Stepper, laws: list[CompiledLaw], every: int, contract=Non
     v0 = np.repeat(C[:, lkl.FAILSAFE_V : lkl.FAILSAFE_V + 1], 4, axis=1)
     # without a contract the kernel reads no table (use_quant False)
     quant = contract.quantization() if contract is not None else np.zeros((len(CORNERS), Q_COMMAND + 1, Q_COLUMNS))
+    if analyse and run.batch == 1:  # the loop in spans, the hash and the metrics following it
+        return run_in_spans(run, (ids, C, state, table, every, v0, quant, contract is not None))
     lanes, batch = lk.pk.LANES, run.batch
 
     def edge(s):  # a thread's share ends on a whole block
