@@ -547,3 +547,4 @@ def warm() -> None:
         st.step(0, st.n_steps)
         st.result(st.n_steps).qdd
         st.window(0, 1).signals()  # a HIL plant's rerun stream: the derived signals of strided views
+    st.result(st.n_steps).metrics()  # the summary's pass: compiled here, not after a run on a bus
