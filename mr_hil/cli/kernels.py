@@ -28,7 +28,7 @@ def build_parser() -> Parser:
                 epilog=exit_status(EXIT_STATUS), formatter_class=argparse.RawDescriptionHelpFormatter)
     what = ap.add_mutually_exclusive_group()
     what.add_argument("--build", action="store_true",
-                      help="compile the ahead-of-time module for the current source (about 2 minutes; nothing to do "
+                      help="compile the ahead-of-time module for the current source (about 4 minutes; nothing to do "
                            "when it is built) and the package's bytecode")
     what.add_argument("--clear", action="store_true",
                       help="remove the ahead-of-time modules of every source version (the JIT cache stays)")

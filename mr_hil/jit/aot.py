@@ -114,7 +114,7 @@ def build(force: bool = False, log=print) -> Path:
 
     entries = exports()
     log(f"compiling {len(entries)} kernels ahead of time for this CPU ({CPU_KEY}) into {AOT_PATH} "
-        "(about 2 minutes) ...")
+        "(about 4 minutes on 2 cores) ...")
     CACHE_DIR.mkdir(parents=True, exist_ok=True)
     with tempfile.TemporaryDirectory(prefix="aot-", dir=CACHE_DIR) as tmp:
         try:
