@@ -408,6 +408,8 @@ def lockstep(quick: bool, tmp: Path):
     floor = transport.floors(300 if quick else 2000)
     args = ["--road", "bump1", "--lockstep", "--duration", duration]
     runs = {bus: pair(tmp / f"ls-{bus}", 500, args, ["--law", "fuzzy"], bus=bus)[0]["loop"] for bus in ("virtual", "unix")}
+    rt = ["--rt-priority", 10]  # SCHED_FIFO on both ends, as make demo runs them (skipped where the OS refuses)
+    fifo = pair(tmp / "ls-fifo", 500, args + rt, ["--law", "fuzzy", *rt])[0]
     loop = runs["virtual"]
     lat = loop["tick_wait_ms"]
     e50, e99 = float(np.percentile(echo, 50)), float(np.percentile(echo, 99))
@@ -424,6 +426,12 @@ def lockstep(quick: bool, tmp: Path):
                         f"x ({kind} ping-pong floor)", rtf / floor[kind], f">= {target}x", rtf >= target,
                         f"{run['ticks']} ticks in {run['wall_s']:.2f} s; plant compute per tick p50 {compute['p50']:.0f} us;"
                         f" floors this run: {floors}"))
+    run, applied = fifo["loop"], fifo["realtime_tuning"]["sched_fifo"]
+    rows.append(Row(f"lockstep over the virtual bus, both ends --rt-priority 10 (as make demo runs), bump1 {duration} s",
+                    run["realtime_factor"], "x real time", runs["virtual"]["realtime_factor"], "x (normal priority)",
+                    run["realtime_factor"] / runs["virtual"]["realtime_factor"], "reported", True,
+                    f"SCHED_FIFO {'applied' if applied else 'refused by the OS: normal priority'}; the other load on "
+                    "the machine waits while both ends poll"))
     for kind in transport.KINDS[1:]:
         rows.append(Row(f"floor: two-process ping-pong of a lockstep tick over {transport.LABELS[kind]}", floor[kind],
                         "x real time", floor["python-can"], "x (python-can's bus)", floor[kind] / floor["python-can"],
