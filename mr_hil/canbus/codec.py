@@ -633,11 +633,7 @@ class Parser:
         """parse() of a frame that passed every check of check() and steps its counter by one: what
         check() and parse() do for it, without the branches that cannot apply (the path of nearly
         every frame; 2-3 us less a frame)."""
-        steps = self._steps[name]
-        weights = steps.weights
-        if len(weights) == INTERLEAVE_WINDOW:
-            steps.total -= weights[0]
-        weights.append(False)
+        self._steps[name].add(False)
         if name not in self.lost:
             self.lost[name] = 0  # as check(): a message that came twice has its entry
         self._rejected_since[name] = 0
