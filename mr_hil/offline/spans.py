@@ -60,13 +60,14 @@ def run_in_spans(run: Stepper, law_arguments: tuple) -> RunResult:
 
 
 class Pager:
-    """Pages the spans' rows in ahead of the loop, on another thread: a write of zero (what the rows
-    hold: np.zeros) to every page of a span's rows. A fresh page costs a fault the first time it is
-    written (the kernel zeroes it, 2 MB with huge pages; on this project's virtual machine a page the
-    host has not backed yet costs several times that): here, not in the loop. The loop takes each span
-    before it runs it; a span the pager has not reached, the pager skips; one it is paging in, it stops
-    at the next quarter (the loop writes the rest, paying their faults) and goes on after it. So the
-    two never write the same rows at once, and the loop waits for at most a quarter of a span's pages."""
+    """Pages the spans' rows in ahead of the loop, on another thread: a write of zero to every page of a
+    span's rows (the loop writes every row after it, whether the memory is new or a recycled buffer).
+    A fresh page costs a fault the first time it is written (the kernel zeroes it, 2 MB with huge
+    pages; on this project's virtual machine a page the host has not backed yet costs several times
+    that): here, not in the loop. The loop takes each span before it runs it; a span the pager has not
+    reached, the pager skips; one it is paging in, it stops at the next quarter (the loop writes the
+    rest, paying their faults) and goes on after it. So the two never write the same rows at once, and
+    the loop waits for at most a quarter of a span's pages."""
 
     def __init__(self, run: Stepper, edges: list[int]):
         self.run, self.edges = run, edges
