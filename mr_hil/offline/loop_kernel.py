@@ -98,36 +98,9 @@ def closed_loop(S: F2, roads: F2, laws: I1, C: F2, law_state: F2, table: F2, eve
     states[b, 0] holds each scenario's initial state; laws (B,) each one's law id; v0 (B, 4) the
     voltage before the first update; the last three arguments are this thread's work_space().
     """
-    period = every * dt
-    L = pk.LANES
-    for first in range(b0, b1, L):
-        nl = min(L, b1 - first)
-        _load_block(S, roads, C, law_state, v0, states, zr, first, nl, w, iw, lw)
-        countdown = 0
-        for k in range(n_steps):
-            if countdown == 0:
-                countdown = every
-                pk.block_sense(w, nl)
-                _control(laws, table, period, quant, use_quant, first, nl, w, lw)
-            countdown -= 1
-            for lane in range(nl):
-                for i in range(pk.N_CORNERS):
-                    volts[first + lane, k, i] = w[pk.at(pk.R_V * L, i, L, lane)]
-            pk.block_step(roads, w, iw, k, dt, nl)
-            for lane in range(nl):
-                for j in range(pk.N_STATES):
-                    states[first + lane, k + 1, j] = w[pk.at(pk.R_Y * L, j, L, lane)]
-                for i in range(pk.N_CORNERS):
-                    zr[first + lane, k + 1, i] = w[pk.at(pk.R_ZR1 * L, i, L, lane)]
-            for i in range(pk.N_CORNERS):
-                for lane in range(L):
-                    w[pk.at(pk.R_ZR0 * L, i, L, lane)] = w[pk.at(pk.R_ZR1 * L, i, L, lane)]
-        for lane in range(nl):
-            for i in range(pk.N_CORNERS):
-                volts[first + lane, n_steps, i] = w[pk.at(pk.R_V * L, i, L, lane)]
-            substeps[first + lane] += iw[pk.at(pk.I_TAKEN * L, 0, L, lane)]
-            for j in range(lk.N_STATE):
-                law_state[first + lane, j] = lw[pk.at(lk.R_STATE * L, j, L, lane)]
+    for first in range(b0, b1, pk.LANES):
+        _block_span(S, roads, laws, C, law_state, table, every, 0, n_steps, n_steps, dt, v0, quant, use_quant, first,
+                    min(pk.LANES, b1 - first), states, volts, zr, substeps, w, iw, lw)
 
 
 @kernel
@@ -140,6 +113,16 @@ def closed_loop_span(S: F2, roads: F2, laws: I1, C: F2, law_state: F2, table: F2
     and substeps back), it gives closed_loop's numbers: the same operations in the same order. Between
     calls another thread may read the rows the spans have finished: states and zr up to k1, volts up
     to k1 - 1 (the long run hashes and measures them while the loop goes on)."""
+    _block_span(S, roads, laws, C, law_state, table, every, k0, k1, n_steps, dt, v0, quant, use_quant, first, nl,
+                states, volts, zr, substeps, w, iw, lw)
+
+
+@kernel(inline="always")
+def _block_span(S, roads, laws, C, law_state, table, every, k0, k1, n_steps, dt, v0, quant, use_quant, first, nl,
+                states, volts, zr, substeps, w, iw, lw):
+    """Steps k0..k1-1 of the block first..first+nl-1: loaded at k0 = 0, its law state, last voltage
+    and substeps stored back at k1 = n_steps (closed_loop runs a block as one span, closed_loop_span
+    as several)."""
     period = every * dt
     L = pk.LANES
     if k0 == 0:
